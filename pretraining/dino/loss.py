@@ -1,0 +1,71 @@
+"""DINO loss (paper §3.1 eqs. 1, 3-5; REFERENCE §4).
+
+    P_s(x') = softmax(g_s(x') / tau_s)                          eq. (1)
+    P_t(x)  = softmax((g_t(x) - c) / tau_t)                     teacher, centred and sharpened
+    L = 1/|pairs| * sum_{x in globals} sum_{x' in V, x' != x} H(P_t(x), P_s(x')),   H(a, b) = -sum a log b   eq. (5)
+
+eq. (5) is a sum; like DINO's code we divide by the number of (x, x') pairs so the value does not depend on
+the number of crops, and average over the batch. The centre c is an EMA of the teacher's batch mean,
+updated *after* the loss (momentum 0.9); centring and sharpening together avoid collapse.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+
+
+class DINOLoss(nn.Module):
+    """Cross-entropy between centred/sharpened teacher views and student views, all pairs but same view.
+
+    Args (keyword-only):
+        out_dim: K.
+        student_temp: tau_s (0.1).
+        center_momentum: EMA momentum of the centre (0.9).
+    """
+
+    def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9) -> None:
+        super().__init__()
+        self.student_temp = student_temp
+        self.center_momentum = center_momentum
+        self.register_buffer("center", torch.zeros(1, out_dim))
+
+    def forward(
+        self,
+        *,
+        student_output: Sequence[torch.Tensor],
+        teacher_output: Sequence[torch.Tensor],
+        teacher_temp: float,
+    ) -> torch.Tensor:
+        """``student_output``: one (B, K) tensor per view, the global views first in the teacher's order;
+        ``teacher_output``: one (B, K) tensor per global view. Updates the centre as a side effect."""
+        if len(teacher_output) > len(student_output):
+            raise ValueError("the student must see every view the teacher sees (global views first)")
+        teacher_probs = [F.softmax((t.float() - self.center) / teacher_temp, dim=-1).detach() for t in teacher_output]
+        student_logp = [F.log_softmax(s.float() / self.student_temp, dim=-1) for s in student_output]
+        total, n_pairs = 0.0, 0
+        for it, p_t in enumerate(teacher_probs):
+            for iv, logp_s in enumerate(student_logp):
+                if iv == it:  # x' != x: a view is not its own target
+                    continue
+                total = total + torch.sum(-p_t * logp_s, dim=-1).mean()
+                n_pairs += 1
+        if n_pairs == 0:
+            raise ValueError("no (teacher, student) view pairs: give at least 2 views")
+        self.update_center(torch.cat([t.detach().float() for t in teacher_output]))
+        return total / n_pairs
+
+    @torch.no_grad()
+    def update_center(self, teacher_output: torch.Tensor) -> None:
+        """c <- m c + (1 - m) mean(teacher batch), averaged across processes when distributed."""
+        batch_center = teacher_output.sum(dim=0, keepdim=True)
+        n = torch.tensor(float(len(teacher_output)), device=teacher_output.device)
+        if dist.is_available() and dist.is_initialized():
+            dist.all_reduce(batch_center)
+            dist.all_reduce(n)
+        batch_center = batch_center / n
+        self.center.mul_(self.center_momentum).add_(batch_center * (1 - self.center_momentum))
