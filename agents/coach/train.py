@@ -1,0 +1,296 @@
+"""Train the coach: SB3 PPO + ``CoachPolicy`` on LeaderboardLite's TRAIN split (REFERENCE §3).
+
+Roach's PPO settings, and what changes on a 2-core CPU (measured here: one 256-sample XtMaCNN
+update step at 96 px takes ~0.27 s, so Roach's 12288-step x 20-epoch update would cost ~4 min of
+gradient steps alone; Roach trained 10M steps, we budget ~1M):
+- rollout per update: ``n_envs x n_steps`` = 2 x 1024 = 2048 (Roach 12288): more, smaller updates
+  from far fewer env steps.
+- ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step (~22 s per update, vs. env time).
+- ``learning_rate`` 1e-4 (Roach 1e-5): 10x fewer env steps and half the epochs. Untuned; target_kl
+  caps each update (SB3 stops the epochs once approx_kl > 1.5 target_kl), so a too-large rate shows
+  as early-stopped updates in TensorBoard (train/approx_kl, train/n_updates) - lower it then.
+- unchanged: batch 256, gamma 0.99, GAE 0.9, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5,
+  target KL 0.01. Roach's exploration loss is not implemented.
+
+Checkpoints are SB3 ``PPO.save`` zips (trusted, our own) written atomically to ``OUT/checkpoints``
+between updates, where weights, optimiser and ``num_timesteps`` agree; ``--resume`` continues from
+the newest with ``reset_num_timesteps=False``, so step counts and TensorBoard curves carry on.
+``--export`` writes the safe coach file that ``agents.coach.load_coach`` reads.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import os
+import re
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from tqdm import tqdm
+
+from agents.coach.coach_file import save_coach_file
+from agents.coach.policy import DIST_TYPES, CoachPolicy
+
+# The coach only ever trains on the train towns/routes/weathers (REFERENCE §1); test conditions stay unseen.
+TRAIN_ENV_KWARGS = dict(split="train", traffic="busy", obs_keys=["bev", "measurements", "speed", "command"], mode="train")
+VEC_ENVS = ("subproc", "dummy")
+CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")
+
+
+@dataclass
+class TrainOptions:
+    """Options of ``train``; every field is also a ``--flag`` of examples/train_coach.py."""
+
+    total_steps: int = 1_000_000  # env steps in all, counted across envs (Roach: 10M); resume keeps counting
+    n_envs: int = 2  # parallel envs; one per core is the sweet spot, more only helps if the env waits
+    out: str = "runs/coach"  # run directory: checkpoints/, tensorboard/, options.json
+    resume: bool = False  # continue from the newest checkpoint in OUT (start fresh if there is none)
+    seed: int = 0  # seeds PPO and the envs (env i gets seed + i)
+    n_steps: int = 1024  # env steps per env per update (rollout = n_envs x n_steps; Roach 12288 total)
+    batch_size: int = 256  # PPO minibatch (Roach 256)
+    n_epochs: int = 10  # passes over each rollout (Roach 20; halved for CPU)
+    learning_rate: float = 1e-4  # Adam (Roach 1e-5; raised for ~10x fewer steps, see the module doc)
+    gamma: float = 0.99  # discount (Roach)
+    gae_lambda: float = 0.9  # GAE lambda (Roach)
+    clip_range: float = 0.2  # PPO ratio clip (Roach)
+    ent_coef: float = 0.01  # entropy bonus (Roach); raise if the Beta collapses early
+    vf_coef: float = 0.5  # value loss weight (Roach)
+    max_grad_norm: float = 0.5  # gradient clipping (Roach)
+    target_kl: float = 0.01  # stop an update's epochs once approx_kl > 1.5 x this (Roach)
+    dist_type: str = "beta"  # "beta" (Roach) or "gaussian" (SB3 diagonal Gaussian, for comparison)
+    checkpoint_every: int = 10_000  # env steps between checkpoints (taken at the next update boundary)
+    keep_checkpoints: int = 3  # newest checkpoints kept on disk (~26 MB each)
+    vec_env: str = "subproc"  # "subproc" (one process per env) or "dummy" (in-process, for debugging)
+    env_id: str = "LeaderboardLite-v0"  # gymnasium id, made with the train-split kwargs above
+    device: str = "cpu"  # torch device for PPO ("cpu", "cuda", "auto")
+    export: str = ""  # if set, write the safe coach file here when training ends
+    progress: bool = True  # tqdm progress bar
+
+    def __post_init__(self):
+        if self.dist_type not in DIST_TYPES:
+            raise ValueError(f"dist_type must be one of {DIST_TYPES}, got {self.dist_type!r}")
+        if self.vec_env not in VEC_ENVS:
+            raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
+        for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym.Env]:
+    def make() -> gym.Env:
+        if env_id not in gym.registry:
+            importlib.import_module("carlalite_env")  # registers LeaderboardLite-v0 (in each subprocess too)
+        env = Monitor(gym.make(env_id, **env_kwargs))
+        env.reset(seed=seed)
+        return env
+
+    return make
+
+
+def make_train_venv(options: TrainOptions) -> VecEnv:
+    fns = [make_env_fn(options.env_id, seed=options.seed + i, env_kwargs=TRAIN_ENV_KWARGS) for i in range(options.n_envs)]
+    return SubprocVecEnv(fns) if options.vec_env == "subproc" else DummyVecEnv(fns)
+
+
+def atomic_save(model: PPO, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            model.save(f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def list_checkpoints(out: Path) -> List[Path]:
+    """Checkpoints in ``out/checkpoints``, oldest first (by the step in their name)."""
+    folder = out / "checkpoints"
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*.zip") if (m := CHECKPOINT_RE.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+class CheckpointAtUpdate(BaseCallback):
+    """Saves at rollout start, i.e. right after an update: weights, optimiser and num_timesteps agree."""
+
+    def __init__(self, *, out: Path, every: int, keep: int):
+        super().__init__()
+        self.out, self.every, self.keep = out, every, keep
+        self.last_saved: Optional[int] = None
+
+    def _on_training_start(self) -> None:
+        self.last_saved = self.model.num_timesteps
+
+    def _on_rollout_start(self) -> None:
+        if self.model.num_timesteps - self.last_saved >= self.every:
+            self.save()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def save(self) -> Path:
+        path = self.out / "checkpoints" / f"step_{self.model.num_timesteps:09d}.zip"
+        atomic_save(self.model, path)
+        self.last_saved = self.model.num_timesteps
+        for old in list_checkpoints(self.out)[: -self.keep]:
+            old.unlink()
+        return path
+
+
+class ProgressAndSpeed(BaseCallback):
+    """tqdm bar over env steps; logs env steps/s during collection and overall, and Roach's reward terms."""
+
+    def __init__(self, *, total_steps: int, show_bar: bool):
+        super().__init__()
+        self.total_steps, self.show_bar = total_steps, show_bar
+        self.bar: Optional[tqdm] = None
+        self.t_rollout = self.t_start = 0.0
+        self.steps_rollout = self.steps_start = 0
+        self.collect_sps = self.overall_sps = float("nan")
+
+    def _on_training_start(self) -> None:
+        self.t_start, self.steps_start = time.perf_counter(), self.model.num_timesteps
+        self.bar = tqdm(total=self.total_steps, initial=self.model.num_timesteps, unit="step",
+                        disable=not self.show_bar, dynamic_ncols=True)
+
+    def _on_rollout_start(self) -> None:
+        self.t_rollout, self.steps_rollout = time.perf_counter(), self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        for info in self.locals.get("infos", []):
+            for name, value in info.get("reward_terms", {}).items():
+                self.logger.record_mean(f"reward_terms/{name}", float(value))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        now = time.perf_counter()
+        self.collect_sps = (self.model.num_timesteps - self.steps_rollout) / max(now - self.t_rollout, 1e-9)
+        self.overall_sps = (self.model.num_timesteps - self.steps_start) / max(now - self.t_start, 1e-9)
+        self.logger.record("time/collect_steps_per_s", self.collect_sps)
+        self.logger.record("time/overall_steps_per_s", self.overall_sps)
+        self.bar.set_postfix(collect_sps=f"{self.collect_sps:.0f}", overall_sps=f"{self.overall_sps:.0f}")
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def new_model(options: TrainOptions, venv: VecEnv, out: Path) -> PPO:
+    return PPO(
+        CoachPolicy,
+        venv,
+        learning_rate=options.learning_rate,
+        n_steps=options.n_steps,
+        batch_size=options.batch_size,
+        n_epochs=options.n_epochs,
+        gamma=options.gamma,
+        gae_lambda=options.gae_lambda,
+        clip_range=options.clip_range,
+        ent_coef=options.ent_coef,
+        vf_coef=options.vf_coef,
+        max_grad_norm=options.max_grad_norm,
+        target_kl=options.target_kl,
+        policy_kwargs=dict(dist_type=options.dist_type),
+        tensorboard_log=str(out / "tensorboard"),
+        seed=options.seed,
+        device=options.device,
+        verbose=0,
+    )
+
+
+def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
+    """Train (or resume) the coach to ``options.total_steps`` env steps; returns the PPO model.
+
+    :param venv: a ready VecEnv to train on instead of ``make_train_venv(options)`` (tests, custom envs).
+    """
+    out = Path(options.out)
+    checkpoints = list_checkpoints(out)
+    if checkpoints and not options.resume:
+        raise FileExistsError(f"{out} already holds checkpoints ({checkpoints[-1].name}); pass --resume or another --out")
+    venv = make_train_venv(options) if venv is None else venv
+    try:
+        if checkpoints:
+            # Our own checkpoint: PPO.load unpickles, which is acceptable here and only here.
+            model = PPO.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
+            print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps")
+        else:
+            if options.resume:
+                print(f"no checkpoint in {out / 'checkpoints'}; starting fresh")
+            model = new_model(options, venv, out)
+        _write_json(out / "options.json", dataclasses.asdict(options))
+        checkpoint = CheckpointAtUpdate(out=out, every=options.checkpoint_every, keep=options.keep_checkpoints)
+        progress = ProgressAndSpeed(total_steps=options.total_steps, show_bar=options.progress)
+        remaining = options.total_steps - model.num_timesteps
+        if remaining > 0:
+            t0, s0 = time.perf_counter(), model.num_timesteps
+            model.learn(total_timesteps=remaining, callback=CallbackList([checkpoint, progress]),
+                        reset_num_timesteps=False, tb_log_name="ppo")
+            checkpoint.save()
+            elapsed = time.perf_counter() - t0
+            print(f"trained {model.num_timesteps - s0} env steps in {elapsed:.1f} s: "
+                  f"{(model.num_timesteps - s0) / elapsed:.1f} env steps/s overall, "
+                  f"{progress.collect_sps:.1f} during collection (last rollout)")
+        else:
+            print(f"already at {model.num_timesteps} >= total_steps {options.total_steps}; nothing to train")
+        if options.export:
+            print(f"coach exported to {save_coach_file(model.policy, options.export)}")
+        return model
+    finally:
+        venv.close()
+
+
+def _write_json(path: Path, data: Dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``--kebab-case`` flags from the TrainOptions fields, help from their one-line docs."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    docs = _field_docs()
+    for field in dataclasses.fields(TrainOptions):
+        flag = "--" + field.name.replace("_", "-")
+        help_text = f"{docs.get(field.name, '')} (default: {field.default})"
+        if field.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default, help=help_text)
+        else:
+            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else field.type.__name__]
+            choices = {"dist_type": DIST_TYPES, "vec_env": VEC_ENVS}.get(field.name)
+            parser.add_argument(flag, type=kind, default=field.default, choices=choices, help=help_text)
+    return parser
+
+
+def _field_docs() -> Dict[str, str]:
+    # The trailing comment of each field is its one-line doc (read from this file, never executed).
+    import inspect
+
+    docs = {}
+    for line in inspect.getsource(TrainOptions).splitlines():
+        m = re.match(r"\s+(\w+): \w+ = .*?  # (.*)$", line)
+        if m:
+            docs[m.group(1)] = m.group(2)
+    return docs
+
+
+def main(argv: Optional[Sequence[str]] = None) -> PPO:
+    args = build_parser().parse_args(argv)
+    return train(TrainOptions(**vars(args)))
+
+
+if __name__ == "__main__":
+    main()
