@@ -92,7 +92,7 @@ def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym
         if env_id not in gym.registry:
             importlib.import_module("carlalite_env")  # registers LeaderboardLite-v0 (in each subprocess too)
         env = Monitor(gym.make(env_id, **env_kwargs))
-        env.reset(seed=seed)
+        env.action_space.seed(seed)  # reset seeds come from PPO's seed via VecEnv.seed (env i: seed + i)
         return env
 
     return make
@@ -224,6 +224,8 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         if checkpoints:
             # Our own checkpoint: PPO.load unpickles, which is acceptable here and only here.
             model = PPO.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
+            # New env seeds, so a resumed run does not replay the episodes it started with.
+            model.set_random_seed(options.seed + model.num_timesteps)
             print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps")
         else:
             if options.resume:

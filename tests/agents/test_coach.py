@@ -293,16 +293,16 @@ def tiny_options(out, **kwargs):
 
 def test_tiny_ppo_run_checkpoints_and_resumes(tmp_path):
     out = tmp_path / "run"
-    model = train(tiny_options(out, total_steps=256))
-    assert model.num_timesteps == 256
-    assert model.env.get_attr("make_kwargs")[0]["split"] == "train"  # the train split only
-    assert [p.name for p in list_checkpoints(out)] == ["step_000000192.zip", "step_000000256.zip"]
+    model = train(tiny_options(out, total_steps=192))
+    assert model.num_timesteps == 192
+    assert model.env.envs[0].unwrapped.make_kwargs["split"] == "train"  # the train split only
+    assert [p.name for p in list_checkpoints(out)] == ["step_000000128.zip", "step_000000192.zip"]
     assert (out / "tensorboard").is_dir()
     with pytest.raises(FileExistsError, match="--resume"):
         train(tiny_options(out, total_steps=512))
-    resumed = train(tiny_options(out, total_steps=384, resume=True, export=str(tmp_path / "coach.zip")))
-    assert resumed.num_timesteps == 384 and resumed._n_updates > model._n_updates
-    assert list_checkpoints(out)[-1].name == "step_000000384.zip"
+    resumed = train(tiny_options(out, total_steps=256, resume=True, export=str(tmp_path / "coach.zip")))
+    assert resumed.num_timesteps == 256 and resumed._n_updates > model._n_updates
+    assert list_checkpoints(out)[-1].name == "step_000000256.zip"
     assert load_coach(tmp_path / "coach.zip").predict(FakeDrivingEnv().reset(seed=0)[0])[0].shape == (2,)
 
 
@@ -327,7 +327,10 @@ def _real_env_or_skip():
     try:
         import carlalite_env  # noqa: F401
 
-        return gym.make("LeaderboardLite-v0", obs_keys=["bev", "measurements"])
+        env = gym.make("LeaderboardLite-v0", obs_keys=["bev", "measurements"])
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        return env
     except Exception as err:  # the env is being written in parallel
         pytest.skip(f"LeaderboardLite-v0 not available yet: {err!r}")
 
