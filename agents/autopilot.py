@@ -1,0 +1,87 @@
+"""A rule-based privileged driver: pure-pursuit on the route, IDM speed control against the nearest hazard
+(vehicle or walker on the path, red/yellow light, stop sign), and yielding at junctions to vehicles on
+conflicting connectors. The quickstart's driver, a sanity expert and a baseline row in the benchmarks.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from carlalite_env.world.geometry import DS, wrap_angle
+from carlalite_env.world.lights import RED, YELLOW
+from carlalite_env.world.world import ACC_BRAKE, ACC_THROTTLE, EGO_LENGTH, MAX_STEER
+
+IDM_T, IDM_S0, IDM_A, IDM_B, DELTA = 1.5, 3.0, 2.0, 3.0, 4.0
+A_LAT = 2.0  # [m/s2] comfortable lateral acceleration in curves
+YIELD_LOOK_M = 18.0  # [m] look this far ahead for a junction to yield at
+
+
+class Autopilot:
+    """`act(obs)` -> action (acc, steer). Reads privileged state from env.unwrapped.world."""
+
+    def __init__(self, env, *, target_speed: float | None = None):
+        self.env = env
+        self.target_speed = target_speed  # [m/s] None: 90 % of the lane's speed limit
+
+    @property
+    def world(self):
+        return self.env.unwrapped.world
+
+    def act(self, obs=None) -> np.ndarray:
+        w = self.world
+        r, p, h, v = w.route, w.ego.position, w.ego.heading, w.ego.speed
+        # lateral: pure pursuit on the route polyline
+        look = max(4.0, 0.9 * v + 3.0)
+        k = min(w.k + int(look / DS), r.n - 1)
+        d = r.xy[k] - p
+        alpha = float(wrap_angle(np.arctan2(d[1], d[0]) - h))
+        ld = max(float(np.hypot(*d)), 1.0)
+        delta = np.arctan(2.0 * EGO_LENGTH * np.sin(alpha) / ld)  # yaw rate ~ v * delta / LENGTH
+        steer = float(np.clip(-delta / MAX_STEER, -1, 1))
+        # longitudinal: free-road speed from the limit and the curvature ahead
+        limit = w.town.lane_speed_limit[r.lane[w.k]]
+        v0 = self.target_speed if self.target_speed is not None else 0.9 * limit
+        ahead = slice(w.k, min(w.k + int(max(20.0, 2.5 * v) / DS), r.n))
+        dh = np.abs(wrap_angle(np.diff(r.heading[ahead])))
+        if len(dh):
+            kappa = float(np.max(np.convolve(dh, np.ones(6) / 6, "valid")) / DS) if len(dh) >= 6 else float(dh.max() / DS)
+            v0 = min(v0, np.sqrt(A_LAT / max(kappa, 1e-4)))
+        hz = w.hazards()
+        gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_m"] - 1.0)
+        if hz["light_state"] in (RED, YELLOW):
+            stoppable = hz["light_m"] > v * v / (2 * 6.0)
+            if hz["light_state"] == RED or stoppable:
+                gap = min(gap, hz["light_m"] - 1.0)
+        yg = self._yield_gap()
+        if yg is not None:
+            gap = min(gap, yg)
+        dv = v  # obstacles treated as standing (conservative)
+        if np.isfinite(hz["vehicle_m"]) and gap >= hz["vehicle_m"] - 1.0 - 1e-6:
+            dv = 0.0 if v < 0.5 else v * 0.5
+        s_star = IDM_S0 + max(v * IDM_T + v * dv / (2 * np.sqrt(IDM_A * IDM_B)), 0.0)
+        a = IDM_A * (1 - (v / max(v0, 0.1)) ** DELTA)
+        if np.isfinite(gap):
+            a -= IDM_A * (s_star / max(gap, 0.05)) ** 2
+            if gap < 0.5:
+                a = -ACC_BRAKE
+        acc = a / ACC_THROTTLE if a >= 0 else a / ACC_BRAKE
+        if a >= 0 and v < v0:
+            acc += 0.05  # make up for rolling resistance
+        return np.array([np.clip(acc, -1, 1), steer], np.float32)
+
+    def _yield_gap(self):
+        """Gap to the junction entry when a conflicting connector ahead is taken by an NPC."""
+        w = self.world
+        t, r = w.town, w.route
+        end = min(w.k + int(YIELD_LOOK_M / DS), r.n)
+        lanes = r.lane[w.k:end]
+        conn = np.flatnonzero(t.lane_is_connector[lanes])
+        if not len(conn):
+            return None
+        j = conn[0]
+        c = t.connector_of_lane[lanes[j]]
+        if w.ego_lane >= 0 and t.lane_is_connector[w.ego_lane]:
+            return None  # already in the junction: clear it
+        occ = w.traffic.occ.copy()
+        if np.any(t.conflict[c] & (occ > 0)):
+            return float(r.s[w.k + j] - r.s[w.k] - 0.5 * EGO_LENGTH - 0.5)
+        return None

@@ -1,0 +1,280 @@
+"""NPC vehicles, vectorised over all of them: IDM car following on lane polylines, random routes, junction
+reservation (conflicting connectors, traffic lights, stop signs, room on the exit), yielding to walkers.
+
+Every NPC lives at (lane, s) on a lane polyline; one numpy pass per step finds leaders (a sort by lane and
+arc length), applies IDM (Treiber et al. 2000) against the leader or the nearest virtual obstacle (stop line,
+occupied crossing), and integrates. Only vehicles that reach a lane end or a junction gate go through Python.
+The ego can be inserted as a pseudo-vehicle so that NPCs follow and yield to it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .town import Town, box_corners
+
+IDM_A = 2.0  # [m/s2] maximum acceleration
+IDM_B = 3.0  # [m/s2] comfortable deceleration
+IDM_T = 1.2  # [s] desired time headway
+IDM_S0 = 2.5  # [m] jam distance
+IDM_DELTA = 4.0
+MAX_DECEL = 9.0  # [m/s2] emergency braking limit
+GATE_EXTRA = 12.0  # [m] a vehicle asks for its junction slot this far beyond its braking distance
+LOOKAHEAD = 60.0  # [m] no leader beyond this
+STUCK_RESPAWN_S = 60.0  # [s] a vehicle stopped this long, away from the ego, is moved elsewhere
+RESPAWN_MIN_DIST = 80.0  # [m] respawns and initial spawns stay this far from the ego (no pop-in in view)
+VEHICLE_COLORS = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [25, 25, 25], [120, 120, 125],
+                           [200, 170, 40], [40, 120, 60], [150, 60, 140], [220, 110, 30], [90, 160, 200]], np.uint8)
+
+
+class Traffic:
+    def __init__(self, town: Town):
+        self.town = town
+        t = town
+        L = t.n_lanes
+        self.conn_exit = np.full(L, -1, np.int64)  # connector -> its single exit lane
+        for ln in t.lanes:
+            if ln.kind == "connector":
+                self.conn_exit[ln.index] = ln.successors[0]
+        self.n = 0
+
+    # ------------------------------------------------------------------ spawn
+    def reset(self, rng: np.random.Generator, n: int, ego_xy=None):
+        t = self.town
+        self.rng = rng
+        road = np.flatnonzero(~t.lane_is_connector)
+        w = t.lane_length[road]
+        lane, s = [], []
+        spacing = 12.0
+        taken: dict[int, list] = {}
+        tries = 0
+        while len(lane) < n and tries < 50 * max(n, 1):
+            tries += 1
+            li = int(rng.choice(road, p=w / w.sum()))
+            si = float(rng.uniform(3.0, max(t.lane_length[li] - 8.0, 3.5)))
+            if any(abs(si - o) < spacing for o in taken.get(li, [])):
+                continue
+            if ego_xy is not None:
+                p, _ = t.polylines.interpolate(np.array([li]), np.array([si]))
+                if np.linalg.norm(p[0] - ego_xy) < 25.0:
+                    continue
+            taken.setdefault(li, []).append(si)
+            lane.append(li), s.append(si)
+        self.n = len(lane)
+        self.lane = np.array(lane, np.int64)
+        self.s = np.array(s, float)
+        self.v0 = t.lane_speed_limit[self.lane] * rng.uniform(0.75, 1.0, self.n)  # desired speed per driver
+        self.speed_factor = self.v0 / t.lane_speed_limit[self.lane]
+        self.v = self.v0 * rng.uniform(0.3, 0.8, self.n)
+        self.length = rng.uniform(3.9, 5.2, self.n)
+        self.width = rng.uniform(1.75, 2.05, self.n)
+        self.color = rng.integers(0, len(VEHICLE_COLORS), self.n)
+        self.next_lane = np.array([self._pick_next(li) for li in self.lane], np.int64)
+        self.granted = np.zeros(self.n, bool)
+        self.stopped_at_line = np.zeros(self.n, bool)
+        self.stuck_time = np.zeros(self.n)
+        self.occ = np.zeros(len(t.connector_ids), np.int64)  # vehicles on or cleared for each connector
+        self.accel = np.zeros(self.n)
+        self.update_pose()
+
+    def _pick_next(self, li):
+        succ = self.town.successors[li]
+        return int(succ[0] if len(succ) == 1 else succ[self.rng.integers(len(succ))])
+
+    def update_pose(self):
+        if self.n:
+            self.xy, self.heading = self.town.polylines.interpolate(self.lane, self.s)
+        else:
+            self.xy, self.heading = np.zeros((0, 2)), np.zeros(0)
+
+    # ------------------------------------------------------------------- step
+    def step(self, dt: float, light_state: np.ndarray, blocked_lane: np.ndarray, blocked_s: np.ndarray,
+             ego=None):
+        """Advance all NPCs by dt.
+
+        light_state: per town light (0 green, 1 yellow, 2 red). blocked_lane/blocked_s: crossing points that
+        walkers occupy. ego: None or dict(lane, s, v, length, connector) for the ego as a pseudo-vehicle.
+        """
+        t = self.town
+        n = self.n
+        if n == 0:
+            return
+        lane_len = t.lane_length
+        # ---- leaders: sort everyone (NPCs + ego) by lane then arc length
+        if ego is not None and ego["lane"] >= 0:
+            lanes = np.append(self.lane, ego["lane"])
+            ss = np.append(self.s, ego["s"])
+            vv = np.append(self.v, ego["v"])
+            ll = np.append(self.length, ego["length"])
+        else:
+            lanes, ss, vv, ll = self.lane, self.s, self.v, self.length
+        order = np.lexsort((ss, lanes))
+        sl = lanes[order]
+        leader = np.full(len(lanes), -1, np.int64)
+        same = sl[1:] == sl[:-1]
+        leader[order[:-1][same]] = order[1:][same]
+        first_on = np.full(t.n_lanes, -1, np.int64)
+        uniq, first = np.unique(sl, return_index=True)
+        first_on[uniq] = order[first]
+        leader = leader[:n]
+        s, v, length, lane = self.s, self.v, self.length, self.lane
+        gap = np.full(n, np.inf)
+        dv = np.zeros(n)
+        has = leader >= 0
+        li = leader[has]
+        gap[has] = ss[li] - s[has] - 0.5 * (ll[li] + length[has])
+        dv[has] = v[has] - vv[li]
+        # leader on the next lane (and, through a connector, on the lane after it)
+        nl = self.next_lane
+        no = ~has
+        j = first_on[nl[no]]
+        rem = lane_len[lane[no]] - s[no]
+        g1 = np.where(j >= 0, rem + ss[np.maximum(j, 0)] - 0.5 * (ll[np.maximum(j, 0)] + length[no]), np.inf)
+        d1 = np.where(j >= 0, v[no] - vv[np.maximum(j, 0)], 0.0)
+        nn = self.conn_exit[nl[no]]
+        j2 = np.where((j < 0) & (nn >= 0), first_on[np.maximum(nn, 0)], -1)
+        g2 = np.where(j2 >= 0, rem + lane_len[nl[no]] + ss[np.maximum(j2, 0)] - 0.5 * (ll[np.maximum(j2, 0)] + length[no]), np.inf)
+        d2 = np.where(j2 >= 0, v[no] - vv[np.maximum(j2, 0)], 0.0)
+        gap[no] = np.minimum(g1, g2)
+        dv[no] = np.where(g1 <= g2, d1, d2)
+        far = gap > LOOKAHEAD
+        gap[far], dv[far] = np.inf, 0.0
+
+        # ---- virtual obstacles: stop lines of junctions not yet granted
+        enters = t.lane_enters_junction[lane]
+        dist_line = t.lane_stop_s[lane] - s - 0.5 * length
+        past = dist_line < -1.0
+        wait = enters & ~self.granted
+        g_stop = np.where(past, lane_len[lane] - s - 0.5 * length, dist_line)
+        use = wait & (g_stop < gap)
+        gap[use], dv[use] = g_stop[use], v[use]
+        # occupied crossings (walkers): obstacle 1.5 m before the crossing on this or the next lane
+        if len(blocked_lane):
+            m_same = lane[:, None] == blocked_lane[None, :]
+            g_same = blocked_s[None, :] - 1.5 - s[:, None] - 0.5 * length[:, None]
+            m_next = nl[:, None] == blocked_lane[None, :]
+            g_next = (lane_len[lane] - s)[:, None] + blocked_s[None, :] - 1.5 - 0.5 * length[:, None]
+            g = np.where(m_same & (g_same > -1.0), g_same, np.inf)
+            g = np.minimum(g, np.where(m_next, g_next, np.inf)).min(axis=1)
+            use = g < gap
+            gap[use], dv[use] = g[use], v[use]
+
+        # ---- IDM
+        v0 = t.lane_speed_limit[lane] * self.speed_factor
+        s_star = IDM_S0 + np.maximum(v * IDM_T + v * dv / (2 * np.sqrt(IDM_A * IDM_B)), 0.0)
+        free = 1.0 - (v / np.maximum(v0, 0.1)) ** IDM_DELTA
+        inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
+        acc = np.clip(IDM_A * (free - inter), -MAX_DECEL, IDM_A)
+        self.accel = acc
+        v_new = np.maximum(v + acc * dt, 0.0)
+        ds = 0.5 * (v + v_new) * dt
+        self.v = v_new
+        self.s = s + ds
+
+        # ---- junction gate: the front vehicle of each approach asks for its connector
+        self._gate(light_state, ego, has, dist_line)
+
+        # ---- lane ends
+        over = np.flatnonzero(self.s >= lane_len[self.lane])
+        for i in over:
+            self._advance(i)
+
+        # ---- stuck vehicles far from the ego are moved (CARLA's traffic manager respawns them too)
+        stopped = self.v < 0.1
+        self.stuck_time = np.where(stopped, self.stuck_time + dt, 0.0)
+        self.update_pose()
+        if ego is not None and np.any(self.stuck_time > STUCK_RESPAWN_S):
+            for i in np.flatnonzero(self.stuck_time > STUCK_RESPAWN_S):
+                if np.linalg.norm(self.xy[i] - ego["xy"]) > RESPAWN_MIN_DIST:
+                    self._respawn(i, ego["xy"])
+            self.update_pose()
+
+    def _gate(self, light_state, ego, has_same_lane_leader, dist_line):
+        t = self.town
+        lane = self.lane
+        v = self.v
+        # stop signs: remember a full stop at the line
+        near = (dist_line < 3.0) & (dist_line > -1.0) & (v < 0.1)
+        self.stopped_at_line |= near
+        cand = np.flatnonzero(t.lane_enters_junction[lane] & ~self.granted & ~has_same_lane_leader
+                              & (dist_line < v * v / (2 * IDM_B) + GATE_EXTRA))
+        # revoke grants at a light that turned yellow/red while the vehicle can still stop comfortably
+        granted_app = np.flatnonzero(self.granted & ~t.lane_is_connector[lane])
+        for i in granted_app:
+            k = t.light_of_lane[lane[i]]
+            if k >= 0 and light_state[k] != 0 and dist_line[i] > v[i] * v[i] / (2 * IDM_B) + 2.0:
+                self.granted[i] = False
+                self.occ[t.connector_of_lane[self.next_lane[i]]] -= 1
+        if not len(cand):
+            return
+        ego_c = ego["connector"] if ego is not None else -1
+        for i in cand:
+            li = lane[i]
+            k = t.light_of_lane[li]
+            if k >= 0:
+                st = light_state[k]
+                if st == 2 or (st == 1 and dist_line[i] > v[i] * v[i] / (2 * MAX_DECEL * 0.5) + 1.0):
+                    continue
+            elif t.lanes[li].control == "stop" and not self.stopped_at_line[i]:
+                continue
+            nxt = self.next_lane[i]
+            c = t.connector_of_lane[nxt]
+            conf = t.conflict[c]
+            if np.any(conf & (self.occ > 0)) or (ego_c >= 0 and conf[ego_c]):
+                continue
+            if ego is not None and ego_c >= 0 and ego_c == c and ego["s"] < 3.0:
+                continue
+            ex = self.conn_exit[nxt]
+            on_exit = np.flatnonzero(self.lane == ex)
+            room = np.min(self.s[on_exit] - 0.5 * self.length[on_exit]) if len(on_exit) else np.inf
+            queued = np.sum(self.occ[t.connector_of_lane[t.lanes[ex].predecessors]]) if t.lanes[ex].predecessors else 0
+            if room - queued * 7.0 < self.length[i] + 3.0:
+                continue
+            self.granted[i] = True
+            self.occ[c] += 1
+
+    def _advance(self, i):
+        t = self.town
+        while self.s[i] >= t.lane_length[self.lane[i]]:
+            old = self.lane[i]
+            self.s[i] -= t.lane_length[old]
+            new = self.next_lane[i]
+            if t.lane_is_connector[old]:
+                c = t.connector_of_lane[old]
+                self.occ[c] = max(self.occ[c] - 1, 0)
+                self.granted[i] = False
+            elif t.lane_is_connector[new] and not self.granted[i]:
+                self.occ[t.connector_of_lane[new]] += 1  # forced through (e.g. pushed over the line)
+            self.lane[i] = new
+            self.next_lane[i] = self._pick_next(new)
+            self.stopped_at_line[i] = False
+
+    def _respawn(self, i, ego_xy):
+        t = self.town
+        if t.lane_is_connector[self.lane[i]] or self.granted[i]:
+            c = t.connector_of_lane[self.lane[i]] if t.lane_is_connector[self.lane[i]] else t.connector_of_lane[self.next_lane[i]]
+            self.occ[c] = max(self.occ[c] - 1, 0)
+        road = np.flatnonzero(~t.lane_is_connector)
+        for _ in range(50):
+            li = int(self.rng.choice(road))
+            si = float(self.rng.uniform(3.0, max(t.lane_length[li] - 8.0, 3.5)))
+            p, _ = t.polylines.interpolate(np.array([li]), np.array([si]))
+            if np.linalg.norm(p[0] - ego_xy) < RESPAWN_MIN_DIST:
+                continue
+            on = self.lane == li
+            if np.any(np.abs(self.s[on] - si) < 12.0):
+                continue
+            self.lane[i], self.s[i], self.v[i] = li, si, 0.0
+            self.next_lane[i] = self._pick_next(li)
+            self.granted[i] = self.stopped_at_line[i] = False
+            self.stuck_time[i] = 0.0
+            return
+
+    # -------------------------------------------------------------- geometry
+    def boxes(self) -> np.ndarray:
+        """(N, 5): x, y, yaw, length, width."""
+        return np.column_stack([self.xy, self.heading, self.length, self.width])
+
+    def corners(self, idx=None) -> np.ndarray:
+        idx = np.arange(self.n) if idx is None else idx
+        return np.stack([box_corners(self.xy[i, 0], self.xy[i, 1], self.heading[i], self.length[i], self.width[i])
+                         for i in idx]) if len(idx) else np.zeros((0, 4, 2))

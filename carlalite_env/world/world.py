@@ -1,0 +1,313 @@
+"""The simulated world of one episode: a town, a route, the ego car, NPC traffic, walkers and lights, and the
+Leaderboard's infraction checks. The env (carlalite_env/env.py) wraps this with sensors and spaces.
+
+Ego: highway-env's kinematic bicycle model (highway_env.vehicle.kinematics.Vehicle) stepped at DT.
+Action (acc, steer) in [-1, 1]^2 as Roach: acc >= 0 is throttle, ACC_THROTTLE * acc [m/s2]; acc < 0 brakes,
+ACC_BRAKE * acc [m/s2]; rolling and air drag slow a coasting car. steer > 0 turns right (CARLA's sign);
+front-wheel angle = -steer * MAX_STEER [rad] in this counter-clockwise frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
+
+from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
+                       LeaderboardStatistics)
+from .collision import obb_overlap, points_in_box
+from .geometry import wrap_angle
+from .lights import RED, YELLOW, TrafficLights
+from .routes import Route
+from .town import Town, box_corners
+from .traffic import Traffic
+from .walkers import RADIUS as WALKER_RADIUS
+from .walkers import Walkers
+
+DT = 0.1  # [s] control period (10 Hz, as Roach and the Leaderboard agents)
+ACC_THROTTLE = 3.0  # [m/s2] at full throttle
+ACC_BRAKE = 8.0  # [m/s2] at full brake
+DRAG_CONST, DRAG_QUAD = 0.15, 0.0012  # [m/s2], [1/m]: rolling resistance and air drag
+MAX_STEER = 0.6  # [rad] front-wheel angle at |steer| = 1
+EGO_LENGTH, EGO_WIDTH = Vehicle.LENGTH, Vehicle.WIDTH  # [m]
+STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard RunningStopTest)
+STOP_ZONE_M = 6.0  # [m] before the stop line where the front bumper must come to a stop
+
+
+class World:
+    def __init__(self, town: Town):
+        self.town = town
+        self.traffic = Traffic(town)
+        self.walkers = Walkers(town)
+        self.lights = TrafficLights(town)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, route: Route, rng: np.random.Generator, n_vehicles: int, n_walkers: int,
+              blocked_s: float = BLOCKED_S):
+        self.route = route
+        self.rng = rng
+        self.time = 0.0
+        self.blocked_limit = blocked_s
+        x, y = route.xy[0]
+        self.ego = Vehicle(None, np.array([x, y], float), float(route.heading[0]), 0.0)
+        self.last_action = np.zeros(2)
+        self.k = 0  # nearest route point
+        self.k_max = 0
+        self.stats = LeaderboardStatistics(route.length)
+        self.timeout_s = TIMEOUT_S_PER_M * route.length + TIMEOUT_EXTRA_S
+        self.still_s = 0.0
+        self.done_reason = None
+        self.lights.reset(rng)
+        self.traffic.reset(rng, n_vehicles, ego_xy=self.ego.position)
+        self.walkers.reset(rng, n_walkers)
+        self._contact_vehicle, self._contact_walker, self._contact_static = set(), set(), False
+        self._npc_contacts: set = set()
+        self.npc_collisions = 0
+        self.stop_done = np.zeros(len(self.town.stopline_lane), bool)
+        self._route_stoplines()
+        self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
+        self.events: list[str] = []
+        self._localise(0.0)
+        return self
+
+    def _route_stoplines(self):
+        """Route point index of every stop line (lights and stop signs) the route passes."""
+        t, r = self.town, self.route
+        idx, sl = [], []
+        for j, lane in enumerate(t.stopline_lane):
+            pts = np.flatnonzero(r.lane == lane)
+            if len(pts):
+                k = pts[np.argmin(np.abs(r.lane_s[pts] - t.lane_stop_s[lane]))]
+                if abs(r.lane_s[k] - t.lane_stop_s[lane]) < 1.0:  # the route reaches this line
+                    idx.append(k), sl.append(j)
+        order = np.argsort(idx)
+        self.route_stop_k = np.array(idx, np.int64)[order]
+        self.route_stop_line = np.array(sl, np.int64)[order]
+
+    # ------------------------------------------------------------------- step
+    def step(self, action: np.ndarray):
+        """Advance the world by DT. action: (acc, steer) already validated and clipped to [-1, 1]."""
+        t = self.town
+        acc, steer = float(action[0]), float(action[1])
+        v = self.ego.speed
+        a = ACC_THROTTLE * acc if acc >= 0 else ACC_BRAKE * acc
+        if v > 0:
+            a -= DRAG_CONST + DRAG_QUAD * v * v
+        a = max(a, -v / DT)  # brakes stop the car, they do not reverse it
+        self.ego.action = {"acceleration": a, "steering": -steer * MAX_STEER}
+        p0 = self.ego.position.copy()
+        self.ego.step(DT)
+        self.ego.speed = max(self.ego.speed, 0.0)
+        self.ego.heading = float(wrap_angle(self.ego.heading))
+        self.last_action = np.array([acc, steer])
+        self.time += DT
+        self.events = []
+
+        light_state = self.lights.update(self.time)
+        self._localise(float(np.linalg.norm(self.ego.position - p0)))
+        bl, bs = self.walkers.crossing_occupancy()
+        ego_c = int(t.connector_of_lane[self.ego_lane]) if self.ego_lane >= 0 else -1
+        self.traffic.step(DT, light_state, bl, bs, ego=dict(lane=self.ego_lane, s=self.ego_s, v=self.ego.speed,
+                                                            length=EGO_LENGTH, connector=ego_c,
+                                                            xy=self.ego.position))
+        self.walkers.step(DT, self.traffic, light_state, self.ego.position)
+        self._check_collisions()
+        self._check_stoplines(p0, light_state)
+        self._check_npc_collisions()
+        self._check_route_end()
+        return self.events
+
+    # ------------------------------------------------------------ localising
+    def _localise(self, moved: float):
+        r, t = self.route, self.town
+        p = self.ego.position
+        lo, hi = max(self.k - 8, 0), min(self.k + 40, r.n)
+        d2 = np.sum((r.xy[lo:hi] - p) ** 2, axis=1)
+        j = int(np.argmin(d2))
+        self.k = lo + j
+        self.route_dist = float(np.sqrt(d2[j]))
+        if self.route_dist < 5.0:  # progress counts only while on the route (Leaderboard RouteCompletionTest)
+            self.k_max = max(self.k_max, self.k)
+        self.stats.progress_m = float(r.s[self.k_max])
+        self.stats.distance_m += moved
+        h = r.heading[self.k]
+        d = p - r.xy[self.k]
+        self.lateral_offset = float(d[0] * np.sin(h) - d[1] * np.cos(h))  # > 0: right of the route
+        self.heading_error = float(wrap_angle(self.ego.heading - h))
+        # the lane the ego is on, for NPCs to follow and yield to it
+        if self.route_dist < 1.8 and abs(self.heading_error) < 0.8:
+            self.ego_lane, self.ego_s = int(r.lane[self.k]), float(r.lane_s[self.k])
+            on_lane = True
+        else:
+            li = int(t.lookup(t.raster_lane, p)) - 1
+            on_lane = False
+            self.ego_lane, self.ego_s = -1, 0.0
+            if li >= 0:
+                j, _ = t.polylines.project(li, p)
+                if abs(wrap_angle(self.ego.heading - t.polylines.heading[t.polylines.start[li] + j])) < np.pi / 2:
+                    self.ego_lane, self.ego_s, on_lane = li, j * 0.5, True
+            elif t.lookup(t.raster_drivable, p):
+                on_lane = True  # inside a junction
+        if not on_lane:  # sidewalk, verge or the opposite lane: Leaderboard OutsideRouteLanesTest
+            self.stats.off_lane_m += moved
+        self.on_lane = on_lane
+
+    # -------------------------------------------------------- infractions
+    def ego_corners(self):
+        return box_corners(self.ego.position[0], self.ego.position[1], self.ego.heading, EGO_LENGTH, EGO_WIDTH)
+
+    def _check_collisions(self):
+        t, tr, wk = self.town, self.traffic, self.walkers
+        p, h = self.ego.position, self.ego.heading
+        hit_v = set()
+        if tr.n:
+            near = np.flatnonzero(np.sum((tr.xy - p) ** 2, axis=1) < 7.0 ** 2)
+            if len(near):
+                ec = np.repeat(self.ego_corners()[None], len(near), 0)
+                hit = obb_overlap(ec, tr.corners(near))
+                hit_v = set(near[hit].tolist())
+        for i in hit_v - self._contact_vehicle:
+            self.stats.add("collisions_vehicle", self.time, actor=int(i))
+            self.events.append("collisions_vehicle")
+            tr.v[i] = 0.0
+            self.ego.speed = 0.0
+        self._contact_vehicle = hit_v
+        hit_w = set()
+        if wk.n:
+            near = np.flatnonzero(np.sum((wk.xy - p) ** 2, axis=1) < 5.0 ** 2)
+            if len(near):
+                inside = points_in_box(wk.xy[near], p[0], p[1], h, EGO_LENGTH, EGO_WIDTH, WALKER_RADIUS)
+                hit_w = set(near[inside].tolist())
+        for i in hit_w - self._contact_walker:
+            self.stats.add("collisions_pedestrian", self.time, actor=int(i))
+            self.events.append("collisions_pedestrian")
+            self.ego.speed = 0.0
+        self._contact_walker = hit_w
+        c = self.ego_corners()
+        probe = np.concatenate([c, 0.5 * (c + np.roll(c, 1, 0))])
+        hit_s = bool(np.any(t.lookup(t.raster_static, probe)))
+        if hit_s and not self._contact_static:
+            self.stats.add("collisions_layout", self.time)
+            self.events.append("collisions_layout")
+            self.ego.speed = 0.0
+        self._contact_static = hit_s
+
+    def _check_stoplines(self, p0, light_state):
+        """Red lights and stop signs: crossing a stop line (Leaderboard RunningRedLightTest, RunningStopTest)."""
+        t = self.town
+        if not len(t.stopline_lane):
+            return
+        p1 = self.ego.position
+        d = np.stack([np.cos(t.stopline_heading), np.sin(t.stopline_heading)], 1)
+        a0 = np.sum((p0 - t.stopline_xy) * d, 1)
+        a1 = np.sum((p1 - t.stopline_xy) * d, 1)
+        lat = np.abs((p1 - t.stopline_xy)[:, 0] * d[:, 1] - (p1 - t.stopline_xy)[:, 1] * d[:, 0])
+        inside = lat < t.lane_width / 2 + 0.3
+        heading_ok = np.abs(wrap_angle(self.ego.heading - t.stopline_heading)) < np.pi / 2
+        # a full stop with the front bumper in the zone before a stop sign
+        front = a1 + 0.5 * EGO_LENGTH
+        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (a1 <= 0.5) & t.stopline_is_stop
+        if self.ego.speed < STOP_SPEED:
+            self.stop_done |= zone
+        crossed = np.flatnonzero((a0 < 0) & (a1 >= 0) & inside & heading_ok)
+        for j in crossed:
+            lane = t.stopline_lane[j]
+            if t.stopline_is_stop[j]:
+                if not self.stop_done[j]:
+                    self.stats.add("stop_infraction", self.time, lane=t.lanes[lane].id)
+                    self.events.append("stop_infraction")
+                self.stop_done[j] = False
+            else:
+                k = t.light_of_lane[lane]
+                if k >= 0 and light_state[k] == RED:
+                    self.stats.add("red_light", self.time, lane=t.lanes[lane].id)
+                    self.events.append("red_light")
+
+    def _check_npc_collisions(self):
+        """NPC-NPC contacts (a sanity check of the traffic model): vehicles near junctions, pairwise."""
+        tr, t = self.traffic, self.town
+        if tr.n < 2:
+            return
+        near_j = t.lane_is_connector[tr.lane] | (tr.s < 6.0) | (t.lane_length[tr.lane] - tr.s < 6.0)
+        idx = np.flatnonzero(near_j)
+        pairs = set()
+        if len(idx) >= 2:
+            xy = tr.xy[idx]
+            d2 = np.sum((xy[:, None] - xy[None]) ** 2, -1)
+            a, b = np.nonzero(np.triu(d2 < 6.0 ** 2, 1))
+            if len(a):
+                hit = obb_overlap(tr.corners(idx[a]), tr.corners(idx[b]))
+                pairs = {(int(idx[i]), int(idx[j])) for i, j in zip(a[hit], b[hit])}
+        # rear-end contacts anywhere: negative gap on the same lane
+        order = np.lexsort((tr.s, tr.lane))
+        sl, ss = tr.lane[order], tr.s[order]
+        gap = ss[1:] - ss[:-1] - 0.5 * (tr.length[order][1:] + tr.length[order][:-1])
+        bad = np.flatnonzero((sl[1:] == sl[:-1]) & (gap < 0))
+        pairs |= {(int(min(order[i], order[i + 1])), int(max(order[i], order[i + 1]))) for i in bad}
+        self.npc_collisions += len(pairs - self._npc_contacts)
+        self._npc_contacts = pairs
+
+    def _check_route_end(self):
+        r = self.route
+        if self.k_max >= r.n - 3 and self.route_dist < 5.0:
+            self.stats.completed = True
+            self.done_reason = "completed"
+            return
+        if self.route_dist > ROUTE_DEVIATION_M:
+            self.stats.add("route_dev", self.time)
+            self.done_reason = "route_dev"
+            return
+        self.still_s = self.still_s + DT if self.ego.speed < BLOCKED_SPEED else 0.0
+        if self.still_s >= self.blocked_limit:
+            self.stats.add("vehicle_blocked", self.time)
+            self.done_reason = "vehicle_blocked"
+            return
+        if self.time >= self.timeout_s:
+            self.stats.add("route_timeout", self.time)
+            self.done_reason = "route_timeout"
+
+    # ---------------------------------------------------------- for sensors
+    def hazards(self, max_m: float = 50.0) -> dict:
+        """Distances along the ego's path to what it must slow for (Roach's desired-speed inputs)."""
+        p = self.ego.position
+        out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf}
+        r = self.route
+        path = r.xy[self.k:self.k + int(max_m / 0.5)]
+        s0 = r.s[self.k]
+        path_s = r.s[self.k:self.k + len(path)] - s0
+        for key, xy, n, reach, half in (("vehicle_m", self.traffic.xy, self.traffic.n, 1.9, None),
+                                        ("walker_m", self.walkers.xy, self.walkers.n, 2.2, 0.0)):
+            if not n:
+                continue
+            near = np.flatnonzero(np.sum((xy - p) ** 2, axis=1) < (max_m + 3) ** 2)
+            if not len(near):
+                continue
+            d2 = np.sum((xy[near, None, :] - path[None, :, :]) ** 2, -1)  # (M, P) to the path ahead
+            j = np.argmin(d2, axis=1)
+            on = (d2[np.arange(len(near)), j] < reach ** 2) & (j > 0)
+            if np.any(on):
+                extra = 0.5 * self.traffic.length[near[on]] if half is None else half
+                out[key] = float(np.min(path_s[j[on]] - extra) - 0.5 * EGO_LENGTH)
+        ahead = np.flatnonzero(self.route_stop_k > self.k - 2)
+        for j in ahead:
+            dist = r.s[self.route_stop_k[j]] - r.s[self.k] - 0.5 * EGO_LENGTH
+            if dist > max_m:
+                break
+            line = self.route_stop_line[j]
+            lane = self.town.stopline_lane[line]
+            if self.town.stopline_is_stop[line]:
+                if not self.stop_done[line] and out["stop_m"] == np.inf:
+                    out["stop_m"] = float(dist)
+            elif out["light_state"] < 0:
+                out["light_m"], out["light_state"] = float(dist), self.lights.lane_state(lane)
+        return out
+
+    @property
+    def in_junction(self) -> bool:
+        return bool(self.town.lane_is_connector[self.route.lane[self.k]])
+
+    @property
+    def command(self) -> int:
+        return int(self.route.command[self.k])
+
+    @property
+    def done(self) -> bool:
+        return self.done_reason is not None

@@ -1,0 +1,303 @@
+"""DINO self-distillation of a ResNet backbone on pooled driving frames (paper §3.1; REFERENCE §4).
+
+student g_s = head(backbone), teacher g_t = same architecture, an EMA of the student (eq. 2), no gradient.
+Loss: pretraining/dino/loss.py (eq. 5). Monitor: weighted k-NN accuracy of the teacher backbone on held-out
+drives (scene classes, pretraining/labels.py). Output folder::
+
+    checkpoint.pth   full training state (resume after a kill: rerun the same command)
+    log.csv          one row per step (loss, lr, momentum, teacher temp, collapse stats) + k-NN rows
+    loss.png knn.png curves
+    encoder.pth      the teacher backbone, agents.encoders checkpoint format, method "dino"
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+from tqdm import tqdm
+
+from agents.encoders import ARCHS, ResNetBackbone, make_encoder, save_encoder_checkpoint
+from pretraining import common
+from pretraining.dino.head import DINOHead
+from pretraining.dino.loss import DINOLoss
+from pretraining.dino.transform import DINOTransform
+from pretraining.labels import scene_class
+from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
+from pretraining.schedules import cosine_schedule, teacher_temp_schedule, warmup_cosine_schedule
+from pretraining.transforms import EvalTransform
+
+
+def _opt(default: Any, help: str) -> Any:
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+@dataclasses.dataclass
+class DINOConfig:
+    """Options of a DINO run (defaults: the `cpu` preset's scale)."""
+
+    pool: str | None = _opt(None, "image pool folder (pretraining/pool.py) to train on; labels for k-NN come from its scene labels")
+    image_folder: str | None = _opt(None, "alternatively an ImageFolder root (root/<class>/<img>); its classes label the k-NN monitor")
+    out: str = _opt("runs/dino", "output folder: checkpoint.pth, log.csv, loss.png, knn.png, encoder.pth")
+    arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50 for every method")
+    init: str = _opt("random", "backbone init before DINO: 'random' or 'imagenet' (needs the local torchvision file)")
+    out_dim: int = _opt(4096, "K, number of prototypes of the head's last layer. DINO: 65536. Larger K helps on big data, costs memory")
+    hidden_dim: int = _opt(1024, "head MLP width (DINO 2048)")
+    bottleneck_dim: int = _opt(256, "head bottleneck before the weight-normalised last layer (DINO 256)")
+    norm_last_layer: bool = _opt(True, "freeze the last layer's weight norm at 1 (DINO default; more stable)")
+    global_size: int = _opt(96, "global crop size [px] (DINO 224; the agent sees small images on CPU, REFERENCE §6)")
+    local_size: int = _opt(48, "local crop size [px] (DINO 96)")
+    n_local_crops: int = _opt(4, "number of local crops (DINO 8); 0 trains on the 2 global views only")
+    global_scale: tuple[float, float] = _opt((0.4, 1.0), "global crop area range; ResNet-50 recipe (0.14, 1)")
+    local_scale: tuple[float, float] = _opt((0.05, 0.4), "local crop area range; ResNet-50 recipe (0.05, 0.14)")
+    epochs: int = _opt(30, "passes over the training frames; schedules span all of them")
+    max_steps: int | None = _opt(None, "stop after this many optimiser steps in all (schedules still span `epochs`)")
+    batch_size: int = _opt(32, "images per step (each gives 2 + n_local_crops views)")
+    optimizer: str = _opt("adamw", "'adamw' (DINO's ViT recipe) or 'sgd' (DINO's ResNet-50 recipe, momentum 0.9)")
+    lr: float = _opt(5e-4, "peak lr per 256 images; the used lr is lr * batch_size / 256 (DINO's linear scaling rule)")
+    min_lr: float = _opt(1e-6, "lr at the end of the cosine decay")
+    warmup_epochs: float = _opt(1.0, "linear lr warm-up length [epochs]")
+    weight_decay: float = _opt(0.04, "weight decay (DINO ViT 0.04, ResNet-50 1e-4); not applied to biases and norms")
+    momentum_teacher: float = _opt(0.996, "teacher EMA momentum at step 0, cosine to 1 (eq. 2). Raise to 0.9995 for small batches")
+    student_temp: float = _opt(0.1, "tau_s (eq. 1)")
+    teacher_temp: float = _opt(0.04, "tau_t after warm-up; above 0.07 training tends to collapse")
+    warmup_teacher_temp: float = _opt(0.04, "tau_t at step 0 (DINO warms 0.04 -> 0.07 on long runs)")
+    warmup_teacher_temp_epochs: float = _opt(0.0, "teacher temperature warm-up length [epochs]")
+    center_momentum: float = _opt(0.9, "momentum of the teacher-output centre (centering against collapse)")
+    clip_grad: float = _opt(3.0, "max gradient norm per parameter tensor (DINO clips each at 3.0); 0 disables")
+    freeze_last_layer_epochs: float = _opt(1.0, "keep the head's last layer fixed this long [epochs] (DINO: 1)")
+    held_out_fraction: float = _opt(0.2, "fraction of drives (episodes) held out for the k-NN monitor")
+    knn_every_epochs: int = _opt(1, "run the k-NN monitor every this many epochs (and at the end)")
+    knn_k: int = _opt(20, "k of the weighted k-NN monitor (DINO eval_knn uses 20)")
+    knn_temp: float = _opt(0.07, "temperature of the k-NN vote weights")
+    eval_size: int = _opt(96, "shorter side [px] of frames for the k-NN monitor (use the agent's image_size)")
+    ckpt_every_steps: int = _opt(100, "write checkpoint.pth every this many steps (and at each epoch end)")
+    num_workers: int = _opt(0, "DataLoader workers; 0 on a 2-core machine (augmentation then shares the core)")
+    device: str = _opt("auto", "'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ...")
+    amp: bool = _opt(True, "mixed precision (float16 autocast + GradScaler) when on CUDA; ignored on CPU")
+    seed: int = _opt(0, "seed of init, data order and held-out split")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(_doc="resnet18, 64/32 px, 2 local crops, K 512: a couple of minutes on 2 CPU cores",
+                  arch="resnet18", out_dim=512, hidden_dim=256, bottleneck_dim=64, global_size=64, local_size=32,
+                  n_local_crops=2, epochs=4, batch_size=16, lr=2e-3, warmup_epochs=0.5, momentum_teacher=0.99,
+                  eval_size=64, ckpt_every_steps=20),
+    "cpu": dict(_doc="resnet18, 96/48 px, 4 local crops, K 4096: hours on 2 CPU cores",
+                arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=96, local_size=48,
+                n_local_crops=4, epochs=30, batch_size=32),
+    "paper": dict(_doc="DINO's ResNet-50 recipe (REFERENCE §4): 224/96 px, 8 local crops, K 65536, SGD 0.03; needs GPUs",
+                  arch="resnet50", out_dim=65536, hidden_dim=2048, bottleneck_dim=256, global_size=224, local_size=96,
+                  n_local_crops=8, global_scale=(0.14, 1.0), local_scale=(0.05, 0.14), epochs=100, batch_size=256,
+                  optimizer="sgd", lr=0.03, weight_decay=1e-4, warmup_epochs=10, eval_size=224, num_workers=8),
+}
+
+
+def config_from_preset(name: str, **overrides: Any) -> DINOConfig:
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
+    values = {k: v for k, v in PRESETS[name].items() if not k.startswith("_")}
+    return DINOConfig(**{**values, **overrides})
+
+
+class DINOModel(nn.Module):
+    """backbone f -> head h (paper §3.1: g = h o f); DINO features are the backbone's."""
+
+    def __init__(self, *, backbone: ResNetBackbone, head: DINOHead) -> None:
+        super().__init__()
+        self.backbone, self.head = backbone, head
+
+    def forward(self, views: list[torch.Tensor]) -> list[torch.Tensor]:
+        """One head output per view; views of equal size share a forward pass (as DINO's MultiCropWrapper)."""
+        out: list[torch.Tensor] = []
+        i = 0
+        while i < len(views):
+            j = i
+            while j < len(views) and views[j].shape[-2:] == views[i].shape[-2:]:
+                j += 1
+            y = self.head(self.backbone(torch.cat(views[i:j])))
+            out.extend(y.chunk(j - i))
+            i = j
+        return out
+
+
+def build_datasets(cfg: DINOConfig, *, rng: np.random.Generator) -> tuple[Dataset, Dataset, Dataset]:
+    """(train views dataset, k-NN bank dataset, k-NN query dataset), the last two with eval transforms."""
+    transform = DINOTransform(global_size=cfg.global_size, local_size=cfg.local_size, n_local_crops=cfg.n_local_crops,
+                              global_scale=cfg.global_scale, local_scale=cfg.local_scale)
+    eval_t = EvalTransform(size=cfg.eval_size)
+    if (cfg.pool is None) == (cfg.image_folder is None):
+        raise ValueError("give exactly one of pool= or image_folder=")
+    if cfg.pool is not None:
+        pool = ImagePool(cfg.pool)
+        train_idx, held_idx = split_by_episode(pool, held_out_fraction=cfg.held_out_fraction, rng=rng)
+        train = PoolDataset(pool, transform=transform, target=scene_class, indices=train_idx)
+        bank = PoolDataset(pool, transform=eval_t, target=scene_class, indices=train_idx)
+        query = PoolDataset(pool, transform=eval_t, target=scene_class, indices=held_idx)
+        return train, bank, query
+    full_train = image_folder_dataset(cfg.image_folder, transform=transform)
+    full_eval = image_folder_dataset(cfg.image_folder, transform=eval_t)
+    perm = rng.permutation(len(full_train))
+    n_held = max(1, int(cfg.held_out_fraction * len(perm)))
+    held_idx, train_idx = np.sort(perm[:n_held]), np.sort(perm[n_held:])
+    return Subset(full_train, train_idx.tolist()), Subset(full_eval, train_idx.tolist()), Subset(full_eval, held_idx.tolist())
+
+
+def _param_groups(model: nn.Module) -> list[dict]:
+    # DINO's get_params_groups: no weight decay on biases and norm parameters.
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (no_decay if name.endswith(".bias") or p.ndim == 1 else decay).append(p)
+    return [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) DINO; return a summary (first/last loss, k-NN accuracies, paths)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = common.resolve_device(cfg.device)
+    use_amp = cfg.amp and device.type == "cuda"
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    train_set, bank_set, query_set = build_datasets(cfg, rng=rng)
+    n_steps_epoch = common.steps_per_epoch(len(train_set), cfg.batch_size)
+    total_steps = cfg.epochs * n_steps_epoch
+    last_step = min(total_steps, cfg.max_steps) if cfg.max_steps is not None else total_steps
+
+    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
+    head = DINOHead(in_dim=backbone.out_dim, out_dim=cfg.out_dim, hidden_dim=cfg.hidden_dim,
+                    bottleneck_dim=cfg.bottleneck_dim, norm_last_layer=cfg.norm_last_layer)
+    student = DINOModel(backbone=backbone, head=head).to(device)
+    teacher = copy.deepcopy(student)
+    teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA
+    loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum).to(device)
+    groups = _param_groups(student)
+    if cfg.optimizer == "adamw":
+        optimizer = torch.optim.AdamW(groups, lr=0.0, weight_decay=cfg.weight_decay)
+    elif cfg.optimizer == "sgd":
+        optimizer = torch.optim.SGD(groups, lr=0.0, momentum=0.9, weight_decay=cfg.weight_decay)
+    else:
+        raise ValueError(f"optimizer={cfg.optimizer!r} is not valid; choose one of ['adamw', 'sgd']")
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+
+    ckpt_path = out / "checkpoint.pth"
+    ckpt = common.load_checkpoint(ckpt_path)
+    step = 0
+    if ckpt is not None:
+        student.load_state_dict(ckpt["student"])
+        teacher.load_state_dict(ckpt["teacher"])
+        loss_fn.load_state_dict(ckpt["loss"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scaler.load_state_dict(ckpt["scaler"])
+        step = int(ckpt["step"])
+        torch.set_rng_state(ckpt["torch_rng"])
+    fields = ["step", "epoch", "loss", "lr", "momentum", "teacher_temp", "teacher_std", "teacher_prototypes",
+              "images_per_s", "knn_acc"]
+    log = common.CSVLog(out / "log.csv", fields=fields, resume_step=step if ckpt is not None else None)
+
+    def save() -> None:
+        common.save_checkpoint({
+            "student": student.state_dict(), "teacher": teacher.state_dict(), "loss": loss_fn.state_dict(),
+            "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(), "step": step,
+            "torch_rng": torch.get_rng_state(), "config": common.config_dict(cfg),
+        }, ckpt_path)
+
+    def knn() -> float:
+        kw = dict(batch_size=64, num_workers=cfg.num_workers)
+        bank_f, bank_y = common.extract_features(teacher.backbone, DataLoader(bank_set, **kw), device=device)
+        q_f, q_y = common.extract_features(teacher.backbone, DataLoader(query_set, **kw), device=device)
+        return common.knn_accuracy(bank_f, bank_y, q_f, q_y, k=cfg.knn_k, temperature=cfg.knn_temp)
+
+    knn_hist: list[tuple[int, float]] = []
+    if step == 0:
+        acc = knn()
+        knn_hist.append((0, acc))
+        log.write(step=0, epoch=0, knn_acc=f"{acc:.4f}")
+    losses: list[float] = []
+    bar = tqdm(total=last_step, initial=step, desc="dino", disable=not progress, dynamic_ncols=True)
+    student.train()
+    teacher.train()  # as DINO: the teacher's BN uses batch statistics of the global views
+    while step < last_step:
+        epoch, start_batch = divmod(step, n_steps_epoch)
+        sampler = common.EpochSampler(range(len(train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
+                                      start_batch=start_batch)
+        loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                            drop_last=True, pin_memory=device.type == "cuda", persistent_workers=False)
+        t0 = time.perf_counter()
+        for views, _ in loader:
+            lr = warmup_cosine_schedule(step, total_steps=total_steps, warmup_steps=int(cfg.warmup_epochs * n_steps_epoch),
+                                        base_value=cfg.lr * cfg.batch_size / 256, final_value=cfg.min_lr)
+            momentum = cosine_schedule(step, total_steps, cfg.momentum_teacher, 1.0)
+            t_temp = teacher_temp_schedule(step, warmup_steps=int(cfg.warmup_teacher_temp_epochs * n_steps_epoch),
+                                           warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            views = [v.to(device, non_blocking=True) for v in views]
+            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
+                with torch.no_grad():
+                    teacher_out = teacher(views[:2])  # only the global views go through the teacher
+                student_out = student(views)
+                loss = loss_fn(student_output=student_out, teacher_output=teacher_out, teacher_temp=t_temp)
+            if not math.isfinite(loss.item()):
+                raise FloatingPointError(f"DINO loss is {loss.item()} at step {step}; lower lr or teacher_temp")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+            if cfg.clip_grad > 0:
+                for p in student.parameters():
+                    if p.grad is not None:
+                        torch.nn.utils.clip_grad_norm_(p, cfg.clip_grad)
+            if step < cfg.freeze_last_layer_epochs * n_steps_epoch:  # DINO: last layer fixed at first
+                for p in student.head.last_layer.parameters():
+                    p.grad = None
+            scaler.step(optimizer)
+            scaler.update()
+            with torch.no_grad():  # eq. 2: theta_t <- lambda theta_t + (1 - lambda) theta_s
+                for p_s, p_t in zip(student.parameters(), teacher.parameters()):
+                    p_t.mul_(momentum).add_(p_s.detach(), alpha=1 - momentum)
+                t_all = torch.cat(teacher_out).float()
+                teacher_std = float(t_all.std(dim=0).mean())  # ~0 for a collapsed (constant) teacher
+                n_protos = int(torch.unique(t_all.argmax(dim=1)).numel())  # 1 if every image picks one prototype
+            step += 1
+            dt = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            losses.append(loss.item())
+            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}", lr=f"{lr:.3e}",
+                      momentum=f"{momentum:.6f}", teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}",
+                      teacher_prototypes=n_protos, images_per_s=f"{cfg.batch_size / dt:.1f}")
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}", protos=n_protos)
+            end_of_epoch = step % n_steps_epoch == 0
+            if (end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == last_step:
+                acc = knn()
+                knn_hist.append((step, acc))
+                log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", knn_acc=f"{acc:.4f}")
+            if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == last_step:
+                save()
+            if step >= last_step:
+                break
+    bar.close()
+
+    rows = log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="DINO loss (eq. 5)")
+    common.plot_curves(rows, x="step", ys=["knn_acc"], path=out / "knn.png", title="k-NN accuracy, held-out drives")
+    knn_rows = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
+    loss_rows = [float(r["loss"]) for r in rows if r["loss"]]
+    encoder_path = save_encoder_checkpoint(
+        out / "encoder.pth", encoder=teacher.backbone.cpu(), method="dino",
+        meta={"config": common.config_dict(cfg), "step": step, "knn_acc": knn_rows[-1][1] if knn_rows else None},
+    )
+    teacher.to(device)
+    return {"steps": step, "first_loss": loss_rows[0] if loss_rows else None,
+            "last_loss": loss_rows[-1] if loss_rows else None, "knn": knn_rows, "encoder": str(encoder_path),
+            "out": str(out)}

@@ -1,0 +1,240 @@
+"""Supervised classification pre-training of the ResNet backbone (the paper's baseline family, §4).
+
+Two data sources:
+  * an ImageFolder (root/<class>/<img>, or root/train + root/val): ImageNet semantics, cross-entropy over
+    its classes;
+  * a pool: the 16 scene classes of pretraining/labels.py (traffic-light state x in junction x vehicle
+    within 20 m), derived from the simulator's labels, on held-out drives for accuracy.
+
+Output folder: checkpoint.pth (resume: rerun the same command), log.csv, loss.png, accuracy.png and
+encoder.pth (agents.encoders checkpoint format, method "supervised").
+
+CLI: python -m pretraining.supervised --pool POOL --preset smoke|cpu|paper --out DIR
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+from tqdm import tqdm
+
+from agents.encoders import ARCHS, make_encoder, save_encoder_checkpoint
+from pretraining import common
+from pretraining.labels import SCENE_CLASSES, scene_class
+from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
+from pretraining.transforms import EvalTransform, TrainTransform
+
+
+def _opt(default: Any, help: str) -> Any:
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+@dataclasses.dataclass
+class SupervisedConfig:
+    """Options of a supervised run (defaults: the `cpu` preset's scale)."""
+
+    pool: str | None = _opt(None, "image pool folder; classes = the 16 scene classes of pretraining/labels.py")
+    image_folder: str | None = _opt(None, "alternatively an ImageFolder root (root/<class>/<img> or root/train, root/val)")
+    out: str = _opt("runs/supervised", "output folder: checkpoint.pth, log.csv, loss.png, accuracy.png, encoder.pth")
+    arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50")
+    init: str = _opt("random", "backbone init: 'random' or 'imagenet' (fine-tunes the local torchvision file)")
+    image_size: int = _opt(96, "shorter side [px] of frames (use the agent's image_size)")
+    epochs: int = _opt(10, "passes over the training frames")
+    max_steps: int | None = _opt(None, "stop after this many steps in all")
+    batch_size: int = _opt(32, "images per step")
+    optimizer: str = _opt("adam", "'adam' or 'sgd' (ImageNet recipe: sgd, lr 0.1 per 256, momentum 0.9, wd 1e-4)")
+    lr: float = _opt(1e-3, "peak learning rate (cosine decay to 0 over the run)")
+    weight_decay: float = _opt(1e-4, "weight decay")
+    balanced_loss: bool = _opt(True, "weight the cross-entropy by inverse class frequency (scene classes are skewed)")
+    held_out_fraction: float = _opt(0.2, "fraction of drives (or images for an ImageFolder without val/) held out")
+    ckpt_every_steps: int = _opt(100, "write checkpoint.pth every this many steps (and at each epoch end)")
+    num_workers: int = _opt(0, "DataLoader workers")
+    device: str = _opt("auto", "'auto' (cuda if available), 'cpu', 'cuda', ...")
+    amp: bool = _opt(True, "float16 autocast + GradScaler on CUDA; ignored on CPU")
+    seed: int = _opt(0, "seed of init, data order, held-out split")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(_doc="resnet18 at 64 px, 3 epochs: about a minute on 2 CPU cores", arch="resnet18", image_size=64,
+                  epochs=3, batch_size=16, ckpt_every_steps=20),
+    "cpu": dict(_doc="resnet18 at 96 px, 10 epochs", arch="resnet18", image_size=96),
+    "paper": dict(_doc="resnet50 ImageNet-style: sgd 0.1 per 256, 90 epochs, 224 px; GPU", arch="resnet50",
+                  image_size=224, epochs=90, batch_size=256, optimizer="sgd", lr=0.1, num_workers=8),
+}
+
+
+def config_from_preset(name: str, **overrides: Any) -> SupervisedConfig:
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
+    return SupervisedConfig(**{**{k: v for k, v in PRESETS[name].items() if not k.startswith("_")}, **overrides})
+
+
+class Classifier(nn.Module):
+    """backbone -> linear classifier (torchvision's fc)."""
+
+    def __init__(self, *, backbone: nn.Module, n_classes: int) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.fc = nn.Linear(backbone.out_dim, n_classes)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.backbone(x))
+
+
+def build_datasets(cfg: SupervisedConfig, *, rng: np.random.Generator) -> tuple[Dataset, Dataset, list[str], np.ndarray]:
+    """(train, held-out, class names, train labels)."""
+    train_t, eval_t = TrainTransform(size=cfg.image_size), EvalTransform(size=cfg.image_size)
+    if (cfg.pool is None) == (cfg.image_folder is None):
+        raise ValueError("give exactly one of pool= or image_folder=")
+    if cfg.pool is not None:
+        pool = ImagePool(cfg.pool)
+        tr, ho = split_by_episode(pool, held_out_fraction=cfg.held_out_fraction, rng=rng)
+        labels = np.asarray([scene_class(pool.records[i]) for i in tr])
+        return (PoolDataset(pool, transform=train_t, target=scene_class, indices=tr),
+                PoolDataset(pool, transform=eval_t, target=scene_class, indices=ho), list(SCENE_CLASSES), labels)
+    root = Path(cfg.image_folder)
+    if (root / "train").is_dir() and (root / "val").is_dir():
+        train = image_folder_dataset(root / "train", transform=train_t)
+        return train, image_folder_dataset(root / "val", transform=eval_t), list(train.classes), np.asarray(train.targets)
+    full_t, full_e = image_folder_dataset(root, transform=train_t), image_folder_dataset(root, transform=eval_t)
+    perm = rng.permutation(len(full_t))
+    n_held = max(1, int(cfg.held_out_fraction * len(perm)))
+    ho, tr = np.sort(perm[:n_held]), np.sort(perm[n_held:])
+    return (Subset(full_t, tr.tolist()), Subset(full_e, ho.tolist()), list(full_t.classes),
+            np.asarray(full_t.targets)[tr])
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, dataset: Dataset, *, n_classes: int, device: torch.device) -> tuple[float, float]:
+    """(accuracy, balanced accuracy = mean recall over the classes present)."""
+    model.eval()
+    preds, ys = [], []
+    for x, y in DataLoader(dataset, batch_size=64):
+        preds.append(model(x.to(device)).argmax(dim=1).cpu())
+        ys.append(torch.as_tensor(y))
+    model.train()
+    p, y = torch.cat(preds), torch.cat(ys)
+    recalls = [float((p[y == c] == c).float().mean()) for c in range(n_classes) if (y == c).any()]
+    return float((p == y).float().mean()), float(np.mean(recalls))
+
+
+def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) supervised pre-training; return a summary (losses, accuracies, paths)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = common.resolve_device(cfg.device)
+    use_amp = cfg.amp and device.type == "cuda"
+    torch.manual_seed(cfg.seed)
+    train_set, held_set, classes, train_labels = build_datasets(cfg, rng=np.random.default_rng(cfg.seed))
+    n_classes = len(classes)
+    counts = np.bincount(train_labels, minlength=n_classes).astype(np.float64)
+    weight = torch.tensor(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / (counts > 0).sum(), 0.0),
+                          dtype=torch.float32, device=device) if cfg.balanced_loss else None
+    n_steps_epoch = common.steps_per_epoch(len(train_set), cfg.batch_size)
+    total = cfg.epochs * n_steps_epoch
+    last_step = min(total, cfg.max_steps) if cfg.max_steps is not None else total
+
+    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
+    model = Classifier(backbone=backbone, n_classes=n_classes).to(device)
+    if cfg.optimizer == "adam":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    elif cfg.optimizer == "sgd":
+        optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    else:
+        raise ValueError(f"optimizer={cfg.optimizer!r} is not valid; choose one of ['adam', 'sgd']")
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    ckpt_path = out / "checkpoint.pth"
+    ckpt = common.load_checkpoint(ckpt_path)
+    step = 0
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scaler.load_state_dict(ckpt["scaler"])
+        step = int(ckpt["step"])
+        torch.set_rng_state(ckpt["torch_rng"])
+    log = common.CSVLog(out / "log.csv", fields=["step", "epoch", "loss", "lr", "images_per_s", "held_out_acc",
+                                                 "held_out_balanced_acc"], resume_step=step if ckpt is not None else None)
+
+    def save() -> None:
+        common.save_checkpoint({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                                "scaler": scaler.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
+                                "config": common.config_dict(cfg), "classes": classes}, ckpt_path)
+
+    def held_out() -> None:
+        acc, bacc = evaluate(model, held_set, n_classes=n_classes, device=device)
+        log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", held_out_acc=f"{acc:.4f}",
+                  held_out_balanced_acc=f"{bacc:.4f}")
+
+    if step == 0:
+        held_out()
+    bar = tqdm(total=last_step, initial=step, desc="supervised", disable=not progress, dynamic_ncols=True)
+    model.train()
+    while step < last_step:
+        epoch, start_batch = divmod(step, n_steps_epoch)
+        sampler = common.EpochSampler(range(len(train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
+                                      start_batch=start_batch)
+        t0 = time.perf_counter()
+        for x, y in DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                               drop_last=True, pin_memory=device.type == "cuda"):
+            lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
+                loss = F.cross_entropy(model(x.to(device)).float(), torch.as_tensor(y).to(device), weight=weight)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            step += 1
+            dt, t0 = time.perf_counter() - t0, time.perf_counter()
+            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}", lr=f"{lr:.3e}",
+                      images_per_s=f"{len(x) / dt:.1f}")
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+            end_of_epoch = step % n_steps_epoch == 0
+            if end_of_epoch or step == last_step:
+                held_out()
+            if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == last_step:
+                save()
+            if step >= last_step:
+                break
+    bar.close()
+    rows = log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="supervised cross-entropy")
+    common.plot_curves(rows, x="step", ys=["held_out_acc", "held_out_balanced_acc"], path=out / "accuracy.png",
+                       title="held-out accuracy")
+    losses = [float(r["loss"]) for r in rows if r["loss"]]
+    accs = [(int(r["step"]), float(r["held_out_acc"]), float(r["held_out_balanced_acc"])) for r in rows if r["held_out_acc"]]
+    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method="supervised",
+                                           meta={"config": common.config_dict(cfg), "step": step, "classes": classes,
+                                                 "held_out_acc": accs[-1][1] if accs else None})
+    model.to(device)
+    return {"steps": step, "first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None,
+            "held_out_acc": accs, "encoder": str(encoder_path), "out": str(out)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import json
+
+    from pretraining.cli import parse_config
+
+    cfg = parse_config(SupervisedConfig, prog="python -m pretraining.supervised", presets=PRESETS, argv=argv,
+                       description="Supervised classification pre-training of a ResNet encoder (ImageFolder or the "
+                                   "pool's scene classes). Writes OUT/encoder.pth for make_encoder('supervised', ...).")
+    summary = train_supervised(cfg)
+    print(json.dumps(summary, indent=1))
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,22 @@
+"""python -m pretraining.vpr --pool POOL --preset smoke|cpu|paper --out DIR  (rerun the same command to resume)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from pretraining.cli import parse_config
+from pretraining.vpr.train import PRESETS, VPRConfig, train_vpr
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = parse_config(VPRConfig, prog="python -m pretraining.vpr", presets=PRESETS, argv=argv,
+                       description="Place-recognition pre-training (GeM + triplet loss, hard negatives) of a ResNet "
+                                   "encoder on a pool with revisits. Writes OUT/encoder.pth for make_encoder('vpr', ...).")
+    summary = train_vpr(cfg)
+    print(json.dumps(summary, indent=1))
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

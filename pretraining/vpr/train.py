@@ -1,0 +1,262 @@
+"""Visual place recognition pre-training of a ResNet backbone on pooled frames (VPRPre; REFERENCE §5).
+
+descriptor = L2-normalise(GeM(backbone layer4 map)); triplet margin loss with the nearest positive from
+another drive and the hardest negatives, both mined from a descriptor bank refreshed every epoch
+(pretraining/vpr/mining.py). Monitor: Recall@1/5/10 of held-out drives (queries) against the training
+drives (the database, i.e. the map), positives within ``eval_radius_m``. Output folder::
+
+    checkpoint.pth   training state incl. the epoch's mined triplets (resume: rerun the same command)
+    log.csv loss.png recall.png
+    encoder.pth      the backbone, agents.encoders checkpoint format, method "vpr" (the agent pools it by
+                     global average, as VPRPre, REFERENCE §5)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from agents.encoders import ARCHS, ResNetBackbone, make_encoder, save_encoder_checkpoint
+from pretraining import common
+from pretraining.pool import ImagePool, PoolDataset, split_by_episode
+from pretraining.transforms import EvalTransform, TrainTransform
+from pretraining.vpr.gem import GeM
+from pretraining.vpr.loss import TripletMarginLoss
+from pretraining.vpr.mining import hardest, negative_mask, positive_mask
+from pretraining.vpr.recall import recall_at_k
+
+
+def _opt(default: Any, help: str) -> Any:
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+@dataclasses.dataclass
+class VPRConfig:
+    """Options of a VPR run (defaults: the `cpu` preset's scale)."""
+
+    pool: str | None = _opt(None, "image pool folder; needs revisits: several drives over the same places")
+    out: str = _opt("runs/vpr", "output folder: checkpoint.pth, log.csv, loss.png, recall.png, encoder.pth")
+    arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50")
+    init: str = _opt("random", "backbone init: 'random' or 'imagenet' (VPRPre starts from ImageNet; needs the local file)")
+    image_size: int = _opt(96, "shorter side [px] of training frames (use the agent's image_size)")
+    gem_p: float = _opt(3.0, "initial GeM exponent p (learnt); 1 = average pooling, large = max pooling")
+    margin: float = _opt(math.sqrt(0.1), "triplet margin on L2-normalised descriptors; sqrt(0.1) as SegVPR, 0.1 as NetVLAD")
+    pos_radius_m: float = _opt(3.0, "a positive is within this distance [m] (VPRPre: 3 m) ...")
+    pos_max_yaw_deg: float = _opt(30.0, "... and this heading difference [deg], on another drive")
+    neg_radius_m: float = _opt(25.0, "a negative is farther than this [m] (or in another town)")
+    n_negatives: int = _opt(5, "hard negatives per query (NetVLAD: 10); more = harder, slower steps")
+    bank_size: int = _opt(1000, "frames whose descriptors are cached each epoch to mine from (NetVLAD samples 1000)")
+    queries_per_epoch: int = _opt(500, "triplet queries mined per epoch")
+    epochs: int = _opt(10, "epochs (each re-mines the triplets with the current model)")
+    max_steps: int | None = _opt(None, "stop after this many steps in all")
+    batch_size: int = _opt(8, "queries per step; each brings 1 positive + n_negatives images")
+    lr: float = _opt(1e-4, "Adam learning rate (the VPR benchmarks use 1e-5 when fine-tuning from ImageNet)")
+    weight_decay: float = _opt(0.0, "Adam weight decay")
+    held_out_fraction: float = _opt(0.25, "fraction of drives held out as Recall@K queries")
+    eval_radius_m: float = _opt(5.0, "a retrieved database frame is correct within this distance [m] (and pos_max_yaw_deg)")
+    ckpt_every_steps: int = _opt(50, "write checkpoint.pth every this many steps (and at each epoch end)")
+    num_workers: int = _opt(0, "DataLoader workers")
+    device: str = _opt("auto", "'auto' (cuda if available), 'cpu', 'cuda', ...")
+    amp: bool = _opt(True, "float16 autocast + GradScaler on CUDA; ignored on CPU")
+    seed: int = _opt(0, "seed of init, mining, held-out split")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(_doc="resnet18 at 64 px, 3 negatives, 2 epochs: a minute or two on 2 CPU cores", arch="resnet18",
+                  image_size=64, n_negatives=3, bank_size=200, queries_per_epoch=64, epochs=2, batch_size=8, lr=3e-4,
+                  ckpt_every_steps=10),
+    "cpu": dict(_doc="resnet18 at 96 px, 5 negatives, 10 epochs", arch="resnet18", image_size=96),
+    "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (REFERENCE §5); size/epochs our choice; GPU",
+                  arch="resnet50", init="imagenet", image_size=224, n_negatives=10, bank_size=1000,
+                  queries_per_epoch=5000, epochs=20, batch_size=16, lr=1e-5, num_workers=8),
+}
+
+
+def config_from_preset(name: str, **overrides: Any) -> VPRConfig:
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
+    return VPRConfig(**{**{k: v for k, v in PRESETS[name].items() if not k.startswith("_")}, **overrides})
+
+
+class VPRNet(nn.Module):
+    """Image -> L2-normalised GeM descriptor of the backbone's layer4 map."""
+
+    def __init__(self, *, backbone: ResNetBackbone, gem_p: float = 3.0) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.pool = GeM(p=gem_p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.pool(self.backbone.forward_map(x)), dim=-1)
+
+
+class TripletDataset(Dataset):
+    """Row i of ``triplets`` (pool indices: query, positive, negatives...) -> ((2 + n, 3, H, W), 0)."""
+
+    def __init__(self, pool: ImagePool, triplets: np.ndarray, *, transform: Any) -> None:
+        self.pool, self.triplets, self.transform = pool, triplets, transform
+
+    def __len__(self) -> int:
+        return len(self.triplets)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, int]:
+        return torch.stack([self.transform(np.array(self.pool.image(int(j)))) for j in self.triplets[i]]), 0
+
+
+def mine_triplets(
+    *, pool: ImagePool, candidates: np.ndarray, descriptors: torch.Tensor, cfg: VPRConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """(Q, 2 + n_negatives) pool indices: query, nearest positive of another drive, hardest negatives.
+
+    ``candidates`` are the bank's pool indices and ``descriptors`` their cached descriptors.
+    """
+    poses, towns, eps = pool.poses()[candidates], pool.column("town")[candidates], pool.column("episode")[candidates]
+    pos = positive_mask(poses, poses, query_towns=towns, db_towns=towns, query_episodes=eps, db_episodes=eps,
+                        radius_m=cfg.pos_radius_m, max_yaw_rad=np.deg2rad(cfg.pos_max_yaw_deg))
+    neg = negative_mask(poses, poses, query_towns=towns, db_towns=towns, radius_m=cfg.neg_radius_m)
+    ok = np.flatnonzero(pos.any(axis=1) & neg.any(axis=1))
+    if len(ok) == 0:
+        raise ValueError("no frame has a positive from another drive within pos_radius_m; collect revisits "
+                         "(several drives of the same routes) or raise pos_radius_m")
+    q = rng.choice(ok, size=min(cfg.queries_per_epoch, len(ok)), replace=False)
+    p = hardest(descriptors[q], descriptors, pos[q], n=1)[:, 0]  # nearest positive: NetVLAD's best positive
+    n = hardest(descriptors[q], descriptors, neg[q], n=cfg.n_negatives)
+    return np.concatenate([candidates[q][:, None], candidates[p.numpy()][:, None], candidates[n.numpy()]], axis=1)
+
+
+def _descriptors(model: nn.Module, pool: ImagePool, indices: np.ndarray, *, size: int, device: torch.device) -> torch.Tensor:
+    ds = PoolDataset(pool, transform=EvalTransform(size=size), indices=indices)
+    feats, _ = common.extract_features(model, DataLoader(ds, batch_size=64), device=device)
+    return feats
+
+
+def evaluate_recall(model: nn.Module, pool: ImagePool, *, db_idx: np.ndarray, query_idx: np.ndarray, cfg: VPRConfig,
+                    device: torch.device) -> dict[int, float]:
+    """Recall@1/5/10 of ``query_idx`` frames against the ``db_idx`` database (module docstring)."""
+    db = _descriptors(model, pool, db_idx, size=cfg.image_size, device=device)
+    qd = _descriptors(model, pool, query_idx, size=cfg.image_size, device=device)
+    poses, towns, eps = pool.poses(), pool.column("town"), pool.column("episode")
+    positives = positive_mask(poses[query_idx], poses[db_idx], query_towns=towns[query_idx], db_towns=towns[db_idx],
+                              query_episodes=eps[query_idx], db_episodes=eps[db_idx], radius_m=cfg.eval_radius_m,
+                              max_yaw_rad=np.deg2rad(cfg.pos_max_yaw_deg))
+    return recall_at_k(qd, db, positives, ks=(1, 5, 10))
+
+
+def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) VPR pre-training; return a summary (losses, recalls, paths)."""
+    if cfg.pool is None:
+        raise ValueError("VPR needs pool= (poses come from the pool's records)")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = common.resolve_device(cfg.device)
+    use_amp = cfg.amp and device.type == "cuda"
+    torch.manual_seed(cfg.seed)
+    pool = ImagePool(cfg.pool)
+    train_idx, held_idx = split_by_episode(pool, held_out_fraction=cfg.held_out_fraction,
+                                           rng=np.random.default_rng(cfg.seed))
+    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
+    model = VPRNet(backbone=backbone, gem_p=cfg.gem_p).to(device)
+    loss_fn = TripletMarginLoss(margin=cfg.margin)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    steps_epoch = max(1, min(cfg.queries_per_epoch, cfg.bank_size, len(train_idx)) // cfg.batch_size)
+
+    ckpt_path = out / "checkpoint.pth"
+    ckpt = common.load_checkpoint(ckpt_path)
+    step, epoch, triplets, step_in_epoch = 0, 0, None, 0
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scaler.load_state_dict(ckpt["scaler"])
+        step, epoch, step_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["step_in_epoch"])
+        triplets = ckpt["triplets"].numpy() if ckpt["triplets"] is not None else None
+        torch.set_rng_state(ckpt["torch_rng"])
+    log = common.CSVLog(out / "log.csv", fields=["step", "epoch", "loss", "active_triplets", "gem_p", "images_per_s",
+                                                 "recall@1", "recall@5", "recall@10"],
+                        resume_step=step if ckpt is not None else None)
+
+    def save() -> None:
+        common.save_checkpoint({
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+            "step": step, "epoch": epoch, "step_in_epoch": step_in_epoch,
+            "triplets": torch.from_numpy(triplets) if triplets is not None else None,
+            "torch_rng": torch.get_rng_state(), "config": common.config_dict(cfg),
+        }, ckpt_path)
+
+    def recall() -> dict[int, float]:
+        r = evaluate_recall(model, pool, db_idx=train_idx, query_idx=held_idx, cfg=cfg, device=device)
+        log.write(step=step, epoch=epoch, **{f"recall@{k}": f"{v:.4f}" for k, v in r.items()})
+        return r
+
+    recalls: list[tuple[int, dict[int, float]]] = []
+    if step == 0:
+        recalls.append((0, recall()))
+    max_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * steps_epoch
+    train_t = TrainTransform(size=cfg.image_size)
+    bar = tqdm(total=min(max_steps, cfg.epochs * steps_epoch), initial=step, desc="vpr", disable=not progress,
+               dynamic_ncols=True)
+    while epoch < cfg.epochs and step < max_steps:
+        if triplets is None:  # refresh the descriptor bank with the current model and mine (NetVLAD practice)
+            rng = np.random.default_rng([cfg.seed, epoch])
+            bank = np.sort(rng.choice(train_idx, size=min(cfg.bank_size, len(train_idx)), replace=False))
+            desc = _descriptors(model, pool, bank, size=cfg.image_size, device=device)
+            triplets = mine_triplets(pool=pool, candidates=bank, descriptors=desc, cfg=cfg, rng=rng)
+            step_in_epoch = 0
+        n_batches = len(triplets) // cfg.batch_size
+        ds = TripletDataset(pool, triplets[step_in_epoch * cfg.batch_size:n_batches * cfg.batch_size], transform=train_t)
+        model.train()
+        t0 = time.perf_counter()
+        for x, _ in DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers, drop_last=True):
+            b, m = x.shape[:2]
+            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
+                d = model(x.to(device).flatten(0, 1)).float().view(b, m, -1)
+                loss = loss_fn(query=d[:, 0], positive=d[:, 1], negatives=d[:, 2:])
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            with torch.no_grad():
+                d_pos = (d[:, 0] - d[:, 1]).norm(dim=-1, keepdim=True)
+                active = float(((d_pos - (d[:, :1] - d[:, 2:]).norm(dim=-1) + cfg.margin) > 0).float().mean())
+            step += 1
+            step_in_epoch += 1
+            dt, t0 = time.perf_counter() - t0, time.perf_counter()
+            log.write(step=step, epoch=epoch, loss=f"{loss.item():.5f}", active_triplets=f"{active:.3f}",
+                      gem_p=f"{model.pool.p.item():.3f}", images_per_s=f"{b * m / dt:.1f}")
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}", active=f"{active:.2f}")
+            if step % cfg.ckpt_every_steps == 0:
+                save()
+            if step >= max_steps:
+                break
+        if step_in_epoch >= n_batches:  # epoch done: next one re-mines
+            epoch, triplets, step_in_epoch = epoch + 1, None, 0
+            recalls.append((step, recall()))
+        save()
+    bar.close()
+    if not recalls or recalls[-1][0] != step:
+        recalls.append((step, recall()))
+        save()
+
+    rows = log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="VPR triplet loss")
+    common.plot_curves(rows, x="step", ys=["recall@1", "recall@5", "recall@10"], path=out / "recall.png",
+                       title="Recall@K, held-out drives vs training drives")
+    losses = [float(r["loss"]) for r in rows if r["loss"]]
+    rec_rows = [(int(r["step"]), {k: float(r[f"recall@{k}"]) for k in (1, 5, 10)}) for r in rows if r["recall@1"]]
+    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method="vpr",
+                                           meta={"config": common.config_dict(cfg), "step": step,
+                                                 "gem_p": model.pool.p.item(), "recall": rec_rows[-1][1]})
+    model.to(device)
+    return {"steps": step, "first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None,
+            "recall": rec_rows, "encoder": str(encoder_path), "out": str(out)}
