@@ -42,12 +42,11 @@ class Coach:
     def predict(self, obs: Obs, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> Tuple[np.ndarray, None]:
         """SB3-style: (action(s) in [-1, 1], None). Deterministic by default: the Beta mode."""
+        _check_keys(obs)
         return self.policy.predict(obs, deterministic=deterministic)
 
     def _tensors(self, obs: Obs) -> Tuple[Dict[str, th.Tensor], bool]:
-        missing = [k for k in COACH_OBS_KEYS if k not in obs]
-        if missing:
-            raise KeyError(f"observation lacks {missing}; the coach reads {COACH_OBS_KEYS}, got {list(obs)}")
+        _check_keys(obs)
         return self.policy.obs_to_tensor(obs)
 
     def action_distribution(self, obs: Obs) -> Dict[str, np.ndarray]:
@@ -71,6 +70,12 @@ class Coach:
     def save(self, path: Union[str, Path]) -> Path:
         """Write the safe coach file (config.json + policy.pth) that ``load_coach`` reads."""
         return save_coach_file(self.policy, path)
+
+
+def _check_keys(obs: Obs) -> None:
+    missing = [k for k in COACH_OBS_KEYS if k not in obs]
+    if missing:
+        raise KeyError(f"observation lacks {missing}; the coach reads {COACH_OBS_KEYS}, got {list(obs)}")
 
 
 def load_coach(path: Optional[Union[str, Path]] = None, device: Union[str, th.device] = "cpu") -> Coach:

@@ -96,7 +96,19 @@ class Town:
             return self._radius[n]
         widths = [sum(r["lanes"]) * self.lane_width / 2 for r in self.roads if n in (r["from"], r["to"])]
         deg = self._node_degree(n)
-        r = 1.0 if deg <= 2 else max(widths) + float(self.nodes[n].get("margin", 3.0))
+        if deg <= 2:
+            # a bend between two roads: leave room for a connector of ~12 m radius
+            dirs = []
+            for r_ in self.roads:
+                for end, nxt in ((r_["from"], ([*r_.get("via", []), self.nodes[r_["to"]]["xy"]])[0]),
+                                 (r_["to"], ([self.nodes[r_["from"]]["xy"], *r_.get("via", [])])[-1])):
+                    if end == n:
+                        d = np.asarray(nxt, float) - np.asarray(self.nodes[n]["xy"], float)
+                        dirs.append(d / np.linalg.norm(d))
+            turn = np.pi - np.arccos(np.clip(dirs[0] @ dirs[1], -1, 1)) if len(dirs) == 2 else 0.0
+            r = float(np.clip(12.0 * np.tan(turn / 2), 1.0, 30.0))
+        else:
+            r = max(widths) + float(self.nodes[n].get("margin", 3.0))
         self._radius[n] = r
         return r
 
@@ -491,9 +503,14 @@ class Town:
 
     def _mask_hits(self, m, corners, strict):
         px = self.to_px(corners)
-        poly = np.zeros_like(m)
-        cv2.fillConvexPoly(poly, px, 1)
-        vals = m[poly > 0]
+        lo = np.maximum(px.min(0), 0)
+        hi = np.minimum(px.max(0) + 1, [m.shape[1], m.shape[0]])
+        if np.any(hi <= lo):
+            return False
+        win = m[lo[1]:hi[1], lo[0]:hi[0]]
+        poly = np.zeros_like(win)
+        cv2.fillConvexPoly(poly, px - lo, 1)
+        vals = win[poly > 0]
         return bool(np.any(vals >= 1) if strict else np.any(vals == 1))
 
     # --------------------------------------------------------------- rasters

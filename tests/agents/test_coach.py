@@ -223,6 +223,18 @@ def test_coach_file_round_trip(trained_ppo, obs_space, rng, tmp_path):
     assert isinstance(loaded.value(single), float) and loaded.action_distribution(single)["beta"].shape == (2,)
 
 
+def test_gaussian_coach_file_round_trip(obs_space, rng, tmp_path):
+    coach = Coach(policy=make_policy(obs_space, dist_type="gaussian"))
+    loaded = load_coach(coach.save(tmp_path / "gaussian.zip"))
+    assert loaded.dist_type == "gaussian"
+    obs = batch_obs(obs_space, 2, rng)
+    params = loaded.action_distribution(obs)
+    assert sorted(params) == ["mean", "std"]
+    np.testing.assert_array_equal(params["mean"], coach.action_distribution(obs)["mean"])
+    with pytest.raises(KeyError, match="bev"):
+        loaded.predict({"measurements": obs["measurements"]})
+
+
 class _Trap:
     ran = False
 
