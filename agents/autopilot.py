@@ -46,7 +46,7 @@ class Autopilot:
             kappa = float(np.max(np.convolve(dh, np.ones(6) / 6, "valid")) / DS) if len(dh) >= 6 else float(dh.max() / DS)
             v0 = min(v0, np.sqrt(A_LAT / max(kappa, 1e-4)))
         hz = w.hazards()
-        gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_m"] - 1.0)
+        gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_m"] + IDM_S0 - 1.5)  # stop signs: front ~1.5 m short
         if hz["light_state"] in (RED, YELLOW):
             stoppable = hz["light_m"] > v * v / (2 * 6.0)
             if hz["light_state"] == RED or stoppable:
@@ -64,7 +64,7 @@ class Autopilot:
             if gap < 0.5:
                 a = -ACC_BRAKE
         acc = a / ACC_THROTTLE if a >= 0 else a / ACC_BRAKE
-        if a >= 0 and v < v0:
+        if a >= 0 and v < v0 and not gap < 10.0:
             acc += 0.05  # make up for rolling resistance
         return np.array([np.clip(acc, -1, 1), steer], np.float32)
 

@@ -20,6 +20,7 @@ IDM_DELTA = 4.0
 MAX_DECEL = 9.0  # [m/s2] emergency braking limit
 GATE_EXTRA = 12.0  # [m] a vehicle asks for its junction slot this far beyond its braking distance
 LOOKAHEAD = 60.0  # [m] no leader beyond this
+SIBLING_M = 8.0  # [m] a vehicle this far into a connector blocks the entries of its sibling connectors
 STUCK_RESPAWN_S = 60.0  # [s] a vehicle stopped this long, away from the ego, is moved elsewhere
 RESPAWN_MIN_DIST = 80.0  # [m] respawns and initial spawns stay this far from the ego (no pop-in in view)
 VEHICLE_COLORS = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [25, 25, 25], [120, 120, 125],
@@ -35,6 +36,12 @@ class Traffic:
         for ln in t.lanes:
             if ln.kind == "connector":
                 self.conn_exit[ln.index] = ln.successors[0]
+        # siblings: connectors that leave the same lane share their first metres, so a vehicle just inside one of
+        # them is in the way of a vehicle entering any other
+        width = max(len(x) for x in t.successors)
+        self.succ_mat = np.full((L, width), -1, np.int64)
+        for li, succ in enumerate(t.successors):
+            self.succ_mat[li, :len(succ)] = succ
         self.n = 0
 
     # ------------------------------------------------------------------ spawn
@@ -75,6 +82,29 @@ class Traffic:
         self.occ = np.zeros(len(t.connector_ids), np.int64)  # vehicles on or cleared for each connector
         self.accel = np.zeros(self.n)
         self.update_pose()
+
+    def add_vehicle(self, lane: int, s: float, v: float = 0.0, v0: float | None = None, length: float = 4.5,
+                    width: float = 1.9) -> int:
+        """Place one more NPC (scenario set-up and tests); v0 = 0 keeps it parked. Returns its index."""
+        t = self.town
+        limit = t.lane_speed_limit[lane]
+        v0 = limit if v0 is None else v0
+        self.lane = np.append(self.lane, lane)
+        self.s = np.append(self.s, s)
+        self.v = np.append(self.v, v)
+        self.v0 = np.append(self.v0, v0)
+        self.speed_factor = np.append(self.speed_factor, v0 / limit)
+        self.length = np.append(self.length, length)
+        self.width = np.append(self.width, width)
+        self.color = np.append(self.color, 0)
+        self.next_lane = np.append(self.next_lane, self._pick_next(lane))
+        self.granted = np.append(self.granted, False)
+        self.stopped_at_line = np.append(self.stopped_at_line, False)
+        self.stuck_time = np.append(self.stuck_time, 0.0)
+        self.accel = np.append(self.accel, 0.0)
+        self.n += 1
+        self.update_pose()
+        return self.n - 1
 
     def _pick_next(self, li):
         succ = self.town.successors[li]
@@ -136,6 +166,19 @@ class Traffic:
         d2 = np.where(j2 >= 0, v[no] - vv[np.maximum(j2, 0)], 0.0)
         gap[no] = np.minimum(g1, g2)
         dv[no] = np.where(g1 <= g2, d1, d2)
+        # vehicles in the first metres of a sibling connector
+        sib = self.succ_mat[lane[no]]  # (M, width)
+        fj = np.where(sib >= 0, first_on[np.maximum(sib, 0)], -1)
+        fs = np.where(fj >= 0, ss[np.maximum(fj, 0)], np.inf)
+        fs = np.where(fs < SIBLING_M, fs, np.inf)
+        k = np.argmin(fs, axis=1)
+        fsk = fs[np.arange(len(k)), k]
+        jk = fj[np.arange(len(k)), k]
+        g3 = np.where(np.isfinite(fsk), rem + fsk - 0.5 * (ll[np.maximum(jk, 0)] + length[no]), np.inf)
+        closer = g3 < gap[no]
+        idx_no = np.flatnonzero(no)
+        gap[idx_no[closer]] = g3[closer]
+        dv[idx_no[closer]] = v[no][closer] - vv[jk[closer]]
         far = gap > LOOKAHEAD
         gap[far], dv[far] = np.inf, 0.0
 

@@ -39,6 +39,24 @@ class Walkers:
         self.wait_s = np.zeros(self.n)
         self.update_pose()
 
+    def add_walker(self, segment: int, s: float, speed: float = 0.0, direction: float = 1.0) -> int:
+        """Place one more walker on a walker segment (scenario set-up and tests). Returns its index."""
+        if self.n == 0:
+            self.seg, self.s, self.dir = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+            self.speed, self.state = np.zeros(0), np.zeros(0, np.int64)
+            self.next_seg, self.next_dir, self.wait_s = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        self.seg = np.append(self.seg, segment)
+        self.s = np.append(self.s, s)
+        self.dir = np.append(self.dir, direction)
+        self.speed = np.append(self.speed, speed)
+        self.state = np.append(self.state, WALK)
+        self.next_seg = np.append(self.next_seg, -1)
+        self.next_dir = np.append(self.next_dir, 1.0)
+        self.wait_s = np.append(self.wait_s, 0.0)
+        self.n += 1
+        self.update_pose()
+        return self.n - 1
+
     def update_pose(self):
         xy, h = self.town.walk.interpolate(self.seg, self.s)
         self.xy, self.heading = xy, np.where(self.dir > 0, h, h + np.pi)

@@ -204,7 +204,7 @@ class World:
         heading_ok = np.abs(wrap_angle(self.ego.heading - t.stopline_heading)) < np.pi / 2
         # a full stop with the front bumper in the zone before a stop sign
         front = a1 + 0.5 * EGO_LENGTH
-        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (a1 <= 0.5) & t.stopline_is_stop
+        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (front <= 1.0) & t.stopline_is_stop
         if self.ego.speed < STOP_SPEED:
             self.stop_done |= zone
         crossed = np.flatnonzero((a0 < 0) & (a1 >= 0) & inside & heading_ok)
@@ -293,6 +293,8 @@ class World:
                 break
             line = self.route_stop_line[j]
             lane = self.town.stopline_lane[line]
+            if dist < -1.0:
+                continue  # the front is past this line already
             if self.town.stopline_is_stop[line]:
                 if not self.stop_done[line] and out["stop_m"] == np.inf:
                     out["stop_m"] = float(dist)
