@@ -53,7 +53,7 @@ class World:
         self.k_max = 0
         self.stats = LeaderboardStatistics(route.length)
         self.timeout_s = TIMEOUT_S_PER_M * route.length + TIMEOUT_EXTRA_S
-        self.still_s = 0.0
+        self.still_steps = 0  # consecutive steps below BLOCKED_SPEED
         self.done_reason = None
         self.lights.reset(rng)
         self.traffic.reset(rng, n_vehicles, ego_xy=self.ego.position)
@@ -255,8 +255,8 @@ class World:
             self.stats.add("route_dev", self.time)
             self.done_reason = "route_dev"
             return
-        self.still_s = self.still_s + DT if self.ego.speed < BLOCKED_SPEED else 0.0
-        if self.still_s >= self.blocked_limit:
+        self.still_steps = self.still_steps + 1 if self.ego.speed < BLOCKED_SPEED else 0
+        if self.still_steps >= round(self.blocked_limit / DT):
             self.stats.add("vehicle_blocked", self.time)
             self.done_reason = "vehicle_blocked"
             return

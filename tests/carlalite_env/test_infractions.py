@@ -1,0 +1,194 @@
+"""Each Leaderboard infraction, provoked on purpose: counted once, penalised with its coefficient."""
+import numpy as np
+import pytest
+
+from carlalite_env.metrics import PENALTY
+from carlalite_env.world.lights import RED
+from tests.carlalite_env.helpers import drive, make_env, route_point_ahead
+
+
+def _first_route_with(predicate, split="train"):
+    import carlalite_env
+
+    for rid in carlalite_env.list_routes(split):
+        env = make_env(rid, split=split)
+        if predicate(env.world):
+            return env
+    raise AssertionError("no route with the wanted feature")
+
+
+def test_vehicle_collision_counted_and_penalised():
+    env = make_env("Town01-train-00")
+    lane, s, _ = route_point_ahead(env.world, 25.0)
+    env.world.traffic.add_vehicle(lane, s, v=0.0, v0=0.0)
+    info = drive(env, 200, stop_when=lambda i: i["metrics"]["infractions"]["collisions_vehicle"] > 0)
+    m = info["metrics"]
+    assert m["infractions"]["collisions_vehicle"] == 1
+    assert m["infraction_penalty"] == pytest.approx(PENALTY["collisions_vehicle"] * (1 - m["off_lane_pct"] / 100))
+    assert "collisions_vehicle" in info["events"]
+
+
+def test_collision_ends_training_episode_with_terminal_penalty():
+    env = make_env("Town01-train-00", mode="train")
+    lane, s, _ = route_point_ahead(env.world, 25.0)
+    env.world.traffic.add_vehicle(lane, s, v=0.0, v0=0.0)
+    from tests.carlalite_env.helpers import follow
+
+    for _ in range(200):
+        speed_before = env.world.ego.speed
+        _, reward, term, trunc, info = env.step(follow(env))
+        if term:
+            break
+    assert term and info["termination"] == "collisions_vehicle"
+    assert info["reward_terms"]["r_terminal"] == pytest.approx(-1.0 - env.world.ego.speed)
+    assert speed_before > 1.0
+
+
+def test_walker_collision():
+    def has_crossing(w):
+        return any(np.isin(c.lanes, w.route.lanes[:3]).any() for c in w.town.crossings)
+
+    env = _first_route_with(has_crossing)
+    w = env.world
+    t = w.town
+    lane, s, k = route_point_ahead(w, 20.0)
+    # a standing walker right on the route, 20 m ahead, on the nearest walker segment point
+    p = w.route.xy[k]
+    d = np.linalg.norm(t.walk.xy - p, axis=1)
+    j = int(np.argmin(d))
+    seg = int(np.searchsorted(t.walk.start, j, side="right") - 1)
+    w.walkers.add_walker(seg, (j - t.walk.start[seg]) * 0.5, speed=0.0)
+    w.walkers.xy[-1] = p  # stand exactly on the route
+    w.walkers.update_pose = lambda: None  # frozen in place for the test
+    info = drive(env, 200, stop_when=lambda i: i["metrics"]["infractions"]["collisions_pedestrian"] > 0)
+    m = info["metrics"]
+    assert m["infractions"]["collisions_pedestrian"] == 1
+    assert m["infraction_penalty"] == pytest.approx(PENALTY["collisions_pedestrian"] * (1 - m["off_lane_pct"] / 100))
+
+
+def test_layout_collision_with_a_building():
+    env = make_env("Town01-train-00")
+    w = env.world
+    t = w.town
+    rows, cols = np.nonzero(t.raster_static)
+    xy = np.stack([t.raster_origin[0] + cols * 0.5, t.raster_origin[1] - rows * 0.5], 1)
+    j = int(np.argmin(np.linalg.norm(xy - w.ego.position, axis=1)))
+    d = xy[j] - w.ego.position
+    w.ego.heading = float(np.arctan2(d[1], d[0]))  # face the nearest building and drive into it
+    for _ in range(300):
+        _, _, term, trunc, info = env.step(np.array([1.0, 0.0]))
+        if info["metrics"]["infractions"]["collisions_layout"] or term or trunc:
+            break
+    m = info["metrics"]
+    assert m["infractions"]["collisions_layout"] == 1
+    assert m["infraction_penalty"] == pytest.approx(PENALTY["collisions_layout"] * (1 - m["off_lane_pct"] / 100))
+    assert m["off_lane_pct"] > 0  # it left the road to get there
+
+
+def _route_with_line(is_stop):
+    def pred(w):
+        lines = w.route_stop_line
+        return any(w.town.stopline_is_stop[j] == is_stop for j in lines)
+
+    return _first_route_with(pred)
+
+
+def test_red_light():
+    env = _route_with_line(False)
+    w = env.world
+    red = np.full(len(w.town.light_lanes), RED)
+    w.lights.update = lambda time_s: red  # every light red
+    w.lights.state = red
+    info = _autopilot_run(env, 3000, ignore=("light_m",),
+                          stop_when=lambda i: i["metrics"]["infractions"]["red_light"] > 0)
+    m = info["metrics"]
+    assert m["infractions"]["red_light"] == 1
+    assert m["infraction_penalty"] == pytest.approx(PENALTY["red_light"] * (1 - m["off_lane_pct"] / 100))
+
+
+def _autopilot_run(env, n, ignore=(), stop_when=None):
+    """The autopilot, blind to the hazards named in ignore."""
+    from agents.autopilot import Autopilot
+
+    w = env.world
+    real = w.hazards
+
+    def blind(*a, **k):
+        hz = real(*a, **k)
+        return {**hz, **{key: np.inf for key in ignore}}
+
+    w.hazards = blind
+    ap = Autopilot(env)
+    info = None
+    for _ in range(n):
+        _, _, term, trunc, info = env.step(ap.act())
+        if term or trunc or (stop_when and stop_when(info)):
+            break
+    w.hazards = real
+    return info
+
+
+def test_stop_sign_run_and_respected():
+    env = _route_with_line(True)
+    info = _autopilot_run(env, 3000, ignore=("stop_m",),
+                          stop_when=lambda i: i["metrics"]["infractions"]["stop_infraction"] > 0)
+    m = info["metrics"]
+    assert m["infractions"]["stop_infraction"] == 1
+    assert m["infraction_penalty"] == pytest.approx(PENALTY["stop_infraction"] * (1 - m["off_lane_pct"] / 100))
+
+
+def test_off_lane_driving_scales_the_penalty():
+    env = make_env("Town01-train-00")
+    w = env.world
+    h = w.route.heading[0]
+    left = np.array([-np.sin(h), np.cos(h)])
+    w.ego.position = w.ego.position + 3.5 * left  # onto the opposite lane, still facing forward
+    for _ in range(60):
+        _, _, term, trunc, info = env.step(np.array([0.5, 0.0]))
+    m = info["metrics"]
+    assert m["off_lane_pct"] > 0
+    assert m["infraction_penalty"] == pytest.approx(1 - m["off_lane_pct"] / 100)
+    assert m["driving_score"] == pytest.approx(m["route_completion"] * m["infraction_penalty"])
+
+
+def test_route_deviation_ends_the_route():
+    env = make_env("Town01-train-00")
+    w = env.world
+    w.ego.position = w.ego.position + np.array([0.0, 40.0]) * 0 + 40.0 * np.array(
+        [-np.sin(w.route.heading[0]), np.cos(w.route.heading[0])])
+    _, _, term, trunc, info = env.step(np.array([0.0, 0.0]))
+    assert term and info["termination"] == "route_dev"
+    assert info["metrics"]["infractions"]["route_dev"] == 1
+    assert info["metrics"]["route_completion"] < 100
+
+
+def test_blocked_after_180_s_standing():
+    env = make_env("Town01-train-00")
+    n = 0
+    while True:
+        _, _, term, trunc, info = env.step(np.array([-1.0, 0.0]))
+        n += 1
+        if term or trunc:
+            break
+    assert info["termination"] == "vehicle_blocked"
+    assert n == 1800  # 180 s at 10 Hz
+    assert info["metrics"]["infraction_penalty"] == 1.0  # no coefficient: RC stays partial
+
+
+def test_timeout_truncates():
+    env = make_env("Town01-train-00")
+    assert env.world.timeout_s == pytest.approx(0.8 * env.world.route.length + 5.0)
+    env.world.timeout_s = 2.0
+    for _ in range(25):
+        _, _, term, trunc, info = env.step(np.array([0.3, 0.0]))
+        if term or trunc:
+            break
+    assert trunc and not term and info["termination"] == "route_timeout"
+
+
+def test_autopilot_respects_lights_and_stop_signs():
+    env = _route_with_line(True)
+    info = _autopilot_run(env, 20000)
+    m = info["metrics"]
+    assert info["termination"] == "completed"
+    assert m["infractions"]["stop_infraction"] == 0 and m["infractions"]["red_light"] == 0
