@@ -15,6 +15,9 @@ def recall_at_k(
 ) -> dict[int, float]:
     """``positives``: (Q, N) bool, true positives of each query. Returns {k: recall in [0, 1]}."""
     positives = np.asarray(positives, dtype=bool)
+    if positives.shape != (len(query_desc), len(db_desc)):
+        raise ValueError(f"positives has shape {positives.shape}, expected (queries, database) = "
+                         f"{(len(query_desc), len(db_desc))}")
     keep = positives.any(axis=1)
     if not keep.any():
         raise ValueError("no query has a true positive in the database; widen the radius or collect revisits")

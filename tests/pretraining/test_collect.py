@@ -2,10 +2,43 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from pretraining.collect import collect
 from pretraining.pool import ImagePool
-from pretraining.splits import TRAIN_TOWNS, TRAIN_WEATHERS, HeldOutConditionError
-from tests_pretraining_helpers import ConstantPolicy  # noqa: F401  (placeholder replaced below)
+from pretraining.splits import TRAIN_WEATHERS, HeldOutConditionError
+
+from pretraining_fakes import ConstantPolicy, FakeLeaderboardEnv
+
+
+def test_collects_frames_with_labels_from_info(tmp_path, fake_env_factory):
+    pool = collect(out=str(tmp_path / "pool"), frames=20, towns=("Town01", "Town06"), weathers=TRAIN_WEATHERS,
+                   frame_skip=2, make_env=fake_env_factory, make_policy=ConstantPolicy, progress=False, shard_size=8)
+    assert len(pool) == 20 and pool.image(0).shape == (36, 64, 3)
+    assert set(pool.column("town")) <= {"Town01", "Town06"} and set(pool.column("weather")) <= set(TRAIN_WEATHERS)
+    assert set(pool.column("frame")) <= set(range(0, 12, 2)) and pool.records[0].light_ahead == 1
+    assert all(env.closed for env in fake_env_factory.made)
+    again = collect(out=str(tmp_path / "pool"), frames=30, make_env=fake_env_factory, make_policy=ConstantPolicy,
+                    progress=False)  # resume: tops up, new episode ids
+    assert len(again) == 30 and len(set(again.column("episode"))) == len(fake_env_factory.made)
+
+
+@pytest.mark.parametrize("kw", [dict(towns=("Town01", "Town02")), dict(towns=("Town05",)),
+                                dict(weathers=("ClearNoon", "WetSunset")), dict(weathers=("SoftRainSunset",))])
+def test_refuses_test_towns_and_weathers_before_driving(tmp_path, fake_env_factory, kw):
+    with pytest.raises(HeldOutConditionError):
+        collect(out=str(tmp_path / "pool"), frames=5, make_env=fake_env_factory, make_policy=ConstantPolicy,
+                progress=False, **kw)
+    assert fake_env_factory.made == [] and not (tmp_path / "pool").exists()
+
+
+def test_env_that_reports_a_test_town_cannot_fill_the_pool(tmp_path):
+    """Even if an env lies about where it drives, the pool's own check stops the frame."""
+
+    def sneaky_env(**kw):
+        return FakeLeaderboardEnv(town="Town02", weather=kw["weather"])
+
+    with pytest.raises(HeldOutConditionError, match="Town02"):
+        collect(out=str(tmp_path / "pool"), frames=5, towns=("Town01",), make_env=sneaky_env,
+                make_policy=ConstantPolicy, progress=False)
+    assert len(ImagePool(tmp_path / "pool")) == 0

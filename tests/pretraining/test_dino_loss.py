@@ -1,0 +1,71 @@
+"""DINOLoss against a direct transcription of the paper's eq. (5), and its centering (pretraining/dino/loss.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pretraining.dino.head import DINOHead
+from pretraining.dino.loss import DINOLoss
+
+
+def _eq5_oracle(student, teacher, center, tau_s, tau_t):
+    """sum over teacher views x and student views x' != x of H(P_t(x), P_s(x')), per image, averaged over
+    the batch and divided by the number of pairs; plain loops over numpy, eq. (1) softmax written out."""
+    def softmax(v, tau):
+        e = np.exp((v - v.max()) / tau)
+        return e / e.sum()
+
+    B = student[0].shape[0]
+    total, pairs = 0.0, 0
+    for it, t in enumerate(teacher):
+        for iv, s in enumerate(student):
+            if iv == it:
+                continue
+            pairs += 1
+            for b in range(B):
+                p_t = softmax(t[b] - center, tau_t)
+                p_s = softmax(s[b], tau_s)
+                total += -sum(p_t[k] * math.log(p_s[k]) for k in range(len(p_t))) / B
+    return total / pairs
+
+
+def test_loss_equals_eq5_oracle(rng):
+    K, B = 7, 3
+    student = [rng.normal(size=(B, K)) for _ in range(5)]  # 2 global + 3 local views
+    teacher = [rng.normal(size=(B, K)) for _ in range(2)]
+    loss_fn = DINOLoss(out_dim=K, student_temp=0.1)
+    center = rng.normal(size=K) * 0.1
+    loss_fn.center.copy_(torch.tensor(center)[None])
+    got = loss_fn(student_output=[torch.tensor(s) for s in student], teacher_output=[torch.tensor(t) for t in teacher],
+                  teacher_temp=0.04)
+    assert got.item() == pytest.approx(_eq5_oracle(student, teacher, center, 0.1, 0.04), rel=1e-5)
+
+
+def test_center_is_ema_of_teacher_mean(rng):
+    loss_fn = DINOLoss(out_dim=4, center_momentum=0.9)
+    t = [torch.tensor(rng.normal(size=(6, 4)), dtype=torch.float32) for _ in range(2)]
+    s = [torch.zeros(6, 4) for _ in range(2)]
+    loss_fn(student_output=s, teacher_output=t, teacher_temp=0.04)
+    expected = 0.1 * torch.cat(t).mean(dim=0)
+    torch.testing.assert_close(loss_fn.center[0], expected)
+    loss_fn(student_output=s, teacher_output=t, teacher_temp=0.04)
+    torch.testing.assert_close(loss_fn.center[0], 0.9 * expected + 0.1 * torch.cat(t).mean(dim=0))
+
+
+def test_no_gradient_reaches_the_teacher(rng):
+    student_out = [torch.randn(4, 8, requires_grad=True) for _ in range(3)]
+    teacher_out = [torch.randn(4, 8, requires_grad=True) for _ in range(2)]
+    DINOLoss(out_dim=8)(student_output=student_out, teacher_output=teacher_out, teacher_temp=0.04).backward()
+    assert all(t.grad is None for t in teacher_out) and all(s.grad is not None for s in student_out)
+
+
+def test_head_shapes_l2_bottleneck_and_frozen_norm():
+    head = DINOHead(in_dim=16, out_dim=32, hidden_dim=24, bottleneck_dim=8)
+    y = head(torch.randn(5, 16))
+    assert y.shape == (5, 32) and y.abs().max() <= 1.0 + 1e-5  # unit features x unit prototypes: cosines
+    assert not head.last_layer.weight_g.requires_grad
+    assert any(isinstance(m, torch.nn.GELU) for m in head.mlp)
