@@ -135,11 +135,11 @@ class BevSensor:
         n = len(self.history)
         for slot, age in enumerate(self.ages):
             veh, walk, lines = self.history[max(n - 1 - age, 0)]
-            for bx in veh:
-                cv2.fillConvexPoly(out[3 + slot], to_px(box_corners(*bx)), 255, cv2.LINE_8, sh)
-            for bx in walk:  # walkers at 2x size, as Roach, so that they survive the coarse grid
-                cv2.fillConvexPoly(out[7 + slot], to_px(box_corners(bx[0], bx[1], bx[2], 2.0, 2.0)), 255,
-                                   cv2.LINE_8, sh)
+            if len(veh):
+                cv2.fillPoly(out[3 + slot], list(to_px(box_corners(*veh.T))), 255, cv2.LINE_8, sh)
+            if len(walk):  # walkers at 2x size, as Roach, so that they survive the coarse grid
+                cv2.fillPoly(out[7 + slot], list(to_px(box_corners(walk[:, 0], walk[:, 1], walk[:, 2], 2.0, 2.0))),
+                             255, cv2.LINE_8, sh)
             for j, val in lines:
                 pxy, hd = t.stopline_xy[j], t.stopline_heading[j]
                 nrm = np.array([np.sin(hd), -np.cos(hd)]) * (t.lane_width / 2)

@@ -571,12 +571,16 @@ class Town:
         return self._lane_index[lane_id]
 
 
+_SX = np.array([0.5, -0.5, -0.5, 0.5])
+_SY = np.array([0.5, 0.5, -0.5, -0.5])
+
+
 def box_corners(cx, cy, yaw, length, width):
-    """Four corners (4, 2) of an oriented box, counter-clockwise from front-left."""
+    """Corners of oriented boxes, counter-clockwise from front-left: (4, 2) for scalars, (N, 4, 2) for arrays."""
+    cx, cy, yaw, length, width = (np.asarray(a, float)[..., None] for a in (cx, cy, yaw, length, width))
     c, s = np.cos(yaw), np.sin(yaw)
-    dx = np.array([length / 2, -length / 2, -length / 2, length / 2])
-    dy = np.array([width / 2, width / 2, -width / 2, -width / 2])
-    return np.stack([cx + c * dx - s * dy, cy + s * dx + c * dy], 1)
+    dx, dy = length * _SX, width * _SY
+    return np.stack([cx + c * dx - s * dy, cy + s * dx + c * dy], -1)
 
 
 TOWN_NAMES = ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06")

@@ -143,8 +143,8 @@ class Traffic:
         same = sl[1:] == sl[:-1]
         leader[order[:-1][same]] = order[1:][same]
         first_on = np.full(t.n_lanes, -1, np.int64)
-        uniq, first = np.unique(sl, return_index=True)
-        first_on[uniq] = order[first]
+        starts = np.flatnonzero(np.concatenate(([True], ~same)))  # first of each lane in sorted order
+        first_on[sl[starts]] = order[starts]
         leader = leader[:n]
         s, v, length, lane = self.s, self.v, self.length, self.lane
         gap = np.full(n, np.inf)
@@ -318,6 +318,6 @@ class Traffic:
         return np.column_stack([self.xy, self.heading, self.length, self.width])
 
     def corners(self, idx=None) -> np.ndarray:
-        idx = np.arange(self.n) if idx is None else idx
-        return np.stack([box_corners(self.xy[i, 0], self.xy[i, 1], self.heading[i], self.length[i], self.width[i])
-                         for i in idx]) if len(idx) else np.zeros((0, 4, 2))
+        """(N, 4, 2) box corners of the vehicles idx (all by default)."""
+        idx = np.arange(self.n) if idx is None else np.asarray(idx)
+        return box_corners(self.xy[idx, 0], self.xy[idx, 1], self.heading[idx], self.length[idx], self.width[idx])

@@ -11,6 +11,7 @@ P_ZEBRA = 0.45  # chance to take a zebra when one starts at the walker's corner
 P_JAYWALK = 0.08  # chance to take an unmarked crossing
 GAP_S = 4.0  # [s] time gap walkers accept to the nearest approaching vehicle
 RADIUS = 0.35  # [m] walker body radius for collisions
+LOOK_EVERY = 5  # [steps] how often a waiting walker re-checks the traffic
 
 
 class Walkers:
@@ -84,8 +85,11 @@ class Walkers:
         for i in done:
             self._at_vertex(i)
         waiting = np.flatnonzero(self.state == WAIT)
+        self.wait_s[waiting] += dt
+        self._tick = getattr(self, "_tick", 0) + 1
+        if self._tick % LOOK_EVERY:
+            waiting = waiting[:0]  # walkers look at the traffic every LOOK_EVERY steps (0.5 s)
         for i in waiting:
-            self.wait_s[i] += dt
             if self._safe_to_cross(self.next_seg[i], traffic, light_state, ego_xy) or self.wait_s[i] > 90.0:
                 if self.wait_s[i] > 90.0:  # a walker stuck at a kerb for 90 s turns back instead
                     self.dir[i] *= -1

@@ -65,6 +65,7 @@ class World:
         self._route_stoplines()
         self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
         self.events: list[str] = []
+        self._hazards_key = None
         self._localise(0.0)
         return self
 
@@ -96,6 +97,7 @@ class World:
         p0 = self.ego.position.copy()
         self.ego.step(DT)
         self.ego.speed = max(self.ego.speed, 0.0)
+        self._hazards_key = None
         self.ego.heading = float(wrap_angle(self.ego.heading))
         self.last_action = np.array([acc, steer])
         self.time += DT
@@ -266,7 +268,15 @@ class World:
 
     # ---------------------------------------------------------- for sensors
     def hazards(self, max_m: float = 50.0) -> dict:
-        """Distances along the ego's path to what it must slow for (Roach's desired-speed inputs)."""
+        """Distances along the ego's path to what it must slow for (Roach's desired-speed inputs).
+
+        Computed once per step (the env's reward, its info and a privileged driver all ask for it)."""
+        key = (self.time, max_m)
+        if self._hazards_key != key:
+            self._hazards_cache, self._hazards_key = self._compute_hazards(max_m), key
+        return self._hazards_cache
+
+    def _compute_hazards(self, max_m):
         p = self.ego.position
         out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf}
         r = self.route

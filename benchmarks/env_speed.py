@@ -1,0 +1,154 @@
+"""Env speed on one core: LeaderboardLite-v0 world steps/s (no sensors) and with the full observation, in busy
+traffic; camera and BEV ms/frame; reset time; and highway-env's intersection-v0 at 10 Hz in the same run.
+
+    python -m benchmarks.env_speed            # writes benchmarks/results/env_speed.{json,md}
+    python -m benchmarks.env_speed --quick    # fewer steps, for a look
+All figures are medians over chunks of steps. The process pins itself to one core.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+for _k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_k, "1")
+
+import gymnasium as gym
+import numpy as np
+
+import carlalite_env  # noqa: F401  (registers the ids)
+from agents.autopilot import Autopilot
+from benchmarks.results_io import write_results
+
+TOWNS = ("Town01", "Town03", "Town05")  # small, large, grid
+
+
+def _chunks(fn, n_chunks, chunk):
+    rates = []
+    for _ in range(n_chunks):
+        t0 = time.perf_counter()
+        fn(chunk)
+        rates.append(chunk / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
+    """Median env.step() rate; the autopilot's actions are computed outside the timer."""
+    env = gym.make("LeaderboardLite-v0", split="test" if town in ("Town02", "Town05") else "train", town=town,
+                   traffic="busy", obs_keys=list(obs_keys)).unwrapped
+    obs, info = env.reset(seed=seed)
+    ap = Autopilot(env)
+    step_times, sensor_ms = [], {k: [] for k in ("camera", "bev") if k in obs_keys}
+    n_veh, n_walk = env.world.traffic.n, env.world.walkers.n
+    done = 0
+    while done < steps:
+        a = ap.act(obs)
+        t0 = time.perf_counter()
+        obs, _, term, trunc, info = env.step(a)
+        step_times.append(time.perf_counter() - t0)
+        done += 1
+        if term or trunc:
+            obs, _ = env.reset(seed=seed + done)
+    for key in sensor_ms:
+        s = env._sensors[key]
+        for _ in range(200):
+            t0 = time.perf_counter()
+            s.observe(env)
+            sensor_ms[key].append(1000 * (time.perf_counter() - t0))
+    st = np.array(step_times)
+    rates = [len(c) / c.sum() for c in np.array_split(st, max(len(st) // chunk, 1))]
+    return {"steps_per_s": float(np.median(rates)), "vehicles": n_veh, "walkers": n_walk,
+            **{f"{k}_ms": float(np.median(v)) for k, v in sensor_ms.items()}}
+
+
+def reset_time(n=10):
+    env = gym.make("LeaderboardLite-v0", split="train", traffic="busy", obs_keys=["speed"]).unwrapped
+    env.reset(seed=0)  # first reset builds a town
+    ts = []
+    for s in range(1, n + 1):
+        t0 = time.perf_counter()
+        env.reset(seed=s)
+        ts.append(1000 * (time.perf_counter() - t0))
+    from carlalite_env.world.town import Town, load_town
+    import json
+    from importlib import resources
+
+    spec = json.loads(resources.files("carlalite_env.data.towns").joinpath("Town03.json").read_text())
+    t0 = time.perf_counter()
+    Town(spec)
+    build = 1000 * (time.perf_counter() - t0)
+    return float(np.median(ts)), build
+
+
+def highway_env_intersection(steps, chunk):
+    import highway_env  # noqa: F401
+
+    env = gym.make("intersection-v0")
+    env.unwrapped.configure({"policy_frequency": 10, "simulation_frequency": 10})
+    env.reset(seed=0)
+    n_veh = []
+
+    def run(n):
+        for _ in range(n):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            n_veh.append(len(env.unwrapped.road.vehicles))
+            if term or trunc:
+                env.reset()
+
+    rate = _chunks(run, max(steps // chunk, 1), chunk)
+    return {"steps_per_s": rate, "vehicles_mean": float(np.mean(n_veh))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=6000, help="env steps per LeaderboardLite measurement")
+    ap.add_argument("--quick", action="store_true", help="1500 steps per measurement, for a look")
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
+    steps = 1500 if args.quick else args.steps
+    chunk = 250
+    res = {"world": {}, "full": {}}
+    for town in TOWNS:
+        res["world"][town] = leaderboard_lite(("speed", "command", "measurements"), town, steps, chunk)
+        res["full"][town] = leaderboard_lite(carlalite_env.OBS_KEYS, town, steps // 3, chunk)
+        print(town, "world", res["world"][town], "full", res["full"][town], flush=True)
+    res["highway_env_intersection_v0"] = highway_env_intersection(max(steps // 6, 500), 100)
+    print("intersection-v0", res["highway_env_intersection_v0"], flush=True)
+    res["reset_ms"], res["town_build_ms"] = reset_time()
+    world_med = float(np.median([v["steps_per_s"] for v in res["world"].values()]))
+    full_med = float(np.median([v["steps_per_s"] for v in res["full"].values()]))
+    hw = res["highway_env_intersection_v0"]["steps_per_s"]
+    res["summary"] = {"world_steps_per_s": world_med, "full_obs_steps_per_s": full_med,
+                      "highway_env_steps_per_s": hw, "speedup_vs_highway_env": world_med / hw,
+                      "camera_ms": float(np.median([v.get("camera_ms", np.nan) for v in res["full"].values()])),
+                      "bev_ms": float(np.median([v.get("bev_ms", np.nan) for v in res["full"].values()]))}
+    rows = []
+    for town in TOWNS:
+        w, f = res["world"][town], res["full"][town]
+        rows.append({"town": town, "vehicles": w["vehicles"], "walkers": w["walkers"],
+                     "world_steps_per_s": round(w["steps_per_s"]), "full_obs_steps_per_s": round(f["steps_per_s"]),
+                     "camera_ms": round(f.get("camera_ms", float("nan")), 3),
+                     "bev_ms": round(f.get("bev_ms", float("nan")), 3)})
+    s = res["summary"]
+    md = ["# Env speed (one core, busy traffic, medians)", "",
+          "| town | vehicles | walkers | world steps/s | full-obs steps/s | camera ms | BEV ms |",
+          "|---|---|---|---|---|---|---|"]
+    md += [f"| {r['town']} | {r['vehicles']} | {r['walkers']} | {r['world_steps_per_s']} | "
+           f"{r['full_obs_steps_per_s']} | {r['camera_ms']} | {r['bev_ms']} |" for r in rows]
+    md += ["", f"- highway-env intersection-v0 at 10 Hz, random ego, same run: {hw:.0f} steps/s "
+               f"(~{res['highway_env_intersection_v0']['vehicles_mean']:.0f} vehicles)",
+           f"- world steps/s (median of towns): {s['world_steps_per_s']:.0f} = {s['speedup_vs_highway_env']:.1f}x "
+           f"highway-env (target >= 1000 and >= 10x)",
+           f"- full observation steps/s: {s['full_obs_steps_per_s']:.0f} (target >= 500)",
+           f"- reset: {res['reset_ms']:.1f} ms median (town already built); building Town03 from its file: "
+           f"{res['town_build_ms']:.0f} ms"]
+    path = write_results("env_speed", res, "\n".join(md), rows)
+    print("\n".join(md))
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
