@@ -74,7 +74,7 @@ class Walkers:
         return (np.concatenate([t.crossings[c].lanes for c in on]),
                 np.concatenate([t.crossings[c].s for c in on]))
 
-    def step(self, dt, traffic, light_state, ego_xy):
+    def step(self, dt, traffic, light_state, ego_xy, ego_speed=0.0):
         if self.n == 0:
             return
         t = self.town
@@ -90,7 +90,7 @@ class Walkers:
         if self._tick % LOOK_EVERY:
             waiting = waiting[:0]  # walkers look at the traffic every LOOK_EVERY steps (0.5 s)
         for i in waiting:
-            if self._safe_to_cross(self.next_seg[i], traffic, light_state, ego_xy) or self.wait_s[i] > 90.0:
+            if self._safe_to_cross(self.next_seg[i], traffic, light_state, ego_xy, ego_speed) or self.wait_s[i] > 90.0:
                 if self.wait_s[i] > 90.0:  # a walker stuck at a kerb for 90 s turns back instead
                     self.dir[i] *= -1
                     self.state[i] = WALK
@@ -125,13 +125,13 @@ class Walkers:
         self.s[i] = 0.0 if d > 0 else self.town.walk.length[sg]
         self.state[i] = WALK
 
-    def _safe_to_cross(self, sg, traffic, light_state, ego_xy):
+    def _safe_to_cross(self, sg, traffic, light_state, ego_xy, ego_speed=0.0):
         t = self.town
         cr = t.crossings[t.crossing_of_segment[sg]]
         if len(cr.signal_lanes) and np.any(light_state[t.light_of_lane[cr.signal_lanes]] != 2):
             return False  # wait for the cars' red
         mid = t.walk.points(sg)[len(t.walk.points(sg)) // 2]
-        if ego_xy is not None and np.linalg.norm(ego_xy - mid) < 15.0:
+        if ego_xy is not None and np.linalg.norm(ego_xy - mid) < max(15.0, GAP_S * ego_speed + 5.0):
             return False
         if traffic.n:
             for lane, s_c in zip(cr.lanes, cr.s):

@@ -110,7 +110,7 @@ class World:
         self.traffic.step(DT, light_state, bl, bs, ego=dict(lane=self.ego_lane, s=self.ego_s, v=self.ego.speed,
                                                             length=EGO_LENGTH, connector=ego_c,
                                                             xy=self.ego.position))
-        self.walkers.step(DT, self.traffic, light_state, self.ego.position)
+        self.walkers.step(DT, self.traffic, light_state, self.ego.position, self.ego.speed)
         self._check_collisions()
         self._check_stoplines(p0, light_state)
         self._check_npc_collisions()
