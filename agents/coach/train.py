@@ -33,6 +33,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.monitor import Monitor
@@ -76,13 +77,15 @@ class TrainOptions:
     device: str = "cpu"  # torch device for PPO ("cpu", "cuda", "auto")
     export: str = ""  # if set, write the safe coach file here when training ends
     progress: bool = True  # tqdm progress bar
+    train_threads: int = 1  # torch threads for the PPO update (collection always uses 1); 2 helps only on idle cores
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
             raise ValueError(f"dist_type must be one of {DIST_TYPES}, got {self.dist_type!r}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
-        for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "keep_checkpoints"):
+        for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "keep_checkpoints",
+                     "train_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -147,6 +150,32 @@ class CheckpointAtUpdate(BaseCallback):
         for old in list_checkpoints(self.out)[: -self.keep]:
             old.unlink()
         return path
+
+
+class TorchThreads(BaseCallback):
+    """One torch thread while collecting, ``train_threads`` while updating.
+
+    Collection runs the policy on n_envs observations while the env processes hold the cores; a second
+    OpenMP thread then only spins (measured under load: forward 39 ms with 2 threads vs 4.6 ms with 1;
+    a 256-sample update step 2.0 s vs 0.5 s). On otherwise idle cores 2 update threads are faster.
+    """
+
+    def __init__(self, *, train_threads: int):
+        super().__init__()
+        self.train_threads = train_threads
+        self.initial = th.get_num_threads()
+
+    def _on_rollout_start(self) -> None:
+        th.set_num_threads(1)
+
+    def _on_rollout_end(self) -> None:
+        th.set_num_threads(self.train_threads)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        th.set_num_threads(self.initial)
 
 
 class ProgressAndSpeed(BaseCallback):
@@ -237,7 +266,7 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         remaining = options.total_steps - model.num_timesteps
         if remaining > 0:
             t0, s0 = time.perf_counter(), model.num_timesteps
-            model.learn(total_timesteps=remaining, callback=CallbackList([checkpoint, progress]),
+            model.learn(total_timesteps=remaining, callback=CallbackList([checkpoint, progress, TorchThreads(train_threads=options.train_threads)]),
                         reset_num_timesteps=False, tb_log_name="ppo")
             checkpoint.save()
             elapsed = time.perf_counter() - t0
