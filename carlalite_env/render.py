@@ -118,3 +118,29 @@ def render_map(town: Town, *, ppm=2.0, route_xy=None, vehicles=None, walkers=Non
         pad = cv2.copyMakeBorder(img, hp, hp, hp, hp, cv2.BORDER_CONSTANT, value=COL_GRASS)
         img = pad[y0 + hp:y0 + 3 * hp, x0 + hp:x0 + 3 * hp]
     return img
+
+
+def world_layers(world):
+    """Agents and lights of a world as render_map arguments."""
+    t = world.town
+    lights = []
+    for j, lane in enumerate(t.stopline_lane):
+        if not t.stopline_is_stop[j]:
+            lights.append((*t.stopline_xy[j], t.stopline_heading[j], world.lights.lane_state(lane)))
+    e = world.ego
+    return dict(route_xy=world.route.xy, vehicles=world.traffic.boxes(), walkers=world.walkers.xy,
+                ego=np.array([e.position[0], e.position[1], e.heading, 5.0, 2.0]), lights=lights)
+
+
+def render_frame(env, map_half_m: float = 40.0, ppm: float = 4.0) -> np.ndarray:
+    """render_mode frame: the camera (when the env has one) beside a local top-down map, same height."""
+    w = env.world
+    local = render_map(w.town, ppm=ppm, crop=(w.ego.position[0], w.ego.position[1], map_half_m), **world_layers(w))
+    cam = env._sensors.get("camera")
+    if cam is None:
+        return local
+    frame = cam.observe(env)
+    h = local.shape[0]
+    scale = h / frame.shape[0]
+    frame = cv2.resize(frame, (int(frame.shape[1] * scale), h), interpolation=cv2.INTER_LINEAR)
+    return np.concatenate([frame, local], axis=1)
