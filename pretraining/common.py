@@ -93,14 +93,17 @@ def plot_curves(rows: list[dict], *, x: str, ys: Sequence[str], path: Path, titl
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
+    drawn = False
     for y in ys:
         pts = [(float(r[x]), float(r[y])) for r in rows if r.get(y) not in ("", None)]
         if pts:
             ax.plot(*zip(*pts), marker="." if len(pts) < 50 else None, label=y)
+            drawn = True
     ax.set_xlabel(x)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    if drawn:
+        ax.legend()
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=100)

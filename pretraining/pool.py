@@ -279,7 +279,7 @@ class _FromPIL:
         self.transform = transform
 
     def __call__(self, img: Any) -> Any:
-        return self.transform(np.asarray(img.convert("RGB")))
+        return self.transform(np.array(img.convert("RGB")))
 
 
 def split_by_episode(pool: ImagePool, *, held_out_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

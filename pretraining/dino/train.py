@@ -223,6 +223,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
         acc = knn()
         knn_hist.append((0, acc))
         log.write(step=0, epoch=0, knn_acc=f"{acc:.4f}")
+        save()  # the initial state: a reference for the run, and resuming from it is the same run
     losses: list[float] = []
     bar = tqdm(total=last_step, initial=step, desc="dino", disable=not progress, dynamic_ncols=True)
     student.train()

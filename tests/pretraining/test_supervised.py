@@ -1,0 +1,39 @@
+"""Supervised pre-training on scene classes and on an ImageFolder (pretraining/supervised.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+from PIL import Image
+
+from agents.encoders import make_encoder
+from pretraining.labels import SCENE_CLASSES, scene_class
+from pretraining.pool import FrameRecord
+from pretraining.supervised import config_from_preset, train_supervised
+
+
+def test_scene_classes_are_16_and_documented():
+    assert len(SCENE_CLASSES) == 16 and len(set(SCENE_CLASSES)) == 16
+    rec = FrameRecord(episode=0, frame=0, town="Town01", route="r", weather="ClearNoon", pose=(0, 0, 0), light_ahead=3,
+                      in_junction=True, vehicle_ahead_m=10.0)
+    assert SCENE_CLASSES[scene_class(rec)] == "red/junction/vehicle"
+
+
+def test_pool_run_resumes_and_exports(tiny_pool, tmp_path):
+    kw = dict(pool=str(tiny_pool.root), out=str(tmp_path / "sup"), image_size=32, batch_size=16, epochs=2, device="cpu")
+    train_supervised(config_from_preset("smoke", max_steps=4, **kw), progress=False)
+    summary = train_supervised(config_from_preset("smoke", **kw), progress=False)
+    assert summary["steps"] == 2 * ((len(tiny_pool) - 24) // 16)  # 1 of 6 drives held out
+    assert 0.0 <= summary["held_out_acc"][-1][1] <= 1.0
+    make_encoder("supervised", "resnet18", weights=summary["encoder"])
+
+
+def test_image_folder_run(tmp_path, rng):
+    for c, colour in enumerate([(255, 0, 0), (0, 0, 255)]):
+        (tmp_path / "imgs" / f"class{c}").mkdir(parents=True)
+        for i in range(10):
+            img = np.clip(np.array(colour) + rng.normal(0, 30, (24, 24, 3)), 0, 255).astype(np.uint8)
+            Image.fromarray(img).save(tmp_path / "imgs" / f"class{c}" / f"{i}.png")
+    cfg = config_from_preset("smoke", image_folder=str(tmp_path / "imgs"), out=str(tmp_path / "sup"), image_size=24,
+                             batch_size=8, epochs=10, lr=3e-3, device="cpu")
+    summary = train_supervised(cfg, progress=False)
+    assert summary["held_out_acc"][-1][1] == 1.0  # red vs blue is learnable in a few steps
