@@ -75,6 +75,7 @@ def run_route(job):
            "driving_score": round(m["driving_score"], 2), "infraction_penalty": round(m["infraction_penalty"], 4),
            "off_lane_pct": round(m["off_lane_pct"], 3), "distance_km": round(km, 4),
            "termination": info["termination"], "npc_collisions": info["npc_collisions"],
+           "npc_km": round(info["npc_km"], 3),
            "sim_s": round(info["time_s"], 1), "steps_per_s": round(steps / (time.perf_counter() - t0), 1)}
     for k in INFRACTION_KEYS:
         row[k] = m["infractions"][k]
@@ -93,7 +94,7 @@ def summarise(rows, split):
              "route_completion": np.mean([r["route_completion"] for r in x]),
              "driving_score": np.mean([r["driving_score"] for r in x]),
              "infraction_penalty": np.mean([r["infraction_penalty"] for r in x]),
-             "npc_collisions_per_km": sum(r["npc_collisions"] for r in x) / max(km, 1e-9),
+             "npc_collisions_per_km": sum(r["npc_collisions"] for r in x) / max(sum(r["npc_km"] for r in x), 1e-9),
              "blocked_episodes": sum(r["vehicle_blocked"] for r in x), "km": km, "routes": len(x)}
         for k in INFRACTION_KEYS:
             d[f"{k}_per_km"] = sum(r[k] for r in x) / max(km, 1e-9)
@@ -109,7 +110,7 @@ def markdown(agent, traffic, summ):
              "completion* (mean % of route distance); DS = RC x infraction penalty (Leaderboard 1.0). "
              "Mean +- std over seeds.", "",
              "| split | routes | seeds | success rate % | RC % | DS | penalty | coll. ped/km | coll. veh/km | "
-             "coll. layout/km | red light/km | stop/km | route dev/km | blocked eps | NPC-NPC coll/km |",
+             "coll. layout/km | red light/km | stop/km | route dev/km | blocked eps | NPC-NPC coll per NPC-km |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(d, k, p=1):

@@ -210,6 +210,7 @@ class LeaderboardLiteEnv(gym.Env):
                 "walker_near": bool(hz["walker_m"] < 20.0),
             },
             "npc_collisions": w.npc_collisions,
+            "npc_km": w.traffic.distance_m / 1000.0 if w.traffic.n else 0.0,
             "time_s": w.time,
         }
 

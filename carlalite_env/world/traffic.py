@@ -81,6 +81,7 @@ class Traffic:
         self.stuck_time = np.zeros(self.n)
         self.occ = np.zeros(len(t.connector_ids), np.int64)  # vehicles on or cleared for each connector
         self.accel = np.zeros(self.n)
+        self.distance_m = 0.0  # [m] driven by all NPCs this episode (collision rates per NPC-km)
         self.update_pose()
 
     def add_vehicle(self, lane: int, s: float, v: float = 0.0, v0: float | None = None, length: float = 4.5,
@@ -212,6 +213,7 @@ class Traffic:
         ds = 0.5 * (v + v_new) * dt
         self.v = v_new
         self.s = s + ds
+        self.distance_m += float(ds.sum())
 
         # ---- junction gate: the front vehicle of each approach asks for its connector
         self._gate(light_state, ego, has, dist_line)
