@@ -221,3 +221,38 @@ def test_each_method_trains_in_sb3_ppo_on_the_dict_space(tmp_path, method):
     assert model.num_timesteps == 32
     assert not torch.equal(before, model.policy.features_extractor.measurement_mlp[0].weight)
     assert model.policy.features_extractor.channels_first  # SB3 transposed the camera for the policy
+
+
+# --- the real env ------------------------------------------------------------------------------------------
+
+
+def _real_env_or_skip():
+    try:
+        import carlalite_env  # noqa: F401
+
+        env = gym.make("LeaderboardLite-v0", split="train", town="Town01", weather="ClearNoon", traffic="empty",
+                       obs_keys=["camera", "speed", "command"])
+        obs, _ = env.reset(seed=0)
+        env.step(env.action_space.sample())
+    except Exception as e:  # the env is being written in parallel: skip until it steps
+        pytest.skip(f"LeaderboardLite-v0 not usable yet: {type(e).__name__}: {e}")
+    return env
+
+
+@pytest.mark.parametrize("method", ENCODER_METHODS)
+def test_each_method_trains_in_ppo_on_the_real_env(tmp_path, method):
+    from stable_baselines3 import PPO
+
+    env = _real_env_or_skip()
+    weights = None
+    if method == "imagenet":
+        _fake_imagenet_file("resnet18")
+    elif method != "random":
+        weights = save_encoder_checkpoint(tmp_path / "enc.pth", encoder=make_encoder("random", "resnet18"), method=method)
+    model = PPO("MultiInputPolicy", env, n_steps=16, batch_size=8, n_epochs=1, device="cpu", seed=0,
+                policy_kwargs=dict(features_extractor_class=CameraEncoderExtractor,
+                                   features_extractor_kwargs=dict(method=method, arch="resnet18", weights=weights,
+                                                                  image_size=32)))
+    model.learn(total_timesteps=16)
+    assert model.num_timesteps == 16
+    env.close()

@@ -42,3 +42,22 @@ def test_env_that_reports_a_test_town_cannot_fill_the_pool(tmp_path):
         collect(out=str(tmp_path / "pool"), frames=5, towns=("Town01",), make_env=sneaky_env,
                 make_policy=ConstantPolicy, progress=False)
     assert len(ImagePool(tmp_path / "pool")) == 0
+
+
+def test_real_env_and_autopilot_fill_a_pool(tmp_path):
+    import gymnasium as gym
+
+    try:
+        import carlalite_env  # noqa: F401
+
+        env = gym.make("LeaderboardLite-v0", split="train", town="Town01", weather="ClearNoon", traffic="empty",
+                       obs_keys=["camera", "speed", "command"])
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        env.close()
+    except Exception as e:  # the env is being written in parallel: skip until it steps
+        pytest.skip(f"LeaderboardLite-v0 not usable yet: {type(e).__name__}: {e}")
+    pool = collect(out=str(tmp_path / "pool"), frames=6, towns=("Town01",), weathers=("ClearNoon",), traffic="empty",
+                   frame_skip=2, progress=False)
+    assert len(pool) == 6 and pool.image(0).shape == (144, 256, 3)
+    assert set(pool.column("town")) == {"Town01"} and pool.records[0].route
