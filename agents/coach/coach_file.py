@@ -155,7 +155,7 @@ def load_coach_file(path: Union[str, Path], *, device: Union[str, th.device] = "
         with zipfile.ZipFile(path) as archive:
             names = set(archive.namelist())
             if CONFIG_NAME not in names or WEIGHTS_NAME not in names:
-                hint = " (an SB3 PPO.save checkpoint? export it with agents.coach.train --export)" if "data" in names else ""
+                hint = " (an SB3 PPO.save checkpoint? convert it with agents.coach.train.export_checkpoint)" if "data" in names else ""
                 raise ValueError(f"{path} is not a coach file: it needs {CONFIG_NAME} and {WEIGHTS_NAME}, "
                                  f"has {sorted(names)}{hint}")
             config = json.loads(archive.read(CONFIG_NAME).decode("utf-8"))

@@ -1,11 +1,14 @@
 """Train the coach: SB3 PPO + ``CoachPolicy`` on LeaderboardLite's TRAIN split (REFERENCE §3).
 
 Roach's PPO settings, and what changes on a 2-core CPU (measured here: one 256-sample XtMaCNN
-update step at 96 px takes ~0.27 s, so Roach's 12288-step x 20-epoch update would cost ~4 min of
-gradient steps alone; Roach trained 10M steps, we budget ~1M):
+update step at 96 px takes ~0.27 s on idle cores and 0.5 s on one thread under load, so Roach's
+12288-step x 20-epoch update would cost 4-8 min of gradient steps alone; Roach trained 10M steps,
+we budget ~1M):
 - rollout per update: ``n_envs x n_steps`` = 2 x 1024 = 2048 (Roach 12288): more, smaller updates
   from far fewer env steps.
-- ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step (~22 s per update, vs. env time).
+- ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step; an update (80 steps) still takes
+  ~25-60 s, against ~7-16 s to collect its 2048 env steps (LeaderboardLite, 2 envs: 130-285 steps/s).
+  The update dominates; cut epochs further before adding envs.
 - ``learning_rate`` 1e-4 (Roach 1e-5): 10x fewer env steps and half the epochs. Untuned; target_kl
   caps each update (SB3 stops the epochs once approx_kl > 1.5 target_kl), so a too-large rate shows
   as early-stopped updates in TensorBoard (train/approx_kl, train/n_updates) - lower it then.
@@ -32,7 +35,6 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import gymnasium as gym
-import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -280,6 +282,11 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         return model
     finally:
         venv.close()
+
+
+def export_checkpoint(checkpoint: str, path: str) -> Path:
+    """Write the safe coach file for a (trusted, our own) PPO checkpoint, e.g. the newest of a run."""
+    return save_coach_file(PPO.load(checkpoint, device="cpu").policy, path)
 
 
 def _write_json(path: Path, data: Dict) -> None:

@@ -20,11 +20,20 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from agents.coach import DEFAULT_COACH_PATH, BetaDistribution, BevMeasurementsExtractor, Coach, CoachPolicy, load_coach
 from agents.coach.distributions import BetaHead
-from agents.coach.train import TrainOptions, list_checkpoints, main, train
+from agents.coach.train import TrainOptions, export_checkpoint, list_checkpoints, train
 from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
 
 REPO = Path(__file__).resolve().parents[2]
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # Small batches: a second OpenMP thread mostly spins on a busy 2-core machine (see train.TorchThreads).
+    before = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(before)
 
 
 @pytest.fixture
@@ -315,7 +324,11 @@ def test_tiny_ppo_run_checkpoints_and_resumes(tmp_path):
     resumed = train(tiny_options(out, total_steps=256, resume=True, export=str(tmp_path / "coach.zip")))
     assert resumed.num_timesteps == 256 and resumed._n_updates > model._n_updates
     assert list_checkpoints(out)[-1].name == "step_000000256.zip"
-    assert load_coach(tmp_path / "coach.zip").predict(FakeDrivingEnv().reset(seed=0)[0])[0].shape == (2,)
+    obs = FakeDrivingEnv().reset(seed=0)[0]
+    exported = load_coach(tmp_path / "coach.zip").predict(obs)[0]
+    np.testing.assert_array_equal(exported, resumed.predict(obs, deterministic=True)[0])
+    converted = export_checkpoint(str(list_checkpoints(out)[-1]), str(tmp_path / "converted.zip"))
+    np.testing.assert_array_equal(load_coach(converted).predict(obs)[0], exported)
 
 
 def test_train_options_reject_bad_values(tmp_path):
