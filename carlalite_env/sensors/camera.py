@@ -246,6 +246,15 @@ def static_objects(town: Town):
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def _inv3(m):
+    """Inverse of a 3x3 matrix by its adjugate (np.linalg.inv costs more than the whole warp here)."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    adj = np.array([[e * i - f * h, c * h - b * i, b * f - c * e],
+                    [f * g - d * i, a * i - c * g, c * d - a * f],
+                    [d * h - e * g, b * g - a * h, a * e - b * d]])
+    return adj / (a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0])
+
+
 def _clip_near(pc: np.ndarray, near: float = NEAR) -> np.ndarray:
     """Sutherland-Hodgman clip of a camera-frame polygon (n, 3) to z >= near."""
     out = []
@@ -267,6 +276,46 @@ def _style_params(style: int):
     glass = [(40, 55, 75), (70, 90, 110), (30, 35, 40), (120, 150, 170), (60, 50, 45)][style % 5]
     return dict(floor=float(r.uniform(2.9, 3.6)), win_h=float(r.uniform(1.1, 1.7)), col=float(r.uniform(2.2, 4.0)),
                 win_w=float(r.uniform(0.9, 1.8)), glass=np.array(glass, float), shop=bool(r.random() < 0.4))
+
+
+@functools.lru_cache(maxsize=8)
+def building_windows(town: Town):
+    """Window quads of every building face in the world frame: points (N, 4, 3), start (B * 4 + 1,) into
+    them per (static box, face 0..3), and a glass colour per static box (B, 3)."""
+    st = static_objects(town)
+    quads, start, glass = [], [0], np.zeros((len(st["boxes"]), 3))
+    for bi, (box, k, style) in enumerate(zip(st["boxes"], st["kind"], st["style"])):
+        if k != K_BUILDING:
+            start += [start[-1]] * 4
+            continue
+        p = _style_params(int(style))
+        glass[bi] = p["glass"]
+        cx, cy, yw, L, Wd, z0, z1 = box
+        ex, ey = np.array([np.cos(yw), np.sin(yw)]), np.array([-np.sin(yw), np.cos(yw)])
+        ctr = np.array([cx, cy])
+        # each face: its left end seen from outside, the direction along it, its length
+        for o, e, length in ((ctr + ex * L / 2 + ey * Wd / 2, -ey, Wd), (ctr - ex * L / 2 - ey * Wd / 2, ey, Wd),
+                             (ctr - ex * L / 2 + ey * Wd / 2, ex, L), (ctr + ex * L / 2 - ey * Wd / 2, -ex, L)):
+            o = o - np.array([-e[1], e[0]]) * 0.03  # a hair outside the wall
+            ncol = max(int((length - 1.0) / p["col"]), 1)
+            s0 = (length - ncol * p["col"]) / 2 + (p["col"] - p["win_w"]) / 2 + np.arange(ncol) * p["col"]
+            zb = 0.9 + np.arange(1 if p["shop"] else 0, int((z1 - 0.5) / p["floor"])) * p["floor"]
+            zb = zb[zb + p["win_h"] < z1 - 0.3]
+            S, Z = (a.ravel() for a in np.meshgrid(s0, zb))
+            q = np.stack([np.stack([S, S + p["win_w"], S + p["win_w"], S], 1),
+                          np.stack([Z, Z, Z + p["win_h"], Z + p["win_h"]], 1)], -1)  # (n, 4, 2) along, up
+            if p["shop"]:  # a ground-floor shop front: wide, tall panes
+                wide = min(p["col"] - 0.3, 2.8)
+                sq = np.stack([np.stack([s0, s0 + wide, s0 + wide, s0], 1),
+                               np.stack([np.full(ncol, 0.4), np.full(ncol, 0.4), np.full(ncol, 2.6),
+                                         np.full(ncol, 2.6)], 1)], -1)
+                sq = sq[sq[:, 1, 0] < length - 0.2]
+                q = np.concatenate([q, sq])
+            pw = np.concatenate([o + q[..., :1] * e, q[..., 1:]], -1)
+            quads.append(pw)
+            start.append(start[-1] + len(pw))
+    pts = np.concatenate(quads) if quads else np.zeros((0, 4, 3))
+    return pts, np.array(start, np.int64), glass
 
 
 # ----------------------------------------------------------------------------------------------- sensor
@@ -363,7 +412,10 @@ class CameraSensor:
         self._lamps_by_group = {}
         for gi, bi, light, pos, h in s["lamps"]:
             self._lamps_by_group.setdefault(gi, []).append((bi, light, pos, h))
-        self._styles = {}
+        self._win_pts, self._win_start, self._win_color = building_windows(town)
+        self._crown = np.zeros((len(b), 7))
+        for bi in np.flatnonzero(s["kind"] == K_TREE):
+            self._crown[bi] = s["crowns"][s["group"][bi]]
 
     def _sky(self, yaw):
         """Sky rows (0..ground_row) from the panorama at this heading."""
@@ -374,14 +426,17 @@ class CameraSensor:
             t = np.linspace(0, 1, max(hr, 1), dtype=np.float32)[:, None]  # 0 top, 1 horizon
             rows = grad[0] * (1 - t) + grad[1] * t
             pan = np.repeat(rows[:, None, :], self.pan_w, 1)
-            cloud = _noise(rng, (max(hr, 1), self.pan_w), 12, 1.0) + _noise(rng, (max(hr, 1), self.pan_w), 4, 0.4)
-            cloud = np.clip(cloud - 0.25, 0, None) * (0.4 + 0.6 * (1 - t))  # fewer near the horizon
+            g = rng.uniform(-1, 1, (6, self.pan_w // 24)).astype(np.float32)  # clouds wider than tall
+            cloud = cv2.resize(g, (self.pan_w, max(hr, 1)), interpolation=cv2.INTER_CUBIC)
+            cloud = np.clip(1.6 * (cloud - 0.35), 0, 0.85) * (0.3 + 0.7 * (1 - t))  # fewer near the horizon
             pan = pan * (1 - cloud[..., None]) + 245 * cloud[..., None]
+            self._sky_rows = np.repeat(np.arange(hr, dtype=np.float32)[:, None], self.width, 1)
             self._sky_cache["pan"] = np.dstack([np.clip(pan, 0, 255).astype(np.uint8),
                                                 np.full(pan.shape[:2], LABEL_SKY, np.uint8)])
         pan = self._sky_cache["pan"]
-        idx = np.round((yaw - self.col_angle) * self.f).astype(np.int64) % self.pan_w
-        return pan[:, idx]
+        mx = ((yaw - self.col_angle) * self.f) % self.pan_w
+        mapx = np.broadcast_to(mx.astype(np.float32), (pan.shape[0], self.width))
+        return cv2.remap(pan, mapx, self._sky_rows, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
 
     def _ground(self, out, R, c):
         """Warp the ground texture into rows ground_row..H of out (two distance bands)."""
@@ -397,7 +452,7 @@ class CameraSensor:
             ppm = cv.ppm / scale
             A = np.array([[1 / ppm, 0, cv.x0 + 0.5 / ppm], [0, -1 / ppm, cv.y1 - 0.5 / ppm], [0, 0, 1]])
             T = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]])
-            M = np.linalg.inv(T @ Hw @ A)
+            M = _inv3(T @ Hw @ A)
             cv2.warpPerspective(tex, M, (W, r1 - r0), dst=out[r0:r1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(*COL_GRASS.astype(int).tolist(), RESP_GRASS))
         hz = self.haze_rows
@@ -407,39 +462,44 @@ class CameraSensor:
             out[hz, :, :3] = (g * (1 - a) + HAZE.astype(np.float32) * a).astype(np.uint8)
 
     def _dynamic_boxes(self, world):
-        """Vehicles (wheels, body, cabin) and walkers (legs, torso, head) near the camera, as boxes."""
+        """Vehicles (wheels, body, cabin) and walkers (legs, torso, head) near the camera, as boxes.
+
+        Returns boxes (N, 7), colour (N, 3), kind (N,), owner (N,): the vehicle index, or 100000 + walker index."""
         tr, wk = world.traffic, world.walkers
         p = world.ego.position
-        boxes, color, kind, owner = [], [], [], []
-        if tr.n:
-            near = np.flatnonzero(np.sum((tr.xy - p) ** 2, 1) < (MAX_DISTANCE + 5) ** 2)
-            if len(near):
-                xy, hd, L, Wd = tr.xy[near], tr.heading[near], tr.length[near], tr.width[near]
-                col = VEHICLE_COLORS[tr.color[near]].astype(float)
-                n = len(near)
-                fw = np.stack([np.cos(hd), np.sin(hd)], 1)
-                cab = xy - fw * (0.08 * L)[:, None]
-                z = np.zeros(n)
-                boxes += [np.column_stack([xy, hd, L - 0.5, Wd - 0.15, z, z + 0.35]),
-                          np.column_stack([xy, hd, L, Wd, z + 0.3, z + 0.95]),
-                          np.column_stack([cab, hd, 0.52 * L, 0.9 * Wd, z + 0.95, z + 1.5])]
-                color += [np.full((n, 3), 25.0), col, col]
-                kind += [np.full(n, K_WHEELS), np.full(n, K_VEHICLE), np.full(n, K_CABIN)]
-                owner += [near] * 3
-        if wk.n:
-            near = np.flatnonzero(np.sum((wk.xy - p) ** 2, 1) < (MAX_DISTANCE * 0.7) ** 2)
-            if len(near):
-                xy, hd, n = wk.xy[near], wk.heading[near], len(near)
-                z = np.zeros(n)
-                boxes += [np.column_stack([xy, hd, np.full(n, 0.26), np.full(n, 0.40), z, z + 0.85]),
-                          np.column_stack([xy, hd, np.full(n, 0.28), np.full(n, 0.48), z + 0.85, z + 1.5]),
-                          np.column_stack([xy, hd, np.full(n, 0.22), np.full(n, 0.20), z + 1.52, z + 1.75])]
-                color += [WALKER_TROUSERS[near % 5], WALKER_SHIRTS[near % 10], WALKER_SKIN[(near // 7) % 4]]
-                kind += [np.full(n, K_WALKER)] * 3
-                owner += [near + 100000] * 3
-        if not boxes:
-            return np.zeros((0, 7)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(boxes), np.concatenate(color), np.concatenate(kind), np.concatenate(owner)
+        iv = np.flatnonzero(np.sum((tr.xy - p) ** 2, 1) < (MAX_DISTANCE + 5) ** 2) if tr.n else np.zeros(0, np.int64)
+        iw = np.flatnonzero(np.sum((wk.xy - p) ** 2, 1) < (0.7 * MAX_DISTANCE) ** 2) if wk.n else np.zeros(0, np.int64)
+        nv, nw = len(iv), len(iw)
+        boxes = np.empty((3 * (nv + nw), 7))
+        color = np.empty((3 * (nv + nw), 3))
+        if nv:
+            B = boxes[:3 * nv].reshape(3, nv, 7)
+            xy, hd, L, Wd = tr.xy[iv], tr.heading[iv], tr.length[iv], tr.width[iv]
+            B[:, :, 0:2] = xy
+            B[2, :, 0] -= np.cos(hd) * (0.08 * L)  # the cabin sits a little back
+            B[2, :, 1] -= np.sin(hd) * (0.08 * L)
+            B[:, :, 2] = hd
+            B[:, :, 3] = (L - 0.5, L, 0.52 * L)
+            B[:, :, 4] = (Wd - 0.15, Wd, 0.9 * Wd)
+            B[:, :, 5] = np.array([0.0, 0.3, 0.95])[:, None]
+            B[:, :, 6] = np.array([0.35, 0.95, 1.5])[:, None]
+            C = color[:3 * nv].reshape(3, nv, 3)
+            C[0] = 25.0
+            C[1:] = VEHICLE_COLORS[tr.color[iv]]
+        if nw:
+            B = boxes[3 * nv:].reshape(3, nw, 7)
+            B[:, :, 0:2] = wk.xy[iw]
+            B[:, :, 2] = wk.heading[iw]
+            B[:, :, 3] = np.array([0.26, 0.28, 0.22])[:, None]
+            B[:, :, 4] = np.array([0.40, 0.48, 0.20])[:, None]
+            B[:, :, 5] = np.array([0.0, 0.85, 1.52])[:, None]
+            B[:, :, 6] = np.array([0.85, 1.5, 1.75])[:, None]
+            C = color[3 * nv:].reshape(3, nw, 3)
+            C[0], C[1], C[2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
+        kind = np.repeat(np.array([K_WHEELS, K_VEHICLE, K_CABIN, K_WALKER, K_WALKER, K_WALKER]),
+                         [nv, nv, nv, nw, nw, nw])
+        owner = np.concatenate([iv, iv, iv, iw + 100000, iw + 100000, iw + 100000])
+        return boxes, color, kind, owner
 
     def render_labelled(self, world) -> np.ndarray:
         """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky)."""
@@ -454,221 +514,208 @@ class CameraSensor:
         self._draw_objects(out, world, R, c)
         return out
 
-    def _draw_objects(self, out, world, R, c):
+    def _cull_static(self, R, c):
+        """Static boxes whose bounding sphere meets the view frustum within MAX_DISTANCE (whole groups)."""
         s = self.static
-        # static boxes: cull by a bounding sphere against distance and the view frustum
         d = (self._s_center - c) @ R.T
         rad = self._s_radius
-        tan_h = self.cx / self.f
-        tan_v = self.cy / self.f
+        tan_h, tan_v = self.cx / self.f, self.cy / self.f
         ok = (d[:, 2] + rad > NEAR) & (np.hypot(d[:, 0], d[:, 2]) - rad < MAX_DISTANCE)
         ok &= np.abs(d[:, 0]) - rad * np.sqrt(1 + tan_h ** 2) < d[:, 2] * tan_h
         ok &= d[:, 1] - rad * np.sqrt(1 + tan_v ** 2) < d[:, 2] * tan_v  # above the bottom edge
-        si = np.flatnonzero(ok)
-        # whole static groups stay together (a tree's trunk and crown, a light's pole and heads)
-        si = np.flatnonzero(np.isin(s["group"], np.unique(s["group"][si])))
+        gs = np.zeros(s["n_groups"] + 1, bool)
+        gs[s["group"][ok]] = True
+        return np.flatnonzero(gs[s["group"]])  # a tree's trunk and crown, a light's pole and heads stay together
+
+    def _draw_objects(self, out, world, R, c):
+        s = self.static
+        si = self._cull_static(R, c)
         db, dcol, dkind, downer = self._dynamic_boxes(world)
-        ng = s["n_groups"]
+        nst = len(si)
         boxes = np.concatenate([s["boxes"][si], db])
-        color = np.concatenate([s["color"][si], dcol])
-        kind = np.concatenate([s["kind"][si], dkind])
-        group = np.concatenate([s["group"][si], ng + downer])
-        style = np.concatenate([s["style"][si], np.zeros(len(db), np.int64)])
-        extra = np.concatenate([np.full(len(si), -1), downer])  # vehicle / walker index for details
         if not len(boxes):
             return
+        color = np.concatenate([s["color"][si], dcol])
+        kind = np.concatenate([s["kind"][si], dkind])
+        group = np.concatenate([s["group"][si], s["n_groups"] + downer])
         cx, cy, yw, L, Wd, z0, z1 = boxes.T
         cs, sn = np.cos(yw), np.sin(yw)
         # camera in each box's frame: back-face culling and the closest footprint point
         dx, dy = c[0] - cx, c[1] - cy
         lx, ly = cs * dx + sn * dy, -sn * dx + cs * dy
         key = np.hypot(np.clip(lx, -L / 2, L / 2) - lx, np.clip(ly, -Wd / 2, Wd / 2) - ly)
-        # the group's key is its nearest box: draw groups far to near, boxes of a group in their given order
+        # painter's order: groups far to near by their nearest box; boxes of a group in their given order
         gkey = np.full(group.max() + 1, np.inf)
         np.minimum.at(gkey, group, key)
         gk = gkey[group]
-        keep = gk < MAX_DISTANCE
-        vis = np.stack([lx > L / 2, lx < -L / 2, ly > Wd / 2, ly < -Wd / 2, c[2] > z1], 1) & keep[:, None]
-        order = np.lexsort((np.arange(len(boxes)), group, -gk))
-        # corners in the camera frame, then pixels
-        wx = cx[:, None] + cs[:, None] * (_CX * L[:, None]) - sn[:, None] * (_CY * Wd[:, None])
-        wy = cy[:, None] + sn[:, None] * (_CX * L[:, None]) + cs[:, None] * (_CY * Wd[:, None])
-        wz = z0[:, None] + _CZ * (z1 - z0)[:, None]
-        pw = np.stack([wx, wy, wz], -1) - c
+        vis = np.stack([lx > L / 2, lx < -L / 2, ly > Wd / 2, ly < -Wd / 2, c[2] > z1], 1) & (gk < MAX_DISTANCE)[:, None]
+        # corners: world -> camera -> pixels (SHIFT fractional bits)
+        ax, ay = _CX * L[:, None], _CY * Wd[:, None]
+        pw = np.stack([cx[:, None] + cs[:, None] * ax - sn[:, None] * ay - c[0],
+                       cy[:, None] + sn[:, None] * ax + cs[:, None] * ay - c[1],
+                       z0[:, None] + _CZ * (z1 - z0)[:, None] - c[2]], -1)
         pc = pw @ R.T  # (M, 8, 3)
-        zc = pc[..., 2]
-        zs = np.maximum(zc, NEAR)
-        scale = self.f * (1 << SHIFT)
-        px = np.stack([(self.cx - 0.5) * (1 << SHIFT) + scale * pc[..., 0] / zs,
-                       (self.cy - 0.5) * (1 << SHIFT) + scale * pc[..., 1] / zs], -1)
-        px = np.clip(px, -1e7, 1e7).astype(np.int32)
-        face_z = zc[:, FACES]  # (M, 5, 4)
-        front = (face_z >= NEAR).all(-1)
+        px = self._to_px(pc)
+        face_z = pc[..., 2][:, FACES]  # (M, 5, 4)
+        inside = (face_z >= NEAR).all(-1)
         vis &= (face_z >= NEAR).any(-1)
-        # shading: ambient + sun; a little extra darkening on the sides so box edges read
+        # shading: ambient + sun; a little extra on the sides so box edges read; haze by distance
         nx = np.stack([cs, -cs, -sn, sn, np.zeros_like(cs)], 1)
         ny = np.stack([sn, -sn, cs, -cs, np.zeros_like(cs)], 1)
-        nz = np.array([0, 0, 0, 0, 1.0])
-        lam = np.maximum(nx * SUN[0] + ny * SUN[1] + nz * SUN[2], 0)
-        shade = 0.5 + 0.5 * lam - np.array([0.04, 0.06, 0.0, 0.02, 0.0])
-        a = self.haze(gk)[:, None, None]
+        shade = 0.5 + 0.5 * np.maximum(nx * SUN[0] + ny * SUN[1] + SUN[2] * np.array([0, 0, 0, 0, 1.0]), 0)
+        shade -= np.array([0.04, 0.06, 0.0, 0.02, 0.0])
+        hz = self.haze(gk)
         fcol = color[:, None, :] * shade[..., None]
         cab = kind == K_CABIN
-        fcol[cab, :4] = fcol[cab, :4] * 0.25 + np.array([30, 38, 46]) * 0.75  # windows all round, body roof
-        fcol = fcol * (1 - a) + HAZE * a
-        fcol = np.clip(fcol, 0, 255).astype(np.int64)
-        colors = np.concatenate([fcol, np.zeros(fcol.shape[:2] + (1,), np.int64)], -1).tolist()
-        pts = px[:, FACES]  # (M, 5, 4, 2)
-        visl = vis[order]
-        kind_l = kind.tolist()
-        group_l = group.tolist()
-        last_of_group = np.r_[group[order][1:] != group[order][:-1], True]
+        fcol[cab, :4] = fcol[cab, :4] * 0.2 + np.array([52, 66, 80]) * 0.8 * shade[cab, :4, None]  # glass, body roof
+        fcol = fcol * (1 - hz[:, None, None]) + HAZE * hz[:, None, None]
+        colors = np.clip(fcol, 0, 255).astype(np.int64).tolist()  # cv2 sets the fourth channel to 0
+        pts = np.ascontiguousarray(px[:, FACES])  # (M, 5, 4, 2)
+        details = self._details(world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer)
+        order = np.lexsort((np.arange(len(boxes)), group, -gk))
+        last = np.r_[group[order][1:] != group[order][:-1], True]
+        extra_kind = np.isin(kind, (K_TREE, K_LIGHT_HEAD, K_LIGHT_POLE, K_SIGN_POLE))
+        busy = vis.any(1)[order] | (last & extra_kind[order])
+        order, last = order[busy], last[busy]
+        kind_l, group_l, vis_l, inside_l = kind.tolist(), group.tolist(), vis.tolist(), inside.tolist()
         fill = cv2.fillConvexPoly
-        for j, b in enumerate(order.tolist()):
-            faces = np.flatnonzero(visl[j])
-            k = kind_l[b]
-            for f in faces.tolist():
-                if front[b, f]:
+        for b, is_last in zip(order.tolist(), last.tolist()):
+            for f, v in enumerate(vis_l[b]):
+                if not v:
+                    continue
+                if inside_l[b][f]:
                     fill(out, pts[b, f], colors[b][f], cv2.LINE_8, SHIFT)
                 else:
                     self._fill_clipped(out, pc[b, FACES[f]], colors[b][f])
-                if k == K_BUILDING and f < 4 and gk[b] < WINDOW_MAX_M:
-                    self._windows(out, boxes[b], f, style[b], R, c, float(a[b, 0, 0]), shade[b, f])
-                elif k == K_VEHICLE and f == 1 and gk[b] < 45.0:
-                    self._rear_lights(out, boxes[b], world.traffic.accel[extra[b]] < -1.0, R, c, float(a[b, 0, 0]))
-            if last_of_group[j]:
-                g = group_l[b]
+                d = details.get(b * 5 + f)
+                if d is not None:
+                    cv2.fillPoly(out, d[0], d[1], cv2.LINE_8, SHIFT)
+            if is_last:
+                k = kind_l[b]
                 if k == K_TREE:
-                    self._crown(out, s["crowns"][g], R, c)
-                elif k in (K_LIGHT_HEAD, K_LIGHT_POLE, K_SIGN_POLE):
-                    self._lamps(out, g, world, R, c)
+                    d = details.get(-1 - b)
+                    if d is not None:
+                        for centre, rp, col in d:
+                            cv2.circle(out, centre, rp, col, -1, cv2.LINE_8, SHIFT)
+                elif k != K_TREE and extra_kind[b]:
+                    self._lamps(out, group_l[b], world, R, c)
 
     # ------------------------------------------------------------------- details
-    def _px(self, pw, R, c):
-        """World points (n, 3) -> int32 pixel coordinates with SHIFT bits, and their camera depth."""
-        pc = (pw - c) @ R.T
-        z = np.maximum(pc[:, 2], NEAR)
+    def _to_px(self, pc):
+        """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
+        z = np.maximum(pc[..., 2], NEAR)
         s = self.f * (1 << SHIFT)
-        uv = np.stack([(self.cx - 0.5) * (1 << SHIFT) + s * pc[:, 0] / z, (self.cy - 0.5) * (1 << SHIFT) + s * pc[:, 1] / z], 1)
-        return np.clip(uv, -1e7, 1e7).astype(np.int32), pc[:, 2]
+        uv = np.stack([(self.cx - 0.5) * (1 << SHIFT) + s * pc[..., 0] / z,
+                       (self.cy - 0.5) * (1 << SHIFT) + s * pc[..., 1] / z], -1)
+        return np.clip(uv, -1e7, 1e7).astype(np.int32)
+
+    def _details(self, world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer):
+        """Windows of buildings, rear lights of vehicles and tree crowns, projected in a few numpy passes.
+
+        Returns {box * 5 + face: (polygons, colour)} and {-1 - box: [(centre, radius, colour)]} for crowns."""
+        out = {}
+        # building windows (precomputed per face in the world frame)
+        bld = np.flatnonzero((kind[:nst] == K_BUILDING) & (gk[:nst] < WINDOW_MAX_M))
+        if len(bld):
+            bb, ff = np.nonzero(vis[bld, :4])
+            bb = bld[bb]
+            sidx = si[bb] * 4 + ff
+            st, en = self._win_start[sidx], self._win_start[sidx + 1]
+            cnt = en - st
+            n = int(cnt.sum())
+            if n:
+                idx = np.arange(n) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(st, cnt)
+                pc = (self._win_pts[idx] - c) @ R.T  # (n, 4, 3)
+                ok = (pc[..., 2] >= NEAR).all(-1)
+                px = self._to_px(pc)
+                col = self._win_color[si[bb]] * (0.6 + 0.4 * shade[bb, ff])[:, None]
+                col = np.clip(col * (1 - hz[bb, None]) + HAZE * hz[bb, None], 0, 255).astype(int).tolist()
+                ends = np.cumsum(cnt)
+                for j in range(len(bb)):
+                    a, e = ends[j] - cnt[j], ends[j]
+                    sel = px[a:e][ok[a:e]]
+                    if len(sel):
+                        out[int(bb[j]) * 5 + int(ff[j])] = (sel, (*col[j], 0))
+        # rear lights: two small red quads on the back of the body, bright when braking
+        veh = np.flatnonzero((kind == K_VEHICLE) & vis[:, 1] & (gk < 45.0))
+        if len(veh):
+            cx, cy, yw, L, Wd = boxes[veh, :5].T
+            cs, sn = np.cos(yw), np.sin(yw)
+            back = np.stack([cx - cs * (L / 2 + 0.02), cy - sn * (L / 2 + 0.02)], 1)
+            side = np.stack([-sn, cs], 1)
+            off = np.array([[0.08, 0.45, 0.45, 0.08]])
+            zz = np.array([0.72, 0.72, 0.86, 0.86])
+            quads = []
+            for sgn in (1, -1):
+                q = back[:, None, :] + sgn * side[:, None, :] * (Wd[:, None] / 2 - off)[..., None]
+                quads.append(np.concatenate([q, np.broadcast_to(zz[None, :, None], q.shape[:2] + (1,))], -1))
+            pc = (np.stack(quads, 1) - c) @ R.T  # (n, 2, 4, 3)
+            ok = (pc[..., 2] >= NEAR).all((-1, -2))
+            px = self._to_px(pc)
+            braking = world.traffic.accel[downer[veh - nst]] < -1.0
+            col = np.where(braking[:, None], [255, 40, 40], [150, 20, 25]).astype(float)
+            col = np.clip(col * (1 - hz[veh, None]) + HAZE * hz[veh, None], 0, 255).astype(int).tolist()
+            for j, b in enumerate(veh.tolist()):
+                if ok[j]:
+                    out[b * 5 + 1] = (px[j], (*col[j], 0))
+        # tree crowns: a sphere projects to (about) a disc; a lit cap on its upper left
+        tree = np.flatnonzero(kind[:nst] == K_TREE)
+        if len(tree):
+            cr = self._crown[si[tree]]  # x, y, z, radius, r, g, b
+            pc = (cr[:, :3] - c) @ R.T
+            ok = pc[:, 2] > 0.5 * cr[:, 3]
+            px = self._to_px(pc)
+            rp = (self.f * cr[:, 3] / np.maximum(pc[:, 2], NEAR) * (1 << SHIFT)).astype(np.int64)
+            a = self.haze(np.linalg.norm(cr[:, :3] - c, axis=1))[:, None]
+            dark = np.clip(cr[:, 4:] * 0.72 * (1 - a) + HAZE * a, 0, 255).astype(int).tolist()
+            lit = np.clip(cr[:, 4:] * 1.0 * (1 - a) + HAZE * a, 0, 255).astype(int).tolist()
+            for j, b in enumerate(tree.tolist()):
+                if ok[j] and rp[j] > 0:
+                    u, v, r = int(px[j, 0]), int(px[j, 1]), int(rp[j])
+                    out[-1 - b] = [((u, v), r, (*dark[j], 0)),
+                                   ((u - r // 6, v - r // 5), max(int(r * 0.68), 1), (*lit[j], 0))]
+        return out
 
     def _fill_clipped(self, out, pc, col):
         poly = _clip_near(pc)
-        if len(poly) < 3:
-            return
-        s = self.f * (1 << SHIFT)
-        uv = np.stack([(self.cx - 0.5) * (1 << SHIFT) + s * poly[:, 0] / poly[:, 2],
-                       (self.cy - 0.5) * (1 << SHIFT) + s * poly[:, 1] / poly[:, 2]], 1)
-        cv2.fillConvexPoly(out, np.clip(uv, -1e7, 1e7).astype(np.int32), col, cv2.LINE_8, SHIFT)
-
-    def _windows(self, out, box, f, style, R, c, haze, shade):
-        """A grid of windows on a building face (one fillPoly call); ground-floor shop windows on some."""
-        st = self._styles.get(style)
-        if st is None:
-            st = self._styles[style] = _style_params(style)
-        cx, cy, yw, L, Wd, z0, z1 = box
-        cs, sn = np.cos(yw), np.sin(yw)
-        ex, ey = np.array([cs, sn]), np.array([-sn, cs])
-        # face origin (its left end seen from outside) and its horizontal direction
-        if f == 0:
-            o, e, length = np.array([cx, cy]) + ex * L / 2 + ey * Wd / 2, -ey, Wd
-        elif f == 1:
-            o, e, length = np.array([cx, cy]) - ex * L / 2 - ey * Wd / 2, ey, Wd
-        elif f == 2:
-            o, e, length = np.array([cx, cy]) - ex * L / 2 + ey * Wd / 2, ex, L
-        else:
-            o, e, length = np.array([cx, cy]) + ex * L / 2 - ey * Wd / 2, -ex, L
-        o = o + np.array([-e[1], e[0]]) * -0.03  # a hair outside the wall
-        ncol = max(int((length - 1.0) / st["col"]), 1)
-        s0 = (length - ncol * st["col"]) / 2 + (st["col"] - st["win_w"]) / 2 + np.arange(ncol) * st["col"]
-        nfl = int((z1 - 0.5) / st["floor"])
-        zb = 0.9 + np.arange(1 if st["shop"] else 0, nfl) * st["floor"]
-        zb = zb[zb + st["win_h"] < z1 - 0.3]
-        if not len(zb) and not st["shop"]:
-            return
-        S, Z = np.meshgrid(s0, zb)
-        S, Z = S.ravel(), Z.ravel()
-        ww, wh = st["win_w"], st["win_h"]
-        if st["shop"]:
-            S = np.r_[S, s0]
-            Z = np.r_[Z, np.full(ncol, 0.4)]
-        q = np.stack([np.stack([S, S + ww, S + ww, S], 1), np.stack([Z, Z, Z + wh, Z + wh], 1)], -1)  # (n, 4, 2)
-        if st["shop"]:
-            q[-ncol:, 2:, 1] = 2.6
-            q[-ncol:, 1:3, 0] = q[-ncol:, 0:1, 0] + min(st["col"] - 0.3, 2.8)
-        pw = np.concatenate([o + q[..., :1] * e, q[..., 1:]], -1).reshape(-1, 3)
-        uv, z = self._px(pw, R, c)
-        uv, z = uv.reshape(-1, 4, 2), z.reshape(-1, 4)
-        okw = (z >= NEAR).all(1)
-        col = st["glass"] * (0.6 + 0.4 * shade)
-        col = np.clip(col * (1 - haze) + HAZE * haze, 0, 255).astype(int).tolist()
-        if okw.any():
-            cv2.fillPoly(out, list(uv[okw]), (*col, 0), cv2.LINE_8, SHIFT)
-
-    def _rear_lights(self, out, box, braking, R, c, haze):
-        cx, cy, yw, L, Wd, z0, z1 = box
-        cs, sn = np.cos(yw), np.sin(yw)
-        back = np.array([cx, cy]) - np.array([cs, sn]) * (L / 2 + 0.02)
-        side = np.array([-sn, cs])
-        col = np.array([255, 40, 40] if braking else [150, 20, 25], float)
-        col = np.clip(col * (1 - haze) + HAZE * haze, 0, 255).astype(int).tolist()
-        for sgn in (1, -1):
-            a = back + side * sgn * (Wd / 2 - 0.08)
-            b = back + side * sgn * (Wd / 2 - 0.45)
-            pw = np.array([[*a, 0.72], [*b, 0.72], [*b, 0.86], [*a, 0.86]])
-            uv, z = self._px(pw, R, c)
-            if (z >= NEAR).all():
-                cv2.fillConvexPoly(out, uv, (*col, 0), cv2.LINE_8, SHIFT)
-
-    def _crown(self, out, crown, R, c):
-        x, y, z, rad, r, g, b = crown
-        uv, zc = self._px(np.array([[x, y, z]]), R, c)
-        if zc[0] < rad * 0.5:
-            return
-        d = float(np.linalg.norm(np.array([x, y, z]) - c))
-        hz = float(self.haze(d))
-        rp = int(self.f * rad / zc[0] * (1 << SHIFT))
-        centre = (int(uv[0, 0]), int(uv[0, 1]))
-        for k, (sc, off) in enumerate(((0.75, 0.0), (1.0, 0.25))):
-            col = np.clip(np.array([r, g, b]) * sc * (1 - hz) + HAZE * hz, 0, 255).astype(int).tolist()
-            rr = int(rp * (1.0 - 0.35 * k))
-            cc = (centre[0] - int(rp * off * 0.4), centre[1] - int(rp * off * 0.5))
-            cv2.circle(out, cc, max(rr, 1 << SHIFT // 2), (*col, 0), -1, cv2.LINE_8, SHIFT)
+        if len(poly) >= 3:
+            cv2.fillConvexPoly(out, self._to_px(poly), col, cv2.LINE_8, SHIFT)
 
     def _lamps(self, out, g, world, R, c):
-        """The lit lamp of each head of a light group (its state), or a stop sign's octagon plate."""
+        """The lamps of each head of a light group (the lit one shows the state), or a stop sign's plate."""
         state = world.lights.state
         s = self.static["boxes"]
         for bi, light, pos, h in self._lamps_by_group.get(g, ()):
             fwd = np.array([np.cos(h), np.sin(h)])
-            if light < 0:  # stop sign: octagon facing the approach (its back is grey)
+            if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
                 ang = np.arange(8) * np.pi / 4 + np.pi / 8
                 side = np.array([np.sin(h), -np.cos(h)])
                 pw = np.column_stack([pos[0] + side[0] * 0.42 * np.cos(ang), pos[1] + side[1] * 0.42 * np.cos(ang),
                                       pos[2] + 0.42 * np.sin(ang)])
-                uv, z = self._px(pw, R, c)
-                if (z < NEAR).any():
+                pc = (pw - c) @ R.T
+                if (pc[:, 2] < NEAR).any():
                     continue
+                uv = self._to_px(pc)
                 facing = np.dot(c[:2] - pos[:2], -fwd) > 0
-                dd = float(np.linalg.norm(pos - c))
-                hz = float(self.haze(dd))
+                hz = float(self.haze(np.linalg.norm(pos - c)))
                 col = np.array([200, 25, 30] if facing else [150, 150, 150], float)
                 col = np.clip(col * (1 - hz) + HAZE * hz, 0, 255).astype(int).tolist()
                 cv2.fillConvexPoly(out, uv, (*col, 0), cv2.LINE_8, SHIFT)
-                if facing and z.min() < 25:
+                if facing and pc[:, 2].min() < 25:
                     cv2.polylines(out, [uv], True, (235, 235, 235, 0), 1, cv2.LINE_8, SHIFT)
                 continue
             cx, cy, yw, L, Wd, z0, z1 = s[bi]
             face = np.array([cx, cy]) - fwd * (L / 2 + 0.02)  # the head's face towards the approach
             if np.dot(c[:2] - face, -fwd) <= 0:
                 continue
-            st = int(state[light]) if light < len(state) else 2
-            zc_ = 0.5 * (z0 + z1)
+            st = int(state[light])
+            zm, dz = 0.5 * (z0 + z1), 0.3 * (z1 - z0)
+            pw = np.array([[face[0], face[1], zm + dz], [face[0], face[1], zm], [face[0], face[1], zm - dz]])
+            pc = (pw - c) @ R.T
+            if (pc[:, 2] < NEAR).any():
+                continue
+            uv = self._to_px(pc)
+            rp = max(int(self.f * 0.12 / pc[0, 2] * (1 << SHIFT)), 1 << SHIFT)
             for i, lamp_state in enumerate((2, 1, 0)):  # red on top, then yellow, green
-                p = np.array([[face[0], face[1], zc_ + (1 - i) * 0.33 * (z1 - z0) / 1.1]])
-                uv, z = self._px(p, R, c)
-                if z[0] < NEAR:
-                    continue
-                rp = max(int(self.f * 0.13 / z[0] * (1 << SHIFT)), 1 << SHIFT)
                 col = LAMP_ON[lamp_state] if lamp_state == st else LAMP_OFF[i]
-                cv2.circle(out, (int(uv[0, 0]), int(uv[0, 1])), rp, (*col, 0), -1, cv2.LINE_8, SHIFT)
+                cv2.circle(out, (int(uv[i, 0]), int(uv[i, 1])), rp, (*col, 0), -1, cv2.LINE_8, SHIFT)

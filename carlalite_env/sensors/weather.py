@@ -1,5 +1,23 @@
-"""The paper's weathers (its Table 1) and their split; the image augmentation that renders them."""
+"""The paper's weathers (its Table 1) and their split; the image augmentation that renders them.
+
+A weather is composed of parts, applied in this order to a clean (ClearNoon) camera frame:
+- time of day: a colour grade (light colour and level) and the sky (gradient, clouds kept); at sunset a low
+  sun in the west with its glare when the camera looks towards it;
+- overcast (with rain): a grey sky, less saturation and contrast, a dimmer scene;
+- wet road: darker, specular ground that mirrors what stands above it (the frame flipped about the horizon,
+  blurred and dimmed), strongest at grazing angles (Fresnel) and on puddles; the camera's surface channel
+  says how much each ground pixel reflects;
+- rain: distance fog towards the horizon, a slight blur, streaks that fall from frame to frame (two layers
+  precomputed per episode and shifted each step), and drops on the lens that change every few seconds.
+Deterministic for a given (seed, step). Camera only: the BEV is unaffected.
+"""
 from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
 
 WEATHERS = ("ClearNoon", "WetNoon", "HardRainNoon", "ClearSunset", "WetSunset", "SoftRainSunset")
 SPLIT_WEATHERS = {
@@ -7,3 +25,229 @@ SPLIT_WEATHERS = {
     "eval": ("WetNoon", "ClearSunset"),
     "test": ("WetSunset", "SoftRainSunset"),
 }
+
+SKY_NOON = ((78, 128, 205), (196, 214, 232))  # RGB at the top of the frame, at the horizon (the clean render)
+SKY_SUNSET = ((62, 70, 128), (252, 160, 92))
+SKY_OVERCAST = ((118, 124, 134), (176, 180, 186))
+SUN_AZIMUTH = np.radians(170.0)  # [rad] CCW from east: the setting sun, a little north of west
+SUN_ELEVATION = np.radians(4.0)  # [rad] above the horizon at sunset
+DROP_EPOCH = 25  # [steps] lens drops are redrawn this often (2.5 s at 10 Hz)
+
+
+@dataclass(frozen=True)
+class WeatherSpec:
+    """The parts of a weather; 0 leaves a part out."""
+
+    time_of_day: str  # "noon" | "sunset"
+    overcast: float  # 0..1 grey sky, flat light
+    wetness: float  # 0..1 wet, reflecting ground
+    rain: float  # 0..1 (soft rain ~0.45, hard rain 1)
+
+
+WEATHER_SPECS = {
+    "ClearNoon": WeatherSpec("noon", 0.0, 0.0, 0.0),
+    "WetNoon": WeatherSpec("noon", 0.0, 1.0, 0.0),
+    "HardRainNoon": WeatherSpec("noon", 1.0, 1.0, 1.0),
+    "ClearSunset": WeatherSpec("sunset", 0.0, 0.0, 0.0),
+    "WetSunset": WeatherSpec("sunset", 0.0, 1.0, 0.0),
+    "SoftRainSunset": WeatherSpec("sunset", 0.6, 0.85, 0.45),
+}
+# colour grade per time of day: per-channel gain and offset applied to the clean noon frame
+GRADE = {"noon": (np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.0, 0.0])),
+         "sunset": (np.array([1.02, 0.74, 0.56]), np.array([10.0, 4.0, 8.0]))}
+
+
+def weather_spec(weather: str) -> WeatherSpec:
+    if weather not in WEATHER_SPECS:
+        raise ValueError(f"unknown weather {weather!r}; valid: {WEATHERS}")
+    return WEATHER_SPECS[weather]
+
+
+def _gradient(top, horizon, rows):
+    t = np.linspace(0, 1, max(rows, 1), dtype=np.float32)[:, None, None]
+    return np.asarray(top, np.float32) * (1 - t) + np.asarray(horizon, np.float32) * t
+
+
+class WeatherAugmentation:
+    """Renders one weather on the camera frames of one episode.
+
+    weather: a name of WEATHERS; seed: the episode seed (rain streaks, drops); height, width: frame size [px];
+    horizon_v: image row of the horizon (continuous, may be fractional); f: focal length [px] (sun position).
+    Call with (rgb (H, W, 3) uint8, step, surface=(H, W) uint8 or None, yaw=camera heading [rad]).
+    surface is the camera's fourth channel: 0 an object, 1..250 ground reflectance, 255 sky; without it the
+    rows above the horizon count as sky and every row below it as road.
+    """
+
+    def __init__(self, weather: str, seed: int, height: int, width: int, horizon_v: float, f: float):
+        self.name = weather
+        self.spec = spec = weather_spec(weather)
+        self.seed = int(seed)
+        self.H, self.W = H, W = int(height), int(width)
+        self.horizon_v, self.f = float(horizon_v), float(f)
+        self.ground_row = g = int(np.clip(np.floor(horizon_v) + 1, 0, H))
+        gain, bias = GRADE[spec.time_of_day]
+        ov = spec.overcast
+        # overcast: flatter, dimmer light; the grade as a LUT per channel
+        lum_gain = 1.0 - 0.22 * ov
+        x = np.arange(256, dtype=np.float32)
+        x = 128 + (x - 128) * (1.0 - 0.3 * ov)
+        lut = np.clip(x[:, None] * gain[None] * lum_gain + bias[None], 0, 255).astype(np.uint8)
+        self.lut = lut.reshape(256, 1, 3)
+        self.saturation = 1.0 - 0.45 * ov
+        # sky: clean gradient -> this weather's gradient, clouds kept as deviations (fewer under overcast)
+        clean = _gradient(*SKY_NOON, g)
+        clean_graded = self.lut[np.clip(clean, 0, 255).astype(np.uint8).reshape(-1, 3), 0, np.arange(3)]
+        clean_graded = clean_graded.reshape(clean.shape).astype(np.float32)
+        top, hor = SKY_NOON if spec.time_of_day == "noon" else SKY_SUNSET
+        tgt = _gradient(top, hor, g) * (1 - ov) + _gradient(*SKY_OVERCAST, g) * ov
+        self.sky_shift = (tgt - clean_graded)  # (g, 1, 3) added to graded sky pixels
+        self.sky_keep = 1.0 - 0.5 * ov
+        self.identity = spec == WEATHER_SPECS["ClearNoon"]
+        rows = np.arange(H, dtype=np.float32) + 0.5
+        # wet ground: mirror rows about the horizon; Fresnel: strong at grazing angles (far), weak underfoot
+        src = np.floor(2 * self.horizon_v - rows[g:]).astype(np.int64)
+        self.mirror_valid = (src >= 0).astype(np.float32)
+        self.mirror_src = np.clip(src, 0, max(g - 1, 0))
+        depth = (rows[g:] - self.horizon_v) / max(H - self.horizon_v, 1.0)  # 0 at horizon, 1 at the bottom
+        self.fresnel = (0.62 * (1 - depth) ** 2 + 0.10).astype(np.float32) * self.mirror_valid
+        # rain: fog peaked at the horizon, streak layers, drop layers
+        self.fog = (spec.rain * (0.06 + 0.30 * np.exp(-np.abs(rows - self.horizon_v) / (0.22 * H)))).astype(
+            np.float32)[:, None, None]
+        self.fog_col = np.array(SKY_OVERCAST[1], np.float32) * (0.75 if spec.time_of_day == "sunset" else 0.95)
+        self.sun = spec.time_of_day == "sunset" and ov < 0.9
+        if self.sun:
+            yy, xx = np.mgrid[-H:H, -W:W].astype(np.float32)
+            r = np.sqrt(xx ** 2 + yy ** 2)
+            tint = np.array([1.0, 0.78, 0.5], np.float32) * (1 - ov)
+            # the disc shows only where the sky does (buildings hide the sun); the halo is lens glare
+            self.sun_disc = (255 * np.exp(-(r / (0.045 * W)) ** 4))[..., None] * tint
+            self.glow = ((70 * np.exp(-(r / (0.10 * W)) ** 2) + 38 * np.exp(-(r / (0.40 * W)) ** 1.5))[..., None]
+                         * tint).astype(np.float32)
+        if spec.rain > 0:
+            rng = np.random.default_rng(self.seed)
+            self.wind = float(rng.uniform(-0.35, 0.35))  # streak slant dx/dy
+            self.layers = [self._streaks(rng, int(200 * spec.rain), (10, 24), (28, 50), 2 * H, 38.0),
+                           self._streaks(rng, int(700 * spec.rain), (3, 8), (12, 24), 2 * H, 14.0)]
+            self._drops = {}
+
+    # -------------------------------------------------------------------- rain parts
+    def _streaks(self, rng, n, length, level, period, speed):
+        """A streak layer periodic in both directions (period rows, W columns) and its fall speed [px/step]."""
+        layer = np.zeros((period, self.W), np.uint8)
+        y = rng.uniform(0, period, n)
+        x = rng.uniform(0, self.W, n)
+        ln = rng.uniform(*length, n)
+        lv = rng.uniform(*level, n)
+        for yi, xi, li, vi in zip(y, x, ln, lv):
+            for oy in (0, -period):
+                for ox in (0, -self.W, self.W):
+                    p0 = (int((xi + ox) * 16), int((yi + oy) * 16))
+                    p1 = (int((xi + ox + self.wind * li) * 16), int((yi + oy + li) * 16))
+                    cv2.line(layer, p0, p1, int(vi), 1, cv2.LINE_AA, 4)
+        return layer, speed
+
+    def _drop_layer(self, epoch):
+        if epoch not in self._drops:
+            rng = np.random.default_rng([self.seed, epoch])
+            a = np.zeros((self.H, self.W), np.float32)
+            for _ in range(int(rng.integers(3, 8) + 10 * self.spec.rain)):
+                c = (int(rng.uniform(0, self.W)), int(rng.uniform(0, self.H)))
+                cv2.circle(a, c, int(rng.uniform(2.5, 8.0)), float(rng.uniform(0.6, 0.95)), -1, cv2.LINE_AA)
+            a = cv2.GaussianBlur(a, (0, 0), 1.2)
+            self._drops = {epoch: a[..., None]}
+        return self._drops[epoch]
+
+    # ----------------------------------------------------------------------- apply
+    def __call__(self, rgb: np.ndarray, step: int, surface: np.ndarray | None = None, yaw: float = 0.0):
+        if rgb.shape != (self.H, self.W, 3):
+            raise ValueError(f"frame shape {rgb.shape}; this weather was built for {(self.H, self.W, 3)}")
+        if self.identity:
+            return np.ascontiguousarray(rgb)
+        spec, g = self.spec, self.ground_row
+        if surface is None:
+            surface = np.zeros((self.H, self.W), np.uint8)
+            surface[:g] = 255
+            surface[g:] = 175
+        img = cv2.LUT(np.ascontiguousarray(rgb), self.lut).astype(np.float32)
+        if self.saturation < 1.0:
+            grey = img.mean(-1, keepdims=True)
+            img = grey + (img - grey) * self.saturation
+        # sky
+        sky = (surface[:g] == 255)[..., None]
+        s = img[:g]
+        base = self.sky_shift + s
+        if self.sky_keep < 1.0:  # clouds fade into the overcast
+            mean_row = s.mean(1, keepdims=True)
+            base = self.sky_shift + mean_row + (s - mean_row) * self.sky_keep
+        np.copyto(s, base, where=sky)
+        # sun glare (before the wet ground so that the road mirrors it)
+        if self.sun:
+            rel = float((SUN_AZIMUTH - yaw + np.pi) % (2 * np.pi) - np.pi)
+            if abs(rel) < np.radians(75):
+                u = self.W / 2 - self.f * np.tan(rel)
+                v = self.horizon_v - self.f * np.tan(SUN_ELEVATION)
+                x0, y0 = int(round(self.W - u)), int(round(self.H - v))
+                if 0 <= x0 <= self.W and 0 <= y0 <= self.H:
+                    img += self.glow[y0:y0 + self.H, x0:x0 + self.W]
+                    img[:g] += self.sun_disc[y0:y0 + g, x0:x0 + self.W] * sky
+        # wet ground
+        if spec.wetness > 0 and g < self.H:
+            resp = surface[g:].astype(np.float32)
+            resp[resp > 250] = 0
+            resp = (resp / 250.0)[..., None]
+            ground = img[g:]
+            refl = img[self.mirror_src]
+            refl = cv2.blur(refl, (3, 7) if spec.rain else (1, 5)) if g > 1 else refl
+            w = spec.wetness * resp * resp * self.fresnel[:, None, None]
+            dark = 1.0 - 0.38 * spec.wetness * resp
+            img[g:] = ground * dark * (1 - w) + refl * w
+        # rain
+        if spec.rain > 0:
+            img = img * (1 - self.fog) + self.fog_col * self.fog
+            blur = cv2.blur(img, (3, 3))
+            img = img * (1 - 0.5 * spec.rain) + blur * (0.5 * spec.rain)
+            drops = self._drop_layer(int(step) // DROP_EPOCH)
+            heavy = cv2.blur(img, (9, 9)) * 1.08 + 6
+            img = img * (1 - drops) + heavy * drops
+            for layer, speed in self.layers:
+                P = layer.shape[0]
+                oy = int(round(step * speed)) % P
+                ox = int(round(step * speed * self.wind)) % self.W
+                rows = (np.arange(self.H) - oy) % P
+                cols = (np.arange(self.W) - ox) % self.W
+                img += layer[rows][:, cols][..., None].astype(np.float32)
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached(weather, seed, height, width, horizon_v, f):
+    return WeatherAugmentation(weather, seed, height, width, horizon_v, f)
+
+
+def apply_weather(frame: np.ndarray, weather: str, rng_or_seed, step: int, road_mask=None, horizon_row=None,
+                  sky_mask=None, yaw: float = 0.0, fov_deg: float = 100.0) -> np.ndarray:
+    """One frame under a weather (functional form of WeatherAugmentation).
+
+    frame: (H, W, 3) uint8 RGB clean frame; rng_or_seed: an int seed or a np.random.Generator (one seed is
+    drawn from it); step: the env step (rain moves with it); road_mask: (H, W) bool (road) or uint8 (ground
+    reflectance 1..250, as the camera's surface channel); horizon_row: image row of the horizon (default
+    0.4 H); sky_mask: (H, W) bool (default: rows above the horizon that road_mask does not mark).
+    """
+    weather_spec(weather)
+    H, W = frame.shape[:2]
+    seed = int(rng_or_seed.integers(2**31)) if isinstance(rng_or_seed, np.random.Generator) else int(rng_or_seed)
+    hv = float(0.4 * H if horizon_row is None else horizon_row)
+    f = (W / 2) / np.tan(np.radians(fov_deg) / 2)
+    aug = _cached(weather, seed, H, W, hv, f)
+    g = aug.ground_row
+    surface = None
+    if road_mask is not None or sky_mask is not None:
+        surface = np.zeros((H, W), np.uint8)
+        if road_mask is not None:
+            rm = np.asarray(road_mask)
+            surface[:] = rm.astype(np.uint8) * 175 if rm.dtype == bool else rm
+        if sky_mask is None:
+            sky_mask = np.zeros((H, W), bool)
+            sky_mask[:g] = surface[:g] == 0
+        surface[np.asarray(sky_mask, bool)] = 255
+    return aug(frame, step, surface=surface, yaw=yaw)
