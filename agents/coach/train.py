@@ -6,7 +6,7 @@ update step at 96 px takes ~0.27 s on idle cores and 0.5 s on one thread under l
 we budget ~1M):
 - rollout per update: ``n_envs x n_steps`` = 2 x 1024 = 2048 (Roach 12288): more, smaller updates
   from far fewer env steps.
-- ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step; an update (80 steps) still takes
+- ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step; an update (80 gradient steps) still takes
   ~25-60 s, against ~7-16 s to collect its 2048 env steps (LeaderboardLite, 2 envs: 130-285 steps/s).
   The update dominates; cut epochs further before adding envs.
 - ``learning_rate`` 1e-4 (Roach 1e-5): 10x fewer env steps and half the epochs. Untuned; target_kl
@@ -257,19 +257,21 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
             model = PPO.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
             # New env seeds, so a resumed run does not replay the episodes it started with.
             model.set_random_seed(options.seed + model.num_timesteps)
-            print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps")
+            print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps "
+                  f"(PPO hyper-parameters come from the checkpoint; {out / 'options.json'} keeps the first run's)")
         else:
             if options.resume:
                 print(f"no checkpoint in {out / 'checkpoints'}; starting fresh")
             model = new_model(options, venv, out)
-        _write_json(out / "options.json", dataclasses.asdict(options))
+            _write_json(out / "options.json", dataclasses.asdict(options))
         checkpoint = CheckpointAtUpdate(out=out, every=options.checkpoint_every, keep=options.keep_checkpoints)
         progress = ProgressAndSpeed(total_steps=options.total_steps, show_bar=options.progress)
         remaining = options.total_steps - model.num_timesteps
         if remaining > 0:
             t0, s0 = time.perf_counter(), model.num_timesteps
-            model.learn(total_timesteps=remaining, callback=CallbackList([checkpoint, progress, TorchThreads(train_threads=options.train_threads)]),
-                        reset_num_timesteps=False, tb_log_name="ppo")
+            callbacks = CallbackList([checkpoint, progress, TorchThreads(train_threads=options.train_threads)])
+            # reset_num_timesteps=False also on a fresh run, so resumed runs log into the same TensorBoard folder.
+            model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=False, tb_log_name="ppo")
             checkpoint.save()
             elapsed = time.perf_counter() - t0
             print(f"trained {model.num_timesteps - s0} env steps in {elapsed:.1f} s: "

@@ -3,8 +3,10 @@ import io
 import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -338,14 +340,28 @@ def test_train_options_reject_bad_values(tmp_path):
         tiny_options(tmp_path, n_steps=0)
 
 
-def test_example_script_trains_on_subprocess_envs(tmp_path):
+def test_example_script_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path, capsys):
+    # examples/train_coach.py on 2 subprocess envs, SIGKILLed once a checkpoint exists, then resumed.
+    out, env_id = tmp_path / "run", f"test_coach_fakeenv:{FAKE_ENV_ID}"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), str(REPO)]))
-    cmd = [sys.executable, str(REPO / "examples" / "train_coach.py"), "--env-id", f"test_coach_fakeenv:{FAKE_ENV_ID}",
-           "--n-envs", "2", "--n-steps", "32", "--batch-size", "64", "--n-epochs", "1", "--total-steps", "64",
-           "--out", str(tmp_path / "run"), "--no-progress"]
-    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "env steps/s" in result.stdout
+    cmd = [sys.executable, str(REPO / "examples" / "train_coach.py"), "--env-id", env_id, "--n-envs", "2",
+           "--n-steps", "32", "--batch-size", "64", "--n-epochs", "1", "--total-steps", "100000",
+           "--checkpoint-every", "64", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list_checkpoints(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the script, its forkserver and env workers
+        _, stderr = proc.communicate()
+    assert list_checkpoints(out), stderr.decode()[-2000:]
+    step = int(list_checkpoints(out)[-1].stem.split("_")[1])
+    resumed = train(tiny_options(out, env_id=env_id, total_steps=step + 64, resume=True))
+    printed = capsys.readouterr().out
+    assert f"resuming from {list_checkpoints(out)[0].parent}" in printed and "env steps/s" in printed
+    assert resumed.num_timesteps == step + 64  # counting went on from the checkpoint, one env now
+    assert sorted(os.listdir(out / "tensorboard")) == ["ppo_0"]  # the same TensorBoard run continues
 
 
 def _real_env_or_skip():
