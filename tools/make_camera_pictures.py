@@ -63,10 +63,13 @@ def up(img, s):
 
 
 def busiest_point(w: World, cam: CameraSensor, candidates) -> int:
-    """The candidate route point with the most vehicles and walkers within 40 m ahead of the ego."""
+    """The candidate route point with the most vehicles and walkers within 40 m ahead of the ego (and none on
+    top of it: the ego is teleported there)."""
     best, score = candidates[0], -1
     for k in candidates:
         p, h = w.route.xy[k], w.route.heading[k]
+        if w.traffic.n and np.min(np.linalg.norm(w.traffic.xy - p, axis=1)) < 7.0:
+            continue
         fwd = np.array([np.cos(h), np.sin(h)])
         n = 0
         for xy in (w.traffic.xy, w.walkers.xy):

@@ -37,7 +37,7 @@ MIP_SPLIT_M = 25.0  # [m] ground farther than this comes from the coarse texture
 MAX_DISTANCE = 90.0  # [m] objects beyond this are not drawn (fully hazed there)
 HAZE_START = 25.0  # [m] haze begins here and is complete at MAX_DISTANCE
 NEAR = 0.2  # [m] near clipping plane
-WINDOW_MAX_M = 60.0  # [m] building windows drawn up to this distance
+WINDOW_MAX_M = 50.0  # [m] building windows drawn up to this distance
 SHIFT = 4  # sub-pixel bits for cv2 drawing
 
 # fourth-channel codes
@@ -331,6 +331,7 @@ class CameraSensor:
         self.f = (W / 2) / np.tan(np.radians(self.fov_deg) / 2)
         self.cx, self.cy = W / 2, H / 2
         self.K = np.array([[self.f, 0, self.cx], [0, self.f, self.cy], [0, 0, 1.0]])
+        self._px_offset = np.array([self.cx - 0.5, self.cy - 0.5]) * (1 << SHIFT)  # cv2: pixel centres at i
         # horizon (no roll): the row where rays are level; rows below it see the ground
         self.horizon_v = self.cy + self.f * np.tan(self.pitch)
         self.horizon_row = int(np.clip(np.floor(self.horizon_v), 0, H))
@@ -391,12 +392,12 @@ class CameraSensor:
 
     def observe(self, env) -> np.ndarray:
         frame = self.render_labelled(env.world)
-        rgb, label = frame[..., :3], frame[..., 3]
+        rgb, label = cv2.cvtColor(frame, cv2.COLOR_RGBA2RGB), frame[..., 3]
         return self.weather(rgb, self.step, surface=label, yaw=float(env.world.ego.heading))
 
     def render(self, world) -> np.ndarray:
         """The clean frame (H, W, 3) uint8 RGB: ClearNoon, no augmentation."""
-        return np.ascontiguousarray(self.render_labelled(world)[..., :3])
+        return cv2.cvtColor(self.render_labelled(world), cv2.COLOR_RGBA2RGB)
 
     # -------------------------------------------------------------------- rendering
     def _prepare(self, town):
@@ -559,6 +560,12 @@ class CameraSensor:
         face_z = pc[..., 2][:, FACES]  # (M, 5, 4)
         inside = (face_z >= NEAR).all(-1)
         vis &= (face_z >= NEAR).any(-1)
+        # faces under a quarter pixel are not worth a draw call; nor far wheels and far walkers' details
+        pts = px.reshape(-1, 2)[np.arange(len(boxes))[:, None, None] * 8 + FACES]  # (M, 5, 4, 2) int32 for cv2
+        q = pts * (1.0 / (1 << SHIFT))
+        pts_area = 0.5 * np.abs((q[..., 0] * np.roll(q[..., 1], -1, -1) - np.roll(q[..., 0], -1, -1) * q[..., 1]).sum(-1))
+        vis &= (pts_area > 0.25) | ~inside
+        vis[(kind == K_WHEELS) & (gk > 30.0)] = False
         # shading: ambient + sun; a little extra on the sides so box edges read; haze by distance
         nx = np.stack([cs, -cs, -sn, sn, np.zeros_like(cs)], 1)
         ny = np.stack([sn, -sn, cs, -cs, np.zeros_like(cs)], 1)
@@ -570,7 +577,6 @@ class CameraSensor:
         fcol[cab, :4] = fcol[cab, :4] * 0.2 + np.array([52, 66, 80]) * 0.8 * shade[cab, :4, None]  # glass, body roof
         fcol = fcol * (1 - hz[:, None, None]) + HAZE * hz[:, None, None]
         colors = np.clip(fcol, 0, 255).astype(np.int64).tolist()  # cv2 sets the fourth channel to 0
-        pts = np.ascontiguousarray(px[:, FACES])  # (M, 5, 4, 2)
         details = self._details(world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer)
         order = np.lexsort((np.arange(len(boxes)), group, -gk))
         last = np.r_[group[order][1:] != group[order][:-1], True]
@@ -605,9 +611,13 @@ class CameraSensor:
         """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
         z = np.maximum(pc[..., 2], NEAR)
         s = self.f * (1 << SHIFT)
-        uv = np.stack([(self.cx - 0.5) * (1 << SHIFT) + s * pc[..., 0] / z,
-                       (self.cy - 0.5) * (1 << SHIFT) + s * pc[..., 1] / z], -1)
-        return np.clip(uv, -1e7, 1e7).astype(np.int32)
+        uv = np.empty(pc.shape[:-1] + (2,))
+        np.divide(pc[..., 0], z, out=uv[..., 0])
+        np.divide(pc[..., 1], z, out=uv[..., 1])
+        uv *= s
+        uv += self._px_offset
+        np.clip(uv, -1e7, 1e7, out=uv)
+        return uv.astype(np.int32)
 
     def _details(self, world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer):
         """Windows of buildings, rear lights of vehicles and tree crowns, projected in a few numpy passes.

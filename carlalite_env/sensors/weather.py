@@ -63,6 +63,11 @@ def weather_spec(weather: str) -> WeatherSpec:
     return WEATHER_SPECS[weather]
 
 
+def _u8_map(x):
+    """A contiguous uint8 image from a float array (weights of cv2.multiply(..., scale=1/255), offsets)."""
+    return np.ascontiguousarray(np.clip(np.round(x), 0, 255)).astype(np.uint8)
+
+
 def _gradient(top, horizon, rows):
     t = np.linspace(0, 1, max(rows, 1), dtype=np.float32)[:, None, None]
     return np.asarray(top, np.float32) * (1 - t) + np.asarray(horizon, np.float32) * t
@@ -87,21 +92,26 @@ class WeatherAugmentation:
         self.ground_row = g = int(np.clip(np.floor(horizon_v) + 1, 0, H))
         gain, bias = GRADE[spec.time_of_day]
         ov = spec.overcast
-        # overcast: flatter, dimmer light; the grade as a LUT per channel
-        lum_gain = 1.0 - 0.22 * ov
-        x = np.arange(256, dtype=np.float32)
-        x = 128 + (x - 128) * (1.0 - 0.3 * ov)
-        lut = np.clip(x[:, None] * gain[None] * lum_gain + bias[None], 0, 255).astype(np.uint8)
-        self.lut = lut.reshape(256, 1, 3)
-        self.saturation = 1.0 - 0.45 * ov
+        # light: a per-channel gain and offset; overcast dims (lum_gain), flattens (contrast c about 128) and
+        # desaturates (sat) it; all as one affine colour transform:
+        # out = diag(gain * lum_gain * c) (sat I + (1 - sat) 1 luma^T) x + gain * lum_gain * 128 (1 - c) + bias
+        lum_gain, c, sat = 1.0 - 0.22 * ov, 1.0 - 0.3 * ov, 1.0 - 0.45 * ov
+        luma = np.array([0.299, 0.587, 0.114])
+        S = sat * np.eye(3) + (1 - sat) * np.outer(np.ones(3), luma)
+        A = np.diag(gain * lum_gain * c) @ S
+        b = gain * lum_gain * 128 * (1 - c) + bias
+        self.grade = np.column_stack([A, b]).astype(np.float32)
+        self.grade_identity = bool(np.allclose(self.grade, np.column_stack([np.eye(3), np.zeros(3)])))
         # sky: clean gradient -> this weather's gradient, clouds kept as deviations (fewer under overcast)
         clean = _gradient(*SKY_NOON, g)
-        clean_graded = self.lut[np.clip(clean, 0, 255).astype(np.uint8).reshape(-1, 3), 0, np.arange(3)]
-        clean_graded = clean_graded.reshape(clean.shape).astype(np.float32)
+        clean_graded = np.clip(clean @ A.T.astype(np.float32) + b.astype(np.float32), 0, 255)
         top, hor = SKY_NOON if spec.time_of_day == "noon" else SKY_SUNSET
         tgt = _gradient(top, hor, g) * (1 - ov) + _gradient(*SKY_OVERCAST, g) * ov
-        self.sky_shift = (tgt - clean_graded)  # (g, 1, 3) added to graded sky pixels
-        self.sky_keep = 1.0 - 0.5 * ov
+        shift = np.broadcast_to(tgt - clean_graded, (g, W, 3))  # added to graded sky pixels
+        self.sky_add = np.ascontiguousarray(np.clip(shift, 0, 255)).astype(np.uint8)
+        self.sky_sub = np.ascontiguousarray(np.clip(-shift, 0, 255)).astype(np.uint8)
+        self.sky_keep = 1.0 - 0.5 * ov  # overcast: clouds melt into the grey
+        self.sky_target = np.ascontiguousarray(np.broadcast_to(np.clip(tgt, 0, 255), (g, W, 3))).astype(np.uint8)
         self.identity = spec == WEATHER_SPECS["ClearNoon"]
         rows = np.arange(H, dtype=np.float32) + 0.5
         # wet ground: mirror rows about the horizon; Fresnel: strong at grazing angles (far), weak underfoot
@@ -111,18 +121,26 @@ class WeatherAugmentation:
         depth = (rows[g:] - self.horizon_v) / max(H - self.horizon_v, 1.0)  # 0 at horizon, 1 at the bottom
         self.fresnel = (0.62 * (1 - depth) ** 2 + 0.10).astype(np.float32) * self.mirror_valid
         # rain: fog peaked at the horizon, streak layers, drop layers
-        self.fog = (spec.rain * (0.06 + 0.30 * np.exp(-np.abs(rows - self.horizon_v) / (0.22 * H)))).astype(
-            np.float32)[:, None, None]
-        self.fog_col = np.array(SKY_OVERCAST[1], np.float32) * (0.75 if spec.time_of_day == "sunset" else 0.95)
+        fog = spec.rain * (0.06 + 0.30 * np.exp(-np.abs(rows - self.horizon_v) / (0.22 * H)))
+        fog_col = np.array(SKY_OVERCAST[1], np.float32) * (0.75 if spec.time_of_day == "sunset" else 0.95)
+        self.fog_keep = _u8_map(np.broadcast_to((1 - fog)[:, None, None] * 255, (H, W, 3)))  # img * keep / 255
+        self.fog_add = _u8_map(np.broadcast_to(fog[:, None, None] * fog_col, (H, W, 3)))  # + fog colour
+        b = 0.5 * spec.rain  # a slight blur: (1 - b) identity + b box 3x3, one convolution
+        self.soften = (np.full((3, 3), b / 9) + np.pad([[1 - b]], 1)).astype(np.float32)
+        # wet ground per surface value (0..255): reflection weight (times Fresnel per row) and darkening
+        resp = np.arange(256, dtype=np.float32) / 250.0
+        resp[251:] = 0  # sky
+        self.wet_w = (spec.wetness * resp * resp).astype(np.float32)
+        self.wet_dark = (1.0 - 0.38 * spec.wetness * resp).astype(np.float32)
         self.sun = spec.time_of_day == "sunset" and ov < 0.9
         if self.sun:
             yy, xx = np.mgrid[-H:H, -W:W].astype(np.float32)
             r = np.sqrt(xx ** 2 + yy ** 2)
             tint = np.array([1.0, 0.78, 0.5], np.float32) * (1 - ov)
             # the disc shows only where the sky does (buildings hide the sun); the halo is lens glare
-            self.sun_disc = (255 * np.exp(-(r / (0.045 * W)) ** 4))[..., None] * tint
-            self.glow = ((70 * np.exp(-(r / (0.10 * W)) ** 2) + 38 * np.exp(-(r / (0.40 * W)) ** 1.5))[..., None]
-                         * tint).astype(np.float32)
+            self.sun_disc = np.clip((255 * np.exp(-(r / (0.045 * W)) ** 4))[..., None] * tint, 0, 255).astype(np.uint8)
+            self.glow = np.clip((70 * np.exp(-(r / (0.10 * W)) ** 2) + 38 * np.exp(-(r / (0.40 * W)) ** 1.5))[..., None]
+                                * tint, 0, 255).astype(np.uint8)
         if spec.rain > 0:
             rng = np.random.default_rng(self.seed)
             self.wind = float(rng.uniform(-0.35, 0.35))  # streak slant dx/dy
@@ -144,7 +162,7 @@ class WeatherAugmentation:
                     p0 = (int((xi + ox) * 16), int((yi + oy) * 16))
                     p1 = (int((xi + ox + self.wind * li) * 16), int((yi + oy + li) * 16))
                     cv2.line(layer, p0, p1, int(vi), 1, cv2.LINE_AA, 4)
-        return layer, speed
+        return np.tile(layer, (2, 2)), speed
 
     def _drop_layer(self, epoch):
         if epoch not in self._drops:
@@ -153,8 +171,9 @@ class WeatherAugmentation:
             for _ in range(int(rng.integers(3, 8) + 10 * self.spec.rain)):
                 c = (int(rng.uniform(0, self.W)), int(rng.uniform(0, self.H)))
                 cv2.circle(a, c, int(rng.uniform(2.5, 8.0)), float(rng.uniform(0.6, 0.95)), -1, cv2.LINE_AA)
-            a = cv2.GaussianBlur(a, (0, 0), 1.2)
-            self._drops = {epoch: a[..., None]}
+            a = cv2.GaussianBlur(a, (0, 0), 1.2)[..., None]
+            # a drop shows the scene blurred and a little brighter (it gathers light)
+            self._drops = {epoch: (_u8_map(np.repeat(a, 3, -1) * 255 * 1.08), _u8_map(np.repeat(1 - a, 3, -1) * 255))}
         return self._drops[epoch]
 
     # ----------------------------------------------------------------------- apply
@@ -163,60 +182,57 @@ class WeatherAugmentation:
             raise ValueError(f"frame shape {rgb.shape}; this weather was built for {(self.H, self.W, 3)}")
         if self.identity:
             return np.ascontiguousarray(rgb)
-        spec, g = self.spec, self.ground_row
+        spec, g, H, W = self.spec, self.ground_row, self.H, self.W
         if surface is None:
-            surface = np.zeros((self.H, self.W), np.uint8)
+            surface = np.zeros((H, W), np.uint8)
             surface[:g] = 255
             surface[g:] = 175
-        img = cv2.LUT(np.ascontiguousarray(rgb), self.lut).astype(np.float32)
-        if self.saturation < 1.0:
-            grey = img.mean(-1, keepdims=True)
-            img = grey + (img - grey) * self.saturation
-        # sky
-        sky = (surface[:g] == 255)[..., None]
-        s = img[:g]
-        base = self.sky_shift + s
-        if self.sky_keep < 1.0:  # clouds fade into the overcast
-            mean_row = s.mean(1, keepdims=True)
-            base = self.sky_shift + mean_row + (s - mean_row) * self.sky_keep
-        np.copyto(s, base, where=sky)
-        # sun glare (before the wet ground so that the road mirrors it)
+        # light: the colour grade (one affine transform)
+        img = np.ascontiguousarray(rgb)
+        img = img.copy() if self.grade_identity else cv2.transform(img, self.grade)
+        # sky: this weather's gradient, clouds kept as deviations from the clean one
+        sky = np.ascontiguousarray(surface[:g] == 255).view(np.uint8)
+        top = img[:g]
+        new = cv2.subtract(cv2.add(top, self.sky_add), self.sky_sub)
+        if self.sky_keep < 1.0:
+            new = cv2.addWeighted(new, self.sky_keep, self.sky_target, 1.0 - self.sky_keep, 0.0)
+        cv2.copyTo(new, sky, top)
+        # low sun: its disc where the sky shows, its glare everywhere (before the wet road mirrors it)
         if self.sun:
             rel = float((SUN_AZIMUTH - yaw + np.pi) % (2 * np.pi) - np.pi)
             if abs(rel) < np.radians(75):
-                u = self.W / 2 - self.f * np.tan(rel)
+                u = W / 2 - self.f * np.tan(rel)
                 v = self.horizon_v - self.f * np.tan(SUN_ELEVATION)
-                x0, y0 = int(round(self.W - u)), int(round(self.H - v))
-                if 0 <= x0 <= self.W and 0 <= y0 <= self.H:
-                    img += self.glow[y0:y0 + self.H, x0:x0 + self.W]
-                    img[:g] += self.sun_disc[y0:y0 + g, x0:x0 + self.W] * sky
-        # wet ground
-        if spec.wetness > 0 and g < self.H:
-            resp = surface[g:].astype(np.float32)
-            resp[resp > 250] = 0
-            resp = (resp / 250.0)[..., None]
-            ground = img[g:]
-            refl = img[self.mirror_src]
-            refl = cv2.blur(refl, (3, 7) if spec.rain else (1, 5)) if g > 1 else refl
-            w = spec.wetness * resp * resp * self.fresnel[:, None, None]
-            dark = 1.0 - 0.38 * spec.wetness * resp
-            img[g:] = ground * dark * (1 - w) + refl * w
-        # rain
+                x0, y0 = int(round(W - u)), int(round(H - v))
+                if 0 <= x0 <= W and 0 <= y0 <= H:
+                    cv2.add(top, self.sun_disc[y0:y0 + g, x0:x0 + W], top, mask=sky)
+                    cv2.add(img, self.glow[y0:y0 + H, x0:x0 + W], img)
+        # wet ground: darker, and mirroring the frame about the horizon, strongest far away (Fresnel)
+        if spec.wetness > 0 and 0 < g < H:
+            surf = surface[g:]
+            w = self.wet_w[surf] * self.fresnel[:, None]
+            keep = self.wet_dark[surf] * (1.0 - w)
+            refl = cv2.blur(img[self.mirror_src], (3, 7) if spec.rain else (1, 5))
+            kw = cv2.cvtColor((keep * 255 + 0.5).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+            ww = cv2.cvtColor((w * 255 + 0.5).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+            img[g:] = cv2.add(cv2.multiply(img[g:], kw, scale=1 / 255), cv2.multiply(refl, ww, scale=1 / 255))
+        # rain: fog towards the horizon, a slight blur, drops on the lens, falling streaks
         if spec.rain > 0:
-            img = img * (1 - self.fog) + self.fog_col * self.fog
-            blur = cv2.blur(img, (3, 3))
-            img = img * (1 - 0.5 * spec.rain) + blur * (0.5 * spec.rain)
-            drops = self._drop_layer(int(step) // DROP_EPOCH)
-            heavy = cv2.blur(img, (9, 9)) * 1.08 + 6
-            img = img * (1 - drops) + heavy * drops
-            for layer, speed in self.layers:
-                P = layer.shape[0]
+            img = cv2.add(cv2.multiply(img, self.fog_keep, scale=1 / 255), self.fog_add)
+            img = cv2.filter2D(img, -1, self.soften)
+            a, a_inv = self._drop_layer(int(step) // DROP_EPOCH)
+            small = cv2.resize(img, (W // 6, H // 6), interpolation=cv2.INTER_AREA)
+            heavy = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+            img = cv2.add(cv2.multiply(img, a_inv, scale=1 / 255), cv2.multiply(heavy, a, scale=1 / 255))
+            streaks = None
+            for layer, speed in self.layers:  # tiled 2 x 2: a shifted window is a view, no copy
+                P = layer.shape[0] // 2
                 oy = int(round(step * speed)) % P
-                ox = int(round(step * speed * self.wind)) % self.W
-                rows = (np.arange(self.H) - oy) % P
-                cols = (np.arange(self.W) - ox) % self.W
-                img += layer[rows][:, cols][..., None].astype(np.float32)
-        return np.clip(img, 0, 255).astype(np.uint8)
+                ox = int(round(step * speed * self.wind)) % W
+                sl = layer[P - oy:P - oy + H, W - ox:2 * W - ox]
+                streaks = sl if streaks is None else cv2.add(streaks, sl)
+            img = cv2.add(img, cv2.cvtColor(streaks, cv2.COLOR_GRAY2RGB))
+        return img
 
 
 @functools.lru_cache(maxsize=16)
