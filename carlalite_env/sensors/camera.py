@@ -98,6 +98,10 @@ def ground_texture(town: Town, ppm: float = GROUND_PPM):
             cv2.polylines(cls, [P(town.walk.points(i))], False, 1, max(int(round(sw * ppm)), 1), cv2.LINE_8, sh)
     for pts in town.lane_pts:
         cv2.polylines(cls, [P(pts)], False, 2, max(int(round((town.lane_width + 0.3) * ppm)), 1), cv2.LINE_8, sh)
+    for conns in town.connectors_at.values():  # a junction is paved between its connectors, corner to corner
+        if len(conns) >= 2:
+            hull = cv2.convexHull(P(np.concatenate([town.lane_pts[c] for c in conns])))
+            cv2.fillConvexPoly(cls, hull, 2, cv2.LINE_8, sh)
     kerb_px = max(int(round(0.25 * ppm)), 1)
     w = town.lane_width
     edges = []  # (polyline, kind): lane markings, drawn after the kerbs
