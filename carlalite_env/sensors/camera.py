@@ -335,6 +335,8 @@ class CameraSensor:
         self.f = (W / 2) / np.tan(np.radians(self.fov_deg) / 2)
         self.cx, self.cy = W / 2, H / 2
         self.K = np.array([[self.f, 0, self.cx], [0, self.f, self.cy], [0, 0, 1.0]])
+        self._tan_h = (W / 2) / self.f
+        self._sec_h = float(np.sqrt(1 + self._tan_h ** 2))
         self._px_offset = np.array([self.cx - 0.5, self.cy - 0.5]) * (1 << SHIFT)  # cv2: pixel centres at i
         # horizon (no roll): the row where rays are level; rows below it see the ground
         self.horizon_v = self.cy + self.f * np.tan(self.pitch)
@@ -466,14 +468,23 @@ class CameraSensor:
             g = out[hz, :, :3].astype(np.float32)
             out[hz, :, :3] = (g * (1 - a) + HAZE.astype(np.float32) * a).astype(np.uint8)
 
+    def _in_view(self, xy, max_d, radius):
+        """Indices of ground positions (N, 2) whose disc of radius [m] may show: within max_d, inside the
+        horizontal field of view (the camera's yaw is the ego heading; pitch does not change it)."""
+        d = xy - self._cam_xy
+        fwd = d @ self._cam_fwd
+        lat = d @ np.array([self._cam_fwd[1], -self._cam_fwd[0]])
+        ok = (fwd > -radius) & (fwd * fwd + lat * lat < (max_d + radius) ** 2)
+        ok &= np.abs(lat) < fwd * self._tan_h + radius * self._sec_h
+        return np.flatnonzero(ok)
+
     def _dynamic_boxes(self, world):
         """Vehicles (wheels, body, cabin) and walkers (legs, torso, head) near the camera, as boxes.
 
         Returns boxes (N, 7), colour (N, 3), kind (N,), owner (N,): the vehicle index, or 100000 + walker index."""
         tr, wk = world.traffic, world.walkers
-        p = world.ego.position
-        iv = np.flatnonzero(np.sum((tr.xy - p) ** 2, 1) < (MAX_DISTANCE + 5) ** 2) if tr.n else np.zeros(0, np.int64)
-        iw = np.flatnonzero(np.sum((wk.xy - p) ** 2, 1) < (0.7 * MAX_DISTANCE) ** 2) if wk.n else np.zeros(0, np.int64)
+        iv = self._in_view(tr.xy, MAX_DISTANCE, 3.5) if tr.n else np.zeros(0, np.int64)
+        iw = self._in_view(wk.xy, 0.7 * MAX_DISTANCE, 1.0) if wk.n else np.zeros(0, np.int64)
         nv, nw = len(iv), len(iw)
         boxes = np.empty((3 * (nv + nw), 7))
         color = np.empty((3 * (nv + nw), 3))
@@ -512,6 +523,7 @@ class CameraSensor:
         H, W = self.height, self.width
         c, R = self.pose(world)
         yaw = float(world.ego.heading)
+        self._cam_xy, self._cam_fwd = c[:2], np.array([np.cos(yaw), np.sin(yaw)])
         out = np.empty((H, W, 4), np.uint8)
         if self.ground_row > 0:
             out[:self.ground_row] = self._sky(yaw)
