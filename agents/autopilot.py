@@ -29,13 +29,14 @@ class Autopilot:
     def act(self, obs=None) -> np.ndarray:
         w = self.world
         r, p, h, v = w.route, w.ego.position, w.ego.heading, w.ego.speed
-        # lateral: pure pursuit on the route polyline
-        look = max(4.0, 0.9 * v + 3.0)
+        # lateral: pure pursuit on the route polyline; the yaw rate of highway-env's bicycle model is
+        # ~ v * delta / LENGTH, hence the effective wheelbase EGO_LENGTH
+        look = max(2.5, 0.4 * v + 1.5)  # short enough not to cut corners into the next lane
         k = min(w.k + int(look / DS), r.n - 1)
         d = r.xy[k] - p
         alpha = float(wrap_angle(np.arctan2(d[1], d[0]) - h))
         ld = max(float(np.hypot(*d)), 1.0)
-        delta = np.arctan(2.0 * EGO_LENGTH * np.sin(alpha) / ld)  # yaw rate ~ v * delta / LENGTH
+        delta = np.arctan(2.0 * EGO_LENGTH * np.sin(alpha) / ld)
         steer = float(np.clip(-delta / MAX_STEER, -1, 1))
         # longitudinal: free-road speed from the limit and the curvature ahead
         limit = w.town.lane_speed_limit[r.lane[w.k]]

@@ -30,6 +30,7 @@ CONTROLS = ("signal", "stop", "none")
 RASTER_RES = 0.5  # [m/px] lookup rasters (lane id, drivable, static obstacles)
 CROSSWALK_DEPTH = 3.0  # [m] along the road
 STOPLINE_BACK = 1.0  # [m] stop line this far before a crosswalk (or the junction entry where there is none)
+CONFLICT_M = 2.8  # [m] connectors whose centre lines come closer than this conflict (two 2 m cars + margin)
 
 
 @dataclass
@@ -277,7 +278,7 @@ class Town:
                         hit = True
                     else:
                         d = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
-                        hit = bool(d.min() < 2.2)
+                        hit = bool(d.min() < CONFLICT_M)
                     if hit:
                         ca, cb = self.connector_of_lane[a], self.connector_of_lane[b]
                         self.conflict[ca, cb] = self.conflict[cb, ca] = True
@@ -383,7 +384,10 @@ class Town:
                     if d < bd:
                         best, bd = v2, d
             if best is not None and bd < 40 and not any({v, best} == set(e) for e in seg_ends):
-                segs.append(resample(np.stack([vert_xy[v], vert_xy[best]]), DS))
+                pts = resample(np.stack([vert_xy[v], vert_xy[best]]), DS)
+                if self._crosses_lanes(pts):
+                    continue  # a corner path must stay off the carriageway (zebras are the crossings)
+                segs.append(pts)
                 seg_kind.append("corner"), seg_ends.append((v, best))
         self.walk = PolylineSet(segs)
         self.walk_kind = np.array(seg_kind)
@@ -397,6 +401,15 @@ class Town:
         for ci, cr in enumerate(self.crossings):
             self.crossing_of_segment[cr.segment] = ci
         self.total_sidewalk_km = float(self.walk.length[self.walk_kind == "sidewalk"].sum() / 1000.0)
+
+    def _crosses_lanes(self, pts, clearance=1.0):
+        """Whether a walker path comes within lane_width/2 + clearance of any lane centre line."""
+        allp = np.concatenate(self.lane_pts)
+        near = allp[np.sum((allp - pts.mean(0)) ** 2, 1) < (np.linalg.norm(pts[-1] - pts[0]) + 10) ** 2]
+        if not len(near):
+            return False
+        d = np.sqrt(np.min(np.sum((pts[:, None, :] - near[None, :, :]) ** 2, -1)))
+        return bool(d < self.lane_width / 2 + clearance)
 
     # ---------------------------------------------------------------- lights
     def _build_lights(self):

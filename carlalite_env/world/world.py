@@ -26,7 +26,7 @@ DT = 0.1  # [s] control period (10 Hz, as Roach and the Leaderboard agents)
 ACC_THROTTLE = 3.0  # [m/s2] at full throttle
 ACC_BRAKE = 8.0  # [m/s2] at full brake
 DRAG_CONST, DRAG_QUAD = 0.15, 0.0012  # [m/s2], [1/m]: rolling resistance and air drag
-MAX_STEER = 0.6  # [rad] front-wheel angle at |steer| = 1
+MAX_STEER = np.pi / 3  # [rad] front-wheel angle at |steer| = 1 (highway-env ControlledVehicle.MAX_STEERING_ANGLE)
 EGO_LENGTH, EGO_WIDTH = Vehicle.LENGTH, Vehicle.WIDTH  # [m]
 STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard RunningStopTest)
 STOP_ZONE_M = 6.0  # [m] before the stop line where the front bumper must come to a stop
@@ -106,7 +106,7 @@ class World:
         light_state = self.lights.update(self.time)
         self._localise(float(np.linalg.norm(self.ego.position - p0)))
         bl, bs = self.walkers.crossing_occupancy()
-        ego_c = int(t.connector_of_lane[self.ego_lane]) if self.ego_lane >= 0 else -1
+        ego_c = self._ego_connector()
         self.traffic.step(DT, light_state, bl, bs, ego=dict(lane=self.ego_lane, s=self.ego_s, v=self.ego.speed,
                                                             length=EGO_LENGTH, connector=ego_c,
                                                             xy=self.ego.position))
@@ -151,6 +151,22 @@ class World:
         if not on_lane:  # sidewalk, verge or the opposite lane: Leaderboard OutsideRouteLanesTest
             self.stats.off_lane_m += moved
         self.on_lane = on_lane
+
+    def _ego_connector(self) -> int:
+        """The junction connector the ego occupies, or is about to enter (NPCs treat it as taken).
+
+        A driver close to a junction entry has committed to it: NPCs must not be cleared into conflicting
+        paths then, or both enter at once."""
+        t, r = self.town, self.route
+        if self.ego_lane >= 0 and t.lane_is_connector[self.ego_lane]:
+            return int(t.connector_of_lane[self.ego_lane])
+        if self.route_dist > 2.0:
+            return -1
+        v = self.ego.speed
+        reach = max(6.0, v * v / 6.0 + 3.0)
+        end = min(self.k + int(reach / 0.5), r.n)
+        ahead = np.flatnonzero(t.lane_is_connector[r.lane[self.k:end]])
+        return int(t.connector_of_lane[r.lane[self.k + ahead[0]]]) if len(ahead) and v > 0.3 else -1
 
     # -------------------------------------------------------- infractions
     def ego_corners(self):
