@@ -550,10 +550,11 @@ class Town:
             cv2.fillConvexPoly(self.raster_static, self.to_px(box_corners(b[0], b[1], b[2], b[3], b[4])), 1)
 
     def lookup(self, raster, xy):
-        px = self.to_px(xy)
-        c = np.clip(px[..., 0], 0, self.raster_shape[1] - 1)
-        r = np.clip(px[..., 1], 0, self.raster_shape[0] - 1)
-        return raster[r, c]
+        """Raster values at world points (nearest pixel; points outside the raster read its border)."""
+        xy = np.asarray(xy, float)
+        c = ((xy[..., 0] - self.raster_origin[0]) * (1 / RASTER_RES) + 0.5).astype(np.int64)
+        r = ((self.raster_origin[1] - xy[..., 1]) * (1 / RASTER_RES) + 0.5).astype(np.int64)
+        return raster[np.clip(r, 0, self.raster_shape[0] - 1), np.clip(c, 0, self.raster_shape[1] - 1)]
 
     # --------------------------------------------------------------- helpers
     @functools.cached_property

@@ -82,6 +82,7 @@ class Traffic:
         self.occ = np.zeros(len(t.connector_ids), np.int64)  # vehicles on or cleared for each connector
         self.accel = np.zeros(self.n)
         self.distance_m = 0.0  # [m] driven by all NPCs this episode (collision rates per NPC-km)
+        self.rear_end_pairs: set = set()
         self.update_pose()
 
     def add_vehicle(self, lane: int, s: float, v: float = 0.0, v0: float | None = None, length: float = 4.5,
@@ -128,6 +129,7 @@ class Traffic:
         t = self.town
         n = self.n
         if n == 0:
+            self.rear_end_pairs = set()
             return
         lane_len = t.lane_length
         # ---- leaders: sort everyone (NPCs + ego) by lane then arc length
@@ -180,6 +182,10 @@ class Traffic:
         idx_no = np.flatnonzero(no)
         gap[idx_no[closer]] = g3[closer]
         dv[idx_no[closer]] = v[no][closer] - vv[jk[closer]]
+        # touching the same-lane leader already: a rear-end contact (reported by the world as NPC-NPC)
+        touch = np.flatnonzero(has & (gap < 0.0))
+        self.rear_end_pairs = {(int(min(i, leader[i])), int(max(i, leader[i]))) for i in touch
+                               if leader[i] < n}
         far = gap > LOOKAHEAD
         gap[far], dv[far] = np.inf, 0.0
 

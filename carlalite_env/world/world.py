@@ -175,12 +175,12 @@ class World:
     def _check_collisions(self):
         t, tr, wk = self.town, self.traffic, self.walkers
         p, h = self.ego.position, self.ego.heading
+        corners = self.ego_corners()
         hit_v = set()
         if tr.n:
-            near = np.flatnonzero(np.sum((tr.xy - p) ** 2, axis=1) < 7.0 ** 2)
+            near = np.flatnonzero(np.sum((tr.xy - p) ** 2, axis=1) < 6.0 ** 2)  # broad phase: bounding discs
             if len(near):
-                ec = np.repeat(self.ego_corners()[None], len(near), 0)
-                hit = obb_overlap(ec, tr.corners(near))
+                hit = obb_overlap(np.broadcast_to(corners, (len(near), 4, 2)), tr.corners(near))
                 hit_v = set(near[hit].tolist())
         for i in hit_v - self._contact_vehicle:
             self.stats.add("collisions_vehicle", self.time, actor=int(i))
@@ -190,7 +190,7 @@ class World:
         self._contact_vehicle = hit_v
         hit_w = set()
         if wk.n:
-            near = np.flatnonzero(np.sum((wk.xy - p) ** 2, axis=1) < 5.0 ** 2)
+            near = np.flatnonzero(np.sum((wk.xy - p) ** 2, axis=1) < 4.0 ** 2)
             if len(near):
                 inside = points_in_box(wk.xy[near], p[0], p[1], h, EGO_LENGTH, EGO_WIDTH, WALKER_RADIUS)
                 hit_w = set(near[inside].tolist())
@@ -199,9 +199,8 @@ class World:
             self.events.append("collisions_pedestrian")
             self.ego.speed = 0.0
         self._contact_walker = hit_w
-        c = self.ego_corners()
-        probe = np.concatenate([c, 0.5 * (c + np.roll(c, 1, 0))])
-        hit_s = bool(np.any(t.lookup(t.raster_static, probe)))
+        probe = np.concatenate([corners, 0.5 * (corners + corners[[3, 0, 1, 2]])])  # corners and edge midpoints
+        hit_s = bool(t.lookup(t.raster_static, probe).any())
         if hit_s and not self._contact_static:
             self.stats.add("collisions_layout", self.time)
             self.events.append("collisions_layout")
@@ -214,18 +213,22 @@ class World:
         if not len(t.stopline_lane):
             return
         p1 = self.ego.position
-        d = np.stack([np.cos(t.stopline_heading), np.sin(t.stopline_heading)], 1)
-        a0 = np.sum((p0 - t.stopline_xy) * d, 1)
-        a1 = np.sum((p1 - t.stopline_xy) * d, 1)
-        lat = np.abs((p1 - t.stopline_xy)[:, 0] * d[:, 1] - (p1 - t.stopline_xy)[:, 1] * d[:, 0])
+        near = np.flatnonzero(np.sum((t.stopline_xy - p1) ** 2, 1) < 12.0 ** 2)
+        if not len(near):
+            return
+        xy, hd = t.stopline_xy[near], t.stopline_heading[near]
+        d = np.stack([np.cos(hd), np.sin(hd)], 1)
+        a0 = np.sum((p0 - xy) * d, 1)
+        a1 = np.sum((p1 - xy) * d, 1)
+        lat = np.abs((p1 - xy)[:, 0] * d[:, 1] - (p1 - xy)[:, 1] * d[:, 0])
         inside = lat < t.lane_width / 2 + 0.3
-        heading_ok = np.abs(wrap_angle(self.ego.heading - t.stopline_heading)) < np.pi / 2
+        heading_ok = np.abs(wrap_angle(self.ego.heading - hd)) < np.pi / 2
         # a full stop with the front bumper in the zone before a stop sign
         front = a1 + 0.5 * EGO_LENGTH
-        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (front <= 1.0) & t.stopline_is_stop
+        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (front <= 1.0) & t.stopline_is_stop[near]
         if self.ego.speed < STOP_SPEED:
-            self.stop_done |= zone
-        crossed = np.flatnonzero((a0 < 0) & (a1 >= 0) & inside & heading_ok)
+            self.stop_done[near[zone]] = True
+        crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]
         for j in crossed:
             lane = t.stopline_lane[j]
             if t.stopline_is_stop[j]:
@@ -240,26 +243,24 @@ class World:
                     self.events.append("red_light")
 
     def _check_npc_collisions(self):
-        """NPC-NPC contacts (a sanity check of the traffic model): vehicles near junctions, pairwise."""
+        """NPC-NPC contacts (a sanity check of the traffic model): in junctions pairwise, elsewhere rear-ends."""
         tr, t = self.traffic, self.town
         if tr.n < 2:
             return
-        near_j = t.lane_is_connector[tr.lane] | (tr.s < 6.0) | (t.lane_length[tr.lane] - tr.s < 6.0)
-        idx = np.flatnonzero(near_j)
+        on_conn = np.flatnonzero(t.lane_is_connector[tr.lane])
         pairs = set()
-        if len(idx) >= 2:
-            xy = tr.xy[idx]
-            d2 = np.sum((xy[:, None] - xy[None]) ** 2, -1)
-            a, b = np.nonzero(np.triu(d2 < 6.0 ** 2, 1))
+        if len(on_conn):
+            near_end = np.flatnonzero(t.lane_is_connector[tr.lane] | (tr.s < 6.0)
+                                      | (t.lane_length[tr.lane] - tr.s < 6.0))
+            d2 = np.sum((tr.xy[on_conn, None] - tr.xy[None, near_end]) ** 2, -1)
+            a, b = np.nonzero(d2 < 6.0 ** 2)
+            a, b = on_conn[a], near_end[b]
+            keep = a != b
+            a, b = a[keep], b[keep]
             if len(a):
-                hit = obb_overlap(tr.corners(idx[a]), tr.corners(idx[b]))
-                pairs = {(int(idx[i]), int(idx[j])) for i, j in zip(a[hit], b[hit])}
-        # rear-end contacts anywhere: negative gap on the same lane
-        order = np.lexsort((tr.s, tr.lane))
-        sl, ss = tr.lane[order], tr.s[order]
-        gap = ss[1:] - ss[:-1] - 0.5 * (tr.length[order][1:] + tr.length[order][:-1])
-        bad = np.flatnonzero((sl[1:] == sl[:-1]) & (gap < 0))
-        pairs |= {(int(min(order[i], order[i + 1])), int(max(order[i], order[i + 1]))) for i in bad}
+                hit = obb_overlap(tr.corners(a), tr.corners(b))
+                pairs = {(int(min(i, j)), int(max(i, j))) for i, j in zip(a[hit], b[hit])}
+        pairs |= tr.rear_end_pairs
         self.npc_collisions += len(pairs - self._npc_contacts)
         self._npc_contacts = pairs
 
