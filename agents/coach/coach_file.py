@@ -170,12 +170,12 @@ def load_coach_file(path: Union[str, Path], *, device: Union[str, th.device] = "
         policy = build_policy(config, device="cpu")
     except (KeyError, TypeError) as err:
         raise ValueError(f"{path}: bad coach config: {err!r}") from err
-    _check_state_dict(policy, state, path)
+    check_state_dict(policy, state, path)
     policy.load_state_dict(state)
     return policy.to(device)
 
 
-def _check_state_dict(policy: nn.Module, state: Any, path: Path) -> None:
+def check_state_dict(policy: nn.Module, state: Any, path: Path) -> None:
     if not isinstance(state, dict) or not all(isinstance(v, th.Tensor) for v in state.values()):
         raise ValueError(f"{path}: {WEIGHTS_NAME} must map parameter names to tensors")
     expected = policy.state_dict()

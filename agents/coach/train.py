@@ -30,6 +30,7 @@ import os
 import re
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
@@ -42,7 +43,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 from tqdm import tqdm
 
-from agents.coach.coach_file import save_coach_file
+from agents.coach.coach_file import check_state_dict, load_coach_file, save_coach_file
 from agents.coach.policy import DIST_TYPES, CoachPolicy
 
 # The coach only ever trains on the train towns/routes/weathers (REFERENCE §1); test conditions stay unseen.
@@ -80,6 +81,7 @@ class TrainOptions:
     export: str = ""  # if set, write the safe coach file here when training ends
     progress: bool = True  # tqdm progress bar
     train_threads: int = 1  # torch threads for the PPO update (collection always uses 1); 2 helps only on idle cores
+    init_from: str = ""  # fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc.py's, or a state-dict .pth)
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
@@ -204,6 +206,8 @@ class ProgressAndSpeed(BaseCallback):
         for info in self.locals.get("infos", []):
             for name, value in info.get("reward_terms", {}).items():
                 self.logger.record_mean(f"reward_terms/{name}", float(value))
+            if "episode" in info and "route_completion" in info.get("metrics", {}):  # an episode ended (Monitor)
+                self.logger.record_mean("rollout/route_completion", float(info["metrics"]["route_completion"]))
         return True
 
     def _on_rollout_end(self) -> None:
@@ -263,6 +267,9 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
             if options.resume:
                 print(f"no checkpoint in {out / 'checkpoints'}; starting fresh")
             model = new_model(options, venv, out)
+            if options.init_from:
+                load_policy_weights(model.policy, options.init_from)
+                print(f"policy initialised from {options.init_from}")
             _write_json(out / "options.json", dataclasses.asdict(options))
         checkpoint = CheckpointAtUpdate(out=out, every=options.checkpoint_every, keep=options.keep_checkpoints)
         progress = ProgressAndSpeed(total_steps=options.total_steps, show_bar=options.progress)
@@ -284,6 +291,24 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         return model
     finally:
         venv.close()
+
+
+def load_policy_weights(policy: CoachPolicy, path: str) -> None:
+    """Load a coach file's (or a plain state-dict file's) weights into ``policy``; shapes must match exactly.
+
+    The warm start of PPO fine-tuning (``--init-from``): e.g. the behaviour-cloned coach of ``agents/coach/bc.py``.
+    Only weights are read (no optimiser state, no hyper-parameters): those come from ``TrainOptions``.
+    """
+    path = Path(path)
+    if zipfile.is_zipfile(path) and "config.json" in zipfile.ZipFile(path).namelist():  # torch.save writes zips too
+        source = load_coach_file(path)
+        if source.dist_type != policy.dist_type:
+            raise ValueError(f"{path} holds a {source.dist_type} coach, this run trains dist_type={policy.dist_type!r}")
+        state = source.state_dict()
+    else:
+        state = th.load(path, map_location="cpu", weights_only=True)
+    check_state_dict(policy, state, path)
+    policy.load_state_dict(state)
 
 
 def export_checkpoint(checkpoint: str, path: str) -> Path:

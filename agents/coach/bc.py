@@ -1,0 +1,379 @@
+"""Behaviour-cloning warm start of the coach from the privileged autopilot (DART-style demonstrations).
+
+A departure from Roach, which is RL-only (10M PPO steps, ~3.4 GPU-days): on a shared 2-core CPU, plain PPO
+from scratch runs at ~30-40 env steps/s, i.e. ~100-150k steps/hour, far too few to learn to drive. So the
+coach is first cloned from ``agents/autopilot.py`` (the rule-based privileged expert) and then fine-tuned
+with PPO (``agents/coach/train.py --init-from``).
+
+    python -m agents.coach.bc collect --out runs/coach_bc        # demos on the TRAIN split, 2 workers
+    python -m agents.coach.bc fit --out runs/coach_bc            # -> runs/coach_bc/bc_coach.zip + bc_log.csv
+
+Demonstrations (DART, Laskey et al. 2017): the env executes the autopilot's action plus Gaussian noise, the
+label is the clean autopilot action at the visited state, so the data holds the expert's recoveries from the
+small drifts the noise causes. Each episode is one shard in ``OUT/data/``: memory-mapped ``.npy`` arrays
+(``bev`` uint8 (T, 15, 96, 96), ``measurements`` (T, 8), ``actions`` (T, 2) clean labels, ``returns`` (T,)
+discounted Roach returns), written to a temporary folder and renamed, so a killed run leaves only whole
+shards; ``collect`` skips shards already there (resumable).
+
+Fit: the policy's actor maximises the Beta log-likelihood of the label (clipped to [-0.98, 0.98], where the
+unimodal Beta's density stays finite) plus ``mode_coef`` x MSE between the Beta mode (the deterministic
+action) and the label; the value head is regressed on the discounted returns from *detached* features, so
+the critic PPO starts with is sensible without its large regression gradients reshaping the actor's features.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from agents.coach.coach_file import save_coach_file
+from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
+
+DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
+LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
+SHARD_ARRAYS = ("bev", "measurements", "actions", "returns")
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One demonstration episode, validated on construction.
+
+    bev: (T, C, H, W) uint8 privileged BEV; measurements: (T, M) float32; actions: (T, 2) float32 clean
+    autopilot labels (acc, steer) in [-1, 1]; returns: (T,) float32 discounted returns of the env reward.
+    """
+
+    bev: np.ndarray
+    measurements: np.ndarray
+    actions: np.ndarray
+    returns: np.ndarray
+
+    def __post_init__(self):
+        n = len(self.bev)
+        if self.bev.ndim != 4 or self.bev.dtype != np.uint8:
+            raise ValueError(f"bev must be (T, C, H, W) uint8, got {self.bev.shape} {self.bev.dtype}")
+        for name, ndim in (("measurements", 2), ("actions", 2), ("returns", 1)):
+            arr = getattr(self, name)
+            if arr.ndim != ndim or len(arr) != n:
+                raise ValueError(f"{name} must have {ndim} dims and {n} rows, got {arr.shape}")
+        if self.actions.shape[1] != 2 or np.abs(self.actions).max(initial=0) > 1.0:
+            raise ValueError("actions must be (T, 2) in [-1, 1]")
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = r_t + gamma G_{t+1}, G_T = 0 (a route's end is terminal; a rare timeout is treated alike)."""
+    out = np.zeros(len(rewards), np.float64)
+    g = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        g = rewards[t] + gamma * g
+        out[t] = g
+    return out.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------- collect
+
+@dataclass
+class CollectOptions:
+    """Options of ``collect`` (``python -m agents.coach.bc collect --help``)."""
+
+    out: str = "runs/coach_bc"  # run folder; shards go to OUT/data/
+    episodes_per_route: int = 1  # demo episodes per train route (50 routes, ~1600 frames each at busy traffic)
+    max_frames: int = 90_000  # stop scheduling episodes once this many frames are expected (~138 KB each)
+    noise_std: float = 0.1  # DART: std of the Gaussian noise added to the executed (acc, steer); labels stay clean
+    gamma: float = 0.99  # discount of the stored returns (PPO's)
+    seed: int = 0  # episode i of route r is reset with seed + 1000 * i + route index
+    workers: int = 2  # parallel episode processes (one per core)
+
+
+def _collect_episode(job) -> Dict:
+    route, seed, noise_std, gamma, out_dir = job
+    shard = Path(out_dir) / f"{route}_seed{seed}"
+    if shard.is_dir():
+        return {"shard": shard.name, "frames": len(np.load(shard / "actions.npy", mmap_mode="r")), "skipped": True}
+    from agents.autopilot import Autopilot
+    from carlalite_env.env import LeaderboardLiteEnv
+
+    env = LeaderboardLiteEnv(**DEMO_ENV_KWARGS)
+    expert = Autopilot(env)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed, options={"route": route})
+    bev, meas, actions, rewards = [], [], [], []
+    t0 = time.perf_counter()
+    while True:
+        label = expert.act(obs)
+        executed = np.clip(label + rng.normal(0.0, noise_std, 2), -1.0, 1.0) if noise_std > 0 else label
+        bev.append(obs["bev"])
+        meas.append(obs["measurements"])
+        actions.append(label)
+        obs, reward, term, trunc, info = env.step(executed)
+        rewards.append(reward)
+        if term or trunc:
+            break
+    demo = Demonstration(bev=np.stack(bev), measurements=np.stack(meas).astype(np.float32),
+                         actions=np.stack(actions).astype(np.float32),
+                         returns=discounted_returns(np.asarray(rewards), gamma))
+    write_shard(demo, shard)
+    m = info["metrics"]
+    return {"shard": shard.name, "frames": len(demo.actions), "route_completion": m["route_completion"],
+            "driving_score": m["driving_score"], "termination": info["termination"], "return": float(np.sum(rewards)),
+            "steps_per_s": len(demo.actions) / (time.perf_counter() - t0), "skipped": False}
+
+
+def write_shard(demo: Demonstration, shard: Path) -> Path:
+    """Write ``demo`` as .npy files in the folder ``shard``, atomically (temporary folder + rename)."""
+    shard.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=shard.name + ".", suffix=".tmp", dir=shard.parent))
+    try:
+        for name in SHARD_ARRAYS:
+            arr = getattr(demo, name)
+            mm = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=arr.dtype, shape=arr.shape)
+            mm[:] = arr
+            mm.flush()
+            del mm
+        os.replace(tmp, shard)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return shard
+
+
+def collect(options: CollectOptions) -> List[Dict]:
+    """Drive every TRAIN route with the noisy autopilot; one shard per episode in OUT/data/."""
+    import carlalite_env
+
+    data = Path(options.out) / "data"
+    routes = carlalite_env.list_routes("train")
+    jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.gamma, str(data))
+            for i in range(options.episodes_per_route) for j, r in enumerate(routes)]
+    jobs = jobs[: max(1, int(np.ceil(options.max_frames / 1600)))]  # ~1600 frames per busy train route
+    _write_json(Path(options.out) / "collect_options.json", dataclasses.asdict(options))
+    rows, frames, t0 = [], 0, time.time()
+    with mp.get_context("spawn").Pool(options.workers) as pool:
+        for i, row in enumerate(pool.imap_unordered(_collect_episode, jobs)):
+            rows.append(row)
+            frames += row["frames"]
+            extra = "" if row["skipped"] else (f" RC {row['route_completion']:.1f} DS {row['driving_score']:.1f} "
+                                               f"{row['termination']} {row['steps_per_s']:.0f} steps/s")
+            print(f"[{i + 1}/{len(jobs)}] {row['shard']}: {row['frames']} frames{extra} "
+                  f"(total {frames}, {time.time() - t0:.0f} s)", flush=True)
+    print(f"collected {frames} frames in {len(rows)} shards in {time.time() - t0:.0f} s -> {data}")
+    return rows
+
+
+# ------------------------------------------------------------------------------------------------- data
+
+class DemoDataset:
+    """All shards under a folder, memory-mapped; ``batches`` gathers random minibatches across shards."""
+
+    def __init__(self, shards: Sequence[Path]):
+        if not shards:
+            raise FileNotFoundError("no demonstration shards; run `python -m agents.coach.bc collect` first")
+        self.shards = [Path(s) for s in shards]
+        self.arrays = [{n: np.load(s / f"{n}.npy", mmap_mode="r") for n in SHARD_ARRAYS} for s in self.shards]
+        sizes = np.array([len(a["actions"]) for a in self.arrays])
+        self.shard_of = np.repeat(np.arange(len(sizes)), sizes)
+        self.row_of = np.concatenate([np.arange(n) for n in sizes])
+
+    @classmethod
+    def from_folder(cls, folder: Path) -> "DemoDataset":
+        return cls(sorted(p for p in Path(folder).iterdir() if p.is_dir() and not p.name.endswith(".tmp")))
+
+    def __len__(self) -> int:
+        return len(self.shard_of)
+
+    def gather(self, idx: np.ndarray) -> Dict[str, np.ndarray]:
+        idx = np.sort(idx)
+        out = {n: [] for n in SHARD_ARRAYS}
+        for s in np.unique(self.shard_of[idx]):
+            rows = self.row_of[idx[self.shard_of[idx] == s]]
+            for n in SHARD_ARRAYS:
+                out[n].append(self.arrays[s][n][rows])
+        return {n: np.concatenate(v) for n, v in out.items()}
+
+    def batches(self, idx: np.ndarray, batch_size: int, rng: np.random.Generator) -> Iterator[Dict[str, np.ndarray]]:
+        idx = rng.permutation(idx)
+        for i in range(0, len(idx) - batch_size + 1, batch_size):  # drop the ragged last batch
+            yield self.gather(idx[i:i + batch_size])
+
+    def observation_space(self) -> spaces.Dict:
+        a = self.arrays[0]
+        return spaces.Dict({
+            BEV_KEY: spaces.Box(0, 255, a["bev"].shape[1:], np.uint8),
+            MEASUREMENTS_KEY: spaces.Box(-np.inf, np.inf, a["measurements"].shape[1:], np.float32),
+        })
+
+
+# -------------------------------------------------------------------------------------------------- fit
+
+@dataclass
+class FitOptions:
+    """Options of ``fit`` (``python -m agents.coach.bc fit --help``)."""
+
+    out: str = "runs/coach_bc"  # run folder with data/; writes bc_coach.zip (safe coach file) and bc_log.csv
+    epochs: int = 4  # passes over the demonstrations
+    batch_size: int = 256  # minibatch
+    learning_rate: float = 3e-4  # Adam
+    mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
+    value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
+    val_fraction: float = 0.05  # share of shards held out for the validation loss
+    max_grad_norm: float = 0.5  # gradient clipping
+    seed: int = 0  # torch init, shard split and batch order
+    threads: int = 2  # torch threads (2 on idle cores; 1 when other jobs share the machine)
+    max_minutes: float = 0.0  # stop after this many minutes (0: no limit); the last finished epoch is kept
+
+
+def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float
+              ) -> Tuple[th.Tensor, Dict[str, float]]:
+    """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features."""
+    obs, _ = policy.obs_to_tensor({BEV_KEY: batch["bev"], MEASUREMENTS_KEY: batch["measurements"]})
+    target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP), dtype=th.float32)
+    features = policy.extract_features(obs)
+    if not policy.share_features_extractor:
+        features = features[0]
+    latent_pi = policy.mlp_extractor.forward_actor(features)
+    dist = policy._get_action_dist_from_latent(latent_pi)
+    nll = -dist.log_prob(target).mean()
+    mode_mse = ((dist.mode() - target) ** 2).sum(dim=1).mean()
+    loss = nll + mode_coef * mode_mse
+    terms = {"nll": nll.item(), "mode_mse": mode_mse.item()}
+    if value_coef > 0:
+        values = policy.value_net(policy.mlp_extractor.forward_critic(features.detach())).flatten()
+        value_mse = ((values - th.as_tensor(batch["returns"], dtype=th.float32)) ** 2).mean()
+        loss = loss + value_coef * value_mse
+        terms["value_mse"] = value_mse.item()
+    terms["loss"] = loss.item()
+    return loss, terms
+
+
+def new_bc_policy(observation_space: spaces.Dict, *, seed: int) -> CoachPolicy:
+    """A fresh PPO-compatible ``CoachPolicy`` (Roach's defaults, as ``train.new_model`` builds)."""
+    th.manual_seed(seed)
+    return CoachPolicy(observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 0.0)
+
+
+def evaluate(policy: CoachPolicy, data: DemoDataset, idx: np.ndarray, options: FitOptions) -> Dict[str, float]:
+    sums: Dict[str, float] = {}
+    n = 0
+    policy.set_training_mode(False)
+    with th.no_grad():
+        for batch in data.batches(idx, options.batch_size, np.random.default_rng(0)):
+            _, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef)
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n += 1
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Optional[CoachPolicy] = None,
+        log_every: int = 50) -> CoachPolicy:
+    """Clone the demonstrations into a ``CoachPolicy``; writes OUT/bc_coach.zip after every epoch."""
+    out = Path(options.out)
+    th.set_num_threads(options.threads)
+    data = DemoDataset.from_folder(out / "data") if data is None else data
+    rng = np.random.default_rng(options.seed)
+    n_shards = len(data.shards)
+    n_val = int(round(options.val_fraction * n_shards)) if n_shards > 1 else 0
+    val_shards = rng.choice(n_shards, n_val, replace=False) if n_val else np.array([], int)
+    is_val = np.isin(data.shard_of, val_shards)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    policy = new_bc_policy(data.observation_space(), seed=options.seed) if policy is None else policy
+    if options.value_coef > 0:
+        # Returns are ~tens (Roach's reward ~ +1 per step): start the critic at their mean, not at 0.
+        with th.no_grad():
+            policy.value_net.bias.fill_(float(np.mean(data.gather(train_idx[:: max(1, len(train_idx) // 4096)])["returns"])))
+    optimizer = th.optim.Adam(policy.parameters(), lr=options.learning_rate)
+    _write_json(out / "fit_options.json", dataclasses.asdict(options))
+    log_path = out / "bc_log.csv"
+    fields = ["epoch", "step", "frames", "wall_s", "split", "loss", "nll", "mode_mse", "value_mse"]
+    t0 = time.perf_counter()
+    step = 0
+    with open(log_path, "w", newline="") as f:
+        log = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        log.writeheader()
+
+        def record(epoch, split, terms):
+            row = dict(epoch=epoch, step=step, frames=step * options.batch_size, wall_s=round(time.perf_counter() - t0, 1),
+                       split=split, **{k: round(v, 5) for k, v in terms.items()})
+            log.writerow(row)
+            f.flush()
+            print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+
+        record(0, "train", evaluate(policy, data, train_idx[rng.permutation(len(train_idx))[:2048]], options))
+        if len(val_idx):
+            record(0, "val", evaluate(policy, data, val_idx, options))
+        print(f"BC on {len(train_idx)} train frames, {len(val_idx)} val frames ({n_shards} shards)", flush=True)
+        for epoch in range(1, options.epochs + 1):
+            policy.set_training_mode(True)
+            sums: Dict[str, float] = {}
+            n = 0
+            for batch in data.batches(train_idx, options.batch_size, rng):
+                loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef)
+                optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(policy.parameters(), options.max_grad_norm)
+                optimizer.step()
+                step += 1
+                n += 1
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                if step % log_every == 0:
+                    print(f"epoch {epoch} step {step} " + " ".join(f"{k}={v / n:.4f}" for k, v in sums.items())
+                          + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+                if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:
+                    break
+            record(epoch, "train", {k: v / max(n, 1) for k, v in sums.items()})
+            if len(val_idx):
+                record(epoch, "val", evaluate(policy, data, val_idx, options))
+            save_coach_file(policy, out / "bc_coach.zip")
+            if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:
+                print(f"time limit of {options.max_minutes} min reached after epoch {epoch}")
+                break
+    print(f"BC done: {step} steps in {time.perf_counter() - t0:.0f} s -> {out / 'bc_coach.zip'}")
+    return policy
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+def _write_json(path: Path, data: Dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _add_options(parser: argparse.ArgumentParser, cls) -> None:
+    import inspect
+    import re
+
+    docs = {m.group(1): m.group(2) for line in inspect.getsource(cls).splitlines()
+            if (m := re.match(r"\s+(\w+): \w+ = .*?  # (.*)$", line))}
+    for field in dataclasses.fields(cls):
+        kind = {"int": int, "float": float, "str": str}[field.type]
+        parser.add_argument("--" + field.name.replace("_", "-"), type=kind, default=field.default,
+                            help=f"{docs.get(field.name, '')} (default: {field.default})")
+
+
+def main(argv: Optional[Sequence[str]] = None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_options(sub.add_parser("collect", help="drive the train routes with the noisy autopilot"), CollectOptions)
+    _add_options(sub.add_parser("fit", help="clone the demonstrations into a coach file"), FitOptions)
+    args = vars(parser.parse_args(argv))
+    command = args.pop("command")
+    return collect(CollectOptions(**args)) if command == "collect" else fit(FitOptions(**args))
+
+
+if __name__ == "__main__":
+    main()

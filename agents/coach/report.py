@@ -1,0 +1,138 @@
+"""The coach's report: the coach vs autopilot table (from the benchmark JSONs) and the learning-curve PNG.
+
+    python -m agents.coach.report table --coach benchmarks/results/coach_seed0.json \\
+        --autopilot benchmarks/results/leaderboard_autopilot.json --out benchmarks/results/coach_vs_autopilot.md
+    python -m agents.coach.report curve --bc-log runs/coach_bc/bc_log.csv --ppo-tensorboard runs/coach_ppo/tensorboard \\
+        --out docs/coach_learning_curve.png
+
+Every number comes from the files named on the command line (which the output cites); none is typed in.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+# (summary key, column title, decimals)
+TABLE_METRICS = (("success_rate", "success rate %", 1), ("route_completion", "RC %", 1), ("driving_score", "DS", 1),
+                 ("infraction_penalty", "penalty", 3), ("collisions_vehicle_per_km", "coll. veh/km", 3),
+                 ("collisions_pedestrian_per_km", "coll. ped/km", 3), ("collisions_layout_per_km", "coll. layout/km", 3),
+                 ("red_light_per_km", "red light/km", 3), ("stop_infraction_per_km", "stop/km", 3),
+                 ("route_dev_per_km", "route dev/km", 3), ("blocked_episodes", "blocked eps", 1))
+QUALITY_BAR = {"route_completion": 95.0, "success_rate": 90.0, "driving_score": 85.0}  # GitHub issue 4
+
+
+def comparison_table(results: Dict[str, dict], sources: Dict[str, str]) -> str:
+    """Markdown: one row per (split, agent) from benchmarks.leaderboard JSON payloads, plus the quality bar."""
+    splits = [s for s in ("train", "eval", "test") if any(s in r["summary"] for r in results.values())]
+    lines = ["# Coach vs autopilot, offline Leaderboard (lite)", "",
+             "Mean +- std over seeds (std 0.0 with one seed). Sources: "
+             + "; ".join(f"{a}: `{p}` (`{results[a].get('command', '?')}`)" for a, p in sources.items()) + ".", "",
+             "| split | agent | traffic | seeds | " + " | ".join(t for _, t, _ in TABLE_METRICS) + " | quality bar met |",
+             "|---|---|---|---|" + "---|" * len(TABLE_METRICS) + "---|"]
+    for split in splits:
+        for agent, res in results.items():
+            d = res["summary"].get(split)
+            if d is None:
+                continue
+            cells = [f"{d[k]['mean']:.{p}f} +- {d[k]['std']:.{p}f}" for k, _, p in TABLE_METRICS]
+            met = all(d[k]["mean"] >= bar for k, bar in QUALITY_BAR.items())
+            lines.append(f"| {split} | {agent} | {res.get('traffic', '?')} | {len(d['seeds'])} | " + " | ".join(cells)
+                         + f" | {'yes' if met else 'no'} |")
+    lines += ["", "Quality bar (issue 4): " + ", ".join(f"{k} >= {v:g}" for k, v in QUALITY_BAR.items()) + "."]
+    return "\n".join(lines)
+
+
+def read_bc_log(path: Path) -> List[dict]:
+    with open(path) as f:
+        return [{k: (float(v) if k != "split" and v != "" else v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def read_scalars(tensorboard: Path, tags: Sequence[str]) -> Dict[str, List[tuple]]:
+    """{tag: [(step, value), ...]} over all event files under ``tensorboard`` (resumed runs append)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: Dict[str, List[tuple]] = {t: [] for t in tags}
+    for events in sorted(Path(tensorboard).rglob("events.out.tfevents.*")):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in tags:
+            if tag in acc.Tags()["scalars"]:
+                out[tag] += [(e.step, e.value) for e in acc.Scalars(tag)]
+    return {t: sorted(set(v)) for t, v in out.items()}
+
+
+def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, title: str = "") -> Path:
+    """BC losses per epoch (left) and PPO episode reward / route completion vs env steps (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_bc_log(bc_log)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    for split, style in (("train", "-o"), ("val", "--s")):
+        r = [x for x in rows if x["split"] == split]
+        if r:
+            ax.plot([x["epoch"] for x in r], [x["nll"] + x["mode_mse"] for x in r], style, label=f"actor loss ({split})")
+    ax.set_xlabel("BC epoch (0: before training)")
+    ax.set_ylabel("Beta NLL + mode MSE")
+    ax.set_title("behaviour cloning from the autopilot")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    scalars = read_scalars(ppo_tensorboard, ["rollout/ep_rew_mean", "rollout/route_completion"]) if ppo_tensorboard else {}
+    rew, rc = scalars.get("rollout/ep_rew_mean", []), scalars.get("rollout/route_completion", [])
+    if rew:
+        ax.plot(*zip(*rew), "-o", color="C0", label="episode reward (mean)")
+    ax.set_xlabel("PPO env steps (fine-tuning from BC)")
+    ax.set_ylabel("episode reward", color="C0")
+    ax.grid(alpha=0.3)
+    if rc:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*rc), "-s", color="C1", label="route completion %")
+        ax2.set_ylabel("route completion % (train mode)", color="C1")
+    ax.set_title("PPO fine-tuning (train split, train-mode terminations)" if rew else "PPO fine-tuning: no log")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+def main(argv: Optional[Sequence[str]] = None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("table", help="coach vs autopilot Markdown table from benchmarks.leaderboard JSONs")
+    t.add_argument("--coach", required=True, help="the coach's results JSON (benchmarks/results/<name>.json)")
+    t.add_argument("--autopilot", required=True, help="the autopilot's results JSON")
+    t.add_argument("--extra", nargs="*", default=[], help="more rows as NAME=PATH (e.g. coach_bc_only=...json)")
+    t.add_argument("--out", default=None, help="also write the table here (Markdown)")
+    c = sub.add_parser("curve", help="learning-curve PNG from the BC CSV log and PPO TensorBoard events")
+    c.add_argument("--bc-log", required=True, help="bc_log.csv written by agents.coach.bc fit")
+    c.add_argument("--ppo-tensorboard", default=None, help="the PPO run's tensorboard/ folder (optional)")
+    c.add_argument("--out", default="docs/coach_learning_curve.png")
+    c.add_argument("--title", default="")
+    args = parser.parse_args(argv)
+    if args.command == "table":
+        sources = {"coach": args.coach, **dict(e.split("=", 1) for e in args.extra), "autopilot": args.autopilot}
+        results = {a: json.loads(Path(p).read_text()) for a, p in sources.items()}
+        md = comparison_table(results, sources)
+        print(md)
+        if args.out:
+            Path(args.out).write_text(f"<!-- made by: python -m agents.coach.report table (see Sources) -->\n\n{md}\n")
+    else:
+        print(learning_curve(bc_log=Path(args.bc_log), ppo_tensorboard=args.ppo_tensorboard and Path(args.ppo_tensorboard),
+                             out=Path(args.out), title=args.title))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""Tests of the coach's behaviour-cloning warm start, PPO's --init-from and the shipped coach file."""
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from agents.coach import DEFAULT_COACH_PATH, Coach, CoachPolicy, load_coach
+from agents.coach.bc import LABEL_CLIP, DemoDataset, Demonstration, FitOptions, discounted_returns, fit, new_bc_policy, write_shard
+from agents.coach.report import comparison_table
+from agents.coach.train import TrainOptions, load_policy_weights, train
+from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    before = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(before)
+
+
+def synthetic_demos(rng, n_episodes=4, length=64, size=16):
+    """Labels a deterministic function of the measurements, so a policy can fit them."""
+    demos = []
+    for _ in range(n_episodes):
+        meas = rng.normal(size=(length, 8)).astype(np.float32)
+        actions = np.stack([0.9 * np.tanh(meas[:, 0]), 0.5 * np.tanh(meas[:, 1])], axis=1).astype(np.float32)
+        bev = rng.integers(0, 256, (length, 15, size, size), dtype=np.uint8)
+        demos.append(Demonstration(bev=bev, measurements=meas, actions=actions,
+                                   returns=discounted_returns(np.ones(length), 0.99)))
+    return demos
+
+
+def test_discounted_returns_match_the_definition():
+    r = np.array([1.0, 0.0, 2.0])
+    np.testing.assert_allclose(discounted_returns(r, 0.5), [1.0 + 0.25 * 2.0, 0.5 * 2.0, 2.0])
+
+
+def test_demonstration_rejects_bad_shapes(rng):
+    good = synthetic_demos(rng, n_episodes=1, length=5)[0]
+    with pytest.raises(ValueError, match="bev"):
+        Demonstration(bev=good.bev.astype(np.float32), measurements=good.measurements, actions=good.actions,
+                      returns=good.returns)
+    with pytest.raises(ValueError, match="rows"):
+        Demonstration(bev=good.bev, measurements=good.measurements[:3], actions=good.actions, returns=good.returns)
+
+
+def test_shards_round_trip_through_the_memory_mapped_dataset(rng, tmp_path):
+    demos = synthetic_demos(rng, n_episodes=3, length=10)
+    for i, demo in enumerate(demos):
+        write_shard(demo, tmp_path / f"ep{i}")
+    assert not list(tmp_path.glob("*.tmp"))  # the temporary folders were renamed
+    data = DemoDataset.from_folder(tmp_path)
+    assert len(data) == 30 and isinstance(data.arrays[0]["bev"], np.memmap)
+    batch = data.gather(np.array([12, 3, 25]))  # rows come back sorted by global index
+    np.testing.assert_array_equal(batch["actions"], np.stack([demos[0].actions[3], demos[1].actions[2], demos[2].actions[5]]))
+    np.testing.assert_array_equal(batch["bev"][1], demos[1].bev[2])
+
+
+def test_bc_lowers_the_nll_and_the_mode_approaches_the_labels(rng, tmp_path):
+    demos = synthetic_demos(rng)
+    for i, demo in enumerate(demos):
+        write_shard(demo, tmp_path / "data" / f"ep{i}")
+    data = DemoDataset.from_folder(tmp_path / "data")
+    options = FitOptions(out=str(tmp_path), epochs=20, batch_size=64, learning_rate=2e-3, val_fraction=0.0, threads=1)
+    policy = fit(options, data=data, log_every=10**9)
+    log = [row for row in (tmp_path / "bc_log.csv").read_text().splitlines()[1:]]
+    first, last = (dict(zip((tmp_path / "bc_log.csv").read_text().splitlines()[0].split(","), r.split(","))) for r in (log[0], log[-1]))
+    assert float(last["nll"]) < float(first["nll"]) - 0.5
+    assert float(last["value_mse"]) < float(first["value_mse"])
+    batch = data.gather(np.arange(len(data)))
+    obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
+    with th.no_grad():
+        mode = policy.get_distribution(obs).mode().numpy()
+    target = np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP)
+    assert np.mean((mode - target) ** 2) < 0.25 * np.mean((target - target.mean(0)) ** 2)
+    shipped = load_coach(tmp_path / "bc_coach.zip")  # the safe coach file written after each epoch
+    np.testing.assert_allclose(shipped.predict({"bev": batch["bev"][:4], "measurements": batch["measurements"][:4]})[0],
+                               mode[:4], rtol=1e-5, atol=1e-6)
+
+
+def _fake_space():
+    full = FakeDrivingEnv().observation_space
+    return spaces.Dict({k: full[k] for k in ("bev", "measurements")})
+
+
+def test_init_from_loads_the_weights_into_ppo(rng, tmp_path):
+    source = new_bc_policy(_fake_space(), seed=123)
+    path = Coach(policy=source).save(tmp_path / "bc_coach.zip")
+    # learning_rate 0: PPO's update leaves the weights as loaded, so the trained model must act as the source.
+    options = TrainOptions(out=str(tmp_path / "run"), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64,
+                           batch_size=64, n_epochs=1, total_steps=64, progress=False, learning_rate=0.0,
+                           init_from=str(path))
+    model = train(options)
+    obs = {k: v for k, v in FakeDrivingEnv().reset(seed=0)[0].items()}
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], Coach(policy=source).predict(obs)[0])
+    th.save(source.state_dict(), tmp_path / "weights.pth")  # a plain state dict works too
+    fresh = CoachPolicy(FakeDrivingEnv().observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 1e-4)
+    load_policy_weights(fresh, str(tmp_path / "weights.pth"))
+    np.testing.assert_array_equal(fresh.predict(obs, deterministic=True)[0], Coach(policy=source).predict(obs)[0])
+    gaussian = CoachPolicy(FakeDrivingEnv().observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 1e-4,
+                           dist_type="gaussian")
+    with pytest.raises(ValueError, match="beta coach"):
+        load_policy_weights(gaussian, str(path))
+
+
+def test_comparison_table_reads_the_numbers_from_the_results():
+    def result(rc):
+        metric = {"mean": rc, "std": 0.0}
+        summary = {k: dict(metric) for k in ("success_rate", "route_completion", "driving_score", "infraction_penalty",
+                                              "collisions_vehicle_per_km", "collisions_pedestrian_per_km",
+                                              "collisions_layout_per_km", "red_light_per_km", "stop_infraction_per_km",
+                                              "route_dev_per_km", "blocked_episodes")}
+        return {"traffic": "busy", "command": "cmd", "summary": {"train": dict(summary, seeds=[0])}}
+
+    md = comparison_table({"coach": result(96.25), "autopilot": result(50.0)}, {"coach": "c.json", "autopilot": "a.json"})
+    rows = [line for line in md.splitlines() if line.startswith("| train")]
+    assert "96.2" in rows[0] and rows[0].endswith("| yes |") and rows[1].endswith("| no |")
+
+
+@pytest.mark.skipif(not DEFAULT_COACH_PATH.is_file(), reason="no shipped coach file yet")
+def test_the_shipped_coach_loads_and_acts():
+    with zipfile.ZipFile(DEFAULT_COACH_PATH) as archive:
+        config = json.loads(archive.read("config.json"))
+    assert config["policy_kwargs"]["dist_type"] == "beta"
+    coach = load_coach()
+    obs = FakeDrivingEnv().reset(seed=0)[0]
+    action = coach.predict(obs)[0]
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+    assert np.isfinite(coach.value(obs))
+    assert DEFAULT_COACH_PATH.stat().st_size < 20e6  # a few MB in the repository
