@@ -45,12 +45,18 @@ def test_rgb_array_render_and_record_video(tmp_path):
     env.reset(seed=0)
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
-    try:
-        import moviepy  # noqa: F401  (RecordVideo needs it)
-    except ImportError:
-        return
     env = RecordVideo(env, str(tmp_path), episode_trigger=lambda e: True)
     env.reset(seed=0)
     for _ in range(5):
         env.step(env.action_space.sample())
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert videos and videos[0].stat().st_size > 1000
+
+
+def test_human_render_opens_a_pygame_window():
+    env = gym.make("LeaderboardLite-v0", obs_keys=["speed"], render_mode="human", traffic="regular")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    assert env.unwrapped._viewer is not None
     env.close()
