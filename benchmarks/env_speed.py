@@ -40,14 +40,15 @@ def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
                    traffic="busy", obs_keys=list(obs_keys)).unwrapped
     obs, info = env.reset(seed=seed)
     ap = Autopilot(env)
-    step_times, sensor_ms = [], {k: [] for k in ("camera", "bev") if k in obs_keys}
+    step_times, cpu_times, sensor_ms = [], [], {k: [] for k in ("camera", "bev") if k in obs_keys}
     n_veh, n_walk = env.world.traffic.n, env.world.walkers.n
     done = 0
     while done < steps:
         a = ap.act(obs)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs, _, term, trunc, info = env.step(a)
         step_times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
         done += 1
         if term or trunc:
             obs, _ = env.reset(seed=seed + done)
@@ -57,9 +58,11 @@ def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
             t0 = time.perf_counter()
             s.observe(env)
             sensor_ms[key].append(1000 * (time.perf_counter() - t0))
-    st = np.array(step_times)
+    st, ct = np.array(step_times), np.array(cpu_times)
     rates = [len(c) / c.sum() for c in np.array_split(st, max(len(st) // chunk, 1))]
-    return {"steps_per_s": float(np.median(rates)), "vehicles": n_veh, "walkers": n_walk,
+    cpu_rates = [len(c) / max(c.sum(), 1e-9) for c in np.array_split(ct, max(len(ct) // chunk, 1))]
+    return {"steps_per_s": float(np.median(rates)), "steps_per_cpu_s": float(np.median(cpu_rates)),
+            "vehicles": n_veh, "walkers": n_walk,
             **{f"{k}_ms": float(np.median(v)) for k, v in sensor_ms.items()}}
 
 
@@ -97,8 +100,10 @@ def highway_env_intersection(steps, chunk):
             if term or trunc:
                 env.reset()
 
+    c0 = time.process_time()
     rate = _chunks(run, max(steps // chunk, 1), chunk)
-    return {"steps_per_s": rate, "vehicles_mean": float(np.mean(n_veh))}
+    cpu_rate = len(n_veh) / (time.process_time() - c0)
+    return {"steps_per_s": rate, "steps_per_cpu_s": cpu_rate, "vehicles_mean": float(np.mean(n_veh))}
 
 
 def main():
@@ -110,7 +115,7 @@ def main():
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     steps = 1500 if args.quick else args.steps
     chunk = 250
-    res = {"world": {}, "full": {}}
+    res = {"world": {}, "full": {}, "load_average_start": os.getloadavg()}
     for town in TOWNS:
         res["world"][town] = leaderboard_lite(("speed", "command", "measurements"), town, steps, chunk)
         res["full"][town] = leaderboard_lite(carlalite_env.OBS_KEYS, town, steps // 3, chunk)
@@ -118,10 +123,14 @@ def main():
     res["highway_env_intersection_v0"] = highway_env_intersection(max(steps // 6, 500), 100)
     print("intersection-v0", res["highway_env_intersection_v0"], flush=True)
     res["reset_ms"], res["town_build_ms"] = reset_time()
+    res["load_average_end"] = os.getloadavg()
     world_med = float(np.median([v["steps_per_s"] for v in res["world"].values()]))
+    world_cpu = float(np.median([v["steps_per_cpu_s"] for v in res["world"].values()]))
+    full_cpu = float(np.median([v["steps_per_cpu_s"] for v in res["full"].values()]))
     full_med = float(np.median([v["steps_per_s"] for v in res["full"].values()]))
     hw = res["highway_env_intersection_v0"]["steps_per_s"]
     res["summary"] = {"world_steps_per_s": world_med, "full_obs_steps_per_s": full_med,
+                      "world_steps_per_cpu_s": world_cpu, "full_obs_steps_per_cpu_s": full_cpu,
                       "highway_env_steps_per_s": hw, "speedup_vs_highway_env": world_med / hw,
                       "camera_ms": float(np.median([v.get("camera_ms", np.nan) for v in res["full"].values()])),
                       "bev_ms": float(np.median([v.get("bev_ms", np.nan) for v in res["full"].values()]))}
@@ -129,20 +138,28 @@ def main():
     for town in TOWNS:
         w, f = res["world"][town], res["full"][town]
         rows.append({"town": town, "vehicles": w["vehicles"], "walkers": w["walkers"],
-                     "world_steps_per_s": round(w["steps_per_s"]), "full_obs_steps_per_s": round(f["steps_per_s"]),
+                     "world_steps_per_s": round(w["steps_per_s"]), "world_steps_per_cpu_s": round(w["steps_per_cpu_s"]),
+                     "full_obs_steps_per_s": round(f["steps_per_s"]), "full_obs_steps_per_cpu_s": round(f["steps_per_cpu_s"]),
                      "camera_ms": round(f.get("camera_ms", float("nan")), 3),
                      "bev_ms": round(f.get("bev_ms", float("nan")), 3)})
     s = res["summary"]
     md = ["# Env speed (one core, busy traffic, medians)", "",
-          "| town | vehicles | walkers | world steps/s | full-obs steps/s | camera ms | BEV ms |",
-          "|---|---|---|---|---|---|---|"]
+          "Wall-clock rates, and rates per CPU-second of this process (less sensitive to other load on the "
+          f"machine; load average {res['load_average_start'][0]:.1f} at start, {res['load_average_end'][0]:.1f} "
+          "at end).", "",
+          "| town | vehicles | walkers | world steps/s | world steps/CPU-s | full-obs steps/s | full-obs steps/CPU-s "
+          "| camera ms | BEV ms |",
+          "|---|---|---|---|---|---|---|---|---|"]
     md += [f"| {r['town']} | {r['vehicles']} | {r['walkers']} | {r['world_steps_per_s']} | "
-           f"{r['full_obs_steps_per_s']} | {r['camera_ms']} | {r['bev_ms']} |" for r in rows]
-    md += ["", f"- highway-env intersection-v0 at 10 Hz, random ego, same run: {hw:.0f} steps/s "
-               f"(~{res['highway_env_intersection_v0']['vehicles_mean']:.0f} vehicles)",
+           f"{r['world_steps_per_cpu_s']} | {r['full_obs_steps_per_s']} | {r['full_obs_steps_per_cpu_s']} | "
+           f"{r['camera_ms']} | {r['bev_ms']} |" for r in rows]
+    hw_cpu = res["highway_env_intersection_v0"]["steps_per_cpu_s"]
+    md += ["", f"- highway-env intersection-v0 at 10 Hz, random ego, same run: {hw:.0f} steps/s, {hw_cpu:.0f} "
+               f"steps/CPU-s (~{res['highway_env_intersection_v0']['vehicles_mean']:.0f} vehicles)",
            f"- world steps/s (median of towns): {s['world_steps_per_s']:.0f} = {s['speedup_vs_highway_env']:.1f}x "
-           f"highway-env (target >= 1000 and >= 10x)",
-           f"- full observation steps/s: {s['full_obs_steps_per_s']:.0f} (target >= 500)",
+           f"highway-env; per CPU-second {world_cpu:.0f} = {world_cpu / hw_cpu:.1f}x (target >= 1000 and >= 10x)",
+           f"- full observation steps/s: {s['full_obs_steps_per_s']:.0f}; per CPU-second {full_cpu:.0f} "
+           f"(target >= 500)",
            f"- reset: {res['reset_ms']:.1f} ms median (town already built); building Town03 from its file: "
            f"{res['town_build_ms']:.0f} ms"]
     path = write_results("env_speed", res, "\n".join(md), rows)

@@ -140,12 +140,15 @@ class BevSensor:
             if len(walk):  # walkers at 2x size, as Roach, so that they survive the coarse grid
                 cv2.fillPoly(out[7 + slot], list(to_px(box_corners(walk[:, 0], walk[:, 1], walk[:, 2], 2.0, 2.0))),
                              255, cv2.LINE_8, sh)
-            for j, val in lines:
-                pxy, hd = t.stopline_xy[j], t.stopline_heading[j]
-                nrm = np.array([np.sin(hd), -np.cos(hd)]) * (t.lane_width / 2)
-                seg = np.stack([pxy + nrm, pxy - nrm])
-                cv2.polylines(out[11 + slot], [to_px(seg)], False, int(val), max(int(round(1.0 * self.ppm)), 1),
-                              cv2.LINE_8, sh)
+            if lines:
+                js = np.array([j for j, _ in lines])
+                vals = np.array([v for _, v in lines])
+                hd = t.stopline_heading[js]
+                nrm = np.stack([np.sin(hd), -np.cos(hd)], 1) * (t.lane_width / 2)
+                segs = to_px(np.stack([t.stopline_xy[js] + nrm, t.stopline_xy[js] - nrm], 1))
+                for val in np.unique(vals):  # one call per light colour
+                    cv2.polylines(out[11 + slot], list(segs[vals == val]), False, int(val),
+                                  max(int(round(1.0 * self.ppm)), 1), cv2.LINE_8, sh)
         return out
 
     def pixel_of(self, env, xy) -> np.ndarray:
