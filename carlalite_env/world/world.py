@@ -297,14 +297,15 @@ class World:
         p = self.ego.position
         out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf}
         r = self.route
-        path = r.xy[self.k:self.k + int(max_m / 0.5)]
-        s0 = r.s[self.k]
-        path_s = r.s[self.k:self.k + len(path)] - s0
+        path = r.xy[self.k:self.k + int(max_m / 0.5):2]  # every metre of the path ahead
+        path_s = r.s[self.k:self.k + int(max_m / 0.5):2] - r.s[self.k]
+        fwd = np.array([np.cos(self.ego.heading), np.sin(self.ego.heading)])
         for key, xy, n, reach, half in (("vehicle_m", self.traffic.xy, self.traffic.n, 1.9, None),
                                         ("walker_m", self.walkers.xy, self.walkers.n, 2.2, 0.0)):
             if not n:
                 continue
-            near = np.flatnonzero(np.sum((xy - p) ** 2, axis=1) < (max_m + 3) ** 2)
+            d = xy - p
+            near = np.flatnonzero((np.einsum("ij,ij->i", d, d) < (max_m + 3) ** 2) & (d @ fwd > -3.0))
             if not len(near):
                 continue
             d2 = np.sum((xy[near, None, :] - path[None, :, :]) ** 2, -1)  # (M, P) to the path ahead
