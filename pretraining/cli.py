@@ -28,6 +28,9 @@ def build_parser(cls: type, *, prog: str, description: str, presets: Mapping[str
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         help_ = f.metadata.get("help", "").replace("%", "%%")
         origin, args = typing.get_origin(kind), typing.get_args(kind)
+        if origin in (typing.Union, types.UnionType) and any(typing.get_origin(a) is tuple for a in args):
+            kind = next(a for a in args if typing.get_origin(a) is tuple)  # `tuple[...] | None`: a tuple flag
+            origin, args = tuple, typing.get_args(kind)
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f"{help_} (default {default})")
         elif origin is tuple:

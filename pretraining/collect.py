@@ -51,6 +51,7 @@ def collect(
     max_episode_steps: int = 1000,
     shard_size: int = 256,
     seed: int = 0,
+    image_size: tuple[int, int] | None = None,
     make_env: Callable[..., Any] = default_make_env,
     make_policy: Callable[[Any], Any] = default_make_policy,
     progress: bool = True,
@@ -59,7 +60,8 @@ def collect(
 
     Each drive picks a (town, weather) at random from the given train conditions, so routes are revisited
     under other weathers (VPR needs revisits). Every ``frame_skip``-th step is kept (10 Hz frames are near
-    duplicates).
+    duplicates). ``image_size`` (H, W) downsizes each frame (cv2 INTER_AREA) before it is pooled; None keeps
+    the camera's resolution.
     """
     for town in towns:
         for weather in weathers:
@@ -81,14 +83,15 @@ def collect(
         env = make_env(town=town, weather=weather, traffic=traffic)
         try:
             if pool is None:
-                pool = ImagePool(out, image_shape=env.observation_space["camera"].shape, shard_size=shard_size)
+                shape = env.observation_space["camera"].shape if image_size is None else (*image_size, 3)
+                pool = ImagePool(out, image_shape=shape, shard_size=shard_size)
             policy = make_policy(env)
             obs, info = env.reset(seed=int(ep_rng.integers(2**31)))
             for t in range(max_episode_steps):
                 if t % frame_skip == 0:
                     rec = FrameRecord.from_info(info, episode=episode, frame=t, split="train",
                                                 speed=float(np.asarray(obs["speed"]).reshape(-1)[0]))
-                    pool.append(np.asarray(obs["camera"]), rec)
+                    pool.append(_resize(np.asarray(obs["camera"]), image_size), rec)
                     have += 1
                     bar.update(1)
                     if have >= frames:
@@ -106,6 +109,14 @@ def collect(
     return pool
 
 
+def _resize(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    if size is None or tuple(image.shape[:2]) == tuple(size):
+        return image
+    import cv2
+
+    return cv2.resize(image, (int(size[1]), int(size[0])), interpolation=cv2.INTER_AREA)  # area: no aliasing
+
+
 @dataclasses.dataclass
 class CollectConfig:
     """Options of a collection run."""
@@ -121,6 +132,9 @@ class CollectConfig:
     max_episode_steps: int = dataclasses.field(default=1000, metadata={"help": "steps per drive at most"})
     shard_size: int = dataclasses.field(default=256, metadata={"help": "frames per shard file"})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed of town/weather choice and env resets"})
+    image_size: tuple[int, int] | None = dataclasses.field(
+        default=None, metadata={"help": "H W to downsize frames to before pooling (e.g. 72 128, half the 144x256 "
+                                        "camera: 4x less disk, faster training); default: camera resolution"})
 
 
 def main(argv: list[str] | None = None) -> ImagePool:
@@ -130,7 +144,7 @@ def main(argv: list[str] | None = None) -> ImagePool:
                        description="Drive the autopilot in train towns/weathers and append camera frames to a pool.")
     pool = collect(out=cfg.out, frames=cfg.frames, towns=cfg.towns.split(","), weathers=cfg.weathers.split(","),
                    traffic=cfg.traffic, frame_skip=cfg.frame_skip, max_episode_steps=cfg.max_episode_steps,
-                   shard_size=cfg.shard_size, seed=cfg.seed)
+                   shard_size=cfg.shard_size, seed=cfg.seed, image_size=cfg.image_size)
     print(f"{pool.root}: {len(pool)} frames, {len(set(pool.column('episode')))} drives")
     return pool
 

@@ -7,6 +7,15 @@
 eq. (5) is a sum; like DINO's code we divide by the number of (x, x') pairs so the value does not depend on
 the number of crops, and average over the batch. The centre c is an EMA of the teacher's batch mean,
 updated *after* the loss (momentum 0.9); centring and sharpening together avoid collapse.
+
+Centre at step 0: DINO starts c at 0. Then the first targets are the sharpened outputs of the teacher (equal to
+the student at init) *uncentred*: peaked on the prototypes every image of a random network shares, so the
+teacher entropy h(P_t) starts low and rises by about a nat over the ~20 steps (momentum 0.9) the EMA needs to
+catch up. In a long run that transient is invisible (DINO's own ViT-S log rises from epoch 0 to 1 and then
+falls, facebookresearch/dino#76); in a run of a few dozen steps it is the whole logged curve, so the loss
+seems to rise while the KL term falls. ``center_init="first_batch"`` starts c at the first teacher batch's
+mean (an EMA started at its first sample, as a bias-corrected EMA would be), so the logged loss measures the
+optimisation from step 1. ``"zeros"`` is DINO's choice.
 """
 
 from __future__ import annotations
@@ -26,13 +35,23 @@ class DINOLoss(nn.Module):
         out_dim: K.
         student_temp: tau_s (0.1).
         center_momentum: EMA momentum of the centre (0.9).
+        center_init: "zeros" (DINO) or "first_batch" (c starts at the first teacher batch's mean; module doc).
+    After each call ``last_teacher_entropy`` holds h(P_t) of that call's targets (nats, log K if uniform):
+    the loss is h(P_t) + KL(P_t || P_s), and DINO's paper (§5.3, Fig. 7) tells collapse apart by the two terms
+    (uniform: h -> log K; one prototype: h -> 0; the KL goes to 0 in both).
     """
 
-    def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9) -> None:
+    def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9,
+                 center_init: str = "zeros") -> None:
         super().__init__()
+        if center_init not in ("zeros", "first_batch"):
+            raise ValueError(f"center_init={center_init!r} is not valid; choose one of ['zeros', 'first_batch']")
         self.student_temp = student_temp
         self.center_momentum = center_momentum
+        self.center_init = center_init
         self.register_buffer("center", torch.zeros(1, out_dim))
+        self.register_buffer("center_initialized", torch.tensor(center_init == "zeros"))
+        self.last_teacher_entropy: float = float("nan")
 
     def forward(
         self,
@@ -45,6 +64,9 @@ class DINOLoss(nn.Module):
         ``teacher_output``: one (B, K) tensor per global view. Updates the centre as a side effect."""
         if len(teacher_output) > len(student_output):
             raise ValueError("the student must see every view the teacher sees (global views first)")
+        if not bool(self.center_initialized):
+            self.center.copy_(self._batch_mean(torch.cat([t.detach().float() for t in teacher_output])))
+            self.center_initialized.fill_(True)
         teacher_probs = [F.softmax((t.float() - self.center) / teacher_temp, dim=-1).detach() for t in teacher_output]
         student_logp = [F.log_softmax(s.float() / self.student_temp, dim=-1) for s in student_output]
         total, n_pairs = 0.0, 0
@@ -56,16 +78,23 @@ class DINOLoss(nn.Module):
                 n_pairs += 1
         if n_pairs == 0:
             raise ValueError("no (teacher, student) view pairs: give at least 2 views")
+        with torch.no_grad():
+            self.last_teacher_entropy = float(torch.stack(
+                [-(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1).mean() for p in teacher_probs]).mean())
         self.update_center(torch.cat([t.detach().float() for t in teacher_output]))
         return total / n_pairs
 
     @torch.no_grad()
     def update_center(self, teacher_output: torch.Tensor) -> None:
         """c <- m c + (1 - m) mean(teacher batch), averaged across processes when distributed."""
-        batch_center = teacher_output.sum(dim=0, keepdim=True)
+        batch_center = self._batch_mean(teacher_output)
+        self.center.mul_(self.center_momentum).add_(batch_center * (1 - self.center_momentum))
+
+    @staticmethod
+    def _batch_mean(teacher_output: torch.Tensor) -> torch.Tensor:
+        total = teacher_output.sum(dim=0, keepdim=True)
         n = torch.tensor(float(len(teacher_output)), device=teacher_output.device)
         if dist.is_available() and dist.is_initialized():
-            dist.all_reduce(batch_center)
+            dist.all_reduce(total)
             dist.all_reduce(n)
-        batch_center = batch_center / n
-        self.center.mul_(self.center_momentum).add_(batch_center * (1 - self.center_momentum))
+        return total / n

@@ -72,10 +72,14 @@ class DINOConfig:
     warmup_teacher_temp: float = _opt(0.04, "tau_t at step 0 (DINO warms 0.04 -> 0.07 on long runs)")
     warmup_teacher_temp_epochs: float = _opt(0.0, "teacher temperature warm-up length [epochs]")
     center_momentum: float = _opt(0.9, "momentum of the teacher-output centre (centering against collapse)")
+    center_init: str = _opt("first_batch", "centre at step 0: 'first_batch' (mean of the first teacher batch) or "
+                                           "'zeros' (DINO). With zeros the logged loss of a short run rises for ~20 "
+                                           "steps while the centre catches up (pretraining/dino/loss.py)")
     clip_grad: float = _opt(3.0, "max gradient norm per parameter tensor (DINO clips each at 3.0); 0 disables")
     freeze_last_layer_epochs: float = _opt(1.0, "keep the head's last layer fixed this long [epochs] (DINO: 1)")
     held_out_fraction: float = _opt(0.2, "fraction of drives (episodes) held out for the k-NN monitor")
     knn_every_epochs: int = _opt(1, "run the k-NN monitor every this many epochs (and at the end)")
+    knn_every_steps: int = _opt(0, "also run it every this many steps (0: only per epoch); for curves of short runs")
     knn_k: int = _opt(20, "k of the weighted k-NN monitor (DINO eval_knn uses 20)")
     knn_temp: float = _opt(0.07, "temperature of the k-NN vote weights")
     eval_size: int = _opt(96, "shorter side [px] of frames for the k-NN monitor (use the agent's image_size)")
@@ -89,7 +93,7 @@ class DINOConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_doc="resnet18, 64/32 px, 2 local crops, K 512: a couple of minutes on 2 CPU cores",
                   arch="resnet18", out_dim=512, hidden_dim=256, bottleneck_dim=64, global_size=64, local_size=32,
-                  n_local_crops=2, epochs=4, batch_size=16, lr=2e-3, warmup_epochs=0.5, momentum_teacher=0.99,
+                  n_local_crops=2, epochs=4, batch_size=16, lr=2e-3, warmup_epochs=0.5, momentum_teacher=0.996,
                   eval_size=64, ckpt_every_steps=20),
     "cpu": dict(_doc="resnet18, 96/48 px, 4 local crops, K 4096: hours on 2 CPU cores",
                 arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=96, local_size=48,
@@ -180,7 +184,8 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
     student = DINOModel(backbone=backbone, head=head).to(device)
     teacher = copy.deepcopy(student)
     teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA
-    loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum).to(device)
+    loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum,
+                        center_init=cfg.center_init).to(device)
     groups = _param_groups(student)
     if cfg.optimizer == "adamw":
         optimizer = torch.optim.AdamW(groups, lr=0.0, weight_decay=cfg.weight_decay)
@@ -201,8 +206,8 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
         scaler.load_state_dict(ckpt["scaler"])
         step = int(ckpt["step"])
         torch.set_rng_state(ckpt["torch_rng"])
-    fields = ["step", "epoch", "loss", "lr", "momentum", "teacher_temp", "teacher_std", "teacher_prototypes",
-              "images_per_s", "knn_acc"]
+    fields = ["step", "epoch", "loss", "teacher_entropy", "kl", "lr", "momentum", "teacher_temp", "teacher_std",
+              "teacher_prototypes", "images_per_s", "knn_acc"]
     log = common.CSVLog(out / "log.csv", fields=fields, resume_step=step if ckpt is not None else None)
 
     def save() -> None:
@@ -269,17 +274,20 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
                 t_all = torch.cat(teacher_out).float()
                 teacher_std = float(t_all.std(dim=0).mean())  # ~0 for a collapsed (constant) teacher
                 n_protos = int(torch.unique(t_all.argmax(dim=1)).numel())  # 1 if every image picks one prototype
+            t_entropy = loss_fn.last_teacher_entropy  # loss = h(P_t) + KL(P_t || P_s) (DINO paper §5.3)
             step += 1
             dt = time.perf_counter() - t0
             t0 = time.perf_counter()
             losses.append(loss.item())
-            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}", lr=f"{lr:.3e}",
+            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}",
+                      teacher_entropy=f"{t_entropy:.5f}", kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}",
                       momentum=f"{momentum:.6f}", teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}",
                       teacher_prototypes=n_protos, images_per_s=f"{cfg.batch_size / dt:.1f}")
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.3f}", protos=n_protos)
             end_of_epoch = step % n_steps_epoch == 0
-            if (end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == last_step:
+            if ((end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == last_step
+                    or (cfg.knn_every_steps > 0 and step % cfg.knn_every_steps == 0)):
                 acc = knn()
                 knn_hist.append((step, acc))
                 log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", knn_acc=f"{acc:.4f}")

@@ -61,3 +61,18 @@ def test_real_env_and_autopilot_fill_a_pool(tmp_path):
                    frame_skip=2, progress=False)
     assert len(pool) == 6 and pool.image(0).shape == (144, 256, 3)
     assert set(pool.column("town")) == {"Town01"} and pool.records[0].route
+
+
+def test_downsizes_frames_to_image_size(tmp_path, fake_env_factory):
+    pool = collect(out=str(tmp_path / "pool"), frames=4, towns=("Town01",), image_size=(18, 32), frame_skip=5,
+                   make_env=fake_env_factory, make_policy=ConstantPolicy, progress=False)
+    assert pool.image_shape == (18, 32, 3) and pool.image(3).shape == (18, 32, 3)
+    assert set(pool.column("frame")) <= {0, 5, 10}
+
+
+def test_cli_takes_an_image_size():
+    from pretraining.cli import parse_config
+    from pretraining.collect import CollectConfig
+
+    assert parse_config(CollectConfig, prog="x", description="d", argv=["--image-size", "72", "128"]).image_size == (72, 128)
+    assert parse_config(CollectConfig, prog="x", description="d", argv=[]).image_size is None

@@ -69,3 +69,35 @@ def test_head_shapes_l2_bottleneck_and_frozen_norm():
     assert y.shape == (5, 32) and y.abs().max() <= 1.0 + 1e-5  # unit features x unit prototypes: cosines
     assert not head.last_layer.weight_g.requires_grad
     assert any(isinstance(m, torch.nn.GELU) for m in head.mlp)
+
+
+def test_first_batch_centre_init_then_ema(rng):
+    t = [torch.tensor(rng.normal(size=(6, 4)), dtype=torch.float32) for _ in range(2)]
+    s = [torch.zeros(6, 4) for _ in range(2)]
+    loss_fn = DINOLoss(out_dim=4, center_momentum=0.9, center_init="first_batch")
+    first = loss_fn(student_output=s, teacher_output=t, teacher_temp=0.04)
+    mean = torch.cat(t).mean(dim=0)
+    torch.testing.assert_close(loss_fn.center[0], mean)  # c_0 = mean, then the EMA step keeps it there
+    oracle = DINOLoss(out_dim=4)
+    oracle.center.copy_(mean[None])
+    torch.testing.assert_close(first, oracle(student_output=s, teacher_output=t, teacher_temp=0.04))  # loss used c_0
+    t2 = [x + 1 for x in t]
+    loss_fn(student_output=s, teacher_output=t2, teacher_temp=0.04)
+    torch.testing.assert_close(loss_fn.center[0], 0.9 * mean + 0.1 * torch.cat(t2).mean(dim=0))
+    resumed = DINOLoss(out_dim=4, center_init="first_batch")
+    resumed.load_state_dict(loss_fn.state_dict())  # a resumed run does not re-initialise its centre
+    assert bool(resumed.center_initialized)
+
+
+def test_teacher_entropy_plus_kl_is_the_loss(rng):
+    s = [torch.tensor(rng.normal(size=(3, 5)), dtype=torch.float32) for _ in range(3)]
+    t = [torch.tensor(rng.normal(size=(3, 5)), dtype=torch.float32) for _ in range(2)]
+    loss_fn = DINOLoss(out_dim=5)
+    loss = loss_fn(student_output=s, teacher_output=t, teacher_temp=0.04)
+    kl = 0.0
+    for it in range(2):
+        p_t = torch.softmax(t[it] / 0.04, dim=-1)
+        for iv in range(3):
+            if iv != it:
+                kl += (p_t * (p_t.log() - torch.log_softmax(s[iv] / 0.1, dim=-1))).sum(-1).mean() / 4
+    assert loss.item() == pytest.approx(loss_fn.last_teacher_entropy + kl.item(), rel=1e-5)
