@@ -49,9 +49,11 @@ class Autopilot:
         hz = w.hazards()
         gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_m"] + IDM_S0 - 1.5)  # stop signs: front ~1.5 m short
         if hz["light_state"] in (RED, YELLOW):
-            stoppable = hz["light_m"] > v * v / (2 * 6.0)
-            if hz["light_state"] == RED or stoppable:
-                gap = min(gap, hz["light_m"] - 1.0)
+            if hz["light_m"] >= 0.0:
+                if hz["light_state"] == RED or hz["light_m"] > v * v / (2 * 6.0):  # stop if it still can
+                    gap = min(gap, hz["light_m"] - 1.0)
+            elif v < 1.0:
+                gap = min(gap, 0.0)  # nose over the line but not yet crossed: hold
         yg = self._yield_gap()
         if yg is not None:
             gap = min(gap, yg)
@@ -82,7 +84,9 @@ class Autopilot:
         c = t.connector_of_lane[lanes[j]]
         if w.ego_lane >= 0 and t.lane_is_connector[w.ego_lane]:
             return None  # already in the junction: clear it
-        occ = w.traffic.occ.copy()
-        if np.any(t.conflict[c] & (occ > 0)):
-            return float(r.s[w.k + j] - r.s[w.k] - 0.5 * EGO_LENGTH - 0.5)
+        if np.any(t.conflict[c] & (w.traffic.occ > 0)):
+            entry = float(r.s[w.k + j] - r.s[w.k] - 0.5 * EGO_LENGTH - 0.5)
+            hz = w.hazards()
+            line = min(hz["light_m"], hz["stop_m"])  # wait behind the stop line where there is one
+            return min(entry, line - 0.5) if 0.0 <= line < entry + 0.5 else entry
         return None

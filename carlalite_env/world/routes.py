@@ -66,7 +66,7 @@ class Route:
                 pa, _ = town.polylines.interpolate(np.full(len(s_arr), li), s_arr)
                 pb, _ = town.polylines.interpolate(np.full(len(s_arr), nxt), s_arr)
                 pts.append((1 - w) * pa + w * pb)
-                lane_of.append(np.where(w[:, 0] < 0.5, li, nxt))
+                lane_of.append(np.where(w[:, 0] < 0.25, li, nxt))  # on the new lane early: its traffic follows
                 cmd.append(np.full(len(s_arr), CHANGELANELEFT if nxt == ln.left else CHANGELANERIGHT))
                 # the lead-in before the change
                 lead = int(LANE_CHANGE_LEAD_M / DS)

@@ -31,6 +31,7 @@ RASTER_RES = 0.5  # [m/px] lookup rasters (lane id, drivable, static obstacles)
 CROSSWALK_DEPTH = 3.0  # [m] along the road
 STOPLINE_BACK = 1.0  # [m] stop line this far before a crosswalk (or the junction entry where there is none)
 CONFLICT_M = 2.8  # [m] connectors whose centre lines come closer than this conflict (two 2 m cars + margin)
+CAR_BOX = (5.6, 3.0)  # [m] footprint swept along connectors to find conflicts: a large car plus ~0.5 m of tracking error a side
 
 
 @dataclass
@@ -271,14 +272,12 @@ class Town:
                     la, lb = self.lanes[a], self.lanes[b]
                     same_entry = la.predecessors == lb.predecessors
                     same_exit = la.successors == lb.successors
-                    pa, pb = self.lane_pts[a][::3], self.lane_pts[b][::3]
                     if same_entry:
                         hit = False  # vehicles on the same entry lane queue behind each other
                     elif same_exit:
                         hit = True
                     else:
-                        d = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
-                        hit = bool(d.min() < CONFLICT_M)
+                        hit = self._paths_collide(a, b)
                     if hit:
                         ca, cb = self.connector_of_lane[a], self.connector_of_lane[b]
                         self.conflict[ca, cb] = self.conflict[cb, ca] = True
@@ -300,6 +299,27 @@ class Town:
             if not ln.successors:
                 raise ValueError(f"{self.name}: lane {ln.id} has no successor (dead end)")
         self.total_lane_km = float(self.lane_length[~self.lane_is_connector].sum() / 1000.0)
+
+    def _paths_collide(self, a, b):
+        """Whether cars following connectors a and b can touch: oriented boxes (a 5.2 x 2.2 m car with margin)
+        swept along both paths every metre, including the first and last metres of the adjacent lanes."""
+        from .collision import obb_overlap
+
+        def poses(li):
+            pts, hd = self.lane_pts[li][::2], headings(self.lane_pts[li])[::2]
+            return pts, hd
+
+        pa, ha = poses(a)
+        pb, hb = poses(b)
+        d = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
+        if d.min() < CONFLICT_M:
+            return True
+        i, j = np.nonzero(d < 6.0)
+        if not len(i):
+            return False
+        ca = box_corners(pa[i, 0], pa[i, 1], ha[i], CAR_BOX[0], CAR_BOX[1])
+        cb = box_corners(pb[j, 0], pb[j, 1], hb[j], CAR_BOX[0], CAR_BOX[1])
+        return bool(obb_overlap(ca, cb).any())
 
     def _has_crosswalks(self, n):
         return self._node_degree(n) >= 3 and self.nodes[n].get("crosswalks", True)

@@ -321,8 +321,8 @@ class World:
                 break
             line = self.route_stop_line[j]
             lane = self.town.stopline_lane[line]
-            if dist < -1.0:
-                continue  # the front is past this line already
+            if dist < -0.5 * EGO_LENGTH:
+                continue  # the centre is past this line already (the Leaderboard tests the centre)
             if self.town.stopline_is_stop[line]:
                 if not self.stop_done[line] and out["stop_m"] == np.inf:
                     out["stop_m"] = float(dist)
