@@ -1,0 +1,250 @@
+"""The paper's CILRS agent (REFERENCE §1; paper §3.2 eqs. 3-4, §4.1):
+
+    a_hat(X, u) = sum_i c_i * b_i( f_J( f_E(X), f_M(u) ) ),      u = (speed, one-hot command)
+
+- f_E: ``agents.encoders.make_encoder(method, arch, weights)``: the same torchvision ResNet for every
+  pre-training method, global-average-pooled (512-d for resnet18/34, 2048-d for resnet50). The camera is
+  resized to ``image_size`` and ImageNet-normalised, as the torchvision/DINO weights expect.
+- f_M: 2 FC layers of 128 on (speed / speed_scale, one-hot command) (7 inputs).
+- f_J: concat -> FC 512, 512, 256.
+- f_A: 6 branches (one per command, carlalite_env.COMMAND_NAMES), each FC 256, 256, 2.
+- ReLU after every FC layer except the branch outputs (paper §4.1).
+- c_i: the one-hot command, so only the current command's branch reaches the output and gets a gradient
+  (the paper's "non-corresponding branches are zeroed out").
+- Speed head (CILRS, Codevilla et al. 2019): FC 256, 256, 1 on f_E's features, predicting speed / speed_scale
+  for the L1 speed regulariser lambda_S * |s_hat - s| (paper eq. 7).
+
+Action range: the branch outputs are linear, as the paper specifies (no activation on the last layer), and
+are trained with L1 against labels in [-1, 1]; ``predict`` clips them to the action box [-1, 1]^2
+(acc, steer). A tanh would change the paper's architecture and slow learning near the box's edges (full
+brake, full steer), where the expert's labels often sit.
+
+Agent file (``save_cilrs`` / ``load_cilrs``): one ``torch.save``'d dict, read with
+``torch.load(weights_only=True)`` so loading never runs code from the file::
+
+    {"format": "leaderboardlite.cilrs/1",
+     "config": "<JSON of CILRSConfig>",       # a plain JSON string
+     "state_dict": {...},                      # CILRS.state_dict(), CPU tensors
+     "meta": "<JSON>"}                         # free-form: round, epoch, losses, data size
+
+written atomically (temporary file + os.replace). The encoder's pre-training weights live in the state
+dict, so the file is self-contained; ``config.weights`` only records where they came from.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, make_encoder
+
+AGENT_FORMAT = "leaderboardlite.cilrs/1"
+N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOption)
+OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
+
+
+@dataclass(frozen=True)
+class CILRSConfig:
+    """Architecture of a CILRS agent. Layer widths default to the paper's (REFERENCE §1)."""
+
+    method: str = "imagenet"  # where f_E's weights come from (agents.encoders.ENCODER_METHODS)
+    arch: str = "resnet50"  # f_E's torchvision ResNet (paper: resnet50; resnet18/34 for CPU runs)
+    weights: Optional[str] = None  # f_E's pre-training checkpoint (None: the method's default); provenance only once saved
+    image_size: Tuple[int, int] = (128, 228)  # (h, w) [px] the camera is resized to (paper: "smaller than 224")
+    measurement_dims: Tuple[int, ...] = (128, 128)  # f_M
+    join_dims: Tuple[int, ...] = (512, 512, 256)  # f_J
+    branch_dims: Tuple[int, ...] = (256, 256)  # hidden layers of each f_A branch; its output layer has 2 units
+    speed_dims: Tuple[int, ...] = (256, 256)  # hidden layers of the speed head; output 1
+    n_commands: int = N_COMMANDS
+    speed_scale: float = 12.0  # [m/s] speed input and speed target are divided by this (keeps them O(1))
+    seed: Optional[int] = None  # init seed of f_E for method="random"
+
+    def __post_init__(self):
+        if self.method not in ENCODER_METHODS:
+            raise ValueError(f"method={self.method!r}; valid: {list(ENCODER_METHODS)}")
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch={self.arch!r}; valid: {list(ARCHS)}")
+        size = tuple(int(v) for v in self.image_size)
+        if len(size) != 2 or min(size) < 16:
+            raise ValueError(f"image_size must be (h, w) with both >= 16 px, got {self.image_size!r}")
+        object.__setattr__(self, "image_size", size)
+        for name in ("measurement_dims", "join_dims", "branch_dims", "speed_dims"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+        if self.speed_scale <= 0:
+            raise ValueError("speed_scale must be > 0")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "CILRSConfig":
+        data = json.loads(text)
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - valid
+        if unknown:
+            raise ValueError(f"unknown CILRS config keys {sorted(unknown)}; valid: {sorted(valid)}")
+        return cls(**data)
+
+
+def image_size_for(size: Union[int, Sequence[int]], camera_hw: Sequence[int] = (144, 256)) -> Tuple[int, int]:
+    """An int resizes the camera's shorter side to it (aspect kept, like torchvision's Resize); (h, w) is exact."""
+    if isinstance(size, (int, np.integer)):
+        h, w = int(camera_hw[0]), int(camera_hw[1])
+        s = int(size) / min(h, w)
+        return (max(1, round(h * s)), max(1, round(w * s)))
+    h, w = size
+    return (int(h), int(w))
+
+
+def resize_frames(camera: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, h, w) in [0, 1]. The one resize used by the agent and by the
+    dataset writer (``store_size``), so stored frames and live frames go through the same filter."""
+    x = camera.permute(0, 3, 1, 2).float() / 255.0
+    if tuple(x.shape[-2:]) != tuple(size):
+        x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
+    return x
+
+
+def mlp(in_dim: int, dims: Sequence[int], *, last_activation: bool) -> nn.Sequential:
+    """FC layers of widths ``dims`` with ReLU after each (after the last one only if ``last_activation``)."""
+    layers = []
+    for i, d in enumerate(dims):
+        layers.append(nn.Linear(in_dim, d))
+        if last_activation or i < len(dims) - 1:
+            layers.append(nn.ReLU())
+        in_dim = d
+    return nn.Sequential(*layers)
+
+
+class CILRS(nn.Module):
+    """The CILRS network and its SB3-style ``predict``. Build with ``CILRS(config)``; ``encoder`` overrides
+    f_E (e.g. a freshly pre-trained backbone) instead of ``make_encoder(config.method, ...)``."""
+
+    def __init__(self, config: CILRSConfig, *, encoder: Optional[nn.Module] = None, load_encoder_weights: bool = True):
+        super().__init__()
+        self.config = config
+        if encoder is None:
+            if load_encoder_weights:
+                kw = {"seed": config.seed} if (config.method == "random" and config.seed is not None) else {}
+                encoder = make_encoder(config.method, config.arch, config.weights, **kw)
+            else:  # the architecture only: its weights come from an agent file's state dict
+                encoder = make_encoder("random", config.arch)
+        self.normalize = ImageNormalize()
+        self.encoder = encoder  # f_E
+        feat = int(encoder.out_dim)
+        self.measurements = mlp(1 + config.n_commands, config.measurement_dims, last_activation=True)  # f_M
+        self.join = mlp(feat + config.measurement_dims[-1], config.join_dims, last_activation=True)  # f_J
+        self.branches = nn.ModuleList(  # f_A: one per command, linear output
+            [mlp(config.join_dims[-1], (*config.branch_dims, 2), last_activation=False) for _ in range(config.n_commands)]
+        )
+        self.speed_head = mlp(feat, (*config.speed_dims, 1), last_activation=False)
+
+    # ------------------------------------------------------------------------------------------- forward
+    def forward(self, camera: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """camera uint8 (B, H, W, 3); speed (B,) or (B, 1) [m/s]; command (B,) int in 0..5.
+
+        Returns {"action": (B, 2) the command's branch (unclipped), "branches": (B, 6, 2) all of them,
+        "speed": (B,) predicted speed / speed_scale}.
+        """
+        cfg = self.config
+        command = command.long().reshape(-1)
+        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= cfg.n_commands):
+            raise ValueError(f"command must lie in 0..{cfg.n_commands - 1}, got {command.tolist()}")
+        x = self.normalize(resize_frames(camera, cfg.image_size))
+        feat = self.encoder(x)
+        one_hot = F.one_hot(command, cfg.n_commands).to(feat.dtype)  # c_i of eq. 4
+        u = torch.cat([speed.reshape(-1, 1).to(feat.dtype) / cfg.speed_scale, one_hot], dim=1)
+        j = self.join(torch.cat([feat, self.measurements(u)], dim=1))
+        branches = torch.stack([b(j) for b in self.branches], dim=1)  # (B, n_commands, 2)
+        action = (one_hot.unsqueeze(-1) * branches).sum(dim=1)  # eq. 4: sum_i c_i b_i
+        return {"action": action, "branches": branches, "speed": self.speed_head(feat).squeeze(-1)}
+
+    # ------------------------------------------------------------------------------------------- predict
+    def predict(self, observation: Mapping[str, Any], state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> Tuple[np.ndarray, None]:
+        """SB3-style: (action(s) in [-1, 1]^2, None) for one Dict obs or a batch (leading axis).
+
+        Reads ``camera`` (H, W, 3) uint8, ``speed`` (1,) and ``command`` (int); other keys are ignored.
+        The agent is deterministic, so ``deterministic`` has no effect (kept for the SB3 signature).
+        """
+        missing = [k for k in OBS_KEYS if k not in observation]
+        if missing:
+            raise KeyError(f"observation lacks {missing}; the CILRS agent reads {list(OBS_KEYS)}, got {list(observation)}")
+        camera = np.asarray(observation["camera"])
+        batched = camera.ndim == 4
+        if camera.ndim not in (3, 4) or camera.shape[-1] != 3:
+            raise ValueError(f"camera must be (H, W, 3) or (B, H, W, 3) uint8, got {camera.shape}")
+        camera = camera if batched else camera[None]
+        n = len(camera)
+        speed = np.asarray(observation["speed"], np.float32).reshape(n)
+        command = np.asarray(observation["command"], np.int64).reshape(n)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                device = next(self.parameters()).device
+                out = self(torch.as_tensor(np.ascontiguousarray(camera), device=device),
+                           torch.as_tensor(speed, device=device), torch.as_tensor(command, device=device))
+        finally:
+            self.train(was_training)
+        action = np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
+        return (action if batched else action[0]), None
+
+
+# ----------------------------------------------------------------------------------------------- files
+
+def save_cilrs(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write ``model`` as an agent file (module docstring), atomically."""
+    payload = {
+        "format": AGENT_FORMAT,
+        "config": model.config.to_json(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": json.dumps(dict(meta or {}), default=str, sort_keys=True),
+    }
+    return atomic_torch_save(payload, path)
+
+
+def read_cilrs_file(path: Union[str, os.PathLike]) -> Dict[str, Any]:
+    """The agent file's contents {"config": CILRSConfig, "state_dict", "meta": dict}; clear errors otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no CILRS agent file at {path} (train one with examples/train_cilrs_dagger.py)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, corrupt, or a pickle that would need code to load
+        raise ValueError(f"{path} is not a readable CILRS agent file (torch.load(weights_only=True) failed: {e})") from e
+    if not (isinstance(obj, dict) and obj.get("format") == AGENT_FORMAT):
+        raise ValueError(f"{path} is not a CILRS agent file: expected a dict with format={AGENT_FORMAT!r} "
+                         f"(written by agents.cilrs.save_cilrs)")
+    try:
+        config = CILRSConfig.from_json(obj["config"])
+        meta = json.loads(obj.get("meta") or "{}")
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: bad CILRS config in the agent file: {e}") from e
+    return {"config": config, "state_dict": obj["state_dict"], "meta": meta}
+
+
+def load_cilrs(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu") -> CILRS:
+    """Load an agent file into a ``CILRS`` in eval mode. Raises FileNotFoundError / ValueError (corrupt file,
+    other format, or weights that do not match the config, naming the offending keys)."""
+    content = read_cilrs_file(path)
+    model = CILRS(content["config"], load_encoder_weights=False)
+    state = content["state_dict"]
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    wrong = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or wrong:
+        raise ValueError(f"{path}: weights do not match its config {content['config']}: missing {missing[:6]}, "
+                         f"unexpected {unexpected[:6]}, wrong shapes {wrong[:6]}")
+    model.load_state_dict(state, strict=True)
+    model.meta = content["meta"]
+    return model.to(device).eval()

@@ -1,0 +1,158 @@
+"""Supervised training of the CILRS agent on aggregated DAgger data (paper eqs. 5-7, §4.1).
+
+    L = L_A + lambda_S * L_S,   L_A = || a_hat(X, u) - a ||_1 (summed over (acc, steer), mean over the batch),
+                                 L_S = | s_hat - s |           (speed / speed_scale, mean over the batch)
+
+Adam, lr 1e-4, x0.1 from the 15th of 20 epochs, batch 256 (the paper's); lambda_S 0.05 (Roach's IL agent;
+the paper does not give its value).
+
+A plain torch loop, not imitation's ``BC``: BC minimises the negative log-likelihood of an SB3
+``ActorCriticPolicy``'s action distribution (plus entropy and L2 terms) and has no hook for an auxiliary
+target. CILRS is a deterministic regressor whose loss needs the command to select a branch and the measured
+speed for L_S, neither of which BC's ``(obs, acts)`` batches and loss can express without re-writing its
+``loss_calculator``; a 40-line loop is clearer and checkpoints per epoch exactly as we need.
+
+Checkpoint and resume: after every epoch ``OUT/train_state.pt`` holds the model, the optimiser and the
+per-epoch log (atomic write, ``weights_only`` read); a killed run restarts at the first unfinished epoch.
+The epoch's minibatch order is a pure function of (seed, epoch), so a resumed run sees the same batches.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agents.cilrs.data import FrameDataset
+from agents.cilrs.model import CILRS, save_cilrs
+from agents.encoders import atomic_torch_save
+
+STATE_FORMAT = "leaderboardlite.cilrs-train/1"
+STATE_NAME = "train_state.pt"
+AGENT_NAME = "agent.pt"
+LOG_NAME = "train_log.csv"
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """Supervised training of one DAgger round (defaults: the paper's, REFERENCE §1)."""
+
+    epochs: int = 20  # passes over the aggregated data
+    batch_size: int = 256  # frames per Adam step
+    lr: float = 1e-4  # Adam's initial learning rate
+    lr_step_epoch: int = 15  # from this (1-based) epoch on, lr is multiplied by lr_gamma
+    lr_gamma: float = 0.1  # the step's factor
+    lambda_speed: float = 0.05  # lambda_S, weight of the L1 speed-prediction regulariser (Roach: 0.05)
+    weight_decay: float = 0.0  # Adam's L2 penalty (the paper names none)
+    grad_clip: Optional[float] = None  # max gradient norm (None: no clipping, as the paper)
+    seed: int = 0  # minibatch order of epoch e is drawn from default_rng([seed, e])
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise ValueError("epochs >= 1, batch_size >= 1 and lr > 0 are required")
+
+
+def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
+    """The step schedule as a pure function of the 0-based epoch: lr until the (1-based) step_epoch, then lr*gamma."""
+    return lr * (gamma if epoch + 1 >= step_epoch else 1.0)
+
+
+def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_speed: torch.Tensor,
+               target_speed: torch.Tensor, lambda_speed: float) -> Dict[str, torch.Tensor]:
+    """Paper eq. 5-7. pred_action/target_action (B, 2); pred_speed/target_speed (B,) in the same units."""
+    action_l1 = (pred_action - target_action).abs().sum(dim=-1).mean()
+    speed_l1 = F.l1_loss(pred_speed.reshape(-1), target_speed.reshape(-1))
+    return {"loss": action_l1 + lambda_speed * speed_l1, "action_l1": action_l1, "speed_l1": speed_l1}
+
+
+def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float) -> Dict[str, torch.Tensor]:
+    device = next(model.parameters()).device
+    speed = torch.as_tensor(batch["speed"], device=device).float()
+    out = model(torch.as_tensor(batch["camera"], device=device), speed, torch.as_tensor(batch["command"], device=device))
+    return cilrs_loss(pred_action=out["action"], target_action=torch.as_tensor(batch["action"], device=device),
+                      pred_speed=out["speed"], target_speed=speed / model.config.speed_scale, lambda_speed=lambda_speed)
+
+
+def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, out_dir: Union[str, Path],
+                meta: Optional[Dict[str, Any]] = None, log: Callable[[str], None] = print) -> List[Dict[str, float]]:
+    """Train ``model`` in place on ``dataset``; checkpoint per epoch in ``out_dir``; resume from it.
+
+    Writes OUT/train_state.pt (per epoch), OUT/train_log.csv, and OUT/agent.pt (the final agent) at the end.
+    Returns the per-epoch history (dicts with epoch, lr, loss, action_l1, speed_l1, frames, seconds).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if len(dataset) == 0:
+        raise ValueError("no frames to train on (did the collection keep any?)")
+    opt = torch.optim.Adam(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
+    history: List[Dict[str, float]] = []
+    state_path = out / STATE_NAME
+    if state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        if not (isinstance(state, dict) and state.get("format") == STATE_FORMAT):
+            raise ValueError(f"{state_path} is not a CILRS training state ({STATE_FORMAT}); delete it to restart")
+        if json.loads(state["options"]) != asdict(options):
+            raise ValueError(f"{state_path} was written with other options {state['options']}; "
+                             f"delete {out} to retrain with {asdict(options)}")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        history = json.loads(state["history"])
+        log(f"  resumed training from {state_path} after epoch {len(history)}/{options.epochs}")
+
+    n = len(dataset)
+    for epoch in range(len(history), options.epochs):
+        lr = lr_at(epoch, lr=options.lr, step_epoch=options.lr_step_epoch, gamma=options.lr_gamma)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        model.train()
+        perm = np.random.default_rng([options.seed, epoch]).permutation(n)
+        sums = {"loss": 0.0, "action_l1": 0.0, "speed_l1": 0.0}
+        t0 = time.perf_counter()
+        starts = range(0, n, options.batch_size)
+        for start in _progress(starts, desc=f"epoch {epoch + 1}/{options.epochs}"):
+            idx = perm[start:start + options.batch_size]
+            losses = batch_loss(model, dataset.gather(idx), options.lambda_speed)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if options.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
+            opt.step()
+            for k in sums:
+                sums[k] += float(losses[k]) * len(idx)
+        row = {"epoch": epoch + 1, "lr": lr, **{k: v / n for k, v in sums.items()}, "frames": n,
+               "seconds": round(time.perf_counter() - t0, 2)}
+        history.append(row)
+        atomic_torch_save({"format": STATE_FORMAT, "options": json.dumps(asdict(options)),
+                           "model": model.state_dict(), "optimizer": opt.state_dict(),
+                           "history": json.dumps(history)}, state_path)
+        _write_log(out / LOG_NAME, history)
+        log(f"  epoch {epoch + 1}/{options.epochs}: loss {row['loss']:.4f} (action L1 {row['action_l1']:.4f}, "
+            f"speed L1 {row['speed_l1']:.4f}) lr {lr:.1e}, {n} frames, {row['seconds']:.1f} s")
+    model.eval()
+    save_cilrs(model, out / AGENT_NAME, meta={**(meta or {}), "train_options": asdict(options),
+                                             "final": history[-1] if history else None})
+    return history
+
+
+def _write_log(path: Path, history: List[Dict[str, float]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+    tmp.replace(path)
+
+
+def _progress(it, desc: str):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is in the train extras; progress bars are a nicety
+        return it
+    return tqdm(it, desc=desc, leave=False, disable=not sys.stderr.isatty())

@@ -1,0 +1,138 @@
+"""Train the paper's CILRS camera agent with DAgger on LeaderboardLite's train split (agents/cilrs).
+
+    python examples/train_cilrs_dagger.py --preset smoke --out runs/cilrs_smoke      # minutes on 2 CPU cores
+    python examples/train_cilrs_dagger.py --preset cpu --method dino --weights runs/dino/encoder.pt --out runs/cilrs_dino
+    python examples/train_cilrs_dagger.py --preset cpu ... --out runs/cilrs_dino     # same command after a kill: resumes
+    python -m benchmarks.leaderboard --agent cilrs:runs/cilrs_dino/agents/round_05/agent.pt --splits train test
+
+Presets (explicit flags override them):
+  smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
+         the whole pipeline runs (its agents are far too undertrained to drive well).
+  cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
+         Not run here; from REFERENCE §6's throughput (resnet18 96 px trains at ~94 images/s on 2 cores) one
+         epoch over 20k frames is ~4 min, so ~35 min of training in round 0, growing with the aggregated data.
+  paper  the paper's settings: resnet50 at 128 px (shorter side), 20 epochs, lr 1e-4 x0.1 from epoch 15,
+         batch 256, 5 DAgger rounds. The paper does not give its data sizes; 100k frames per round is our
+         guess. A GPU job (10-25 h per round in the paper).
+
+Outputs in --out: options.json, data/round_RR/ (shards), agents/round_RR/agent.pt (agents 0..rounds),
+agents/round_RR/train_log.csv, dagger_log.csv. All options: --help.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import re
+import time
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import torch
+
+from agents.cilrs.dagger import (EXPERT_CHOICES, RETRAIN_CHOICES, ConstantBeta, DaggerOptions, DaggerTrainer,
+                                 LinearBeta, make_expert)
+from agents.cilrs.model import CILRSConfig, image_size_for
+from agents.cilrs.train import TrainOptions
+from agents.encoders import ARCHS, ENCODER_METHODS
+
+
+@dataclass(frozen=True)
+class Options:
+    """Options of examples/train_cilrs_dagger.py (defaults: the paper preset)."""
+
+    preset: str = "paper"  # smoke | cpu | paper: base values, overridden by any flag given
+    out: str = "runs/cilrs_dagger"  # run folder (re-run the same command to resume)
+    method: str = "imagenet"  # encoder pre-training: imagenet | supervised | dino | vpr | random
+    arch: str = "resnet50"  # encoder: resnet18 | resnet34 | resnet50 (the paper: resnet50)
+    weights: str = ""  # encoder checkpoint (empty: the method's default; imagenet reads torchvision's cache file)
+    image_size: int = 128  # [px] shorter side of the resized camera (the camera is 144x256); smaller is faster
+    store_size: int = 0  # [px] shorter side frames are stored at (0: full camera size); = image_size saves disk
+    expert: str = "auto"  # auto (coach if its file exists, else autopilot) | coach | autopilot
+    coach_path: str = ""  # coach file (empty: agents/coach/checkpoints/coach.zip)
+    rounds: int = 5  # DAgger rounds after the demonstrations (agents 0..rounds)
+    demo_frames: int = 100_000  # round 0: expert-driven frames, all kept
+    dagger_steps: int = 100_000  # each later round: agent-driven steps (only disagreement frames are kept)
+    max_episode_steps: int = 0  # cap per episode [steps at 10 Hz] (0: none); spreads a round over more routes
+    acc_threshold: float = 0.2  # keep a frame if |acc_agent - acc_expert| > this (Roach: 0.2)
+    steer_threshold: float = 0.1  # ... or |steer_agent - steer_expert| > this (negative: acc only, as Roach)
+    beta: float = 0.0  # probability the expert drives a step in rounds >= 1 (0: pure DAgger as the paper)
+    beta_rampdown_rounds: int = 0  # > 0: beta_r = max(0, 1 - r / this) instead of the constant --beta
+    retrain: str = "scratch"  # scratch: fresh agent each round (paper) | finetune: continue from the last agent
+    epochs: int = 20  # training epochs per round
+    batch_size: int = 256  # training batch size
+    lr: float = 1e-4  # Adam learning rate
+    lr_step_epoch: int = 15  # lr x0.1 from this (1-based) epoch on
+    lambda_speed: float = 0.05  # weight of the L1 speed-prediction loss (Roach: 0.05)
+    traffic: str = "busy"  # collection traffic: empty | regular | dense | busy
+    env_mode: str = "eval"  # eval: Leaderboard terminations | train: Roach's (end at collision/red light)
+    seed: int = 0  # seeds episodes, minibatch order and initialisation
+    threads: int = 1  # torch CPU threads (the machine is shared: keep 1)
+
+
+PRESETS: Dict[str, Dict[str, object]] = {
+    "smoke": dict(method="random", arch="resnet18", image_size=64, store_size=64, rounds=2, demo_frames=300,
+                  dagger_steps=200, max_episode_steps=150, epochs=2, batch_size=32, lr_step_epoch=2),
+    "cpu": dict(arch="resnet18", image_size=96, store_size=96, rounds=5, demo_frames=20_000, dagger_steps=20_000,
+                max_episode_steps=1000, epochs=10, batch_size=64, lr_step_epoch=8),
+    "paper": {},
+}
+CHOICES = {"preset": tuple(PRESETS), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
+           "retrain": RETRAIN_CHOICES, "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """--kebab-case flags from Options' fields; help from their trailing comments."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                argument_default=argparse.SUPPRESS)
+    docs = _field_docs()
+    for f in fields(Options):
+        kind = {"int": int, "float": float, "str": str}[f.type]
+        p.add_argument("--" + f.name.replace("_", "-"), type=kind, choices=CHOICES.get(f.name),
+                       help=f"{docs.get(f.name, '')} (paper preset: {f.default})")
+    return p
+
+
+def _field_docs() -> Dict[str, str]:
+    # Each field's trailing comment is its one-line doc; read from this file's text (never executed), which
+    # also works under runpy, where inspect.getsource cannot find the class.
+    text = Path(__file__).read_text().split("class Options", 1)[1].split("\n\n\n", 1)[0]
+    return {m.group(1): m.group(2) for m in re.finditer(r"^\s+(\w+): \w+ = .*?  # (.*)$", text, re.M)}
+
+
+def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
+    given = vars(build_parser().parse_args(argv))
+    preset = given.get("preset", Options.preset)
+    return replace(Options(), **{**PRESETS[preset], **given})
+
+
+def build_trainer(o: Options, **overrides) -> DaggerTrainer:
+    """The library objects these options describe (``overrides`` go to DaggerTrainer, e.g. env_fn in tests)."""
+    size = image_size_for(o.image_size)
+    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size,
+                        seed=o.seed if o.method == "random" else None)
+    train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
+                         lambda_speed=o.lambda_speed, seed=o.seed)
+    dagger = DaggerOptions(rounds=o.rounds, demo_frames=o.demo_frames, dagger_steps=o.dagger_steps,
+                           max_episode_steps=o.max_episode_steps or None, acc_threshold=o.acc_threshold,
+                           steer_threshold=o.steer_threshold if o.steer_threshold >= 0 else None,
+                           retrain=o.retrain, traffic=o.traffic, env_mode=o.env_mode,
+                           store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed)
+    beta = LinearBeta(o.beta_rampdown_rounds) if o.beta_rampdown_rounds > 0 else ConstantBeta(o.beta)
+    expert = overrides.pop("expert", None) or make_expert(o.expert, o.coach_path or None)
+    return DaggerTrainer(out_dir=o.out, model_config=model, train_options=train, options=dagger, expert=expert,
+                         beta_schedule=beta, **overrides)
+
+
+def main(argv: Optional[Sequence[str]] = None):
+    o = parse_options(argv)
+    torch.set_num_threads(o.threads)
+    print("options:", dataclasses.asdict(o), flush=True)
+    t0 = time.time()
+    agents = build_trainer(o).run()
+    print(f"done in {time.time() - t0:.0f} s; agents:", *map(str, agents), sep="\n  ")
+    return agents
+
+
+if __name__ == "__main__":
+    main()
