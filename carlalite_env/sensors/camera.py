@@ -11,9 +11,12 @@ One frame is:
   top-down texture (roads, kerbs, sidewalks, lane markings, zebras, stop lines, puddles, grass), built once per
   town and process; rows far away sample a 1/4-resolution copy (a two-level mipmap, no shimmering);
 - objects: boxes (buildings with windows, trees, poles, traffic lights and stop signs, vehicles with cabins
-  and rear lights, walkers) culled to the view and MAX_DISTANCE, corners projected in one numpy pass, faces
-  back-face culled, clipped at the near plane where they cross it, and painted far to near (painter's
-  algorithm on each object's closest footprint point), hazed with distance.
+  and rear lights, walkers) culled to the view and MAX_DISTANCE, every point (box corners, windows, crowns,
+  lamps, rear lights) projected in one numpy pass, faces back-face culled, clipped at the near plane where they
+  cross it, and painted far to near (painter's algorithm on each object's closest footprint point), hazed with
+  distance. The static set is culled with a margin and reused while the camera stays near where it was culled;
+  vehicles and walkers are point templates in their own frame. Per-frame cost is mostly numpy's per-call cost
+  (the arrays are small), so the work is grouped into few, larger calls.
 A fourth channel, drawn alongside, says per pixel what it shows: 0 an object, 1..250 ground (how
 wet a surface gets and how much it reflects: grass low, road high, puddles highest), 255 sky. The weather augmentation
 (carlalite_env/sensors/weather.py) uses it for wet roads and sunset skies.
@@ -39,6 +42,8 @@ HAZE_START = 25.0  # [m] haze begins here and is complete at MAX_DISTANCE
 NEAR = 0.2  # [m] near clipping plane
 WINDOW_MAX_M = 50.0  # [m] building windows drawn up to this distance
 SHIFT = 4  # sub-pixel bits for cv2 drawing
+CULL_REUSE_M = 3.0  # [m] the culled static set is widened by this and kept while the camera moves less
+CULL_REUSE_RAD = np.radians(3.0)  # [rad] ... and turns less than this
 
 # fourth-channel codes
 LABEL_OBJECT, LABEL_SKY = 0, 255
@@ -259,19 +264,135 @@ def _inv3(m):
     return adj / (a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0])
 
 
-def _clip_near(pc: np.ndarray, near: float = NEAR) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-frame polygon (n, 3) to z >= near."""
+def _clip255(x):
+    return np.minimum(np.maximum(x, 0.0, out=x), 255.0, out=x)
+
+
+def _clip_near(poly, near: float = NEAR):
+    """Sutherland-Hodgman clip of a camera-frame polygon (list of (x, y, z)) to z >= near (plain floats: the
+    polygons are a handful of points, where numpy's per-call cost would dominate)."""
     out = []
-    n = len(pc)
+    n = len(poly)
     for i in range(n):
-        a, b = pc[i], pc[(i + 1) % n]
+        a, b = poly[i], poly[(i + 1) % n]
         ia, ib = a[2] >= near, b[2] >= near
         if ia:
             out.append(a)
         if ia != ib:
             t = (near - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.array(out).reshape(-1, 3)
+            out.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), near))
+    return out
+
+
+# dynamic objects as point templates in their owner's frame, x = ax * length + bx, y = ay * width + by, z; one
+# row per owner type (0 a vehicle: wheels, body, cabin and its two rear lights; 1 a walker: legs, torso, head)
+def _owner_templates():
+    def boxes(spec):  # [(length a, b, centre x a), (width a, b), (z0, z1)] per box -> columns of its 8 corners
+        cols = [[], [], [], [], []]
+        for (la, lb, cxa), (wa, wb), (z0, z1) in spec:
+            for col, v in zip(cols, (_CX * la + cxa, _CX * lb, _CY * wa, _CY * wb, z0 + _CZ * (z1 - z0))):
+                col.extend(v)
+        return cols
+    veh = boxes([((1.0, -0.5, 0.0), (1.0, -0.15), (0.0, 0.35)),  # wheels
+                 ((1.0, 0.0, 0.0), (1.0, 0.0), (0.3, 0.95)),  # body
+                 ((0.52, 0.0, -0.08), (0.9, 0.0), (0.95, 1.5))])  # cabin, a little back
+    off = [0.08, 0.45, 0.45, 0.08]
+    for sgn in (1, -1):  # rear lights 0.02 m behind the back face, inset from the sides
+        for col, v in zip(veh, ([-0.5] * 4, [-0.02] * 4, [0.5 * sgn] * 4, [-sgn * o for o in off],
+                                [0.72, 0.72, 0.86, 0.86])):
+            col.extend(v)
+    wlk = boxes([((0.0, 0.26, 0.0), (0.0, 0.40), (0.0, 0.85)), ((0.0, 0.28, 0.0), (0.0, 0.48), (0.85, 1.5)),
+                 ((0.0, 0.22, 0.0), (0.0, 0.20), (1.52, 1.75))])
+    for col in wlk:  # padded to the vehicle's 32 points
+        col.extend([col[-1]] * 8)
+    return np.array([veh, wlk]).transpose(1, 0, 2)  # (5: ax bx ay by z, 2 types, 32)
+
+
+OWNER_PTS = 32
+TPL = _owner_templates()
+TPL_CX = np.array([[0.0, 0.0, -0.08], [0.0, 0.0, 0.0]])  # box centres along the owner [x length]
+TPL_HL = np.array([[[0.5, 0.5, 0.26], [-0.25, 0.0, 0.0]], [[0.0] * 3, [0.13, 0.14, 0.11]]])  # a * length + b
+TPL_HW = np.array([[[0.5, 0.5, 0.45], [-0.075, 0.0, 0.0]], [[0.0] * 3, [0.20, 0.24, 0.10]]])  # a * width + b
+TPL_TOP = np.array([[0.35, 0.95, 1.5], [0.85, 1.5, 1.75]])
+TPL_KIND = np.array([[K_WHEELS, K_VEHICLE, K_CABIN], [K_WALKER] * 3])
+# per-face base colour of an owner's boxes: a * the box's colour + b (a car's cabin sides are glass)
+TPL_COL_A = np.ones((2, 3, 5, 1))
+TPL_COL_A[0, 2, :4] = 0.2
+TPL_COL_B = np.zeros((2, 3, 5, 3))
+TPL_COL_B[0, 2, :4] = 0.8 * np.array([52.0, 66.0, 80.0])
+SHADE_BINS = 1024
+
+
+def face_shade(yaw):
+    """Shade (..., 5) of a box's faces (FACES order) for its yaw: ambient + sun, a little extra on the sides so box
+    edges read."""
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    z = np.zeros_like(cs)
+    nx = np.stack([cs, -cs, -sn, sn, z], -1)
+    ny = np.stack([sn, -sn, cs, -cs, z], -1)
+    shade = 0.5 + 0.5 * np.maximum(nx * SUN[0] + ny * SUN[1] + SUN[2] * np.array([0, 0, 0, 0, 1.0]), 0)
+    return shade - np.array([0.04, 0.06, 0.0, 0.02, 0.0])
+
+
+SHADE_LUT = face_shade(np.arange(SHADE_BINS) * (2 * np.pi / SHADE_BINS))  # moving boxes: shade by yaw bin
+
+
+
+# one row of floats per static box, so that a culled set is gathered in one call
+R_CORNERS, R_FCOL, R_SHADE, R_LOC, R_LIM = 0, 24, 39, 44, 50
+REC = 53
+
+
+def box_records(boxes: np.ndarray, color: np.ndarray) -> np.ndarray:
+    """Boxes (N, 7: cx, cy, yaw, length, width, z0, z1) with colours (N, 3) -> rows (N, REC): world corners (8 x 3,
+    as _CX/_CY/_CZ), sun-lit face colours (5 x 3, FACES order), face shade (5), the map of the world ground point
+    (x, y, 1) into the box frame (2 x 3), half length, half width, top [m]."""
+    n = len(boxes)
+    rec = np.empty((n, REC))
+    cx, cy, yw, L, Wd, z0, z1 = boxes.T
+    cs, sn = np.cos(yw), np.sin(yw)
+    ax, ay = _CX * L[:, None], _CY * Wd[:, None]
+    cor = rec[:, R_CORNERS:R_FCOL].reshape(n, 8, 3)
+    cor[..., 0] = cx[:, None] + cs[:, None] * ax - sn[:, None] * ay
+    cor[..., 1] = cy[:, None] + sn[:, None] * ax + cs[:, None] * ay
+    cor[..., 2] = z0[:, None] + _CZ * (z1 - z0)[:, None]
+    shade = face_shade(yw)
+    rec[:, R_SHADE:R_LOC] = shade
+    rec[:, R_FCOL:R_SHADE] = (color[:, None, :] * shade[..., None]).reshape(n, 15)
+    # the camera in the box frame: back-face culling and the closest footprint point
+    rec[:, R_LOC:R_LIM] = np.column_stack([cs, sn, -(cs * cx + sn * cy), -sn, cs, sn * cx - cs * cy])
+    rec[:, R_LIM], rec[:, R_LIM + 1], rec[:, R_LIM + 2] = L / 2, Wd / 2, z1
+    return rec
+
+
+@functools.lru_cache(maxsize=8)
+def static_records(town: Town):
+    """box_records of the static boxes, their bounding spheres (centres (N, 3), radii (N,)), the lamps as points
+    (stop-sign plates: 8 points, light heads: 3 lamps) and tree crowns (N, 7: x, y, z, radius, r, g, b)."""
+    s = static_objects(town)
+    b = s["boxes"]
+    rec = box_records(b, s["color"])
+    radius = 0.5 * np.sqrt(b[:, 3] ** 2 + b[:, 4] ** 2 + (b[:, 6] - b[:, 5]) ** 2)
+    centre = np.column_stack([b[:, 0], b[:, 1], 0.5 * (b[:, 5] + b[:, 6])])
+    lamps = {}  # group -> [(light index or -1, points (k, 3), facing normal (2,), face point (2,))]
+    for gi, bi, light, pos, h in s["lamps"]:
+        fwd = np.array([np.cos(h), np.sin(h)])
+        if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
+            ang = np.arange(8) * np.pi / 4 + np.pi / 8
+            side = np.array([np.sin(h), -np.cos(h)])
+            pw = np.column_stack([pos[0] + side[0] * 0.42 * np.cos(ang), pos[1] + side[1] * 0.42 * np.cos(ang),
+                                  pos[2] + 0.42 * np.sin(ang)])
+            face = pos[:2]
+        else:  # a light head: red, yellow, green lamps on its face towards the approach
+            cx, cy, yw, L, Wd, z0, z1 = b[bi]
+            face = np.array([cx, cy]) - fwd * (L / 2 + 0.02)
+            zm, dz = 0.5 * (z0 + z1), 0.3 * (z1 - z0)
+            pw = np.array([[face[0], face[1], zm + dz], [face[0], face[1], zm], [face[0], face[1], zm - dz]])
+        lamps.setdefault(gi, []).append((light, pw, -fwd, face))
+    crown = np.zeros((len(b), 7))
+    for bi in np.flatnonzero(s["kind"] == K_TREE):
+        crown[bi] = s["crowns"][s["group"][bi]]
+    return rec, centre, radius, lamps, crown
 
 
 def _style_params(style: int):
@@ -349,7 +470,16 @@ class CameraSensor:
         far = np.flatnonzero(dist > MIP_SPLIT_M)
         self.split_row = int(max(far.max() + 1, self.ground_row)) if len(far) else self.ground_row
         self.row_haze = self.haze(dist).astype(np.float32)
-        self.haze_rows = np.flatnonzero((self.row_haze > 0.01) & (rows > self.ground_row))
+        # ground haze by row as uint8 maps (out * keep / 255 + add), the surface channel kept
+        hz = np.flatnonzero((self.row_haze > 0.01) & (rows > self.ground_row))
+        self._haze_keep = None
+        if len(hz):
+            self._haze_r0, self._haze_r1 = int(hz[0]), int(hz[-1]) + 1
+            a = self.row_haze[self._haze_r0:self._haze_r1, None, None]
+            keep, add = np.empty((len(a), W, 4)), np.empty((len(a), W, 4))
+            keep[..., :3], keep[..., 3] = 255 * (1 - a), 255
+            add[..., :3], add[..., 3] = HAZE * a, 0
+            self._haze_keep, self._haze_add = (np.round(m).astype(np.uint8) for m in (keep, add))
         # sky panorama: one column per 1/f rad of heading; the frame's columns sample it at atan((u - cx) / f)
         self.pan_w = int(round(2 * np.pi * self.f))
         self.col_angle = np.arctan((np.arange(W) + 0.5 - self.cx) / self.f)
@@ -406,26 +536,31 @@ class CameraSensor:
         return cv2.cvtColor(self.render_labelled(world), cv2.COLOR_RGBA2RGB)
 
     # -------------------------------------------------------------------- rendering
+    # -------------------------------------------------------------------- rendering
     def _prepare(self, town):
         if self._town is town:
             return
         self._town = town
         self.tex, self.tex_coarse, self.canvas = ground_texture(town)
         self.static = static_objects(town)
-        s = self.static
-        b = s["boxes"]
-        self._s_radius = 0.5 * np.sqrt(b[:, 3] ** 2 + b[:, 4] ** 2 + (b[:, 6] - b[:, 5]) ** 2)
-        self._s_center = np.column_stack([b[:, 0], b[:, 1], 0.5 * (b[:, 5] + b[:, 6])])
-        self._lamps_by_group = {}
-        for gi, bi, light, pos, h in s["lamps"]:
-            self._lamps_by_group.setdefault(gi, []).append((bi, light, pos, h))
+        self._s_rec, self._s_centre, self._s_radius, self._s_lamps, self._s_crown = static_records(town)
         self._win_pts, self._win_start, self._win_color = building_windows(town)
-        self._crown = np.zeros((len(b), 7))
-        for bi in np.flatnonzero(s["kind"] == K_TREE):
-            self._crown[bi] = s["crowns"][s["group"][bi]]
+        self._static_set = None
+        # the ground bands and the fixed factors of their homographies: texture pixel -> world, and cv2's
+        # pixel-centre convention in the band's rows
+        cv = self.canvas
+        self._bands = []
+        for tex, scale, r0, r1 in ((self.tex_coarse, MIP_FACTOR, self.ground_row, self.split_row),
+                                   (self.tex, 1, self.split_row, self.height)):
+            if r1 > r0:
+                ppm = cv.ppm / scale
+                A = np.array([[1 / ppm, 0, cv.x0 + 0.5 / ppm], [0, -1 / ppm, cv.y1 - 0.5 / ppm], [0, 0, 1]])
+                T = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]])
+                self._bands.append((tex, T, A, r0, r1))
 
     def _sky(self, yaw):
-        """Sky rows (0..ground_row) from the panorama at this heading."""
+        """Sky rows (0..ground_row) from the panorama at this heading (whole panorama columns: the slice is
+        reused while the heading stays within a column, as it does on straight roads)."""
         if "pan" not in self._sky_cache:
             hr = self.ground_row
             rng = np.random.default_rng(5)
@@ -437,36 +572,28 @@ class CameraSensor:
             cloud = cv2.resize(g, (self.pan_w, max(hr, 1)), interpolation=cv2.INTER_CUBIC)
             cloud = np.clip(1.6 * (cloud - 0.35), 0, 0.85) * (0.3 + 0.7 * (1 - t))  # fewer near the horizon
             pan = pan * (1 - cloud[..., None]) + 245 * cloud[..., None]
-            self._sky_rows = np.repeat(np.arange(hr, dtype=np.float32)[:, None], self.width, 1)
             self._sky_cache["pan"] = np.dstack([np.clip(pan, 0, 255).astype(np.uint8),
                                                 np.full(pan.shape[:2], LABEL_SKY, np.uint8)])
-        pan = self._sky_cache["pan"]
-        mx = ((yaw - self.col_angle) * self.f) % self.pan_w
-        mapx = np.broadcast_to(mx.astype(np.float32), (pan.shape[0], self.width))
-        return cv2.remap(pan, mapx, self._sky_rows, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
+            self._sky_cache["cols"] = np.round(self.col_angle * self.f).astype(np.int64)
+        k = int(round(yaw * self.f))
+        if self._sky_cache.get("key") != k:
+            cols = (k - self._sky_cache["cols"]) % self.pan_w
+            self._sky_cache["key"], self._sky_cache["rows"] = k, self._sky_cache["pan"][:, cols]
+        return self._sky_cache["rows"]
 
     def _ground(self, out, R, c):
-        """Warp the ground texture into rows ground_row..H of out (two distance bands)."""
-        cv = self.canvas
-        K = self.K
-        # world ground plane -> image, then texture pixel -> world, and cv2's pixel-centre convention
-        Hw = K @ np.column_stack([R[:, 0], R[:, 1], -R @ c])
-        H, W = self.height, self.width
-        for tex, scale, r0, r1 in ((self.tex_coarse, MIP_FACTOR, self.ground_row, self.split_row),
-                                   (self.tex, 1, self.split_row, H)):
-            if r1 <= r0:
-                continue
-            ppm = cv.ppm / scale
-            A = np.array([[1 / ppm, 0, cv.x0 + 0.5 / ppm], [0, -1 / ppm, cv.y1 - 0.5 / ppm], [0, 0, 1]])
-            T = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]])
-            M = _inv3(T @ Hw @ A)
-            cv2.warpPerspective(tex, M, (W, r1 - r0), dst=out[r0:r1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=(*COL_GRASS.astype(int).tolist(), RESP_GRASS))
-        hz = self.haze_rows
-        if len(hz):
-            a = self.row_haze[hz][:, None, None]
-            g = out[hz, :, :3].astype(np.float32)
-            out[hz, :, :3] = (g * (1 - a) + HAZE.astype(np.float32) * a).astype(np.uint8)
+        """Warp the ground texture into rows ground_row..H of out (two distance bands), then haze it by row."""
+        # world ground plane -> image
+        Hw = self.K @ np.column_stack([R[:, 0], R[:, 1], -R @ c])
+        W = self.width
+        for tex, T, A, r0, r1 in self._bands:
+            cv2.warpPerspective(tex, _inv3(T @ Hw @ A), (W, r1 - r0), dst=out[r0:r1],
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=(*COL_GRASS.astype(int).tolist(), RESP_GRASS))
+        if self._haze_keep is not None:  # out * keep / 255 + add, in place; the surface channel kept
+            rows = out[self._haze_r0:self._haze_r1]
+            cv2.multiply(rows, self._haze_keep, dst=rows, scale=1 / 255)
+            cv2.add(rows, self._haze_add, dst=rows)
 
     def _in_view(self, xy, max_d, radius):
         """Indices of ground positions (N, 2) whose disc of radius [m] may show: within max_d, inside the
@@ -478,270 +605,304 @@ class CameraSensor:
         ok &= np.abs(lat) < fwd * self._tan_h + radius * self._sec_h
         return np.flatnonzero(ok)
 
-    def _dynamic_boxes(self, world):
-        """Vehicles (wheels, body, cabin) and walkers (legs, torso, head) near the camera, as boxes.
-
-        Returns boxes (N, 7), colour (N, 3), kind (N,), owner (N,): the vehicle index, or 100000 + walker index."""
+    def _dynamic(self, world, c):
+        """Vehicles (wheels, body, cabin, rear lights) and walkers (legs, torso, head) in view: their points (n * 32, 3),
+        per box [half length, half width, top, face shade (5), face colour (5 x 3)] (3n, 23), the camera in each
+        box's frame (3n, 2), box kinds (3n,), and per owner its type (0 vehicle, 1 walker) and vehicle index."""
         tr, wk = world.traffic, world.walkers
         iv = self._in_view(tr.xy, MAX_DISTANCE, 3.5) if tr.n else np.zeros(0, np.int64)
         iw = self._in_view(wk.xy, 0.7 * MAX_DISTANCE, 1.0) if wk.n else np.zeros(0, np.int64)
         nv, nw = len(iv), len(iw)
-        boxes = np.empty((3 * (nv + nw), 7))
-        color = np.empty((3 * (nv + nw), 3))
-        if nv:
-            B = boxes[:3 * nv].reshape(3, nv, 7)
-            xy, hd, L, Wd = tr.xy[iv], tr.heading[iv], tr.length[iv], tr.width[iv]
-            B[:, :, 0:2] = xy
-            B[2, :, 0] -= np.cos(hd) * (0.08 * L)  # the cabin sits a little back
-            B[2, :, 1] -= np.sin(hd) * (0.08 * L)
-            B[:, :, 2] = hd
-            B[:, :, 3] = (L - 0.5, L, 0.52 * L)
-            B[:, :, 4] = (Wd - 0.15, Wd, 0.9 * Wd)
-            B[:, :, 5] = np.array([0.0, 0.3, 0.95])[:, None]
-            B[:, :, 6] = np.array([0.35, 0.95, 1.5])[:, None]
-            C = color[:3 * nv].reshape(3, nv, 3)
-            C[0] = 25.0
-            C[1:] = VEHICLE_COLORS[tr.color[iv]]
-        if nw:
-            B = boxes[3 * nv:].reshape(3, nw, 7)
-            B[:, :, 0:2] = wk.xy[iw]
-            B[:, :, 2] = wk.heading[iw]
-            B[:, :, 3] = np.array([0.26, 0.28, 0.22])[:, None]
-            B[:, :, 4] = np.array([0.40, 0.48, 0.20])[:, None]
-            B[:, :, 5] = np.array([0.0, 0.85, 1.52])[:, None]
-            B[:, :, 6] = np.array([0.85, 1.5, 1.75])[:, None]
-            C = color[3 * nv:].reshape(3, nw, 3)
-            C[0], C[1], C[2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
-        kind = np.repeat(np.array([K_WHEELS, K_VEHICLE, K_CABIN, K_WALKER, K_WALKER, K_WALKER]),
-                         [nv, nv, nv, nw, nw, nw])
-        owner = np.concatenate([iv, iv, iv, iw + 100000, iw + 100000, iw + 100000])
-        return boxes, color, kind, owner
+        n = nv + nw
+        if not n:
+            return None
+        typ = np.repeat([0, 1], [nv, nw])
+        xy = np.concatenate([tr.xy[iv], wk.xy[iw]])
+        hd = np.concatenate([tr.heading[iv], wk.heading[iw]])
+        L = np.concatenate([tr.length[iv], np.ones(nw)])[:, None]
+        Wd = np.concatenate([tr.width[iv], np.ones(nw)])[:, None]
+        col = np.empty((n, 3, 3))
+        col[:nv, 0] = 25.0
+        col[:nv, 1:] = VEHICLE_COLORS[tr.color[iv]][:, None]
+        col[nv:, 0], col[nv:, 1], col[nv:, 2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
+        cs, sn = np.cos(hd)[:, None], np.sin(hd)[:, None]
+        ax, bx, ay, by, z = TPL[:, typ]
+        lx, ly = L * ax + bx, Wd * ay + by
+        pts = np.empty((n, OWNER_PTS, 3))
+        pts[..., 0] = xy[:, :1] + cs * lx - sn * ly
+        pts[..., 1] = xy[:, 1:] + sn * lx + cs * ly
+        pts[..., 2] = z
+        d = c[:2] - xy
+        ux, uy = cs[:, 0] * d[:, 0] + sn[:, 0] * d[:, 1], cs[:, 0] * d[:, 1] - sn[:, 0] * d[:, 0]
+        loc = np.empty((n, 3, 2))
+        loc[..., 0] = ux[:, None] - TPL_CX[typ] * L
+        loc[..., 1] = uy[:, None]
+        F = np.empty((n, 3, 23))
+        hl, hw = TPL_HL[typ], TPL_HW[typ]
+        F[..., 0] = L * hl[:, 0] + hl[:, 1]
+        F[..., 1] = Wd * hw[:, 0] + hw[:, 1]
+        F[..., 2] = TPL_TOP[typ]
+        shade = SHADE_LUT[(hd * (SHADE_BINS / (2 * np.pi))).astype(np.int64) % SHADE_BINS]  # (n, 5)
+        F[..., 3:8] = shade[:, None]
+        F[..., 8:] = ((col[:, :, None] * TPL_COL_A[typ] + TPL_COL_B[typ]) * shade[:, None, :, None]).reshape(n, 3, 15)
+        return pts.reshape(-1, 3), F.reshape(-1, 23), loc.reshape(-1, 2), TPL_KIND[typ].ravel(), typ, iv
 
     def render_labelled(self, world) -> np.ndarray:
         """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky)."""
         self._prepare(world.town)
-        H, W = self.height, self.width
         c, R = self.pose(world)
         yaw = float(world.ego.heading)
         self._cam_xy, self._cam_fwd = c[:2], np.array([np.cos(yaw), np.sin(yaw)])
-        out = np.empty((H, W, 4), np.uint8)
+        out = np.empty((self.height, self.width, 4), np.uint8)
         if self.ground_row > 0:
             out[:self.ground_row] = self._sky(yaw)
         self._ground(out, R, c)
-        self._draw_objects(out, world, R, c)
+        self._draw_objects(out, world, R, c, yaw)
         return out
 
-    def _cull_static(self, R, c):
-        """Static boxes whose bounding sphere meets the view frustum within MAX_DISTANCE (whole groups)."""
+    def _static_view(self, R, c, yaw):
+        """The static boxes that may show (whole groups: a tree's trunk and crown, a light's pole and heads stay
+        together) and what drawing them needs, their points (corners, crowns, lamps, windows) in one array; kept
+        while the camera stays within CULL_REUSE_M and CULL_REUSE_RAD of the pose it was culled at (the cull is
+        widened by that much)."""
+        v = self._static_set
+        if v is not None and (c[0] - v["c"][0]) ** 2 + (c[1] - v["c"][1]) ** 2 < CULL_REUSE_M ** 2 \
+                and abs((yaw - v["yaw"] + np.pi) % (2 * np.pi) - np.pi) < CULL_REUSE_RAD:
+            return v
         s = self.static
-        d = (self._s_center - c) @ R.T
-        rad = self._s_radius
-        tan_h, tan_v = self.cx / self.f, self.cy / self.f
+        d = (self._s_centre - c) @ R.T
+        rad = self._s_radius + CULL_REUSE_M
+        tan_h = np.tan(np.arctan(self.cx / self.f) + 1.5 * CULL_REUSE_RAD)
+        tan_v = np.tan(np.arctan(self.cy / self.f) + 1.5 * CULL_REUSE_RAD)
         ok = (d[:, 2] + rad > NEAR) & (np.hypot(d[:, 0], d[:, 2]) - rad < MAX_DISTANCE)
         ok &= np.abs(d[:, 0]) - rad * np.sqrt(1 + tan_h ** 2) < d[:, 2] * tan_h
         ok &= d[:, 1] - rad * np.sqrt(1 + tan_v ** 2) < d[:, 2] * tan_v  # above the bottom edge
         gs = np.zeros(s["n_groups"] + 1, bool)
         gs[s["group"][ok]] = True
-        return np.flatnonzero(gs[s["group"]])  # a tree's trunk and crown, a light's pole and heads stay together
+        si = np.flatnonzero(gs[s["group"]])
+        ns = len(si)
+        grp = s["group"][si]
+        first = np.r_[True, grp[1:] != grp[:-1]] if ns else np.zeros(0, bool)
+        gid = np.cumsum(first) - 1  # groups numbered 0.. in the set
+        rec = self._s_rec[si]
+        kind = s["kind"][si]
+        pts = [rec[:, R_CORNERS:R_FCOL].reshape(-1, 3)]
+        n_pts = 8 * ns
+        # tree crowns: one point each
+        tree = np.flatnonzero(kind == K_TREE)
+        crown = self._s_crown[si[tree]]
+        pts.append(crown[:, :3])
+        crown_at, n_pts = n_pts, n_pts + len(tree)
+        # lamps (drawn after their group)
+        lamps = []
+        for g, gg in zip(gid[first].tolist(), grp[first].tolist()):
+            for light, pw, normal, face in self._s_lamps.get(gg, ()):
+                lamps.append((g, light, n_pts, n_pts + len(pw), normal, face, pw.mean(0)))
+                pts.append(pw)
+                n_pts += len(pw)
+        # windows of the buildings that may come within WINDOW_MAX_M: each face's quads as a run of points
+        win = np.zeros((ns * 4, 2), np.int64)  # [start, end) in the points per (box in the set, face)
+        near = np.flatnonzero((kind == K_BUILDING) & (np.hypot(*(self._s_centre[si, :2] - c[:2]).T)
+                                                     - self._s_radius[si] < WINDOW_MAX_M + CULL_REUSE_M))
+        for b in near.tolist():
+            for f in range(4):
+                a, e = self._win_start[si[b] * 4 + f], self._win_start[si[b] * 4 + f + 1]
+                if e > a:
+                    pts.append(self._win_pts[a:e].reshape(-1, 3))
+                    win[b * 4 + f] = n_pts, n_pts + 4 * (e - a)
+                    n_pts += 4 * (e - a)
+        F = np.column_stack([rec[:, R_LIM:R_LIM + 3], rec[:, R_SHADE:R_LOC], rec[:, R_FCOL:R_SHADE]])
+        self._static_set = v = dict(
+            c=c.copy(), yaw=yaw, si=si, ns=ns, pts=np.concatenate(pts), F=F, loc=rec[:, R_LOC:R_LIM].reshape(-1, 3),
+            kind=kind, gid=gid, gstart=np.flatnonzero(first), n_groups=int(first.sum()), cb=8 * np.arange(ns),
+            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, win=win, glass=self._win_color[si])
+        return v
 
-    def _draw_objects(self, out, world, R, c):
-        s = self.static
-        si = self._cull_static(R, c)
-        db, dcol, dkind, downer = self._dynamic_boxes(world)
-        nst = len(si)
-        boxes = np.concatenate([s["boxes"][si], db])
-        if not len(boxes):
+    def _draw_objects(self, out, world, R, c, yaw):
+        """Project every point in one pass, keep the faces that show, paint them far to near with their details."""
+        S = self._static_view(R, c, yaw)
+        v3 = np.array([c[0], c[1], 1.0])
+        dyn = self._dynamic(world, c)
+        ns, gs = S["ns"], S["n_groups"]
+        loc = (S["loc"] @ v3).reshape(ns, 2)
+        if dyn is None:
+            pts, F, kind, gid, gstart, cb, nd = S["pts"], S["F"], S["kind"], S["gid"], S["gstart"], S["cb"], 0
+        else:
+            dpts, dF, dloc, dkind, typ, iv = dyn
+            nd = len(typ)
+            base = len(S["pts"])
+            pts = np.concatenate([S["pts"], dpts])
+            F = np.concatenate([S["F"], dF])
+            loc = np.concatenate([loc, dloc])
+            kind = np.concatenate([S["kind"], dkind])
+            gid = np.concatenate([S["gid"], gs + np.arange(nd).repeat(3)])
+            gstart = np.concatenate([S["gstart"], ns + 3 * np.arange(nd)])
+            cb = np.concatenate([S["cb"], (base + OWNER_PTS * np.arange(nd)[:, None] + 8 * np.arange(3)).ravel()])
+        M = len(F)
+        if not M:
             return
-        color = np.concatenate([s["color"][si], dcol])
-        kind = np.concatenate([s["kind"][si], dkind])
-        group = np.concatenate([s["group"][si], s["n_groups"] + downer])
-        cx, cy, yw, L, Wd, z0, z1 = boxes.T
-        cs, sn = np.cos(yw), np.sin(yw)
-        # camera in each box's frame: back-face culling and the closest footprint point
-        dx, dy = c[0] - cx, c[1] - cy
-        lx, ly = cs * dx + sn * dy, -sn * dx + cs * dy
-        key = np.hypot(np.clip(lx, -L / 2, L / 2) - lx, np.clip(ly, -Wd / 2, Wd / 2) - ly)
-        # painter's order: groups far to near by their nearest box; boxes of a group in their given order
-        gkey = np.full(group.max() + 1, np.inf)
-        np.minimum.at(gkey, group, key)
-        gk = gkey[group]
-        vis = np.stack([lx > L / 2, lx < -L / 2, ly > Wd / 2, ly < -Wd / 2, c[2] > z1], 1) & (gk < MAX_DISTANCE)[:, None]
-        # corners: world -> camera -> pixels (SHIFT fractional bits)
-        ax, ay = _CX * L[:, None], _CY * Wd[:, None]
-        pw = np.stack([cx[:, None] + cs[:, None] * ax - sn[:, None] * ay - c[0],
-                       cy[:, None] + sn[:, None] * ax + cs[:, None] * ay - c[1],
-                       z0[:, None] + _CZ * (z1 - z0)[:, None] - c[2]], -1)
-        pc = pw @ R.T  # (M, 8, 3)
+        # all points: world -> camera -> pixels (SHIFT fractional bits)
+        pc = (pts - c) @ R.T
+        z = pc[:, 2]
         px = self._to_px(pc)
-        face_z = pc[..., 2][:, FACES]  # (M, 5, 4)
-        inside = (face_z >= NEAR).all(-1)
-        vis &= (face_z >= NEAR).any(-1)
-        # faces under a quarter pixel are not worth a draw call; nor far wheels and far walkers' details
-        pts = px.reshape(-1, 2)[np.arange(len(boxes))[:, None, None] * 8 + FACES]  # (M, 5, 4, 2) int32 for cv2
-        q = pts * (1.0 / (1 << SHIFT))
-        pts_area = 0.5 * np.abs((q[..., 0] * np.roll(q[..., 1], -1, -1) - np.roll(q[..., 0], -1, -1) * q[..., 1]).sum(-1))
-        vis &= (pts_area > 0.25) | ~inside
-        vis[(kind == K_WHEELS) & (gk > 30.0)] = False
-        # shading: ambient + sun; a little extra on the sides so box edges read; haze by distance
-        nx = np.stack([cs, -cs, -sn, sn, np.zeros_like(cs)], 1)
-        ny = np.stack([sn, -sn, cs, -cs, np.zeros_like(cs)], 1)
-        shade = 0.5 + 0.5 * np.maximum(nx * SUN[0] + ny * SUN[1] + SUN[2] * np.array([0, 0, 0, 0, 1.0]), 0)
-        shade -= np.array([0.04, 0.06, 0.0, 0.02, 0.0])
+        # back-face culling and the painter's key: the camera in each box's frame, the closest footprint point
+        lx, ly = loc[:, 0], loc[:, 1]
+        hl, hw = F[:, 0], F[:, 1]
+        key = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0))
+        gmin = np.minimum.reduceat(key, gstart)  # groups far to near by their nearest box
+        gk = np.repeat(gmin, np.diff(np.append(gstart, M)))
+        vis = np.empty((M, 5), bool)
+        np.greater(lx, hl, out=vis[:, 0])
+        np.less(lx, -hl, out=vis[:, 1])
+        np.greater(ly, hw, out=vis[:, 2])
+        np.less(ly, -hw, out=vis[:, 3])
+        np.less(F[:, 2], c[2], out=vis[:, 4])
+        vis &= ((gk < MAX_DISTANCE) & ((kind != K_WHEELS) | (gk <= 30.0)))[:, None]  # no far wheels
+        bb, ff = np.nonzero(vis)
+        fidx = cb[bb][:, None] + FACES[ff]  # (F, 4) point rows of each face
+        zf = z[fidx]
+        fp = px[fidx]  # (F, 4, 2) int32 for cv2
+        inside = zf.min(1) >= NEAR
+        # faces under a quarter pixel are not worth a draw call (area of a quad: half its diagonals' cross)
+        q = fp.astype(np.float64)
+        cross = (q[:, 2, 0] - q[:, 0, 0]) * (q[:, 3, 1] - q[:, 1, 1]) - (q[:, 2, 1] - q[:, 0, 1]) * (q[:, 3, 0] - q[:, 1, 0])
+        keep = (zf.max(1) >= NEAR) & ((np.abs(cross) > 0.5 * (1 << 2 * SHIFT)) | ~inside)
+        bb, ff, fidx, fp, inside = bb[keep], ff[keep], fidx[keep], fp[keep], inside[keep]
+        nf = len(bb)
+        # colours: the sun-lit face colour, hazed by the group's distance
         hz = self.haze(gk)
-        fcol = color[:, None, :] * shade[..., None]
-        cab = kind == K_CABIN
-        fcol[cab, :4] = fcol[cab, :4] * 0.2 + np.array([52, 66, 80]) * 0.8 * shade[cab, :4, None]  # glass, body roof
-        fcol = fcol * (1 - hz[:, None, None]) + HAZE * hz[:, None, None]
-        colors = np.clip(fcol, 0, 255).astype(np.int64).tolist()  # cv2 sets the fourth channel to 0
-        details = self._details(world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer)
-        order = np.lexsort((np.arange(len(boxes)), group, -gk))
-        last = np.r_[group[order][1:] != group[order][:-1], True]
-        extra_kind = np.isin(kind, (K_TREE, K_LIGHT_HEAD, K_LIGHT_POLE, K_SIGN_POLE))
-        busy = vis.any(1)[order] | (last & extra_kind[order])
-        order, last = order[busy], last[busy]
-        kind_l, group_l, vis_l, inside_l = kind.tolist(), group.tolist(), vis.tolist(), inside.tolist()
-        fill = cv2.fillConvexPoly
-        for b, is_last in zip(order.tolist(), last.tolist()):
-            for f, v in enumerate(vis_l[b]):
-                if not v:
-                    continue
-                if inside_l[b][f]:
-                    fill(out, pts[b, f], colors[b][f], cv2.LINE_8, SHIFT)
+        hzf = hz[bb][:, None]
+        fcol = F[bb[:, None], 8 + 3 * ff[:, None] + np.arange(3)]
+        colors = _clip255(fcol * (1 - hzf) + HAZE * hzf).astype(np.int64).tolist()  # 4th channel -> 0
+        post = self._face_details(world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns)
+        events = self._group_extras(world, S, c, pc, z, px, gmin)
+        rank = np.empty(len(gmin), np.int64)
+        rank[np.argsort(-gmin, kind="stable")] = np.arange(len(gmin))
+        span = 5 * M + 1
+        keys = rank[gid[bb]] * span + bb * 5 + ff
+        if events:
+            keys = np.concatenate([keys, rank[[g for g, _ in events]] * span + 5 * M])
+        fill, inside_l = cv2.fillConvexPoly, inside.tolist()
+        for k in np.argsort(keys).tolist():
+            if k < nf:
+                if inside_l[k]:
+                    fill(out, fp[k], colors[k], cv2.LINE_8, SHIFT)
                 else:
-                    self._fill_clipped(out, pc[b, FACES[f]], colors[b][f])
-                d = details.get(b * 5 + f)
-                if d is not None:
-                    cv2.fillPoly(out, d[0], d[1], cv2.LINE_8, SHIFT)
-            if is_last:
-                k = kind_l[b]
-                if k == K_TREE:
-                    d = details.get(-1 - b)
-                    if d is not None:
-                        for centre, rp, col in d:
-                            cv2.circle(out, centre, rp, col, -1, cv2.LINE_8, SHIFT)
-                elif k != K_TREE and extra_kind[b]:
-                    self._lamps(out, group_l[b], world, R, c)
+                    self._fill_clipped(out, pc[fidx[k]].tolist(), colors[k])
+                ops = post.get(k)
+            else:
+                ops = events[k - nf][1]
+            if ops:
+                for fn, args in ops:
+                    fn(out, *args)
 
     # ------------------------------------------------------------------- details
     def _to_px(self, pc):
         """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
-        z = np.maximum(pc[..., 2], NEAR)
-        s = self.f * (1 << SHIFT)
-        uv = np.empty(pc.shape[:-1] + (2,))
-        np.divide(pc[..., 0], z, out=uv[..., 0])
-        np.divide(pc[..., 1], z, out=uv[..., 1])
-        uv *= s
+        uv = pc[..., :2] * (self.f * (1 << SHIFT) / np.maximum(pc[..., 2], NEAR))[..., None]
         uv += self._px_offset
-        np.clip(uv, -1e7, 1e7, out=uv)
-        return uv.astype(np.int32)
+        return np.minimum(np.maximum(uv, -1e7, out=uv), 1e7, out=uv).astype(np.int32)
 
-    def _details(self, world, R, c, boxes, kind, si, nst, vis, shade, hz, gk, downer):
-        """Windows of buildings, rear lights of vehicles and tree crowns, projected in a few numpy passes.
-
-        Returns {box * 5 + face: (polygons, colour)} and {-1 - box: [(centre, radius, colour)]} for crowns."""
-        out = {}
-        # building windows (precomputed per face in the world frame)
-        bld = np.flatnonzero((kind[:nst] == K_BUILDING) & (gk[:nst] < WINDOW_MAX_M))
-        if len(bld):
-            bb, ff = np.nonzero(vis[bld, :4])
-            bb = bld[bb]
-            sidx = si[bb] * 4 + ff
-            st, en = self._win_start[sidx], self._win_start[sidx + 1]
-            cnt = en - st
-            n = int(cnt.sum())
-            if n:
-                idx = np.arange(n) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(st, cnt)
-                pc = (self._win_pts[idx] - c) @ R.T  # (n, 4, 3)
-                ok = (pc[..., 2] >= NEAR).all(-1)
-                px = self._to_px(pc)
-                col = self._win_color[si[bb]] * (0.6 + 0.4 * shade[bb, ff])[:, None]
-                col = np.clip(col * (1 - hz[bb, None]) + HAZE * hz[bb, None], 0, 255).astype(int).tolist()
-                ends = np.cumsum(cnt)
-                for j in range(len(bb)):
-                    a, e = ends[j] - cnt[j], ends[j]
-                    sel = px[a:e][ok[a:e]]
+    def _face_details(self, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns):
+        """Windows of buildings and rear lights of vehicles, drawn right after their face: {face: [(fn, args)]}."""
+        post = {}
+        # building windows, up to WINDOW_MAX_M (their points were projected with the rest)
+        kk = np.flatnonzero((kind[bb] == K_BUILDING) & (ff < 4) & (gk[bb] < WINDOW_MAX_M))
+        if len(kk):
+            b, f = bb[kk], ff[kk]
+            run = S["win"][b * 4 + f].tolist()
+            col = S["glass"][b] * (0.6 + 0.4 * F[b, 3 + f])[:, None]
+            a = hz[b][:, None]
+            col = _clip255(col * (1 - a) + HAZE * a).astype(np.int64).tolist()
+            ins = inside[kk].tolist()
+            for j, k in enumerate(kk.tolist()):
+                p0, p1 = run[j]
+                if p1 > p0:
+                    sel = px[p0:p1].reshape(-1, 4, 2)
+                    if not ins[j]:  # the face crosses the near plane: only the windows wholly in front
+                        sel = sel[z[p0:p1].reshape(-1, 4).min(1) >= NEAR]
                     if len(sel):
-                        out[int(bb[j]) * 5 + int(ff[j])] = (sel, (*col[j], 0))
+                        post[k] = [(cv2.fillPoly, (sel, col[j], cv2.LINE_8, SHIFT))]
         # rear lights: two small red quads on the back of the body, bright when braking
-        veh = np.flatnonzero((kind == K_VEHICLE) & vis[:, 1] & (gk < 45.0))
-        if len(veh):
-            cx, cy, yw, L, Wd = boxes[veh, :5].T
-            cs, sn = np.cos(yw), np.sin(yw)
-            back = np.stack([cx - cs * (L / 2 + 0.02), cy - sn * (L / 2 + 0.02)], 1)
-            side = np.stack([-sn, cs], 1)
-            off = np.array([[0.08, 0.45, 0.45, 0.08]])
-            zz = np.array([0.72, 0.72, 0.86, 0.86])
-            quads = []
-            for sgn in (1, -1):
-                q = back[:, None, :] + sgn * side[:, None, :] * (Wd[:, None] / 2 - off)[..., None]
-                quads.append(np.concatenate([q, np.broadcast_to(zz[None, :, None], q.shape[:2] + (1,))], -1))
-            pc = (np.stack(quads, 1) - c) @ R.T  # (n, 2, 4, 3)
-            ok = (pc[..., 2] >= NEAR).all((-1, -2))
-            px = self._to_px(pc)
-            braking = world.traffic.accel[downer[veh - nst]] < -1.0
-            col = np.where(braking[:, None], [255, 40, 40], [150, 20, 25]).astype(float)
-            col = np.clip(col * (1 - hz[veh, None]) + HAZE * hz[veh, None], 0, 255).astype(int).tolist()
-            for j, b in enumerate(veh.tolist()):
-                if ok[j]:
-                    out[b * 5 + 1] = (px[j], (*col[j], 0))
+        if dyn is not None:
+            kk = np.flatnonzero((kind[bb] == K_VEHICLE) & (ff == 1) & (gk[bb] < 45.0))
+            if len(kk):
+                b = bb[kk]
+                p0 = cb[b] - 8 + 24  # the body's corners follow the wheels'; the lights follow the cabin's
+                ok = (z[p0[:, None] + np.arange(8)].min(1) >= NEAR).tolist()
+                braking = world.traffic.accel[dyn[5][(b - ns) // 3]] < -1.0
+                col = np.where(braking[:, None], [255, 40, 40], [150, 20, 25])
+                a = hz[b][:, None]
+                col = _clip255(col * (1 - a) + HAZE * a).astype(np.int64).tolist()
+                for j, (k, p) in enumerate(zip(kk.tolist(), p0.tolist())):
+                    if ok[j]:
+                        post[k] = [(cv2.fillPoly, (px[p:p + 8].reshape(2, 4, 2), col[j], cv2.LINE_8, SHIFT))]
+        return post
+
+    def _group_extras(self, world, S, c, pc, z, px, gmin):
+        """What is drawn after a group's boxes: tree crowns and the lamps of lights and stop signs.
+
+        Returns [(group, [(fn, args)])] for the groups nearer than MAX_DISTANCE."""
+        events = []
+        near = (gmin < MAX_DISTANCE).tolist()
+        SH = 1 << SHIFT
         # tree crowns: a sphere projects to (about) a disc; a lit cap on its upper left
-        tree = np.flatnonzero(kind[:nst] == K_TREE)
-        if len(tree):
-            cr = self._crown[si[tree]]  # x, y, z, radius, r, g, b
-            pc = (cr[:, :3] - c) @ R.T
-            ok = pc[:, 2] > 0.5 * cr[:, 3]
-            px = self._to_px(pc)
-            rp = (self.f * cr[:, 3] / np.maximum(pc[:, 2], NEAR) * (1 << SHIFT)).astype(np.int64)
-            a = self.haze(np.linalg.norm(cr[:, :3] - c, axis=1))[:, None]
-            dark = np.clip(cr[:, 4:] * 0.72 * (1 - a) + HAZE * a, 0, 255).astype(int).tolist()
-            lit = np.clip(cr[:, 4:] * 1.0 * (1 - a) + HAZE * a, 0, 255).astype(int).tolist()
-            for j, b in enumerate(tree.tolist()):
-                if ok[j] and rp[j] > 0:
-                    u, v, r = int(px[j, 0]), int(px[j, 1]), int(rp[j])
-                    out[-1 - b] = [((u, v), r, (*dark[j], 0)),
-                                   ((u - r // 6, v - r // 5), max(int(r * 0.68), 1), (*lit[j], 0))]
-        return out
-
-    def _fill_clipped(self, out, pc, col):
-        poly = _clip_near(pc)
-        if len(poly) >= 3:
-            cv2.fillConvexPoly(out, self._to_px(poly), col, cv2.LINE_8, SHIFT)
-
-    def _lamps(self, out, g, world, R, c):
-        """The lamps of each head of a light group (the lit one shows the state), or a stop sign's plate."""
-        state = world.lights.state
-        s = self.static["boxes"]
-        for bi, light, pos, h in self._lamps_by_group.get(g, ()):
-            fwd = np.array([np.cos(h), np.sin(h)])
-            if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
-                ang = np.arange(8) * np.pi / 4 + np.pi / 8
-                side = np.array([np.sin(h), -np.cos(h)])
-                pw = np.column_stack([pos[0] + side[0] * 0.42 * np.cos(ang), pos[1] + side[1] * 0.42 * np.cos(ang),
-                                      pos[2] + 0.42 * np.sin(ang)])
-                pc = (pw - c) @ R.T
-                if (pc[:, 2] < NEAR).any():
+        cr = S["crown"]
+        if len(cr):
+            a0 = S["crown_at"]
+            zc = z[a0:a0 + len(cr)]
+            ok = (zc > 0.5 * cr[:, 3]).tolist()
+            pxc = px[a0:a0 + len(cr)].tolist()
+            rp = (self.f * SH * cr[:, 3] / np.maximum(zc, NEAR)).astype(np.int64).tolist()
+            p = pc[a0:a0 + len(cr)]
+            a = self.haze(np.sqrt(np.einsum("ij,ij->i", p, p)))[:, None]
+            dark = _clip255(cr[:, 4:] * (0.72 * (1 - a)) + HAZE * a).astype(np.int64).tolist()
+            lit = _clip255(cr[:, 4:] * (1 - a) + HAZE * a).astype(np.int64).tolist()
+            for j, g in enumerate(S["tree_gid"].tolist()):
+                r = rp[j]
+                if near[g] and ok[j] and r > 0:
+                    u, v = pxc[j]
+                    events.append((g, [(cv2.circle, ((u, v), r, dark[j], -1, cv2.LINE_8, SHIFT)),
+                                       (cv2.circle, ((u - r // 6, v - r // 5), max(int(r * 0.68), 1), lit[j], -1,
+                                                     cv2.LINE_8, SHIFT))]))
+        if S["lamps"]:
+            state = world.lights.state
+            cx, cy = float(c[0]), float(c[1])
+            ops = {}
+            for g, light, a, e, normal, face, pos in S["lamps"]:
+                if not near[g]:
                     continue
-                uv = self._to_px(pc)
-                facing = np.dot(c[:2] - pos[:2], -fwd) > 0
-                hz = float(self.haze(np.linalg.norm(pos - c)))
-                col = np.array([200, 25, 30] if facing else [150, 150, 150], float)
-                col = np.clip(col * (1 - hz) + HAZE * hz, 0, 255).astype(int).tolist()
-                cv2.fillConvexPoly(out, uv, (*col, 0), cv2.LINE_8, SHIFT)
-                if facing and pc[:, 2].min() < 25:
-                    cv2.polylines(out, [uv], True, (235, 235, 235, 0), 1, cv2.LINE_8, SHIFT)
-                continue
-            cx, cy, yw, L, Wd, z0, z1 = s[bi]
-            face = np.array([cx, cy]) - fwd * (L / 2 + 0.02)  # the head's face towards the approach
-            if np.dot(c[:2] - face, -fwd) <= 0:
-                continue
-            st = int(state[light])
-            zm, dz = 0.5 * (z0 + z1), 0.3 * (z1 - z0)
-            pw = np.array([[face[0], face[1], zm + dz], [face[0], face[1], zm], [face[0], face[1], zm - dz]])
-            pc = (pw - c) @ R.T
-            if (pc[:, 2] < NEAR).any():
-                continue
-            uv = self._to_px(pc)
-            rp = max(int(self.f * 0.12 / pc[0, 2] * (1 << SHIFT)), 1 << SHIFT)
-            for i, lamp_state in enumerate((2, 1, 0)):  # red on top, then yellow, green
-                col = LAMP_ON[lamp_state] if lamp_state == st else LAMP_OFF[i]
-                cv2.circle(out, (int(uv[i, 0]), int(uv[i, 1])), rp, (*col, 0), -1, cv2.LINE_8, SHIFT)
+                zs = z[a:e]
+                zmin = float(zs.min())
+                if zmin < NEAR:
+                    continue
+                facing = (cx - face[0]) * normal[0] + (cy - face[1]) * normal[1] > 0
+                uv = px[a:e]
+                if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
+                    hz = float(self.haze(np.sqrt(np.sum((pos - c) ** 2))))
+                    col = np.array([200, 25, 30] if facing else [150, 150, 150], float)
+                    col = _clip255(col * (1 - hz) + HAZE * hz).astype(np.int64).tolist()
+                    op = [(cv2.fillConvexPoly, (uv, col, cv2.LINE_8, SHIFT))]
+                    if facing and zmin < 25:
+                        op.append((cv2.polylines, ([uv], True, (235, 235, 235), 1, cv2.LINE_8, SHIFT)))
+                elif facing:
+                    st = int(state[light])
+                    rp = max(int(self.f * 0.12 / float(zs[0]) * SH), SH)
+                    uv = uv.tolist()
+                    op = [(cv2.circle, (tuple(uv[i]), rp, LAMP_ON[s] if s == st else LAMP_OFF[i], -1, cv2.LINE_8,
+                                        SHIFT)) for i, s in enumerate((2, 1, 0))]  # red on top, then yellow, green
+                else:
+                    continue
+                ops.setdefault(g, []).extend(op)
+            events += list(ops.items())
+        return events
+
+    def _fill_clipped(self, out, pts, col):
+        """A face crossing the near plane: clipped to z >= NEAR, then projected as _to_px does."""
+        poly = _clip_near(pts)
+        if len(poly) >= 3:
+            s = self.f * (1 << SHIFT)
+            ox, oy = self._px_offset.tolist()
+            uv = [(int(min(max(x / z * s + ox, -1e7), 1e7)), int(min(max(y / z * s + oy, -1e7), 1e7)))
+                  for x, y, z in poly]
+            cv2.fillConvexPoly(out, np.array(uv, np.int32), col, cv2.LINE_8, SHIFT)

@@ -125,13 +125,14 @@ class WeatherAugmentation:
         fog_col = np.array(SKY_OVERCAST[1], np.float32) * (0.75 if spec.time_of_day == "sunset" else 0.95)
         self.fog_keep = _u8_map(np.broadcast_to((1 - fog)[:, None, None] * 255, (H, W, 3)))  # img * keep / 255
         self.fog_add = _u8_map(np.broadcast_to(fog[:, None, None] * fog_col, (H, W, 3)))  # + fog colour
-        b = 0.5 * spec.rain  # a slight blur: (1 - b) identity + b box 3x3, one convolution
-        self.soften = (np.full((3, 3), b / 9) + np.pad([[1 - b]], 1)).astype(np.float32)
+        self.soften = 0.5 * spec.rain  # a slight blur: (1 - soften) identity + soften box 3x3
         # wet ground per surface value (0..255): reflection weight (times Fresnel per row) and darkening
         resp = np.arange(256, dtype=np.float32) / 250.0
         resp[251:] = 0  # sky
-        self.wet_w = (spec.wetness * resp * resp).astype(np.float32)
-        self.wet_dark = (1.0 - 0.38 * spec.wetness * resp).astype(np.float32)
+        # as uint8 (x / 255) look-up tables and a Fresnel map: cv2.LUT and cv2.multiply beat float math here
+        self.wet_w = _u8_map(255 * spec.wetness * resp * resp)
+        self.wet_dark = _u8_map(255 * (1.0 - 0.38 * spec.wetness * resp))
+        self.fresnel_map = _u8_map(np.broadcast_to(255 * self.fresnel[:, None], (H - g, W)))
         self.sun = spec.time_of_day == "sunset" and ov < 0.9
         if self.sun:
             yy, xx = np.mgrid[-H:H, -W:W].astype(np.float32)
@@ -209,19 +210,18 @@ class WeatherAugmentation:
                     cv2.add(img, self.glow[y0:y0 + H, x0:x0 + W], img)
         # wet ground: darker, and mirroring the frame about the horizon, strongest far away (Fresnel)
         if spec.wetness > 0 and 0 < g < H:
-            surf = surface[g:]
-            w = self.wet_w[surf] * self.fresnel[:, None]
-            keep = self.wet_dark[surf] * (1.0 - w)
+            surf = np.ascontiguousarray(surface[g:])
+            w = cv2.multiply(cv2.LUT(surf, self.wet_w), self.fresnel_map, scale=1 / 255)  # reflection weight
+            keep = cv2.multiply(cv2.LUT(surf, self.wet_dark), 255 - w, scale=1 / 255)  # darkened, less what reflects
             refl = cv2.blur(img[self.mirror_src], (3, 7) if spec.rain else (1, 5))
-            kw = cv2.cvtColor((keep * 255 + 0.5).astype(np.uint8), cv2.COLOR_GRAY2RGB)
-            ww = cv2.cvtColor((w * 255 + 0.5).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+            kw, ww = cv2.cvtColor(keep, cv2.COLOR_GRAY2RGB), cv2.cvtColor(w, cv2.COLOR_GRAY2RGB)
             img[g:] = cv2.add(cv2.multiply(img[g:], kw, scale=1 / 255), cv2.multiply(refl, ww, scale=1 / 255))
         # rain: fog towards the horizon, a slight blur, drops on the lens, falling streaks
         if spec.rain > 0:
             img = cv2.add(cv2.multiply(img, self.fog_keep, scale=1 / 255), self.fog_add)
-            img = cv2.filter2D(img, -1, self.soften)
+            img = cv2.addWeighted(img, 1.0 - self.soften, cv2.blur(img, (3, 3)), self.soften, 0.0)
             a, a_inv = self._drop_layer(int(step) // DROP_EPOCH)
-            small = cv2.resize(img, (W // 6, H // 6), interpolation=cv2.INTER_AREA)
+            small = cv2.resize(img, (W // 8, H // 8), interpolation=cv2.INTER_AREA)  # 8: area's fast path
             heavy = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
             img = cv2.add(cv2.multiply(img, a_inv, scale=1 / 255), cv2.multiply(heavy, a, scale=1 / 255))
             streaks = None

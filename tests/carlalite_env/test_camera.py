@@ -202,3 +202,23 @@ def test_env_returns_camera_frames():
     obs2, *_ = env.step(np.array([0.5, 0.0], np.float32))
     assert env.observation_space["camera"].contains(obs2["camera"])
     env.close()
+
+
+def test_reused_static_cull_draws_what_a_fresh_cull_draws(world, monkeypatch):
+    """The static set is culled with a margin and kept while the camera moves little: frames must not change."""
+    from carlalite_env.sensors import camera as camera_module
+
+    set_vehicles(world, [], [])
+    start, heading = world.ego.position.copy(), float(world.ego.heading)
+    reused = CameraSensor(CFG)
+    try:
+        for k in range(12):  # 0.6 m and 0.8 deg a frame: several frames on one cull, then re-culls
+            world.ego.position = start + 0.6 * k * np.array([np.cos(heading), np.sin(heading)])
+            world.ego.heading = heading + np.radians(0.8) * k
+            frame = reused.render(world)
+            with monkeypatch.context() as m:
+                m.setattr(camera_module, "CULL_REUSE_M", 0.0)
+                m.setattr(camera_module, "CULL_REUSE_RAD", 0.0)
+                assert np.array_equal(frame, CameraSensor(CFG).render(world)), f"frame {k}"
+    finally:
+        world.ego.position, world.ego.heading = start, heading
