@@ -25,7 +25,7 @@ Beta mixing (Ross et al. 2011): a schedule is a callable round -> probability th
 disagreement frames.
 
 Layout and resume: OUT/options.json, OUT/data/round_RR/ep_EEEEE (see agents/cilrs/data.py),
-OUT/agents/round_RR/{train_state.pt, train_log.csv, agent.pt}, OUT/dagger_log.csv. A killed run re-run with
+OUT/agents/round_RR/{train_state.pt (until agent.pt is written), train_log.csv, agent.pt}, OUT/dagger_log.csv. A killed run re-run with
 the same options skips every finished shard, round and epoch: a round's collection resumes at its first
 unwritten episode (episode e of round r always uses the seed and route drawn from (seed, r, e)); training
 resumes at its first unfinished epoch; a round whose agent.pt exists is done.
@@ -268,7 +268,7 @@ class DaggerTrainer:
         else:
             model = CILRS(self.model_config)
         history = train_cilrs(model=model, dataset=dataset, options=self.train_options,
-                              out_dir=agent_file.parent, log=self.log,
+                              out_dir=agent_file.parent, log=self.log, keep_state=False,
                               meta={"round": r, "frames": len(dataset), "expert": self.expert.name,
                                     "collection": summary})
         last = history[-1]

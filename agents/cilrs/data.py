@@ -228,4 +228,4 @@ class FrameDataset(Dataset):
 
     def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
         s, r = self.shard_of[i], self.row_of[i]
-        return {k: torch.as_tensor(np.asarray(self.arrays[s][k][r])) for k in self.keys}
+        return {k: torch.as_tensor(np.array(self.arrays[s][k][r])) for k in self.keys}  # a copy: memmaps are read-only

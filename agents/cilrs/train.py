@@ -81,10 +81,13 @@ def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float) 
 
 
 def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, out_dir: Union[str, Path],
-                meta: Optional[Dict[str, Any]] = None, log: Callable[[str], None] = print) -> List[Dict[str, float]]:
+                meta: Optional[Dict[str, Any]] = None, keep_state: bool = True,
+                log: Callable[[str], None] = print) -> List[Dict[str, float]]:
     """Train ``model`` in place on ``dataset``; checkpoint per epoch in ``out_dir``; resume from it.
 
     Writes OUT/train_state.pt (per epoch), OUT/train_log.csv, and OUT/agent.pt (the final agent) at the end.
+    ``keep_state=False`` deletes train_state.pt once agent.pt is written (it holds Adam's moments: ~3x the
+    agent's size; DAgger treats a round with an agent.pt as done and never needs it again).
     Returns the per-epoch history (dicts with epoch, lr, loss, action_l1, speed_l1, frames, seconds).
     """
     out = Path(out_dir)
@@ -125,7 +128,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
                 torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
             opt.step()
             for k in sums:
-                sums[k] += float(losses[k]) * len(idx)
+                sums[k] += float(losses[k].detach()) * len(idx)
         row = {"epoch": epoch + 1, "lr": lr, **{k: v / n for k, v in sums.items()}, "frames": n,
                "seconds": round(time.perf_counter() - t0, 2)}
         history.append(row)
@@ -138,6 +141,8 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
     model.eval()
     save_cilrs(model, out / AGENT_NAME, meta={**(meta or {}), "train_options": asdict(options),
                                              "final": history[-1] if history else None})
+    if not keep_state:
+        state_path.unlink(missing_ok=True)
     return history
 
 

@@ -1,0 +1,142 @@
+"""The CILRS agent: the paper's layer sizes (REFERENCE §1), branch selection, predict, agent files."""
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from agents.cilrs import CILRS, CILRSConfig, image_size_for, load_cilrs, save_cilrs
+from agents.cilrs.model import AGENT_FORMAT
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(arch="resnet18", **kw):
+    torch.manual_seed(0)
+    return CILRS(CILRSConfig(method="random", arch=arch, image_size=(32, 48), seed=0, **kw)).eval()
+
+
+def obs_batch(rng, n=5, commands=None):
+    return {"camera": rng.integers(0, 256, (n, 36, 64, 3), dtype=np.uint8),
+            "speed": rng.uniform(0, 8, (n, 1)).astype(np.float32),
+            "command": np.asarray(commands if commands is not None else rng.integers(0, 6, n))}
+
+
+def linears(seq):
+    return [(m.in_features, m.out_features) for m in seq if isinstance(m, nn.Linear)]
+
+
+def relu_after_each_linear(seq):
+    mods = list(seq)
+    return [i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU) for i, m in enumerate(mods) if isinstance(m, nn.Linear)]
+
+
+@pytest.mark.parametrize("arch,feat", [("resnet18", 512), ("resnet50", 2048)])
+def test_layer_sizes_are_the_papers(arch, feat):
+    m = tiny(arch)
+    assert m.encoder.arch == arch and m.encoder.out_dim == feat
+    assert linears(m.measurements) == [(1 + 6, 128), (128, 128)]  # f_M: speed + one-hot command -> 2 x FC 128
+    assert linears(m.join) == [(feat + 128, 512), (512, 512), (512, 256)]  # f_J: FC 512, 512, 256
+    assert len(m.branches) == 6
+    for b in m.branches:  # f_A: FC 256, 256, 2 per command
+        assert linears(b) == [(256, 256), (256, 256), (256, 2)]
+        assert relu_after_each_linear(b) == [True, True, False]  # no activation on the branch output
+    assert relu_after_each_linear(m.measurements) == [True, True]
+    assert relu_after_each_linear(m.join) == [True, True, True]
+    assert linears(m.speed_head) == [(feat, 256), (256, 256), (256, 1)]
+
+
+def test_the_commands_branch_is_selected(rng):
+    m = tiny()
+    obs = obs_batch(rng, n=6, commands=[0, 1, 2, 3, 4, 5])
+    cam, speed, cmd = (torch.as_tensor(obs[k]) for k in ("camera", "speed", "command"))
+    with torch.no_grad():
+        out = m(cam, speed, cmd)
+        np.testing.assert_allclose(out["action"], out["branches"][torch.arange(6), cmd], rtol=0, atol=0)
+        before = m.predict(obs)[0]
+        # change every branch except command 2's: the frame with command 2 must not move, the others must
+        for i, b in enumerate(m.branches):
+            if i != 2:
+                b[-1].bias.add_(0.3)
+        after = m.predict(obs)[0]
+    np.testing.assert_array_equal(after[2], before[2])
+    assert np.all(np.abs(after[[0, 1, 3, 4, 5]] - before[[0, 1, 3, 4, 5]]) > 1e-3)
+
+
+def test_other_branches_get_no_gradient(rng):
+    m = tiny().train()
+    obs = obs_batch(rng, n=4, commands=[3, 3, 3, 3])
+    out = m(*(torch.as_tensor(obs[k]) for k in ("camera", "speed", "command")))
+    out["action"].sum().backward()
+    for i, b in enumerate(m.branches):
+        g = b[0].weight.grad
+        assert (g is not None and g.abs().sum() > 0) if i == 3 else (g is None or g.abs().sum() == 0)
+
+
+def test_predict_single_and_batched_and_clipped(rng):
+    m = tiny()
+    obs = obs_batch(rng, n=3)
+    batch_action, state = m.predict(obs, deterministic=True)
+    assert state is None and batch_action.shape == (3, 2) and batch_action.dtype == np.float32
+    one = {"camera": obs["camera"][1], "speed": obs["speed"][1], "command": int(obs["command"][1]), "bev": None}
+    np.testing.assert_allclose(m.predict(one)[0], batch_action[1], atol=1e-5)
+    with torch.no_grad():
+        for b in m.branches:
+            b[-1].bias.fill_(5.0)
+    assert np.all(m.predict(obs)[0] == 1.0)  # linear outputs, clipped to the action box by predict
+    with pytest.raises(KeyError, match="camera"):
+        m.predict({"speed": obs["speed"], "command": obs["command"]})
+
+
+def test_image_size_for_keeps_the_aspect():
+    assert image_size_for(96) == (96, 171)
+    assert image_size_for(128) == (128, 228)
+    assert image_size_for((64, 80)) == (64, 80)
+
+
+def test_save_load_round_trip_gives_identical_predictions(tmp_path, rng):
+    m = tiny()
+    obs = obs_batch(rng)
+    path = save_cilrs(m, tmp_path / "a" / "agent.pt", meta={"round": 3})
+    assert not list(path.parent.glob(".*tmp*"))  # atomic: no temporary file left behind
+    back = load_cilrs(path)
+    assert back.config == m.config and back.meta == {"round": 3}
+    np.testing.assert_array_equal(back.predict(obs)[0], m.predict(obs)[0])
+
+
+def test_bad_agent_files_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no CILRS agent file"):
+        load_cilrs(tmp_path / "missing.pt")
+    good = save_cilrs(tiny(), tmp_path / "agent.pt")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(ValueError, match="not a readable CILRS agent file"):
+        load_cilrs(corrupt)
+    plain = tmp_path / "plain.pt"
+    torch.save(tiny().state_dict(), plain)
+    with pytest.raises(ValueError, match="not a CILRS agent file"):
+        load_cilrs(plain)
+    obj = torch.load(good, weights_only=True)
+    obj["config"] = obj["config"].replace('"arch": "resnet18"', '"arch": "resnet34"')
+    mismatch = tmp_path / "mismatch.pt"
+    torch.save(obj, mismatch)
+    with pytest.raises(ValueError, match="weights do not match"):
+        load_cilrs(mismatch)
+    obj = torch.load(good, weights_only=True)
+    obj["config"] = obj["config"].replace('"arch"', '"archh"')
+    torch.save(obj, mismatch)
+    with pytest.raises(ValueError, match="unknown CILRS config keys"):
+        load_cilrs(mismatch)
+    assert torch.load(good, weights_only=True)["format"] == AGENT_FORMAT
+
+
+def test_config_validates():
+    with pytest.raises(ValueError, match="arch"):
+        CILRSConfig(method="random", arch="vgg16")
+    with pytest.raises(ValueError, match="image_size"):
+        CILRSConfig(method="random", image_size=(8, 8))

@@ -1,0 +1,201 @@
+"""DAgger for the CILRS agent: disagreement frames only, beta mixing, resume after a kill, and a real-env smoke."""
+import csv
+import runpy
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from agents.cilrs import CILRSConfig, load_cilrs
+from agents.cilrs.dagger import (AutopilotExpert, CoachExpert, ConstantBeta, DaggerOptions, DaggerTrainer,
+                                 LinearBeta, disagreement_mask, make_expert)
+from agents.cilrs.data import FrameRecord
+from agents.cilrs.data import FrameDataset, list_shards, read_shard_meta, round_dir, round_summary, shard_dir
+from agents.cilrs.train import TrainOptions
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+class FakeEnv(gym.Env):
+    """Camera pixels and speed encode the step index t, so a kept frame says which step it came from."""
+
+    def __init__(self, length=40):
+        self.observation_space = spaces.Dict({"camera": spaces.Box(0, 255, (12, 20, 3), np.uint8),
+                                              "speed": spaces.Box(0, np.inf, (1,), np.float32),
+                                              "command": spaces.Discrete(6), "bev": spaces.Box(0, 1, (1,))})
+        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+        self.length, self.executed, self.resets = length, [], []
+
+    def _obs(self):
+        return {"camera": np.full((12, 20, 3), self.t % 256, np.uint8), "speed": np.array([self.t], np.float32),
+                "command": self.t % 6, "bev": np.zeros(1, np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        self.resets.append((seed, options))
+        return self._obs(), {}
+
+    def step(self, action):
+        self.executed.append(np.asarray(action, np.float32))
+        self.t += 1
+        done = self.t >= self.length
+        info = {"weather": "ClearNoon", "termination": "completed" if done else None,
+                "metrics": {"route_completion": 100.0 * self.t / self.length}}
+        return self._obs(), 0.0, done, False, info
+
+
+class FakeExpert:
+    name, obs_keys = "fake", ("bev",)
+
+    def __init__(self, kill_after=None):
+        self.calls, self.kill_after = 0, kill_after
+
+    def label(self, env, obs):
+        assert "bev" in obs  # the expert sees its own keys
+        self.calls += 1
+        if self.kill_after is not None and self.calls > self.kill_after:
+            raise KeyboardInterrupt("simulated kill")
+        return np.array([0.5, 0.0], np.float32)
+
+
+class FakeAgent:
+    """Disagrees with FakeExpert on acc at steps t % 3 == 0 (by 0.3 > 0.2) and on steer at t % 5 == 0 (0.2 > 0.1);
+    elsewhere it is within both thresholds (0.1 on acc, 0.05 on steer)."""
+
+    def __init__(self):
+        self.seen_keys = set()
+
+    def predict(self, obs, deterministic=True):
+        self.seen_keys |= set(obs)
+        t = int(obs["speed"][0])
+        return np.array([0.5 + (0.3 if t % 3 == 0 else 0.1), 0.2 if t % 5 == 0 else 0.05], np.float32), None
+
+
+def tiny_trainer(out, *, expert=None, rounds=1, env=None, **dagger):
+    env = env or FakeEnv()
+    opts = dict(rounds=rounds, demo_frames=30, dagger_steps=30, max_episode_steps=20) | dagger
+    return DaggerTrainer(out_dir=out, model_config=CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), seed=0),
+                         train_options=TrainOptions(epochs=1, batch_size=64, seed=0),
+                         options=DaggerOptions(**opts), expert=expert or FakeExpert(), env_fn=lambda: env,
+                         routes=["route-a", "route-b"], log=lambda s: None)
+
+
+def test_disagreement_rule():
+    agent = np.array([[0.0, 0.0], [0.25, 0.0], [0.0, 0.15], [0.19, 0.09]])
+    expert = np.zeros((4, 2))
+    np.testing.assert_array_equal(disagreement_mask(agent, expert), [False, True, True, False])
+    np.testing.assert_array_equal(disagreement_mask(agent, expert, steer_threshold=None), [False, True, False, False])
+
+
+def test_beta_schedules():
+    assert [ConstantBeta(0.3)(r) for r in range(3)] == [1.0, 0.3, 0.3]
+    assert [LinearBeta(4)(r) for r in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+
+
+def test_dagger_round_keeps_only_disagreement_frames_with_expert_labels(tmp_path):
+    env = FakeEnv(length=40)
+    trainer = tiny_trainer(tmp_path, env=env)
+    agent = FakeAgent()
+    meta = trainer._episode(1, 0, agent=agent, beta=0.0, max_steps=30, shard=shard_dir(tmp_path / "data", 1, 0))
+    ds = FrameDataset([shard_dir(tmp_path / "data", 1, 0)])
+    kept_steps = sorted(int(c) for c in ds.gather(range(len(ds)))["camera"][:, 0, 0, 0])
+    assert kept_steps == [t for t in range(30) if t % 3 == 0 or t % 5 == 0]
+    batch = ds.gather(range(len(ds)))
+    np.testing.assert_array_equal(batch["action"], np.tile([0.5, 0.0], (len(ds), 1)))  # the expert's labels
+    np.testing.assert_allclose(batch["agent_action"][:, 0], [0.8 if t % 3 == 0 else 0.6 for t in kept_steps])
+    assert meta["visited_steps"] == 30 and meta["frames"] == len(kept_steps) and meta["expert_steps"] == 0
+    assert agent.seen_keys == {"camera", "speed", "command"}  # the agent never sees the privileged keys
+    assert all(e[0] != 0.5 for e in env.executed)  # beta = 0: the agent drove every step
+    # beta = 1: the expert drives; still only the disagreement frames are kept
+    env.executed.clear()
+    meta = trainer._episode(1, 1, agent=FakeAgent(), beta=1.0, max_steps=30, shard=shard_dir(tmp_path / "data", 1, 1))
+    assert meta["expert_steps"] == 30 and meta["frames"] == len(kept_steps)
+    np.testing.assert_array_equal(np.stack(env.executed), np.tile([0.5, 0.0], (30, 1)))
+
+
+def test_coach_expert_labels_and_distillation_targets(tmp_path, rng):
+    from agents.coach import Coach, CoachPolicy
+    from test_coach_fakeenv import FakeDrivingEnv
+
+    env = FakeDrivingEnv(obs_keys=["camera", "speed", "command", "bev", "measurements"])
+    torch.manual_seed(0)
+    coach = Coach(policy=CoachPolicy(env.observation_space, env.action_space, lambda _: 1e-4))
+    expert = CoachExpert(coach)
+    obs, _ = env.reset(seed=0)
+    action = expert.label(env, obs)  # the full obs (camera too): the coach reads bev + measurements only
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1)
+    targets = expert.distill_targets(obs)
+    assert targets["coach_alpha"].shape == (2,) and np.all(targets["coach_alpha"] > 0) and np.isfinite(targets["coach_value"])
+    frame = {"camera": obs["camera"], "speed": 1.0, "command": 2, "action": action, "agent_action": action, **targets}
+    assert FrameRecord.from_frames([frame, frame], (144, 256, 3)).has_coach_targets
+    assert isinstance(make_expert("auto", str(tmp_path / "none.zip"), log=lambda s: None), AutopilotExpert)
+    with pytest.raises(FileNotFoundError):
+        make_expert("coach", str(tmp_path / "none.zip"))
+
+
+def test_round_zero_keeps_every_expert_frame(tmp_path):
+    trainer = tiny_trainer(tmp_path)
+    summary = trainer.collect_round(0, beta=1.0)
+    assert summary["visited_steps"] == 30 and summary["frames_kept"] == 30 and summary["episodes"] == 2  # 20 + 10
+    metas = [read_shard_meta(s) for s in list_shards(round_dir(tmp_path / "data", 0))]
+    assert [m["visited_steps"] for m in metas] == [20, 10] and all(m["route"] in ("route-a", "route-b") for m in metas)
+    assert np.isnan(FrameDataset.from_rounds(tmp_path / "data", [0]).gather([0])["agent_action"]).all()
+
+
+def test_resume_after_a_kill_redoes_nothing(tmp_path):
+    # run 1: round 0 completes (30 expert calls), then the process "dies" 25 steps into round 1
+    with pytest.raises(KeyboardInterrupt):
+        tiny_trainer(tmp_path, expert=FakeExpert(kill_after=55)).run()
+    a0 = tmp_path / "agents" / "round_00" / "agent.pt"
+    assert a0.is_file() and round_summary(tmp_path / "data", 1) is None
+    assert not (a0.parent / "train_state.pt").exists()  # Adam's state goes once the round's agent is written
+    done_r1 = list_shards(round_dir(tmp_path / "data", 1))
+    assert [read_shard_meta(s)["visited_steps"] for s in done_r1] == [20]  # the first round-1 episode is whole
+    stamps = {p: p.stat().st_mtime_ns for p in [a0, *done_r1, *list_shards(round_dir(tmp_path / "data", 0))]}
+    # run 2, same options: only the rest of round 1 (10 steps) is driven, then round 1 trains
+    expert = FakeExpert()
+    agents = tiny_trainer(tmp_path, expert=expert).run()
+    assert expert.calls == 10
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert [p.name for p in agents] == ["agent.pt", "agent.pt"] and agents[1].parent.name == "round_01"
+    with open(tmp_path / "dagger_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["round"]) for r in rows] == [0, 1] and int(rows[1]["train_frames"]) == 30 + int(rows[1]["frames_kept"])
+    # run 3: everything is done; nothing runs. A changed option is refused.
+    expert = FakeExpert()
+    tiny_trainer(tmp_path, expert=expert).run()
+    assert expert.calls == 0
+    with pytest.raises(ValueError, match="acc_threshold"):
+        tiny_trainer(tmp_path, acc_threshold=0.3).run()
+
+
+def test_example_smoke_on_the_real_env(tmp_path):
+    """examples/train_cilrs_dagger.py at tiny size: round 0 + 1 DAgger round, autopilot expert, real env."""
+    mod = runpy.run_path(str(EXAMPLES / "train_cilrs_dagger.py"))
+    o = mod["parse_options"](["--preset", "smoke", "--out", str(tmp_path), "--rounds", "1", "--demo-frames", "24",
+                              "--dagger-steps", "16", "--max-episode-steps", "12", "--epochs", "1",
+                              "--image-size", "32", "--store-size", "32", "--expert", "autopilot"])
+    route = "Town01-train-00"  # one town: each new town costs a ~2 s load
+    trainer = mod["build_trainer"](o, log=lambda s: None, routes=[route])
+    assert isinstance(trainer.expert, AutopilotExpert) and "bev" not in trainer.obs_keys
+    agents = trainer.run()
+    assert [p.parent.name for p in agents] == ["round_00", "round_01"] and all(p.is_file() for p in agents)
+    assert round_summary(tmp_path / "data", 0)["frames_kept"] == 24
+    assert round_summary(tmp_path / "data", 1)["visited_steps"] == 16
+    ds = FrameDataset.from_rounds(tmp_path / "data", [0])
+    assert ds.camera_shape == (32, 57, 3)
+    env = gym.make("LeaderboardLite-v0", split="train", obs_keys=["camera", "speed", "command"])
+    obs, _ = env.reset(seed=0, options={"route": route})
+    action, _ = load_cilrs(agents[1]).predict(obs)
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
