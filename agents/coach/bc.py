@@ -92,13 +92,14 @@ class CollectOptions:
     episodes_per_route: int = 1  # demo episodes per train route (50 routes, ~1600 frames each at busy traffic)
     max_frames: int = 90_000  # stop scheduling episodes once this many frames are expected (~138 KB each)
     noise_std: float = 0.1  # DART: std of the Gaussian noise added to the executed (acc, steer); labels stay clean
+    noise_corr: float = 0.0  # AR(1) coefficient of that noise per 0.1 s step (0: i.i.d.; 0.9: ~1 s drifts that need recovering)
     gamma: float = 0.99  # discount of the stored returns (PPO's)
     seed: int = 0  # episode i of route r is reset with seed + 1000 * i + route index
     workers: int = 2  # parallel episode processes (one per core)
 
 
 def _collect_episode(job) -> Dict:
-    route, seed, noise_std, gamma, out_dir = job
+    route, seed, noise_std, noise_corr, gamma, out_dir = job
     shard = Path(out_dir) / f"{route}_seed{seed}"
     if shard.is_dir():
         return {"shard": shard.name, "frames": len(np.load(shard / "actions.npy", mmap_mode="r")), "skipped": True}
@@ -111,9 +112,12 @@ def _collect_episode(job) -> Dict:
     obs, info = env.reset(seed=seed, options={"route": route})
     bev, meas, actions, rewards = [], [], [], []
     t0 = time.perf_counter()
+    noise = rng.normal(0.0, noise_std, 2)
     while True:
         label = expert.act(obs)
-        executed = np.clip(label + rng.normal(0.0, noise_std, 2), -1.0, 1.0) if noise_std > 0 else label
+        # AR(1) keeps the stationary std at noise_std whatever the correlation
+        noise = noise_corr * noise + np.sqrt(1.0 - noise_corr ** 2) * rng.normal(0.0, noise_std, 2)
+        executed = np.clip(label + noise, -1.0, 1.0) if noise_std > 0 else label
         bev.append(obs["bev"])
         meas.append(obs["measurements"])
         actions.append(label)
@@ -155,10 +159,10 @@ def collect(options: CollectOptions) -> List[Dict]:
 
     data = Path(options.out) / "data"
     routes = carlalite_env.list_routes("train")
-    jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.gamma, str(data))
+    jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.noise_corr, options.gamma, str(data))
             for i in range(options.episodes_per_route) for j, r in enumerate(routes)]
     jobs = jobs[: max(1, int(np.ceil(options.max_frames / 1600)))]  # ~1600 frames per busy train route
-    _write_json(Path(options.out) / "collect_options.json", dataclasses.asdict(options))
+    _write_json(Path(options.out) / f"collect_options_seed{options.seed}.json", dataclasses.asdict(options))
     rows, frames, t0 = [], 0, time.time()
     with mp.get_context("spawn").Pool(options.workers) as pool:
         for i, row in enumerate(pool.imap_unordered(_collect_episode, jobs)):
@@ -168,7 +172,10 @@ def collect(options: CollectOptions) -> List[Dict]:
                                                f"{row['termination']} {row['steps_per_s']:.0f} steps/s")
             print(f"[{i + 1}/{len(jobs)}] {row['shard']}: {row['frames']} frames{extra} "
                   f"(total {frames}, {time.time() - t0:.0f} s)", flush=True)
-    print(f"collected {frames} frames in {len(rows)} shards in {time.time() - t0:.0f} s -> {data}")
+    wall = time.time() - t0
+    print(f"collected {frames} frames in {len(rows)} shards in {wall:.0f} s -> {data}")
+    _write_json(Path(options.out) / f"collect_summary_seed{options.seed}.json", {"frames": frames, "shards": len(rows), "wall_s": round(wall, 1),
+                                                             "episodes": rows})
     return rows
 
 
@@ -231,6 +238,7 @@ class FitOptions:
     max_grad_norm: float = 0.5  # gradient clipping
     seed: int = 0  # torch init, shard split and batch order
     threads: int = 2  # torch threads (2 on idle cores; 1 when other jobs share the machine)
+    ignored_measurements: str = "3,4"  # measurement fields hidden from the coach, comma-separated (3,4 = last_acc, last_steer: against copycat); "" for none
     max_minutes: float = 0.0  # stop after this many minutes (0: no limit); the last finished epoch is kept
 
 
@@ -257,10 +265,16 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
     return loss, terms
 
 
-def new_bc_policy(observation_space: spaces.Dict, *, seed: int) -> CoachPolicy:
-    """A fresh PPO-compatible ``CoachPolicy`` (Roach's defaults, as ``train.new_model`` builds)."""
+def new_bc_policy(observation_space: spaces.Dict, *, seed: int, ignored_measurements: Sequence[int] = (3, 4)) -> CoachPolicy:
+    """A fresh PPO-compatible ``CoachPolicy`` (Roach's defaults, as ``train.new_model`` builds), hiding the
+    previous action from the measurement MLP by default (see ``BevMeasurementsExtractor``)."""
     th.manual_seed(seed)
-    return CoachPolicy(observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 0.0)
+    return CoachPolicy(observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 0.0,
+                       features_extractor_kwargs=dict(ignored_measurements=tuple(int(i) for i in ignored_measurements)))
+
+
+def _critic_parameters(policy: CoachPolicy) -> List[th.nn.Parameter]:
+    return list(policy.mlp_extractor.value_net.parameters()) + list(policy.value_net.parameters())
 
 
 def evaluate(policy: CoachPolicy, data: DemoDataset, idx: np.ndarray, options: FitOptions) -> Dict[str, float]:
@@ -288,7 +302,12 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
     val_shards = rng.choice(n_shards, n_val, replace=False) if n_val else np.array([], int)
     is_val = np.isin(data.shard_of, val_shards)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    policy = new_bc_policy(data.observation_space(), seed=options.seed) if policy is None else policy
+    if policy is None:
+        ignored = [int(i) for i in options.ignored_measurements.split(",") if i.strip()]
+        policy = new_bc_policy(data.observation_space(), seed=options.seed, ignored_measurements=ignored)
+    critic = _critic_parameters(policy)
+    critic_ids = {id(p) for p in critic}
+    actor = [p for p in policy.parameters() if id(p) not in critic_ids]
     if options.value_coef > 0:
         # Returns are ~tens (Roach's reward ~ +1 per step): start the critic at their mean, not at 0.
         with th.no_grad():
@@ -322,7 +341,9 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef)
                 optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(policy.parameters(), options.max_grad_norm)
+                # Clipped apart: the return regression's large gradients must not shrink the actor's step.
+                th.nn.utils.clip_grad_norm_(actor, options.max_grad_norm)
+                th.nn.utils.clip_grad_norm_(critic, options.max_grad_norm)
                 optimizer.step()
                 step += 1
                 n += 1

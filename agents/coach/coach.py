@@ -11,7 +11,9 @@ from agents.coach.coach_file import load_coach_file, save_coach_file
 from agents.coach.policy import COACH_OBS_KEYS, CoachPolicy
 
 DEFAULT_COACH_PATH = Path(__file__).resolve().parent / "checkpoints" / "coach.zip"
-TRAIN_COMMAND = "python examples/train_coach.py --out runs/coach --total-steps 1000000 --export agents/coach/checkpoints/coach.zip"
+TRAIN_COMMAND = ("python -m agents.coach.bc collect --out runs/coach_bc && python -m agents.coach.bc fit --out runs/coach_bc && "
+                 "python examples/train_coach.py --init-from runs/coach_bc/bc_coach.zip --learning-rate 3e-5 "
+                 "--out runs/coach_ppo --export agents/coach/checkpoints/coach.zip (agents/coach/checkpoints/README.md)")
 
 Obs = Dict[str, np.ndarray]
 

@@ -86,6 +86,8 @@ def policy_config(policy: CoachPolicy) -> Dict[str, Any]:
     kwargs = dict(policy.features_extractor_kwargs)
     if "measurement_arch" in kwargs:
         kwargs["measurement_arch"] = list(kwargs["measurement_arch"])
+    if "ignored_measurements" in kwargs:
+        kwargs["ignored_measurements"] = [int(i) for i in kwargs["ignored_measurements"]]
     return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,

@@ -51,6 +51,11 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         unpadded stack shrinks 96 -> 46 -> 21 -> 9 -> 4 -> 1 and the last 3x3 conv has nothing left;
         with "half" it gives 96 -> 48 -> 24 -> 12 -> 6 -> 3 -> 3 (256 x 3 x 3 = 2304 features).
         "none" is Roach's exact stack (valid convs, 192 px -> 2 x 2).
+    :param ignored_measurements: indices of measurement fields zeroed before the MLP. A policy cloned
+        from demonstrations that sees its own previous action (``last_acc``, ``last_steer``: fields 3, 4)
+        learns to copy it (the "copycat" problem of behaviour cloning, Wen et al. 2020) and then never
+        corrects a drift; the BC warm start (``agents/coach/bc.py``) therefore hides them. Roach (pure RL)
+        reads them all: the default ().
     """
 
     def __init__(
@@ -60,6 +65,7 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         features_dim: int = 256,
         measurement_arch: Sequence[int] = (256, 256),
         padding: str = "half",
+        ignored_measurements: Sequence[int] = (),
     ):
         _check_coach_space(observation_space)
         if padding not in PADDINGS:
@@ -85,6 +91,12 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
 
         mlp: List[nn.Module] = []
         in_dim = observation_space[MEASUREMENTS_KEY].shape[0]
+        bad = [i for i in ignored_measurements if not 0 <= int(i) < in_dim]
+        if bad:
+            raise ValueError(f"ignored_measurements {bad} out of range: measurements have {in_dim} fields")
+        keep = th.ones(in_dim)
+        keep[[int(i) for i in ignored_measurements]] = 0.0
+        self.register_buffer("measurement_keep", keep, persistent=False)  # not in the state dict: set by the config
         for width in measurement_arch:
             mlp += [nn.Linear(in_dim, width), nn.ReLU()]
             in_dim = width
@@ -101,7 +113,7 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         if self.scale_bev:
             bev = bev / 255.0
         bev_features = self.cnn(bev)
-        measurement_features = self.measurement_mlp(observations[MEASUREMENTS_KEY].float())
+        measurement_features = self.measurement_mlp(observations[MEASUREMENTS_KEY].float() * self.measurement_keep)
         return self.join(th.cat([bev_features, measurement_features], dim=1))
 
 

@@ -16,6 +16,8 @@ import os
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+import numpy as np
+
 # (summary key, column title, decimals)
 TABLE_METRICS = (("success_rate", "success rate %", 1), ("route_completion", "RC %", 1), ("driving_score", "DS", 1),
                  ("infraction_penalty", "penalty", 3), ("collisions_vehicle_per_km", "coll. veh/km", 3),
@@ -108,6 +110,43 @@ def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, 
     return out
 
 
+def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], commands: Sequence[str], shipped: str) -> dict:
+    """What made the shipped coach, read from the run folders: commands, options, data, steps and wall times."""
+    import hashlib
+
+    def load(path: Path):
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    rows = read_bc_log(bc_run / "bc_log.csv")
+    train_rows = [r for r in rows if r["split"] == "train"]
+    val_rows = [r for r in rows if r["split"] == "val"]
+    collect = load(bc_run / "collect_summary.json")
+    data = bc_run / "data"
+    frames = sum(int(np.load(s / "actions.npy", mmap_mode="r").shape[0]) for s in data.iterdir()
+                 if s.is_dir() and not s.name.endswith(".tmp")) if data.is_dir() else None
+    info = {
+        "file": str(coach_file), "bytes": coach_file.stat().st_size,
+        "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),
+        "demonstrations": {"options": load(bc_run / "collect_options.json"), "frames": frames,
+                           "wall_s": collect["wall_s"] if collect else None},
+        "behaviour_cloning": {"options": load(bc_run / "fit_options.json"), "gradient_steps": int(train_rows[-1]["step"]),
+                              "epochs_done": int(train_rows[-1]["epoch"]), "wall_s": train_rows[-1]["wall_s"],
+                              "train_loss_first_last": [train_rows[0]["loss"], train_rows[-1]["loss"]],
+                              "train_nll_first_last": [train_rows[0]["nll"], train_rows[-1]["nll"]],
+                              "val_nll_first_last": [val_rows[0]["nll"], val_rows[-1]["nll"]] if val_rows else None},
+    }
+    if ppo_run is not None and (ppo_run / "options.json").is_file():
+        scalars = read_scalars(ppo_run / "tensorboard", ["time/overall_steps_per_s", "rollout/ep_rew_mean"])
+        sps = scalars["time/overall_steps_per_s"]
+        info["ppo_fine_tuning"] = {"options": load(ppo_run / "options.json"),
+                                   "env_steps": sps[-1][0] if sps else 0,
+                                   "overall_steps_per_s_last": sps[-1][1] if sps else None,
+                                   "ep_rew_mean_first_last": ([scalars["rollout/ep_rew_mean"][0][1],
+                                                               scalars["rollout/ep_rew_mean"][-1][1]]
+                                                              if scalars["rollout/ep_rew_mean"] else None)}
+    return info
+
+
 def main(argv: Optional[Sequence[str]] = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -121,7 +160,20 @@ def main(argv: Optional[Sequence[str]] = None):
     c.add_argument("--ppo-tensorboard", default=None, help="the PPO run's tensorboard/ folder (optional)")
     c.add_argument("--out", default="docs/coach_learning_curve.png")
     c.add_argument("--title", default="")
+    p = sub.add_parser("provenance", help="JSON of what made the shipped coach (commands, options, steps, wall times)")
+    p.add_argument("--coach-file", default="agents/coach/checkpoints/coach.zip")
+    p.add_argument("--bc-run", default="runs/coach_bc")
+    p.add_argument("--ppo-run", default=None)
+    p.add_argument("--shipped", required=True, help="which policy the coach file holds and why (one line)")
+    p.add_argument("--commands", nargs="+", required=True, help="the commands that made it, in order")
+    p.add_argument("--out", default="agents/coach/checkpoints/coach_provenance.json")
     args = parser.parse_args(argv)
+    if args.command == "provenance":
+        info = provenance(coach_file=Path(args.coach_file), bc_run=Path(args.bc_run),
+                          ppo_run=args.ppo_run and Path(args.ppo_run), commands=args.commands, shipped=args.shipped)
+        Path(args.out).write_text(json.dumps(info, indent=1) + "\n")
+        print(json.dumps(info, indent=1))
+        return
     if args.command == "table":
         sources = {"coach": args.coach, **dict(e.split("=", 1) for e in args.extra), "autopilot": args.autopilot}
         results = {a: json.loads(Path(p).read_text()) for a, p in sources.items()}

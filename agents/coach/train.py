@@ -237,7 +237,7 @@ def new_model(options: TrainOptions, venv: VecEnv, out: Path) -> PPO:
         vf_coef=options.vf_coef,
         max_grad_norm=options.max_grad_norm,
         target_kl=options.target_kl,
-        policy_kwargs=dict(dist_type=options.dist_type),
+        policy_kwargs=dict(dist_type=options.dist_type, **init_policy_kwargs(options.init_from)),
         tensorboard_log=str(out / "tensorboard"),
         seed=options.seed,
         device=options.device,
@@ -291,6 +291,18 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         return model
     finally:
         venv.close()
+
+
+def init_policy_kwargs(path: str) -> Dict:
+    """The architecture keywords of the coach file ``--init-from`` names (e.g. the BC coach's hidden
+    measurement fields), so the fresh PPO policy is built as the one whose weights it loads; {} otherwise."""
+    if not path or not zipfile.is_zipfile(path):
+        return {}
+    with zipfile.ZipFile(path) as archive:
+        if "config.json" not in archive.namelist():
+            return {}
+        kwargs = json.loads(archive.read("config.json"))["policy_kwargs"]
+    return {k: kwargs[k] for k in ("min_concentration", "features_extractor_kwargs") if k in kwargs}
 
 
 def load_policy_weights(policy: CoachPolicy, path: str) -> None:

@@ -97,8 +97,9 @@ def test_init_from_loads_the_weights_into_ppo(rng, tmp_path):
     model = train(options)
     obs = {k: v for k, v in FakeDrivingEnv().reset(seed=0)[0].items()}
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], Coach(policy=source).predict(obs)[0])
-    th.save(source.state_dict(), tmp_path / "weights.pth")  # a plain state dict works too
-    fresh = CoachPolicy(FakeDrivingEnv().observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 1e-4)
+    th.save(source.state_dict(), tmp_path / "weights.pth")  # a plain state dict works too (weights only:
+    fresh = CoachPolicy(FakeDrivingEnv().observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 1e-4,
+                        features_extractor_kwargs=dict(ignored_measurements=(3, 4)))  # the architecture is the caller's)
     load_policy_weights(fresh, str(tmp_path / "weights.pth"))
     np.testing.assert_array_equal(fresh.predict(obs, deterministic=True)[0], Coach(policy=source).predict(obs)[0])
     gaussian = CoachPolicy(FakeDrivingEnv().observation_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 1e-4,
@@ -132,3 +133,16 @@ def test_the_shipped_coach_loads_and_acts():
     assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
     assert np.isfinite(coach.value(obs))
     assert DEFAULT_COACH_PATH.stat().st_size < 20e6  # a few MB in the repository
+
+
+def test_hidden_measurements_do_not_move_the_action_and_survive_the_coach_file(rng, tmp_path):
+    policy = new_bc_policy(_fake_space(), seed=0, ignored_measurements=(3, 4))
+    obs = {"bev": rng.integers(0, 256, (4, 15, 96, 96), dtype=np.uint8), "measurements": rng.normal(size=(4, 8)).astype(np.float32)}
+    moved = {"bev": obs["bev"], "measurements": obs["measurements"].copy()}
+    moved["measurements"][:, 3:5] += 5.0  # last_acc, last_steer
+    loaded = load_coach(Coach(policy=policy).save(tmp_path / "c.zip"))
+    np.testing.assert_array_equal(loaded.predict(obs)[0], loaded.predict(moved)[0])
+    moved["measurements"][:, 0] += 5.0  # speed is seen
+    assert not np.array_equal(loaded.predict(obs)[0], loaded.predict(moved)[0])
+    with pytest.raises(ValueError, match="out of range"):
+        new_bc_policy(_fake_space(), seed=0, ignored_measurements=(8,))
