@@ -46,6 +46,7 @@ class Options:
     method: str = "imagenet"  # encoder pre-training: imagenet | supervised | dino | vpr | random
     arch: str = "resnet50"  # encoder: resnet18 | resnet34 | resnet50 (the paper: resnet50)
     weights: str = ""  # encoder checkpoint (empty: the method's default; imagenet reads torchvision's cache file)
+    freeze: str = "none"  # encoder: none (all trained, as the paper) | bn (BatchNorm fixed: small batches) | all
     image_size: int = 128  # [px] shorter side of the resized camera (the camera is 144x256); smaller is faster
     store_size: int = 0  # [px] shorter side frames are stored at (0: full camera size); = image_size saves disk
     expert: str = "auto"  # auto (coach if its file exists, else autopilot) | coach | autopilot
@@ -78,7 +79,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "paper": {},
 }
 CHOICES = {"preset": tuple(PRESETS), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
-           "retrain": RETRAIN_CHOICES, "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
+           "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,7 +110,7 @@ def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
 def build_trainer(o: Options, **overrides) -> DaggerTrainer:
     """The library objects these options describe (``overrides`` go to DaggerTrainer, e.g. env_fn in tests)."""
     size = image_size_for(o.image_size)
-    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size,
+    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size, freeze=o.freeze,
                         seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
                          lambda_speed=o.lambda_speed, seed=o.seed)

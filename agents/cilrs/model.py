@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, make_encoder
+from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, freeze_encoder, make_encoder
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
 N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOption)
@@ -65,6 +65,7 @@ class CILRSConfig:
     speed_dims: Tuple[int, ...] = (256, 256)  # hidden layers of the speed head; output 1
     n_commands: int = N_COMMANDS
     speed_scale: float = 12.0  # [m/s] speed input and speed target are divided by this (keeps them O(1))
+    freeze: str = "none"  # f_E fine-tuning: none (the paper: all trained) | bn (BatchNorm fixed, for small CPU batches) | all
     seed: Optional[int] = None  # init seed of f_E for method="random"
 
     def __post_init__(self):
@@ -80,6 +81,8 @@ class CILRSConfig:
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.speed_scale <= 0:
             raise ValueError("speed_scale must be > 0")
+        if self.freeze not in ("none", "bn", "all"):
+            raise ValueError(f"freeze={self.freeze!r}; valid: ['none', 'bn', 'all']")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -146,6 +149,13 @@ class CILRS(nn.Module):
             [mlp(config.join_dims[-1], (*config.branch_dims, 2), last_activation=False) for _ in range(config.n_commands)]
         )
         self.speed_head = mlp(feat, (*config.speed_dims, 1), last_activation=False)
+        self._eval_modules = freeze_encoder(self.encoder, config.freeze) if hasattr(self.encoder, "stages") else []
+
+    def train(self, mode: bool = True) -> "CILRS":
+        super().train(mode)
+        for m in self._eval_modules:  # frozen BatchNorm keeps its (pre-training) running statistics
+            m.eval()
+        return self
 
     # ------------------------------------------------------------------------------------------- forward
     def forward(self, camera: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:

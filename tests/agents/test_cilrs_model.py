@@ -135,6 +135,16 @@ def test_bad_agent_files_give_clear_errors(tmp_path):
     assert torch.load(good, weights_only=True)["format"] == AGENT_FORMAT
 
 
+def test_frozen_batchnorm_keeps_its_statistics(rng):
+    m = tiny(freeze="bn").train()
+    bn = m.encoder.bn1
+    before = bn.running_mean.clone()
+    obs = obs_batch(rng, n=4)
+    m(*(torch.as_tensor(obs[k]) for k in ("camera", "speed", "command")))
+    assert not bn.training and torch.equal(bn.running_mean, before) and not bn.weight.requires_grad
+    assert m.encoder.conv1.weight.requires_grad and m.join[0].weight.requires_grad
+
+
 def test_config_validates():
     with pytest.raises(ValueError, match="arch"):
         CILRSConfig(method="random", arch="vgg16")
