@@ -10,12 +10,13 @@ Static layers are warped out of per-town rasters (one cv2.warpAffine each); agen
 from __future__ import annotations
 
 import functools
+import math
 
 import cv2
 import numpy as np
 
 from ..world.geometry import offset
-from ..world.town import Town, box_corners
+from ..world.town import Town
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
 N_CHANNELS = 15
@@ -57,7 +58,31 @@ def static_layers(town: Town, ppm: float):
     return road, marks, (x0, y1)
 
 
+@functools.lru_cache(maxsize=12)
+def stopline_segments(town: Town) -> np.ndarray:
+    """(N, 2, 2) world end points of every stop line, a lane wide across its lane."""
+    hd = town.stopline_heading
+    nrm = np.stack([np.sin(hd), -np.cos(hd)], 1) * (town.lane_width / 2)
+    return np.stack([town.stopline_xy + nrm, town.stopline_xy - nrm], 1)
+
+
+def _corners(xy, heading, length, width):
+    """(N * 4, 2) corners of boxes as town.box_corners (counter-clockwise from front-left), as complex numbers:
+    one rotation for all."""
+    c = np.ascontiguousarray(xy).view(np.complex128) + np.exp(1j * heading)[:, None] * (
+        length[:, None] * _SX + 1j * (width[:, None] * _SY))
+    return c.view(np.float64).reshape(-1, 2)
+
+
+_SX = np.array([0.5, -0.5, -0.5, 0.5])
+_SY = np.array([0.5, 0.5, -0.5, -0.5])
+
+
 class BevSensor:
+    """observe(env) -> (15, S, S) uint8 (see the module doc). Each step records what moves as world-frame points
+    (box corners, stop-line ends); observe maps the points of all history slots and the route to pixels in one
+    call, and reuses the static layers (road, route, markings) while the ego has not moved."""
+
     def __init__(self, cfg: dict):
         self.size = int(cfg["size"])
         self.ppm = float(cfg["pixels_per_m"])
@@ -67,9 +92,12 @@ class BevSensor:
             raise ValueError("bev.history_s must have 4 ages (Roach: 0, 0.5, 1.0, 1.5 s)")
         self.keep = max(self.ages) + 1
         self.reach = np.hypot(self.size, self.size) / self.ppm  # [m] beyond this nothing is drawn
+        self._static_key, self._static = None, None
 
     def reset(self, env):
-        self.history = []  # per step: (vehicle boxes, walker boxes, light lines) in world frame
+        # per step: world points (P, 2) and what they are [(channel offset 0 vehicles 1 walkers 2 lines, value,
+        # first point, end point, points per shape)]
+        self.history = []
         self._record(env.world)
 
     def after_step(self, env):
@@ -79,76 +107,94 @@ class BevSensor:
         p = w.ego.position
         tr, wk, t = w.traffic, w.walkers, w.town
         r2 = (self.reach + 6) ** 2
-        veh = tr.boxes()[np.sum((tr.xy - p) ** 2, 1) < r2] if tr.n else np.zeros((0, 5))
-        if wk.n:
-            m = np.sum((wk.xy - p) ** 2, 1) < r2
-            walk = np.column_stack([wk.xy[m], wk.heading[m], np.full(m.sum(), 1.0), np.full(m.sum(), 1.0)])
-        else:
-            walk = np.zeros((0, 5))
-        lines = []
+        parts, layout, n = [], [], 0
+        if tr.n:
+            m = np.flatnonzero(np.sum((tr.xy - p) ** 2, 1) < r2)
+            if len(m):
+                parts.append(_corners(tr.xy[m], tr.heading[m], tr.length[m], tr.width[m]))
+                layout.append((0, 255, n, n + 4 * len(m), 4))
+                n += 4 * len(m)
+        if wk.n:  # walkers at 2x size, as Roach, so that they survive the coarse grid
+            m = np.flatnonzero(np.sum((wk.xy - p) ** 2, 1) < r2)
+            if len(m):
+                two = np.full(len(m), 2.0)
+                parts.append(_corners(wk.xy[m], wk.heading[m], two, two))
+                layout.append((1, 255, n, n + 4 * len(m), 4))
+                n += 4 * len(m)
         if len(t.stopline_lane):
-            m = np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2)
-            for j in m:
-                lane = t.stopline_lane[j]
+            by_value = {}
+            for j in np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2).tolist():
                 if t.stopline_is_stop[j]:
                     if not w.stop_done[j]:
-                        lines.append((j, 255))
+                        by_value.setdefault(255, []).append(j)
                 else:
-                    lines.append((j, LIGHT_VALUE[w.lights.lane_state(lane)]))
-        self.history.append((veh, walk, lines))
+                    by_value.setdefault(LIGHT_VALUE[w.lights.lane_state(t.stopline_lane[j])], []).append(j)
+            segs = stopline_segments(t)
+            for val in sorted(by_value):  # one call per light colour, brighter drawn last
+                js = by_value[val]
+                parts.append(segs[js].reshape(-1, 2))
+                layout.append((2, val, n, n + 2 * len(js), 2))
+                n += 2 * len(js)
+        pts = np.concatenate(parts) if len(parts) > 1 else (parts[0] if parts else np.zeros((0, 2)))
+        self.history.append((pts, layout))
         if len(self.history) > self.keep:
             self.history.pop(0)
 
-    def _affine(self, w):
-        """World -> BEV pixel transform: forward is up, left is left."""
-        ex, ey = w.ego.position
-        h = w.ego.heading
-        c, s = np.cos(h), np.sin(h)
+    def _affine_terms(self, w):
+        """World -> BEV pixel transform as plain floats (a00, a01, a10, a11, b0, b1): col = a00 x + a01 y + b0,
+        row = a10 x + a11 y + b1; forward is up, left is left."""
+        ex, ey = (float(v) for v in w.ego.position)
+        h = float(w.ego.heading)
+        c, s = math.cos(h), math.sin(h)
         ppm, cx, ry = self.ppm, self.size / 2.0, float(self.ego_row)
         # col = cx + ppm * (lateral to the right), row = ry - ppm * forward
-        A = np.array([[ppm * s, -ppm * c], [-ppm * c, -ppm * s]])
-        b = np.array([cx, ry]) - A @ np.array([ex, ey])
-        return A, b
+        a00, a01, a10, a11 = ppm * s, -ppm * c, -ppm * c, -ppm * s
+        return a00, a01, a10, a11, cx - (a00 * ex + a01 * ey), ry - (a10 * ex + a11 * ey)
+
+    def _affine(self, w):
+        a00, a01, a10, a11, b0, b1 = self._affine_terms(w)
+        return np.array([[a00, a01], [a10, a11]]), np.array([b0, b1])
 
     def observe(self, env) -> np.ndarray:
         w = env.world
         t = w.town
         S = self.size
         out = np.zeros((N_CHANNELS, S, S), np.uint8)
-        A, b = self._affine(w)
-        road, marks, (x0, y1) = static_layers(t, self.ppm)
-        # town raster px (u, v) -> world (x0 + u/ppm, y1 - v/ppm) -> BEV
-        M = np.column_stack([A @ np.array([1 / self.ppm, 0.0]), A @ np.array([0.0, -1 / self.ppm]),
-                             A @ np.array([x0, y1]) + b])
-        out[0] = cv2.warpAffine(road, M, (S, S), flags=cv2.INTER_NEAREST)
-        out[2] = cv2.warpAffine(marks, M, (S, S), flags=cv2.INTER_NEAREST)
+        a00, a01, a10, a11, b0, b1 = self._affine_terms(w)
         sh = 2
-        scale = float(1 << sh)
-
-        def to_px(xy):
-            return ((xy @ A.T + b) * scale).round().astype(np.int32)
-
+        q = float(1 << sh)
+        T = np.array([[a00 * q, a10 * q], [a01 * q, a11 * q]])  # world points @ T + t -> pixels, sh fractional bits
         r = w.route
         lo, hi = max(w.k - 20, 0), min(w.k + int(self.reach / 0.5) + 10, r.n)
-        if hi - lo >= 2:
-            cv2.polylines(out[1], [to_px(r.xy[lo:hi])], False, 255, max(int(round(2.0 * self.ppm)), 1), cv2.LINE_8, sh)
+        hi = max(hi, lo)
         n = len(self.history)
-        for slot, age in enumerate(self.ages):
-            veh, walk, lines = self.history[max(n - 1 - age, 0)]
-            if len(veh):
-                cv2.fillPoly(out[3 + slot], list(to_px(box_corners(*veh.T))), 255, cv2.LINE_8, sh)
-            if len(walk):  # walkers at 2x size, as Roach, so that they survive the coarse grid
-                cv2.fillPoly(out[7 + slot], list(to_px(box_corners(walk[:, 0], walk[:, 1], walk[:, 2], 2.0, 2.0))),
-                             255, cv2.LINE_8, sh)
-            if lines:
-                js = np.array([j for j, _ in lines])
-                vals = np.array([v for _, v in lines])
-                hd = t.stopline_heading[js]
-                nrm = np.stack([np.sin(hd), -np.cos(hd)], 1) * (t.lane_width / 2)
-                segs = to_px(np.stack([t.stopline_xy[js] + nrm, t.stopline_xy[js] - nrm], 1))
-                for val in np.unique(vals):  # one call per light colour
-                    cv2.polylines(out[11 + slot], list(segs[vals == val]), False, int(val),
-                                  max(int(round(1.0 * self.ppm)), 1), cv2.LINE_8, sh)
+        steps = [self.history[max(n - 1 - age, 0)] for age in self.ages]
+        px = np.concatenate([r.xy[lo:hi]] + [p for p, _ in steps]) @ T
+        px += (b0 * q, b1 * q)
+        px = np.rint(px, out=px).astype(np.int32)
+        key = (id(t), id(r), a00, a01, b0, b1, lo, hi)
+        if key == self._static_key:  # the ego has not moved: road, route and markings as last time
+            out[:3] = self._static
+        else:
+            road, marks, (x0, y1) = static_layers(t, self.ppm)
+            # town raster px (u, v) -> world (x0 + u/ppm, y1 - v/ppm) -> BEV
+            k = 1 / self.ppm
+            M = np.array([[a00 * k, -a01 * k, a00 * x0 + a01 * y1 + b0], [a10 * k, -a11 * k, a10 * x0 + a11 * y1 + b1]])
+            cv2.warpAffine(road, M, (S, S), dst=out[0], flags=cv2.INTER_NEAREST)
+            cv2.warpAffine(marks, M, (S, S), dst=out[2], flags=cv2.INTER_NEAREST)
+            if hi - lo >= 2:
+                cv2.polylines(out[1], [px[:hi - lo]], False, 255, max(int(round(2.0 * self.ppm)), 1), cv2.LINE_8, sh)
+            self._static_key, self._static, self._static_refs = key, out[:3].copy(), (t, r)  # refs: ids stay unique
+        base = hi - lo
+        line_px = max(int(round(1.0 * self.ppm)), 1)
+        for slot, (pts, layout) in enumerate(steps):
+            for ch, val, a, e, k in layout:
+                shapes = px[base + a:base + e].reshape(-1, k, 2)
+                if ch < 2:
+                    cv2.fillPoly(out[3 + 4 * ch + slot], shapes, 255, cv2.LINE_8, sh)
+                else:
+                    cv2.polylines(out[11 + slot], shapes, False, val, line_px, cv2.LINE_8, sh)
+            base += len(pts)
         return out
 
     def pixel_of(self, env, xy) -> np.ndarray:
