@@ -37,6 +37,8 @@ from .weather import SKY_NOON, WeatherAugmentation
 GROUND_PPM = 6.0  # [px/m] ground texture (a 3.5 m lane is 21 texels; markings 1 texel)
 MIP_FACTOR = 4  # the far band samples a texture this many times coarser
 MIP_SPLIT_M = 25.0  # [m] ground farther than this comes from the coarse texture
+HALF_RES_M = 10.0  # [m] ground nearer than this is warped at half resolution and upscaled (the texture is
+# magnified about 2x there, so the half-resolution samples lose next to nothing)
 MAX_DISTANCE = 90.0  # [m] objects beyond this are not drawn (fully hazed there)
 HAZE_START = 25.0  # [m] haze begins here and is complete at MAX_DISTANCE
 NEAR = 0.2  # [m] near clipping plane
@@ -469,6 +471,9 @@ class CameraSensor:
         self.row_distance = dist  # [m] ground distance seen by each row (centre column)
         far = np.flatnonzero(dist > MIP_SPLIT_M)
         self.split_row = int(max(far.max() + 1, self.ground_row)) if len(far) else self.ground_row
+        near = np.flatnonzero(dist < HALF_RES_M)  # an even count of rows at the bottom
+        n_half = 2 * (min(len(near), H - self.split_row) // 2)
+        self.half_row = H - n_half
         self.row_haze = self.haze(dist).astype(np.float32)
         # ground haze by row as uint8 maps (out * keep / 255 + add), the surface channel kept
         hz = np.flatnonzero((self.row_haze > 0.01) & (rows > self.ground_row))
@@ -546,17 +551,24 @@ class CameraSensor:
         self._s_rec, self._s_centre, self._s_radius, self._s_lamps, self._s_crown = static_records(town)
         self._win_pts, self._win_start, self._win_color = building_windows(town)
         self._static_set = None
+        self._agents = None
         # the ground bands and the fixed factors of their homographies: texture pixel -> world, and cv2's
-        # pixel-centre convention in the band's rows
+        # pixel-centre convention in the band's rows (a half-resolution band's pixel i covers rows r0 + 2i, +1)
         cv = self.canvas
         self._bands = []
-        for tex, scale, r0, r1 in ((self.tex_coarse, MIP_FACTOR, self.ground_row, self.split_row),
-                                   (self.tex, 1, self.split_row, self.height)):
+        self._ground_key = None
+        for tex, scale, r0, r1, half in ((self.tex_coarse, MIP_FACTOR, self.ground_row, self.split_row, False),
+                                         (self.tex, 1, self.split_row, self.half_row, False),
+                                         (self.tex, 1, self.half_row, self.height, True)):
             if r1 > r0:
                 ppm = cv.ppm / scale
                 A = np.array([[1 / ppm, 0, cv.x0 + 0.5 / ppm], [0, -1 / ppm, cv.y1 - 0.5 / ppm], [0, 0, 1]])
-                T = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]])
-                self._bands.append((tex, T, A, r0, r1))
+                if half:
+                    T = np.array([[0.5, 0, -0.5], [0, 0.5, -0.5 * (r0 + 1)], [0, 0, 1]])
+                    buf = np.empty(((r1 - r0) // 2, self.width // 2, 4), np.uint8)
+                else:
+                    T, buf = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]]), None
+                self._bands.append((tex, T, A, r0, r1, buf))
 
     def _sky(self, yaw):
         """Sky rows (0..ground_row) from the panorama at this heading (whole panorama columns: the slice is
@@ -582,18 +594,30 @@ class CameraSensor:
         return self._sky_cache["rows"]
 
     def _ground(self, out, R, c):
-        """Warp the ground texture into rows ground_row..H of out (two distance bands), then haze it by row."""
+        """Warp the ground texture into rows ground_row..H of out (three distance bands), then haze it by row; the
+        rows are kept and reused while the camera has not moved (the ego waits at a light)."""
+        key = (c.tobytes(), R.tobytes())
+        if key == self._ground_key:
+            out[self.ground_row:] = self._ground_rows
+            return
         # world ground plane -> image
         Hw = self.K @ np.column_stack([R[:, 0], R[:, 1], -R @ c])
         W = self.width
-        for tex, T, A, r0, r1 in self._bands:
-            cv2.warpPerspective(tex, _inv3(T @ Hw @ A), (W, r1 - r0), dst=out[r0:r1],
-                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                borderValue=(*COL_GRASS.astype(int).tolist(), RESP_GRASS))
+        border = (*COL_GRASS.astype(int).tolist(), RESP_GRASS)
+        for tex, T, A, r0, r1, buf in self._bands:
+            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+            if buf is None:
+                cv2.warpPerspective(tex, _inv3(T @ Hw @ A), (W, r1 - r0), dst=out[r0:r1], flags=flags,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+            else:
+                cv2.warpPerspective(tex, _inv3(T @ Hw @ A), buf.shape[1::-1], dst=buf, flags=flags,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+                cv2.resize(buf, (W, r1 - r0), dst=out[r0:r1], interpolation=cv2.INTER_LINEAR)
         if self._haze_keep is not None:  # out * keep / 255 + add, in place; the surface channel kept
             rows = out[self._haze_r0:self._haze_r1]
             cv2.multiply(rows, self._haze_keep, dst=rows, scale=1 / 255)
             cv2.add(rows, self._haze_add, dst=rows)
+        self._ground_key, self._ground_rows = key, out[self.ground_row:].copy()
 
     def _in_view(self, xy, max_d, radius):
         """Indices of ground positions (N, 2) whose disc of radius [m] may show: within max_d, inside the
@@ -605,47 +629,81 @@ class CameraSensor:
         ok &= np.abs(lat) < fwd * self._tan_h + radius * self._sec_h
         return np.flatnonzero(ok)
 
+    def _agent_table(self, tr, wk):
+        """Per agent (vehicles, then walkers) what does not change in an episode, one row each so that the agents
+        in view are gathered in one call: template points in the owner's frame as complex x + iy (32), their z
+        (32), per box half length, half width, top (3 x 3), box centre along the owner (3), base face colours
+        (3 x 15), kinds (3); and the in-view test terms (-radius, (max_d + radius)^2, radius * sec_h). Rebuilt when
+        the traffic arrays change (a vehicle added)."""
+        key = (id(tr.length), id(tr.width), id(tr.color), tr.n, wk.n)
+        if self._agents is not None and self._agents[0] == key:
+            return self._agents[1]
+        nv, nw = tr.n, wk.n
+        n = nv + nw
+        typ = np.repeat([0, 1], [nv, nw])
+        L = np.concatenate([tr.length, np.ones(nw)])[:, None]
+        Wd = np.concatenate([tr.width, np.ones(nw)])[:, None]
+        iw = np.arange(nw)
+        col = np.empty((n, 3, 3))
+        col[:nv, 0] = 25.0
+        col[:nv, 1:] = VEHICLE_COLORS[tr.color][:, None]
+        col[nv:, 0], col[nv:, 1], col[nv:, 2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
+        ax, bx, ay, by, z = TPL[:, typ]
+        hl, hw = TPL_HL[typ], TPL_HW[typ]
+        rad = np.where(typ == 0, 3.5, 1.0)
+        max_d = np.where(typ == 0, MAX_DISTANCE, 0.7 * MAX_DISTANCE)
+        tab = np.column_stack([
+            ((L * ax + bx) + 1j * (Wd * ay + by)).view(np.float64),  # 64: complex template, interleaved
+            z,  # 32
+            np.stack([L * hl[:, 0] + hl[:, 1], Wd * hw[:, 0] + hw[:, 1], TPL_TOP[typ]], -1).reshape(n, 9),
+            -TPL_CX[typ] * L,  # 3
+            (col[:, :, None] * TPL_COL_A[typ] + TPL_COL_B[typ]).reshape(n, 45),
+            TPL_KIND[typ], typ, -rad, (max_d + rad) ** 2, rad * self._sec_h]) if n else np.zeros((0, 160))
+        self._agents = (key, tab, (tr.length, tr.width, tr.color))  # the arrays held: their ids stay unique
+        return tab
+
     def _dynamic(self, world, c):
         """Vehicles (wheels, body, cabin, rear lights) and walkers (legs, torso, head) in view: their points (n * 32, 3),
         per box [half length, half width, top, face shade (5), face colour (5 x 3)] (3n, 23), the camera in each
-        box's frame (3n, 2), box kinds (3n,), and per owner its type (0 vehicle, 1 walker) and vehicle index."""
+        box's frame (3n, 2), box kinds (3n,), and per owner its type (0 vehicle, 1 walker) and agent index
+        (vehicles first: a vehicle's agent index is its traffic index)."""
         tr, wk = world.traffic, world.walkers
-        iv = self._in_view(tr.xy, MAX_DISTANCE, 3.5) if tr.n else np.zeros(0, np.int64)
-        iw = self._in_view(wk.xy, 0.7 * MAX_DISTANCE, 1.0) if wk.n else np.zeros(0, np.int64)
-        nv, nw = len(iv), len(iw)
-        n = nv + nw
+        tab = self._agent_table(tr, wk)
+        if not len(tab):
+            return None
+        if not wk.n:
+            xy, hd = tr.xy, tr.heading
+        elif not tr.n:
+            xy, hd = wk.xy, wk.heading
+        else:
+            xy, hd = np.concatenate([tr.xy, wk.xy]), np.concatenate([tr.heading, wk.heading])
+        # in view (as _in_view): within max_d and the horizontal field of view, by each agent's radius
+        f0, f1 = self._cam_fwd.tolist()
+        fl = (xy - self._cam_xy) @ np.array([[f0, f1], [f1, -f0]])  # forward, lateral (right)
+        fwd, lat = fl[:, 0], fl[:, 1]
+        ok = (fwd > tab[:, 157]) & (np.einsum("ij,ij->i", fl, fl) < tab[:, 158])
+        ok &= np.abs(lat) < fwd * self._tan_h + tab[:, 159]
+        iv = np.flatnonzero(ok)
+        n = len(iv)
         if not n:
             return None
-        typ = np.repeat([0, 1], [nv, nw])
-        xy = np.concatenate([tr.xy[iv], wk.xy[iw]])
-        hd = np.concatenate([tr.heading[iv], wk.heading[iw]])
-        L = np.concatenate([tr.length[iv], np.ones(nw)])[:, None]
-        Wd = np.concatenate([tr.width[iv], np.ones(nw)])[:, None]
-        col = np.empty((n, 3, 3))
-        col[:nv, 0] = 25.0
-        col[:nv, 1:] = VEHICLE_COLORS[tr.color[iv]][:, None]
-        col[nv:, 0], col[nv:, 1], col[nv:, 2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
-        cs, sn = np.cos(hd)[:, None], np.sin(hd)[:, None]
-        ax, bx, ay, by, z = TPL[:, typ]
-        lx, ly = L * ax + bx, Wd * ay + by
+        t = tab[iv]
+        typ = t[:, 156].astype(np.int64)
+        rot = np.exp(1j * hd[iv])
+        xyc = xy[iv].view(np.complex128)  # (n, 1)
         pts = np.empty((n, OWNER_PTS, 3))
-        pts[..., 0] = xy[:, :1] + cs * lx - sn * ly
-        pts[..., 1] = xy[:, 1:] + sn * lx + cs * ly
-        pts[..., 2] = z
-        d = c[:2] - xy
-        ux, uy = cs[:, 0] * d[:, 0] + sn[:, 0] * d[:, 1], cs[:, 0] * d[:, 1] - sn[:, 0] * d[:, 0]
+        pts[..., :2] = (t[:, :64].view(np.complex128) * rot[:, None] + xyc).view(np.float64).reshape(n, OWNER_PTS, 2)
+        pts[..., 2] = t[:, 64:96]
+        u = (complex(c[0], c[1]) - xyc[:, 0]) * rot.conj()  # the camera in each owner's frame
         loc = np.empty((n, 3, 2))
-        loc[..., 0] = ux[:, None] - TPL_CX[typ] * L
-        loc[..., 1] = uy[:, None]
+        loc[..., 0] = u.real[:, None] + t[:, 105:108]
+        loc[..., 1] = u.imag[:, None]
         F = np.empty((n, 3, 23))
-        hl, hw = TPL_HL[typ], TPL_HW[typ]
-        F[..., 0] = L * hl[:, 0] + hl[:, 1]
-        F[..., 1] = Wd * hw[:, 0] + hw[:, 1]
-        F[..., 2] = TPL_TOP[typ]
-        shade = SHADE_LUT[(hd * (SHADE_BINS / (2 * np.pi))).astype(np.int64) % SHADE_BINS]  # (n, 5)
+        F[..., :3] = t[:, 96:105].reshape(n, 3, 3)
+        shade = SHADE_LUT[(hd[iv] * (SHADE_BINS / (2 * np.pi))).astype(np.int64) % SHADE_BINS]  # (n, 5)
         F[..., 3:8] = shade[:, None]
-        F[..., 8:] = ((col[:, :, None] * TPL_COL_A[typ] + TPL_COL_B[typ]) * shade[:, None, :, None]).reshape(n, 3, 15)
-        return pts.reshape(-1, 3), F.reshape(-1, 23), loc.reshape(-1, 2), TPL_KIND[typ].ravel(), typ, iv
+        F[..., 8:] = (t[:, 108:153].reshape(n, 3, 5, 3) * shade[:, None, :, None]).reshape(n, 3, 15)
+        return pts.reshape(-1, 3), F.reshape(-1, 23), loc.reshape(-1, 2), t[:, 153:156].astype(np.int64).ravel(), typ, iv
 
     def render_labelled(self, world) -> np.ndarray:
         """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky)."""

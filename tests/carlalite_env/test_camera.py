@@ -222,3 +222,24 @@ def test_reused_static_cull_draws_what_a_fresh_cull_draws(world, monkeypatch):
                 assert np.array_equal(frame, CameraSensor(CFG).render(world)), f"frame {k}"
     finally:
         world.ego.position, world.ego.heading = start, heading
+
+
+def test_ground_kept_while_the_ego_stands_matches_a_fresh_render(world):
+    """The ground rows are reused while the camera has not moved: a frame after standing, moving and coming
+    back equals a fresh camera's frame, and agents that move meanwhile still show."""
+    start, heading = world.ego.position.copy(), float(world.ego.heading)
+    kept = CameraSensor(CFG)
+    try:
+        first = kept.render(world)
+        assert np.array_equal(kept.render(world), first)  # standing: the kept ground
+        set_vehicles(world, [(*ahead(world, 12.0), heading)], [0])
+        standing = kept.render(world)
+        assert np.array_equal(standing, CameraSensor(CFG).render(world))
+        assert not np.array_equal(standing, first)  # the vehicle that came shows on the kept ground
+        world.ego.position = start + 2.0 * np.array([np.cos(heading), np.sin(heading)])
+        kept.render(world)
+        world.ego.position = start.copy()
+        assert np.array_equal(kept.render(world), CameraSensor(CFG).render(world))
+    finally:
+        world.ego.position, world.ego.heading = start, heading
+        set_vehicles(world, [], [])
