@@ -378,6 +378,9 @@ class DaggerTrainer:
         path = self.out / "options.json"
         if path.is_file():
             saved = json.loads(path.read_text())
+            # a field added to an options class since that run started counts as its default value then
+            for section, cls in (("dagger", DaggerOptions), ("train", TrainOptions), ("model", CILRSConfig)):
+                saved[section] = {**json.loads(json.dumps(asdict(cls()))), **saved.get(section, {})}
             a = {**saved, "dagger": {**saved["dagger"], "rounds": None}}
             b = {**current, "dagger": {**current["dagger"], "rounds": None}}
             if a != b:

@@ -1,5 +1,6 @@
 """DAgger for the CILRS agent: disagreement frames only, beta mixing, resume after a kill, and a real-env smoke."""
 import csv
+import json
 import runpy
 from pathlib import Path
 
@@ -178,6 +179,11 @@ def test_resume_after_a_kill_redoes_nothing(tmp_path):
     assert expert.calls == 0
     with pytest.raises(ValueError, match="acc_threshold"):
         tiny_trainer(tmp_path, acc_threshold=0.3).run()
+    # an options field added after the run started reads as its default: the run still resumes
+    saved = json.loads((tmp_path / "options.json").read_text())
+    del saved["model"]["freeze"]
+    (tmp_path / "options.json").write_text(json.dumps(saved))
+    tiny_trainer(tmp_path).run()
 
 
 def test_example_smoke_on_the_real_env(tmp_path):
