@@ -1,4 +1,5 @@
-"""Agents: the rule-based autopilot, the Roach-like coach, vision encoders as SB3 feature extractors, CILRS.
+"""Agents: the rule-based autopilot, the Roach-like coach, vision encoders as SB3 feature extractors, and the
+CILRS agent trained by DAgger (agents/cilrs).
 
 Torch-based parts import lazily, so `from agents.autopilot import Autopilot` needs only the env's core set.
 """
@@ -9,6 +10,8 @@ _LAZY = {
     "Coach": ("agents.coach", "Coach"),
     "make_encoder": ("agents.encoders", "make_encoder"),
     "CameraEncoderExtractor": ("agents.encoders", "CameraEncoderExtractor"),
+    "load_cilrs": ("agents.cilrs", "load_cilrs"),
+    "CILRS": ("agents.cilrs", "CILRS"),
 }
 
 

@@ -52,6 +52,10 @@ def make_agent(name: str):
 def run_route(job):
     """One (split, route, seed, weather) episode; returns its row."""
     agent_name, split, route, seed, traffic = job
+    if agent_name != "autopilot":
+        import torch
+
+        torch.set_num_threads(1)  # one worker per core: a second OpenMP thread only competes
     from carlalite_env.env import LeaderboardLiteEnv
     from carlalite_env.sensors.weather import SPLIT_WEATHERS
 
