@@ -8,6 +8,7 @@ DINO's extra views and teacher cost: a DINO image is 2 global views through teac
 from __future__ import annotations
 
 import copy
+import statistics
 import time
 
 import torch
@@ -21,17 +22,27 @@ from pretraining.dino.train import DINOModel
 from pretraining.supervised import Classifier
 
 
-def _time(fn, *, steps: int, warmup: int, device: torch.device) -> float:
-    for _ in range(warmup):
-        fn()
+def _time_one(fn, *, device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
+    fn()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return (time.perf_counter() - t0) / steps
+    return time.perf_counter() - t0
+
+
+def _time_interleaved(fns: dict, *, steps: int, warmup: int, device: torch.device) -> dict[str, float]:
+    """Median seconds per call of each fn, calls interleaved (a, b, a, b, ...) so load from other jobs on a
+    shared machine hits both alike; the median ignores the odd stalled step."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(steps):
+        for k, fn in fns.items():
+            times[k].append(_time_one(fn, device=device))
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def measure_throughput(
@@ -39,7 +50,8 @@ def measure_throughput(
     local_size: int | None = None, out_dim: int = 4096, hidden_dim: int = 1024, bottleneck_dim: int = 256,
     n_classes: int = 16, steps: int = 3, warmup: int = 1, device: str = "auto", amp: bool = True, seed: int = 0,
 ) -> dict:
-    """Images/s of a DINO training step and of a supervised step (source images per second).
+    """Images/s of a DINO training step and of a supervised step (source images per second), medians over
+    ``steps`` interleaved steps after ``warmup`` steps of each.
 
     ``local_size`` defaults to image_size // 2 (DINO's 224/96 ratio rounded). Returns a dict with
     dino_images_per_s, dino_views_per_s, supervised_images_per_s and dino_vs_supervised (ratio).
@@ -81,11 +93,12 @@ def measure_throughput(
         loss.backward()
         opt_c.step()
 
-    t_dino = _time(dino_step, steps=steps, warmup=warmup, device=dev)
-    t_sup = _time(supervised_step, steps=steps, warmup=warmup, device=dev)
+    med = _time_interleaved({"dino": dino_step, "supervised": supervised_step}, steps=steps, warmup=warmup, device=dev)
+    t_dino, t_sup = med["dino"], med["supervised"]
     return {
         "arch": arch, "image_size": image_size, "local_size": local_size, "n_local_crops": n_local_crops,
-        "batch_size": batch_size, "device": str(dev),
+        "batch_size": batch_size, "out_dim": out_dim, "device": str(dev), "steps": steps, "warmup": warmup,
+        "dino_step_s_median": t_dino, "supervised_step_s_median": t_sup,
         "dino_images_per_s": batch_size / t_dino, "dino_views_per_s": batch_size * (2 + n_local_crops) / t_dino,
         "supervised_images_per_s": batch_size / t_sup, "dino_vs_supervised": t_sup / t_dino,
     }

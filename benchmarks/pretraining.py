@@ -1,0 +1,185 @@
+"""Pre-training benchmarks: DINO vs supervised training throughput, and a table of finished runs.
+
+    python -m benchmarks.pretraining throughput [--presets smoke cpu] [--steps 8]
+        -> benchmarks/results/pretraining_throughput.{json,md}
+    python -m benchmarks.pretraining runs RUN_DIR [RUN_DIR ...] [--docs]
+        -> benchmarks/results/pretraining_runs.{json,csv,md}; with --docs also docs/pretraining_*.png
+
+Throughput is model compute only (random tensors in place of decoded, augmented frames,
+pretraining/throughput.py): DINO's two global views through teacher and student plus the local views through
+the student, against one supervised view of the same backbone at the global crop size. The runs table is
+read from each run folder (log.csv, checkpoint.pth's config, encoder.pth), never typed in; each run's
+encoder is loaded with agents.make_encoder to show it plugs into an agent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import torch
+
+from benchmarks.results_io import RESULTS, write_results
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def throughput(presets: list[str], *, steps: int, warmup: int) -> Path:
+    from pretraining.dino.train import PRESETS
+    from pretraining.throughput import measure_throughput
+
+    torch.set_num_threads(1)  # the project's CPU convention: one torch thread beside the other jobs
+    rows = []
+    for name in presets:
+        p = PRESETS[name]
+        r = measure_throughput(arch=p["arch"], image_size=p["global_size"], local_size=p["local_size"],
+                               batch_size=p["batch_size"], n_local_crops=p["n_local_crops"], out_dim=p["out_dim"],
+                               hidden_dim=p["hidden_dim"], bottleneck_dim=p["bottleneck_dim"], steps=steps,
+                               warmup=warmup, device="auto")
+        rows.append({"preset": name, "torch_threads": torch.get_num_threads(), **r})
+        print(rows[-1], flush=True)
+    md = ["DINO training step vs a supervised step of the same backbone at the global crop size, "
+          f"medians of {steps} interleaved steps after {warmup} warm-up steps each; model compute only "
+          "(no data loading or augmentation).", "",
+          "| preset | arch | global/local px | local crops | batch | K | device | DINO img/s | DINO views/s | "
+          "supervised img/s | DINO / supervised |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['preset']} | {r['arch']} | {r['image_size']}/{r['local_size']} | {r['n_local_crops']} | "
+                  f"{r['batch_size']} | {r['out_dim']} | {r['device']} ({r['torch_threads']} thread) | "
+                  f"{r['dino_images_per_s']:.1f} | {r['dino_views_per_s']:.1f} | {r['supervised_images_per_s']:.1f} | "
+                  f"{r['dino_vs_supervised']:.2f} |")
+    return write_results("pretraining_throughput", {"rows": rows}, "\n".join(md), rows=rows)
+
+
+def _read_log(run: Path) -> list[dict]:
+    with open(run / "log.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _method(run: Path) -> str:
+    from agents.encoders import load_encoder_checkpoint
+
+    return load_encoder_checkpoint(run / "encoder.pth")["method"]
+
+
+def summarise_run(run: Path) -> dict:
+    """One row of the runs table, from the run folder alone."""
+    from agents.encoders import load_encoder_checkpoint, make_encoder
+
+    rows = _read_log(run)
+    ckpt = load_encoder_checkpoint(run / "encoder.pth")
+    cfg, method = ckpt["meta"].get("config", {}), ckpt["method"]
+    enc = make_encoder(method, ckpt["arch"], weights=run / "encoder.pth")  # loads as an agent would
+    steps = [r for r in rows if r["loss"]]
+    # Wall time: the logged step times (images of a step / images_per_s), which include the monitors run
+    # between steps; images of a step: batch (DINO, supervised) or batch x (query + positive + negatives) (VPR).
+    images = cfg["batch_size"] * (2 + cfg["n_negatives"] if method == "vpr" else 1)
+    loss = [float(r["loss"]) for r in steps]
+    n = max(1, min(10, len(loss) // 5))
+    out = {"run": str(run), "method": method, "arch": ckpt["arch"], "steps": len(steps),
+           "loss_first": sum(loss[:n]) / n, "loss_last": sum(loss[-n:]) / n, "loss_window": n,
+           "encoder_loads": f"make_encoder({method!r}, {ckpt['arch']!r}) -> {sum(p.numel() for p in enc.parameters())} params"}
+    if method == "dino":
+        knn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
+        out.update(knn_first=knn[0][1], knn_last=knn[-1][1], images=f"{cfg['global_size']}/{cfg['local_size']} px",
+                   teacher_entropy_first=float(steps[0]["teacher_entropy"]), teacher_entropy_last=float(steps[-1]["teacher_entropy"]),
+                   teacher_prototypes_last=int(steps[-1]["teacher_prototypes"]), teacher_std_last=float(steps[-1]["teacher_std"]))
+    elif method == "vpr":
+        rec = [r for r in rows if r["recall@1"]]
+        out.update({f"R@{k}_first": float(rec[0][f"recall@{k}"]) for k in (1, 5, 10)})
+        out.update({f"R@{k}_last": float(rec[-1][f"recall@{k}"]) for k in (1, 5, 10)})
+        out["images"] = f"{cfg['image_size']} px"
+    else:
+        acc = [r for r in rows if r["held_out_acc"]]
+        out.update(acc_first=float(acc[0]["held_out_acc"]), acc_last=float(acc[-1]["held_out_acc"]),
+                   bacc_last=float(acc[-1]["held_out_balanced_acc"]), images=f"{cfg['image_size']} px")
+    out["train_wall_s"] = sum(images / float(r["images_per_s"]) for r in steps)
+    return out
+
+
+def runs_table(runs: list[Path], *, docs: bool, out_dir: Path = RESULTS, docs_dir: Path = DOCS) -> Path:
+    rows = [summarise_run(r) for r in runs]
+    md = ["Read from each run folder (log.csv, encoder.pth). Loss: mean of the first / last `loss_window` logged "
+          "steps. Wall: sum of the logged step times (includes the monitors run between steps, not start-up).", "",
+          "| run | method | arch | images | steps | loss first -> last | monitor first -> last | wall [s] | encoder |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["method"] == "dino":
+            mon = (f"k-NN {r['knn_first']:.3f} -> {r['knn_last']:.3f}; h(P_t) {r['teacher_entropy_first']:.2f} -> "
+                   f"{r['teacher_entropy_last']:.2f}, {r['teacher_prototypes_last']} prototypes, std {r['teacher_std_last']:.3f}")
+        elif r["method"] == "vpr":
+            mon = "R@1/5/10 " + "/".join(f"{r[f'R@{k}_first']:.3f}" for k in (1, 5, 10)) + " -> " + \
+                  "/".join(f"{r[f'R@{k}_last']:.3f}" for k in (1, 5, 10))
+        else:
+            mon = f"held-out acc {r['acc_first']:.3f} -> {r['acc_last']:.3f} (balanced {r['bacc_last']:.3f})"
+        md.append(f"| {r['run']} | {r['method']} | {r['arch']} | {r['images']} | {r['steps']} | "
+                  f"{r['loss_first']:.3f} -> {r['loss_last']:.3f} | {mon} | {r['train_wall_s']:.0f} | {r['encoder_loads']} |")
+    if docs:
+        _figures(runs, docs_dir=docs_dir)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    return write_results("pretraining_runs", {"rows": rows}, "\n".join(md), rows=[{k: r.get(k, "") for k in keys} for r in rows], out_dir=out_dir)
+
+
+def _figures(runs: list[Path], *, docs_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    docs_dir.mkdir(parents=True, exist_ok=True)
+    by_method: dict[str, list[Path]] = {}
+    for r in runs:
+        by_method.setdefault(_method(r), []).append(r)
+    for run in by_method.get("dino", [])[:1]:
+        rows = _read_log(run)
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.6))
+        st = [r for r in rows if r["loss"]]
+        x = [int(r["step"]) for r in st]
+        for col, lab in (("loss", "loss (eq. 5)"), ("teacher_entropy", "h(P_t)"), ("kl", "KL(P_t || P_s)")):
+            a1.plot(x, [float(r[col]) for r in st], label=lab, lw=1)
+        a1.set_xlabel("step"); a1.set_ylabel("nats"); a1.legend(); a1.grid(alpha=0.3)
+        a1.set_title("DINO loss = h(P_t) + KL")
+        kn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
+        a2.plot(*zip(*kn), marker="o")
+        a2.set_xlabel("step"); a2.set_ylabel("accuracy"); a2.grid(alpha=0.3)
+        a2.set_title("weighted 20-NN, held-out drives (16 scene classes)")
+        fig.suptitle(str(run)); fig.tight_layout(); fig.savefig(docs_dir / "pretraining_dino_curves.png", dpi=100); plt.close(fig)
+    for run in by_method.get("vpr", [])[:1]:
+        rows = [r for r in _read_log(run) if r["recall@1"]]
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for k in (1, 5, 10):
+            ax.plot([int(r["epoch"]) for r in rows], [float(r[f"recall@{k}"]) for r in rows], marker="o", label=f"R@{k}")
+        ax.set_xlabel("epoch (0: before training)"); ax.set_ylabel("recall"); ax.grid(alpha=0.3); ax.legend()
+        ax.set_title("VPR Recall@K: held-out drives (queries) vs training drives (database)", fontsize=9)
+        fig.tight_layout(); fig.savefig(docs_dir / "pretraining_vpr_recall.png", dpi=100); plt.close(fig)
+    for run in by_method.get("supervised", [])[:1]:
+        rows = [r for r in _read_log(run) if r["held_out_acc"]]
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for col in ("held_out_acc", "held_out_balanced_acc"):
+            ax.plot([float(r["epoch"]) for r in rows], [float(r[col]) for r in rows], marker="o", label=col)
+        ax.set_xlabel("epoch"); ax.set_ylabel("accuracy"); ax.grid(alpha=0.3); ax.legend()
+        ax.set_title("supervised scene classes, held-out drives", fontsize=9)
+        fig.tight_layout(); fig.savefig(docs_dir / "pretraining_supervised_accuracy.png", dpi=100); plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.pretraining", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("throughput", help="DINO vs supervised images/s of the same backbone, one run")
+    t.add_argument("--presets", nargs="+", default=["smoke", "cpu"], help="DINO presets whose sizes to time")
+    t.add_argument("--steps", type=int, default=8, help="timed steps of each (medians)")
+    t.add_argument("--warmup", type=int, default=2, help="untimed steps of each first")
+    r = sub.add_parser("runs", help="table of finished pre-training runs (and --docs figures)")
+    r.add_argument("runs", nargs="+", type=Path, help="run folders (each with log.csv and encoder.pth)")
+    r.add_argument("--docs", action="store_true", help="also write docs/pretraining_*.png from the first run of each method")
+    a = p.parse_args(argv)
+    if a.cmd == "throughput":
+        print(throughput(a.presets, steps=a.steps, warmup=a.warmup))
+    else:
+        print(runs_table(a.runs, docs=a.docs))
+
+
+if __name__ == "__main__":
+    main()
