@@ -19,11 +19,14 @@ One frame is:
   (the arrays are small), so the work is grouped into few, larger calls.
 A fourth channel, drawn alongside, says per pixel what it shows: 0 an object, 1..250 ground (how
 wet a surface gets and how much it reflects: grass low, road high, puddles highest), 255 sky. The weather augmentation
-(carlalite_env/sensors/weather.py) uses it for wet roads and sunset skies.
+(carlalite_env/sensors/weather.py) uses it for wet roads and sunset skies. observe draws in the episode
+weather's light and sky (its colour grade folded into the ground texture, the sky panorama and the colour
+tables once per episode), so the augmentation skips those two full-frame passes (lit=True).
 """
 from __future__ import annotations
 
 import functools
+import itertools
 
 import cv2
 import numpy as np
@@ -181,6 +184,18 @@ def ground_texture(town: Town, ppm: float = GROUND_PPM):
     return tex, coarse, cv
 
 
+@functools.lru_cache(maxsize=4)
+def graded_ground_texture(town: Town, grade: tuple):
+    """ground_texture's fine and coarse textures under a colour grade (3 x 4: per channel a row of gains and an
+    offset, as WeatherAugmentation.grade), the surface channel kept. Kept for a few (town, grade) pairs: grading
+    a town costs 10-50 ms, once per episode otherwise."""
+    tex, coarse, _ = ground_texture(town)
+    m = np.zeros((4, 5), np.float32)
+    g = np.array(grade, np.float32).reshape(3, 4)
+    m[:3, :3], m[:3, 4], m[3, 3] = g[:, :3], g[:, 3], 1.0
+    return cv2.transform(tex, m), cv2.transform(coarse, m)
+
+
 # ----------------------------------------------------------------------------------------- static objects
 @functools.lru_cache(maxsize=8)
 def static_objects(town: Town):
@@ -323,6 +338,7 @@ TPL_COL_A[0, 2, :4] = 0.2
 TPL_COL_B = np.zeros((2, 3, 5, 3))
 TPL_COL_B[0, 2, :4] = 0.8 * np.array([52.0, 66.0, 80.0])
 SHADE_BINS = 1024
+_LOOK_SERIAL = itertools.count()  # keys of what a camera keeps between frames drawn in one look
 
 
 def face_shade(yaw):
@@ -481,16 +497,16 @@ class CameraSensor:
         if len(hz):
             self._haze_r0, self._haze_r1 = int(hz[0]), int(hz[-1]) + 1
             a = self.row_haze[self._haze_r0:self._haze_r1, None, None]
-            keep, add = np.empty((len(a), W, 4)), np.empty((len(a), W, 4))
+            keep = np.empty((len(a), W, 4))
             keep[..., :3], keep[..., 3] = 255 * (1 - a), 255
-            add[..., :3], add[..., 3] = HAZE * a, 0
-            self._haze_keep, self._haze_add = (np.round(m).astype(np.uint8) for m in (keep, add))
+            self._haze_keep = np.round(keep).astype(np.uint8)
+            self._haze_a = a  # (rows, 1, 1) share of haze colour per hazed row
         # sky panorama: one column per 1/f rad of heading; the frame's columns sample it at atan((u - cx) / f)
         self.pan_w = int(round(2 * np.pi * self.f))
         self.col_angle = np.arctan((np.arange(W) + 0.5 - self.cx) / self.f)
-        self._sky_cache = {}
         self.weather = None
         self._town = None
+        self._look = self._clean = self._lit = None
         self.step = 0
 
     # ------------------------------------------------------------------ geometry
@@ -527,14 +543,15 @@ class CameraSensor:
         self.weather = WeatherAugmentation(env.weather, env._episode_seed, self.height, self.width,
                                            self.horizon_v, self.f)
         self._prepare(env.world.town)
+        self._lit = self._make_look(self.weather)
 
     def after_step(self, env):
         self.step = int(getattr(env, "_steps", self.step + 1))
 
     def observe(self, env) -> np.ndarray:
-        frame = self.render_labelled(env.world)
+        frame = self.render_labelled(env.world, lit=True)
         rgb, label = cv2.cvtColor(frame, cv2.COLOR_RGBA2RGB), frame[..., 3]
-        return self.weather(rgb, self.step, surface=label, yaw=float(env.world.ego.heading))
+        return self.weather(rgb, self.step, surface=label, yaw=float(env.world.ego.heading), lit=True)
 
     def render(self, world) -> np.ndarray:
         """The clean frame (H, W, 3) uint8 RGB: ClearNoon, no augmentation."""
@@ -557,9 +574,9 @@ class CameraSensor:
         cv = self.canvas
         self._bands = []
         self._ground_key = None
-        for tex, scale, r0, r1, half in ((self.tex_coarse, MIP_FACTOR, self.ground_row, self.split_row, False),
-                                         (self.tex, 1, self.split_row, self.half_row, False),
-                                         (self.tex, 1, self.half_row, self.height, True)):
+        for fine, scale, r0, r1, half in ((False, MIP_FACTOR, self.ground_row, self.split_row, False),
+                                          (True, 1, self.split_row, self.half_row, False),
+                                          (True, 1, self.half_row, self.height, True)):
             if r1 > r0:
                 ppm = cv.ppm / scale
                 A = np.array([[1 / ppm, 0, cv.x0 + 0.5 / ppm], [0, -1 / ppm, cv.y1 - 0.5 / ppm], [0, 0, 1]])
@@ -568,12 +585,52 @@ class CameraSensor:
                     buf = np.empty(((r1 - r0) // 2, self.width // 2, 4), np.uint8)
                 else:
                     T, buf = np.array([[1, 0, -0.5], [0, 1, -0.5 - r0], [0, 0, 1]]), None
-                self._bands.append((tex, T, A, r0, r1, buf))
+                self._bands.append((fine, T, A, r0, r1, buf))
+        self._clean = self._make_look()
+        self._lit = None
+
+    def _make_look(self, weather=None):
+        """The colours a frame is drawn in: the clean ones (ClearNoon), or a weather's light and sky folded in
+        (its grade is affine, so grading the ground texture, the sky panorama, the colour tables and the haze
+        colour once gives the graded frame: warps and haze blends are convex combinations). Draw colours carry
+        +0.5 so that int() rounds, as cv2.transform did on the frame."""
+        town = self._town
+        look = dict(serial=next(_LOOK_SERIAL), town=town, sky={}, tex=self.tex, coarse=self.tex_coarse, A=None, b=np.zeros(3))
+        if weather is not None and not weather.grade_identity:
+            A, b = weather.grade[:, :3].astype(float), weather.grade[:, 3].astype(float) + 0.5
+            look.update(A=A, b=b)
+            look["tex"], look["coarse"] = graded_ground_texture(town, tuple(weather.grade.ravel().tolist()))
+        lin = (lambda x: np.asarray(x, float)) if look["A"] is None else (lambda x: np.asarray(x, float) @ look["A"].T)
+        g = lambda x: lin(x) + look["b"]  # noqa: E731  the grade of colours (..., 3)
+        look["lin"], look["grade"] = lin, g
+        rgb = lambda c: tuple(np.clip(g(c), 0, 255).astype(int).tolist())  # noqa: E731
+        look["haze"] = g(HAZE)
+        look["border"] = (*rgb(COL_GRASS.astype(int)), RESP_GRASS)  # as the graded texture (rounded)
+        if self._haze_keep is not None:  # the ground's haze: the graded haze colour, rounded once
+            add = np.zeros((len(self._haze_a), self.width, 4))
+            add[..., :3] = (look["haze"] - (0.0 if look["A"] is None else 0.5)) * self._haze_a
+            look["haze_add"] = np.round(add).astype(np.uint8)
+        look["rear"] = (g([255, 40, 40]), g([150, 20, 25]))
+        look["stop"] = (g([200, 25, 30]), g([150, 150, 150]))
+        look["outline"] = rgb((235, 235, 235))
+        look["lamp_on"] = {k: rgb(v) for k, v in LAMP_ON.items()}
+        look["lamp_off"] = tuple(rgb(v) for v in LAMP_OFF)
+        # static face colours (N, 15) and crown colours (dark, lit), graded
+        n = len(self._s_rec)
+        look["s_fcol"] = self._s_rec[:, R_FCOL:R_SHADE] if look["A"] is None else \
+            g(self._s_rec[:, R_FCOL:R_SHADE].reshape(n, 5, 3)).reshape(n, 15)
+        cc = self._s_crown[:, 4:]
+        look["s_crown"] = np.column_stack([g(0.72 * cc), g(cc)])
+        look["s_glass"] = lin(self._win_color)
+        look["weather"] = weather
+        look["b15"] = np.tile(look["b"], 5)
+        return look
 
     def _sky(self, yaw):
         """Sky rows (0..ground_row) from the panorama at this heading (whole panorama columns: the slice is
         reused while the heading stays within a column, as it does on straight roads)."""
-        if "pan" not in self._sky_cache:
+        cache = self._look["sky"]
+        if "pan" not in cache:
             hr = self.ground_row
             rng = np.random.default_rng(5)
             grad = np.array(SKY_NOON, np.float32)
@@ -584,27 +641,32 @@ class CameraSensor:
             cloud = cv2.resize(g, (self.pan_w, max(hr, 1)), interpolation=cv2.INTER_CUBIC)
             cloud = np.clip(1.6 * (cloud - 0.35), 0, 0.85) * (0.3 + 0.7 * (1 - t))  # fewer near the horizon
             pan = pan * (1 - cloud[..., None]) + 245 * cloud[..., None]
-            self._sky_cache["pan"] = np.dstack([np.clip(pan, 0, 255).astype(np.uint8),
-                                                np.full(pan.shape[:2], LABEL_SKY, np.uint8)])
-            self._sky_cache["cols"] = np.round(self.col_angle * self.f).astype(np.int64)
+            pan = np.clip(pan, 0, 255).astype(np.uint8)
+            wt = self._look["weather"]
+            if wt is not None and not wt.identity:  # the weather's light and sky, as it would grade the frame
+                pan = wt.sky(wt.grade_image(pan))
+            cache["pan"] = np.dstack([pan, np.full(pan.shape[:2], LABEL_SKY, np.uint8)])
+            cache["cols"] = np.round(self.col_angle * self.f).astype(np.int64)
         k = int(round(yaw * self.f))
-        if self._sky_cache.get("key") != k:
-            cols = (k - self._sky_cache["cols"]) % self.pan_w
-            self._sky_cache["key"], self._sky_cache["rows"] = k, self._sky_cache["pan"][:, cols]
-        return self._sky_cache["rows"]
+        if cache.get("key") != k:
+            cols = (k - cache["cols"]) % self.pan_w
+            cache["key"], cache["rows"] = k, cache["pan"][:, cols]
+        return cache["rows"]
 
     def _ground(self, out, R, c):
         """Warp the ground texture into rows ground_row..H of out (three distance bands), then haze it by row; the
         rows are kept and reused while the camera has not moved (the ego waits at a light)."""
-        key = (c.tobytes(), R.tobytes())
+        look = self._look
+        key = (c.tobytes(), R.tobytes(), look["serial"])
         if key == self._ground_key:
             out[self.ground_row:] = self._ground_rows
             return
         # world ground plane -> image
         Hw = self.K @ np.column_stack([R[:, 0], R[:, 1], -R @ c])
         W = self.width
-        border = (*COL_GRASS.astype(int).tolist(), RESP_GRASS)
-        for tex, T, A, r0, r1, buf in self._bands:
+        border = look["border"]
+        for fine, T, A, r0, r1, buf in self._bands:
+            tex = look["tex"] if fine else look["coarse"]
             flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
             if buf is None:
                 cv2.warpPerspective(tex, _inv3(T @ Hw @ A), (W, r1 - r0), dst=out[r0:r1], flags=flags,
@@ -616,7 +678,7 @@ class CameraSensor:
         if self._haze_keep is not None:  # out * keep / 255 + add, in place; the surface channel kept
             rows = out[self._haze_r0:self._haze_r1]
             cv2.multiply(rows, self._haze_keep, dst=rows, scale=1 / 255)
-            cv2.add(rows, self._haze_add, dst=rows)
+            cv2.add(rows, look["haze_add"], dst=rows)
         self._ground_key, self._ground_rows = key, out[self.ground_row:].copy()
 
     def _in_view(self, xy, max_d, radius):
@@ -635,7 +697,7 @@ class CameraSensor:
         (32), per box half length, half width, top (3 x 3), box centre along the owner (3), base face colours
         (3 x 15), kinds (3); and the in-view test terms (-radius, (max_d + radius)^2, radius * sec_h). Rebuilt when
         the traffic arrays change (a vehicle added)."""
-        key = (id(tr.length), id(tr.width), id(tr.color), tr.n, wk.n)
+        key = (id(tr.length), id(tr.width), id(tr.color), tr.n, wk.n, self._look["serial"])
         if self._agents is not None and self._agents[0] == key:
             return self._agents[1]
         nv, nw = tr.n, wk.n
@@ -657,7 +719,7 @@ class CameraSensor:
             z,  # 32
             np.stack([L * hl[:, 0] + hl[:, 1], Wd * hw[:, 0] + hw[:, 1], TPL_TOP[typ]], -1).reshape(n, 9),
             -TPL_CX[typ] * L,  # 3
-            (col[:, :, None] * TPL_COL_A[typ] + TPL_COL_B[typ]).reshape(n, 45),
+            self._look["lin"](col[:, :, None] * TPL_COL_A[typ] + TPL_COL_B[typ]).reshape(n, 45),
             TPL_KIND[typ], typ, -rad, (max_d + rad) ** 2, rad * self._sec_h]) if n else np.zeros((0, 160))
         self._agents = (key, tab, (tr.length, tr.width, tr.color))  # the arrays held: their ids stay unique
         return tab
@@ -703,11 +765,18 @@ class CameraSensor:
         shade = SHADE_LUT[(hd[iv] * (SHADE_BINS / (2 * np.pi))).astype(np.int64) % SHADE_BINS]  # (n, 5)
         F[..., 3:8] = shade[:, None]
         F[..., 8:] = (t[:, 108:153].reshape(n, 3, 5, 3) * shade[:, None, :, None]).reshape(n, 3, 15)
+        if self._look["A"] is not None:  # the grade's offset after the shade (the table holds its linear part)
+            F[..., 8:] += self._look["b15"]
         return pts.reshape(-1, 3), F.reshape(-1, 23), loc.reshape(-1, 2), t[:, 153:156].astype(np.int64).ravel(), typ, iv
 
-    def render_labelled(self, world) -> np.ndarray:
-        """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky)."""
+    def render_labelled(self, world, lit: bool = False) -> np.ndarray:
+        """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky). lit: drawn in
+        the light and sky of the weather of the last reset (WeatherAugmentation(..., lit=True) adds the rest);
+        otherwise the clean (ClearNoon) colours."""
         self._prepare(world.town)
+        if lit and (self._lit is None or self._lit["town"] is not world.town):
+            self._lit = self._make_look(self.weather)
+        self._look = self._lit if lit else self._clean
         c, R = self.pose(world)
         yaw = float(world.ego.heading)
         self._cam_xy, self._cam_fwd = c[:2], np.array([np.cos(yaw), np.sin(yaw)])
@@ -724,7 +793,8 @@ class CameraSensor:
         while the camera stays within CULL_REUSE_M and CULL_REUSE_RAD of the pose it was culled at (the cull is
         widened by that much)."""
         v = self._static_set
-        if v is not None and (c[0] - v["c"][0]) ** 2 + (c[1] - v["c"][1]) ** 2 < CULL_REUSE_M ** 2 \
+        look = self._look
+        if v is not None and v["look"] is look and (c[0] - v["c"][0]) ** 2 + (c[1] - v["c"][1]) ** 2 < CULL_REUSE_M ** 2 \
                 and abs((yaw - v["yaw"] + np.pi) % (2 * np.pi) - np.pi) < CULL_REUSE_RAD:
             return v
         s = self.static
@@ -749,6 +819,7 @@ class CameraSensor:
         # tree crowns: one point each
         tree = np.flatnonzero(kind == K_TREE)
         crown = self._s_crown[si[tree]]
+        crown_col = look["s_crown"][si[tree]]
         pts.append(crown[:, :3])
         crown_at, n_pts = n_pts, n_pts + len(tree)
         # lamps (drawn after their group)
@@ -769,11 +840,11 @@ class CameraSensor:
                     pts.append(self._win_pts[a:e].reshape(-1, 3))
                     win[b * 4 + f] = n_pts, n_pts + 4 * (e - a)
                     n_pts += 4 * (e - a)
-        F = np.column_stack([rec[:, R_LIM:R_LIM + 3], rec[:, R_SHADE:R_LOC], rec[:, R_FCOL:R_SHADE]])
+        F = np.column_stack([rec[:, R_LIM:R_LIM + 3], rec[:, R_SHADE:R_LOC], look["s_fcol"][si]])
         self._static_set = v = dict(
-            c=c.copy(), yaw=yaw, si=si, ns=ns, pts=np.concatenate(pts), F=F, loc=rec[:, R_LOC:R_LIM].reshape(-1, 3),
+            look=look, crown_col=crown_col, c=c.copy(), yaw=yaw, si=si, ns=ns, pts=np.concatenate(pts), F=F, loc=rec[:, R_LOC:R_LIM].reshape(-1, 3),
             kind=kind, gid=gid, gstart=np.flatnonzero(first), n_groups=int(first.sum()), cb=8 * np.arange(ns),
-            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, win=win, glass=self._win_color[si])
+            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, win=win, glass=look["s_glass"][si])
         return v
 
     def _draw_objects(self, out, world, R, c, yaw):
@@ -831,7 +902,7 @@ class CameraSensor:
         hz = self.haze(gk)
         hzf = hz[bb][:, None]
         fcol = F[bb[:, None], 8 + 3 * ff[:, None] + np.arange(3)]
-        colors = _clip255(fcol * (1 - hzf) + HAZE * hzf).astype(np.int64).tolist()  # 4th channel -> 0
+        colors = _clip255(fcol * (1 - hzf) + self._look["haze"] * hzf).astype(np.int64).tolist()  # 4th channel -> 0
         post = self._face_details(world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns)
         events = self._group_extras(world, S, c, pc, z, px, gmin)
         rank = np.empty(len(gmin), np.int64)
@@ -869,9 +940,12 @@ class CameraSensor:
         if len(kk):
             b, f = bb[kk], ff[kk]
             run = S["win"][b * 4 + f].tolist()
-            col = S["glass"][b] * (0.6 + 0.4 * F[b, 3 + f])[:, None]
+            look = self._look
+            col = S["glass"][b] * (0.6 + 0.4 * F[b, 3 + f])[:, None]  # the linear part of the grade, then b
+            if look["A"] is not None:
+                col += look["b"]
             a = hz[b][:, None]
-            col = _clip255(col * (1 - a) + HAZE * a).astype(np.int64).tolist()
+            col = _clip255(col * (1 - a) + look["haze"] * a).astype(np.int64).tolist()
             ins = inside[kk].tolist()
             for j, k in enumerate(kk.tolist()):
                 p0, p1 = run[j]
@@ -889,9 +963,9 @@ class CameraSensor:
                 p0 = cb[b] - 8 + 24  # the body's corners follow the wheels'; the lights follow the cabin's
                 ok = (z[p0[:, None] + np.arange(8)].min(1) >= NEAR).tolist()
                 braking = world.traffic.accel[dyn[5][(b - ns) // 3]] < -1.0
-                col = np.where(braking[:, None], [255, 40, 40], [150, 20, 25])
+                col = np.where(braking[:, None], *self._look["rear"])
                 a = hz[b][:, None]
-                col = _clip255(col * (1 - a) + HAZE * a).astype(np.int64).tolist()
+                col = _clip255(col * (1 - a) + self._look["haze"] * a).astype(np.int64).tolist()
                 for j, (k, p) in enumerate(zip(kk.tolist(), p0.tolist())):
                     if ok[j]:
                         post[k] = [(cv2.fillPoly, (px[p:p + 8].reshape(2, 4, 2), col[j], cv2.LINE_8, SHIFT))]
@@ -914,8 +988,9 @@ class CameraSensor:
             rp = (self.f * SH * cr[:, 3] / np.maximum(zc, NEAR)).astype(np.int64).tolist()
             p = pc[a0:a0 + len(cr)]
             a = self.haze(np.sqrt(np.einsum("ij,ij->i", p, p)))[:, None]
-            dark = _clip255(cr[:, 4:] * (0.72 * (1 - a)) + HAZE * a).astype(np.int64).tolist()
-            lit = _clip255(cr[:, 4:] * (1 - a) + HAZE * a).astype(np.int64).tolist()
+            cc, hc = S["crown_col"], self._look["haze"]
+            dark = _clip255(cc[:, :3] * (1 - a) + hc * a).astype(np.int64).tolist()
+            lit = _clip255(cc[:, 3:] * (1 - a) + hc * a).astype(np.int64).tolist()
             for j, g in enumerate(S["tree_gid"].tolist()):
                 r = rp[j]
                 if near[g] and ok[j] and r > 0:
@@ -938,16 +1013,17 @@ class CameraSensor:
                 uv = px[a:e]
                 if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
                     hz = float(self.haze(np.sqrt(np.sum((pos - c) ** 2))))
-                    col = np.array([200, 25, 30] if facing else [150, 150, 150], float)
-                    col = _clip255(col * (1 - hz) + HAZE * hz).astype(np.int64).tolist()
+                    col = self._look["stop"][0 if facing else 1]
+                    col = _clip255(col * (1 - hz) + self._look["haze"] * hz).astype(np.int64).tolist()
                     op = [(cv2.fillConvexPoly, (uv, col, cv2.LINE_8, SHIFT))]
                     if facing and zmin < 25:
-                        op.append((cv2.polylines, ([uv], True, (235, 235, 235), 1, cv2.LINE_8, SHIFT)))
+                        op.append((cv2.polylines, ([uv], True, self._look["outline"], 1, cv2.LINE_8, SHIFT)))
                 elif facing:
                     st = int(state[light])
                     rp = max(int(self.f * 0.12 / float(zs[0]) * SH), SH)
                     uv = uv.tolist()
-                    op = [(cv2.circle, (tuple(uv[i]), rp, LAMP_ON[s] if s == st else LAMP_OFF[i], -1, cv2.LINE_8,
+                    on, off = self._look["lamp_on"], self._look["lamp_off"]
+                    op = [(cv2.circle, (tuple(uv[i]), rp, on[s] if s == st else off[i], -1, cv2.LINE_8,
                                         SHIFT)) for i, s in enumerate((2, 1, 0))]  # red on top, then yellow, green
                 else:
                     continue

@@ -102,16 +102,17 @@ class WeatherAugmentation:
         b = gain * lum_gain * 128 * (1 - c) + bias
         self.grade = np.column_stack([A, b]).astype(np.float32)
         self.grade_identity = bool(np.allclose(self.grade, np.column_stack([np.eye(3), np.zeros(3)])))
-        # sky: clean gradient -> this weather's gradient, clouds kept as deviations (fewer under overcast)
+        # sky: clean gradient -> this weather's gradient, clouds kept as deviations (fewer under overcast); per
+        # row (g, 1, 3), broadcast to a width when first needed (the frame's, or the camera's sky panorama)
         clean = _gradient(*SKY_NOON, g)
         clean_graded = np.clip(clean @ A.T.astype(np.float32) + b.astype(np.float32), 0, 255)
         top, hor = SKY_NOON if spec.time_of_day == "noon" else SKY_SUNSET
         tgt = _gradient(top, hor, g) * (1 - ov) + _gradient(*SKY_OVERCAST, g) * ov
-        shift = np.broadcast_to(tgt - clean_graded, (g, W, 3))  # added to graded sky pixels
-        self.sky_add = np.ascontiguousarray(np.clip(shift, 0, 255)).astype(np.uint8)
-        self.sky_sub = np.ascontiguousarray(np.clip(-shift, 0, 255)).astype(np.uint8)
+        shift = tgt - clean_graded  # added to graded sky pixels
+        self._sky_rows = (np.clip(shift, 0, 255).astype(np.uint8), np.clip(-shift, 0, 255).astype(np.uint8),
+                          np.clip(tgt, 0, 255).astype(np.uint8))
+        self._sky_maps = {}
         self.sky_keep = 1.0 - 0.5 * ov  # overcast: clouds melt into the grey
-        self.sky_target = np.ascontiguousarray(np.broadcast_to(np.clip(tgt, 0, 255), (g, W, 3))).astype(np.uint8)
         self.identity = spec == WEATHER_SPECS["ClearNoon"]
         rows = np.arange(H, dtype=np.float32) + 0.5
         # wet ground: mirror rows about the horizon; Fresnel: strong at grazing angles (far), weak underfoot
@@ -149,6 +150,30 @@ class WeatherAugmentation:
                            self._streaks(rng, int(700 * spec.rain), (3, 8), (12, 24), 2 * H, 14.0)]
             self._drops = {}
 
+    # ------------------------------------------------- light and sky (also folded into the camera's render)
+    def grade_image(self, img: np.ndarray) -> np.ndarray:
+        """The colour grade of a uint8 image (..., 3) or (..., 4) (a fourth channel is kept)."""
+        if self.grade_identity:
+            return img.copy()
+        if img.shape[-1] == 3:
+            return cv2.transform(img, self.grade)
+        m = np.zeros((4, 5), np.float32)
+        m[:3, :3], m[:3, 4], m[3, 3] = self.grade[:, :3], self.grade[:, 3], 1.0
+        return cv2.transform(img, m)
+
+    def sky(self, top: np.ndarray) -> np.ndarray:
+        """This weather's sky from graded clean sky rows (ground_row, w, 3) uint8 of any width w: the gradient
+        swapped, clouds kept as deviations from the clean one."""
+        w = top.shape[1]
+        if w not in self._sky_maps:
+            self._sky_maps[w] = [np.ascontiguousarray(np.broadcast_to(r, (len(r), w, 3)))
+                                 for r in self._sky_rows]
+        add, sub, target = self._sky_maps[w]
+        new = cv2.subtract(cv2.add(top, add), sub)
+        if self.sky_keep < 1.0:
+            new = cv2.addWeighted(new, self.sky_keep, target, 1.0 - self.sky_keep, 0.0)
+        return new
+
     # -------------------------------------------------------------------- rain parts
     def _streaks(self, rng, n, length, level, period, speed):
         """A streak layer periodic in both directions (period rows, W columns) and its fall speed [px/step]."""
@@ -178,7 +203,10 @@ class WeatherAugmentation:
         return self._drops[epoch]
 
     # ----------------------------------------------------------------------- apply
-    def __call__(self, rgb: np.ndarray, step: int, surface: np.ndarray | None = None, yaw: float = 0.0):
+    def __call__(self, rgb: np.ndarray, step: int, surface: np.ndarray | None = None, yaw: float = 0.0,
+                 lit: bool = False):
+        """lit: the frame was drawn in this weather's light and sky already (the camera folds grade_image and
+        sky into its render, once per episode, instead of two full-frame passes per frame)."""
         if rgb.shape != (self.H, self.W, 3):
             raise ValueError(f"frame shape {rgb.shape}; this weather was built for {(self.H, self.W, 3)}")
         if self.identity:
@@ -188,16 +216,14 @@ class WeatherAugmentation:
             surface = np.zeros((H, W), np.uint8)
             surface[:g] = 255
             surface[g:] = 175
-        # light: the colour grade (one affine transform)
-        img = np.ascontiguousarray(rgb)
-        img = img.copy() if self.grade_identity else cv2.transform(img, self.grade)
-        # sky: this weather's gradient, clouds kept as deviations from the clean one
         sky = np.ascontiguousarray(surface[:g] == 255).view(np.uint8)
+        if lit or self.grade_identity:
+            img = np.array(rgb)  # a contiguous copy: the passes below work in place
+        else:  # light: the colour grade (one affine transform)
+            img = cv2.transform(np.ascontiguousarray(rgb), self.grade)
         top = img[:g]
-        new = cv2.subtract(cv2.add(top, self.sky_add), self.sky_sub)
-        if self.sky_keep < 1.0:
-            new = cv2.addWeighted(new, self.sky_keep, self.sky_target, 1.0 - self.sky_keep, 0.0)
-        cv2.copyTo(new, sky, top)
+        if not lit:  # sky: this weather's gradient
+            cv2.copyTo(self.sky(top), sky, top)
         # low sun: its disc where the sky shows, its glare everywhere (before the wet road mirrors it)
         if self.sun:
             rel = float((SUN_AZIMUTH - yaw + np.pi) % (2 * np.pi) - np.pi)
@@ -218,7 +244,7 @@ class WeatherAugmentation:
             img[g:] = cv2.add(cv2.multiply(img[g:], kw, scale=1 / 255), cv2.multiply(refl, ww, scale=1 / 255))
         # rain: fog towards the horizon, a slight blur, drops on the lens, falling streaks
         if spec.rain > 0:
-            img = cv2.add(cv2.multiply(img, self.fog_keep, scale=1 / 255), self.fog_add)
+            cv2.add(cv2.multiply(img, self.fog_keep, img, scale=1 / 255), self.fog_add, img)
             img = cv2.addWeighted(img, 1.0 - self.soften, cv2.blur(img, (3, 3)), self.soften, 0.0)
             a, a_inv = self._drop_layer(int(step) // DROP_EPOCH)
             small = cv2.resize(img, (W // 8, H // 8), interpolation=cv2.INTER_AREA)  # 8: area's fast path

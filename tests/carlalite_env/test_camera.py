@@ -243,3 +243,28 @@ def test_ground_kept_while_the_ego_stands_matches_a_fresh_render(world):
     finally:
         world.ego.position, world.ego.heading = start, heading
         set_vehicles(world, [], [])
+
+
+@pytest.mark.parametrize("weather", ["ClearSunset", "HardRainNoon", "SoftRainSunset"])
+def test_weather_light_folded_into_the_render_matches_grading_the_frame(world, weather):
+    """observe draws in the weather's light and sky (graded texture, panorama and colours) and skips those passes:
+    the frame must match grading the clean frame to within rounding, and alternating with clean renders must
+    not leak one look into the other."""
+    import cv2
+
+    set_vehicles(world, [(*ahead(world, 12.0), float(world.ego.heading))], [2])
+    try:
+        cam = CameraSensor(CFG)
+        env = types.SimpleNamespace(world=world, weather=weather, _episode_seed=3, _steps=7)
+        cam.reset(env)
+        cam.after_step(env)
+        lit = cam.observe(env)
+        clean = cam.render_labelled(world)
+        assert np.array_equal(clean, CameraSensor(CFG).render_labelled(world))
+        graded = cam.weather(np.ascontiguousarray(cv2.cvtColor(clean, cv2.COLOR_RGBA2RGB)), cam.step,
+                             surface=clean[..., 3], yaw=float(world.ego.heading))
+        diff = np.abs(lit.astype(int) - graded).max(-1)
+        assert diff.mean() < 1.0 and (diff > 8).mean() < 0.001
+        assert np.array_equal(cam.observe(env), lit)
+    finally:
+        set_vehicles(world, [], [])
