@@ -349,7 +349,7 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                 n += 1
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v
-                if step % log_every == 0:
+                if step % log_every == 0:  # running means over the epoch so far
                     print(f"epoch {epoch} step {step} " + " ".join(f"{k}={v / n:.4f}" for k, v in sums.items())
                           + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
                 if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:

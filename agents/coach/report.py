@@ -53,6 +53,19 @@ def read_bc_log(path: Path) -> List[dict]:
         return [{k: (float(v) if k != "split" and v != "" else v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
+def read_bc_progress(path: Path) -> List[dict]:
+    """The running-mean lines ``epoch E step S nll=.. mode_mse=.. ... (T s)`` that ``bc fit`` prints."""
+    import re
+
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        m = re.match(r"epoch (\d+) step (\d+) (.*) \((\d+) s\)$", line)
+        if m:
+            terms = dict(kv.split("=") for kv in m.group(3).split())
+            rows.append({"epoch": int(m.group(1)), "step": int(m.group(2)), **{k: float(v) for k, v in terms.items()}})
+    return rows
+
+
 def read_scalars(tensorboard: Path, tags: Sequence[str]) -> Dict[str, List[tuple]]:
     """{tag: [(step, value), ...]} over all event files under ``tensorboard`` (resumed runs append)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -67,8 +80,9 @@ def read_scalars(tensorboard: Path, tags: Sequence[str]) -> Dict[str, List[tuple
     return {t: sorted(set(v)) for t, v in out.items()}
 
 
-def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, title: str = "") -> Path:
-    """BC losses per epoch (left) and PPO episode reward / route completion vs env steps (right)."""
+def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, title: str = "",
+                   bc_stdout: Optional[Path] = None) -> Path:
+    """BC losses vs gradient steps (left) and PPO episode reward / route completion vs env steps (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -77,11 +91,16 @@ def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, 
     rows = read_bc_log(bc_log)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     ax = axes[0]
-    for split, style in (("train", "-o"), ("val", "--s")):
+    for split, style in (("train", "o"), ("val", "s")):
         r = [x for x in rows if x["split"] == split]
         if r:
-            ax.plot([x["epoch"] for x in r], [x["nll"] + x["mode_mse"] for x in r], style, label=f"actor loss ({split})")
-    ax.set_xlabel("BC epoch (0: before training)")
+            ax.plot([x["step"] for x in r], [x["nll"] + x["mode_mse"] for x in r], style, ms=8,
+                    label=f"actor loss, {split} (before training / end of epoch)")
+    progress = read_bc_progress(bc_stdout) if bc_stdout else []
+    if progress:
+        ax.plot([x["step"] for x in progress], [x["nll"] + x["mode_mse"] for x in progress], "-", color="C0", alpha=0.6,
+                label="actor loss, train (running mean within the epoch)")
+    ax.set_xlabel("BC gradient steps (batch 256)")
     ax.set_ylabel("Beta NLL + mode MSE")
     ax.set_title("behaviour cloning from the autopilot")
     ax.legend()
@@ -120,15 +139,16 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
     rows = read_bc_log(bc_run / "bc_log.csv")
     train_rows = [r for r in rows if r["split"] == "train"]
     val_rows = [r for r in rows if r["split"] == "val"]
-    collect = load(bc_run / "collect_summary.json")
+    passes = [{"options": load(o), "summary": {k: v for k, v in (load(o.with_name(o.name.replace("options", "summary"))) or {}).items()
+                                                  if k != "episodes"}}
+              for o in sorted(bc_run.glob("collect_options*.json"))]
     data = bc_run / "data"
     frames = sum(int(np.load(s / "actions.npy", mmap_mode="r").shape[0]) for s in data.iterdir()
                  if s.is_dir() and not s.name.endswith(".tmp")) if data.is_dir() else None
     info = {
         "file": str(coach_file), "bytes": coach_file.stat().st_size,
         "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),
-        "demonstrations": {"options": load(bc_run / "collect_options.json"), "frames": frames,
-                           "wall_s": collect["wall_s"] if collect else None},
+        "demonstrations": {"passes": passes, "frames": frames},
         "behaviour_cloning": {"options": load(bc_run / "fit_options.json"), "gradient_steps": int(train_rows[-1]["step"]),
                               "epochs_done": int(train_rows[-1]["epoch"]), "wall_s": train_rows[-1]["wall_s"],
                               "train_loss_first_last": [train_rows[0]["loss"], train_rows[-1]["loss"]],
@@ -160,6 +180,7 @@ def main(argv: Optional[Sequence[str]] = None):
     c.add_argument("--ppo-tensorboard", default=None, help="the PPO run's tensorboard/ folder (optional)")
     c.add_argument("--out", default="docs/coach_learning_curve.png")
     c.add_argument("--title", default="")
+    c.add_argument("--bc-stdout", default=None, help="the fit's printed log, for the within-epoch running losses")
     p = sub.add_parser("provenance", help="JSON of what made the shipped coach (commands, options, steps, wall times)")
     p.add_argument("--coach-file", default="agents/coach/checkpoints/coach.zip")
     p.add_argument("--bc-run", default="runs/coach_bc")
@@ -183,7 +204,7 @@ def main(argv: Optional[Sequence[str]] = None):
             Path(args.out).write_text(f"<!-- made by: python -m agents.coach.report table (see Sources) -->\n\n{md}\n")
     else:
         print(learning_curve(bc_log=Path(args.bc_log), ppo_tensorboard=args.ppo_tensorboard and Path(args.ppo_tensorboard),
-                             out=Path(args.out), title=args.title))
+                             out=Path(args.out), title=args.title, bc_stdout=args.bc_stdout and Path(args.bc_stdout)))
 
 
 if __name__ == "__main__":
