@@ -7,6 +7,9 @@ with PPO (``agents/coach/train.py --init-from``).
 
     python -m agents.coach.bc collect --out runs/coach_bc        # demos on the TRAIN split, 2 workers
     python -m agents.coach.bc fit --out runs/coach_bc            # -> runs/coach_bc/bc_coach.zip + bc_log.csv
+    # DAgger round: the coach drives, the autopilot labels; then continue the fit on all shards
+    python -m agents.coach.bc collect --out runs/coach_bc --seed 9000 --driver runs/coach_bc/bc_coach.zip
+    python -m agents.coach.bc fit --out runs/coach_bc --init-from runs/coach_bc/bc_coach.zip
 
 Demonstrations (DART, Laskey et al. 2017): the env executes the autopilot's action plus Gaussian noise, the
 label is the clean autopilot action at the visited state, so the data holds the expert's recoveries from the
@@ -96,11 +99,13 @@ class CollectOptions:
     gamma: float = 0.99  # discount of the stored returns (PPO's)
     seed: int = 0  # episode i of route r is reset with seed + 1000 * i + route index
     workers: int = 2  # parallel episode processes (one per core)
+    driver: str = ""  # DAgger: a coach file that drives (labels still come from the autopilot); "": the autopilot drives
+    expert_share: float = 0.5  # DAgger's beta: with a driver, share of steps where the autopilot's action is executed instead
 
 
 def _collect_episode(job) -> Dict:
-    route, seed, noise_std, noise_corr, gamma, out_dir = job
-    shard = Path(out_dir) / f"{route}_seed{seed}"
+    route, seed, noise_std, noise_corr, gamma, out_dir, driver, expert_share = job
+    shard = Path(out_dir) / f"{route}_seed{seed}{'_dagger' if driver else ''}"
     if shard.is_dir():
         return {"shard": shard.name, "frames": len(np.load(shard / "actions.npy", mmap_mode="r")), "skipped": True}
     from agents.autopilot import Autopilot
@@ -108,6 +113,12 @@ def _collect_episode(job) -> Dict:
 
     env = LeaderboardLiteEnv(**DEMO_ENV_KWARGS)
     expert = Autopilot(env)
+    coach = None
+    if driver:
+        from agents.coach.coach import load_coach
+
+        th.set_num_threads(1)
+        coach = load_coach(driver)
     rng = np.random.default_rng(seed)
     obs, info = env.reset(seed=seed, options={"route": route})
     bev, meas, actions, rewards = [], [], [], []
@@ -117,7 +128,9 @@ def _collect_episode(job) -> Dict:
         label = expert.act(obs)
         # AR(1) keeps the stationary std at noise_std whatever the correlation
         noise = noise_corr * noise + np.sqrt(1.0 - noise_corr ** 2) * rng.normal(0.0, noise_std, 2)
-        executed = np.clip(label + noise, -1.0, 1.0) if noise_std > 0 else label
+        # DAgger (Ross et al. 2011): visit the learner's states, label them with the expert
+        action = label if coach is None or rng.random() < expert_share else coach.predict(obs)[0]
+        executed = np.clip(action + noise, -1.0, 1.0) if noise_std > 0 else action
         bev.append(obs["bev"])
         meas.append(obs["measurements"])
         actions.append(label)
@@ -159,7 +172,8 @@ def collect(options: CollectOptions) -> List[Dict]:
 
     data = Path(options.out) / "data"
     routes = carlalite_env.list_routes("train")
-    jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.noise_corr, options.gamma, str(data))
+    jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.noise_corr, options.gamma, str(data),
+             options.driver, options.expert_share)
             for i in range(options.episodes_per_route) for j, r in enumerate(routes)]
     jobs = jobs[: max(1, int(np.ceil(options.max_frames / 1600)))]  # ~1600 frames per busy train route
     _write_json(Path(options.out) / f"collect_options_seed{options.seed}.json", dataclasses.asdict(options))
@@ -240,6 +254,7 @@ class FitOptions:
     threads: int = 2  # torch threads (2 on idle cores; 1 when other jobs share the machine)
     ignored_measurements: str = "3,4"  # measurement fields hidden from the coach, comma-separated (3,4 = last_acc, last_steer: against copycat); "" for none
     max_minutes: float = 0.0  # stop after this many minutes (0: no limit); the last finished epoch is kept
+    init_from: str = ""  # continue from this coach file (its architecture; e.g. after a DAgger round); "": fresh weights
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float
@@ -302,13 +317,17 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
     val_shards = rng.choice(n_shards, n_val, replace=False) if n_val else np.array([], int)
     is_val = np.isin(data.shard_of, val_shards)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    if policy is None and options.init_from:
+        from agents.coach.coach_file import load_coach_file
+
+        policy = load_coach_file(options.init_from)
     if policy is None:
         ignored = [int(i) for i in options.ignored_measurements.split(",") if i.strip()]
         policy = new_bc_policy(data.observation_space(), seed=options.seed, ignored_measurements=ignored)
     critic = _critic_parameters(policy)
     critic_ids = {id(p) for p in critic}
     actor = [p for p in policy.parameters() if id(p) not in critic_ids]
-    if options.value_coef > 0:
+    if options.value_coef > 0 and not options.init_from:
         # Returns are ~tens (Roach's reward ~ +1 per step): start the critic at their mean, not at 0.
         with th.no_grad():
             policy.value_net.bias.fill_(float(np.mean(data.gather(train_idx[:: max(1, len(train_idx) // 4096)])["returns"])))

@@ -146,3 +146,24 @@ def test_hidden_measurements_do_not_move_the_action_and_survive_the_coach_file(r
     assert not np.array_equal(loaded.predict(obs)[0], loaded.predict(moved)[0])
     with pytest.raises(ValueError, match="out of range"):
         new_bc_policy(_fake_space(), seed=0, ignored_measurements=(8,))
+
+
+def test_fit_continues_from_a_coach_file(rng, tmp_path):
+    demos = synthetic_demos(rng, n_episodes=2, length=32, size=96)
+    for i, demo in enumerate(demos):
+        write_shard(demo, tmp_path / "data" / f"ep{i}")
+    start = new_bc_policy(_fake_space(), seed=7, ignored_measurements=(3,))
+    start_file = Coach(policy=start).save(tmp_path / "start.zip")
+    options = FitOptions(out=str(tmp_path), epochs=1, batch_size=32, val_fraction=0.0, threads=1, init_from=str(start_file))
+    policy = fit(options, log_every=10**9)
+    assert policy.features_extractor_kwargs["ignored_measurements"] == [3]  # the file's architecture
+    first = (tmp_path / "bc_log.csv").read_text().splitlines()[1].split(",")
+    header = (tmp_path / "bc_log.csv").read_text().splitlines()[0].split(",")
+    from agents.coach.bc import DemoDataset as _D, bc_losses
+    data = _D.from_folder(tmp_path / "data")
+    idx = np.arange(len(data))
+    with th.no_grad():
+        start.set_training_mode(False)
+        sums = [bc_losses(start, b, mode_coef=1.0, value_coef=0.5)[1]["nll"]
+                for b in data.batches(idx, 32, np.random.default_rng(0))]
+    assert float(dict(zip(header, first))["nll"]) == pytest.approx(np.mean(sums), abs=1e-4)  # starts where the file is
