@@ -1,8 +1,12 @@
 """Visual place recognition pre-training of a ResNet backbone on pooled frames (VPRPre; REFERENCE §5).
 
 descriptor = L2-normalise(GeM(backbone layer4 map)); triplet margin loss with the nearest positive from
-another drive and the hardest negatives, both mined from a descriptor bank refreshed every epoch
-(pretraining/vpr/mining.py). Monitor: Recall@1/5/10 of held-out drives (queries) against the training
+another drive and the hardest negatives (pretraining/vpr/mining.py). Sampling: the anchors are the training
+frames that have a positive on another drive (within ``pos_radius_m`` and ``pos_max_yaw_deg``, found once per
+run); each epoch draws ``queries_per_epoch`` of them, refreshes the descriptors of those queries, all their
+positives and ``bank_size`` random training frames with the current model, and mines the hardest negatives
+(> ``neg_radius_m`` away) from that bank, so an epoch has ``queries_per_epoch // batch_size`` steps however
+few revisits a random bank would hold. Monitor: Recall@1/5/10 of held-out drives (queries) against the training
 drives (the database, i.e. the map), positives within ``eval_radius_m``. Output folder::
 
     checkpoint.pth   training state incl. the epoch's mined triplets (resume: rerun the same command)
@@ -48,16 +52,20 @@ class VPRConfig:
     out: str = _opt("runs/vpr", "output folder: checkpoint.pth, log.csv, loss.png, recall.png, encoder.pth")
     arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50")
     init: str = _opt("random", "backbone init: 'random' or 'imagenet' (VPRPre starts from ImageNet; needs the local file)")
-    image_size: int = _opt(96, "shorter side [px] of training frames (use the agent's image_size)")
+    image_size: int = _opt(72, "shorter side [px] of training frames (use the agent's image_size; 72 = the 72x128 pool as is)")
     gem_p: float = _opt(3.0, "initial GeM exponent p (learnt); 1 = average pooling, large = max pooling")
     margin: float = _opt(math.sqrt(0.1), "triplet margin on L2-normalised descriptors; sqrt(0.1) as SegVPR, 0.1 as NetVLAD")
     pos_radius_m: float = _opt(3.0, "a positive is within this distance [m] (VPRPre: 3 m) ...")
     pos_max_yaw_deg: float = _opt(30.0, "... and this heading difference [deg], on another drive")
     neg_radius_m: float = _opt(25.0, "a negative is farther than this [m] (or in another town)")
     n_negatives: int = _opt(5, "hard negatives per query (NetVLAD: 10); more = harder, slower steps")
-    bank_size: int = _opt(1000, "frames whose descriptors are cached each epoch to mine from (NetVLAD samples 1000)")
-    queries_per_epoch: int = _opt(500, "triplet queries mined per epoch")
-    epochs: int = _opt(10, "epochs (each re-mines the triplets with the current model)")
+    bank_size: int = _opt(1000, "random training frames whose descriptors are refreshed each epoch to mine hard negatives "
+                                "from (NetVLAD samples 1000); more = harder negatives, slower mining")
+    queries_per_epoch: int = _opt(256, "triplet queries per epoch, drawn from the training frames that have a positive on "
+                                       "another drive; steps per epoch = this // batch_size")
+    epochs: int = _opt(6, "epochs (each refreshes the descriptor bank and re-mines the triplets with the current model)")
+    recall_every_epochs: int = _opt(3, "Recall@K of the held-out drives every this many epochs (and at the end); each "
+                                       "encodes the whole database, about a minute on 2 CPU cores for a 5000-frame pool")
     max_steps: int | None = _opt(None, "stop after this many steps in all")
     batch_size: int = _opt(8, "queries per step; each brings 1 positive + n_negatives images")
     lr: float = _opt(1e-4, "Adam learning rate (the VPR benchmarks use 1e-5 when fine-tuning from ImageNet)")
@@ -72,10 +80,12 @@ class VPRConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "smoke": dict(_doc="resnet18 at 64 px, 3 negatives, 2 epochs: a minute or two on 2 CPU cores", arch="resnet18",
+    "smoke": dict(_doc="resnet18 at 64 px, 3 negatives, 2 epochs x 8 steps: a few minutes on 2 CPU cores", arch="resnet18",
                   image_size=64, n_negatives=3, bank_size=200, queries_per_epoch=64, epochs=2, batch_size=8, lr=3e-4,
-                  ckpt_every_steps=10),
-    "cpu": dict(_doc="resnet18 at 96 px, 5 negatives, 10 epochs", arch="resnet18", image_size=96),
+                  recall_every_epochs=1, ckpt_every_steps=10),
+    "cpu": dict(_doc="resnet18 at 72 px, 5 negatives, 6 epochs x 32 steps, recall every 3 epochs: ~15-20 min on 2 "
+                     "loaded CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, n_negatives=5,
+                bank_size=1000, queries_per_epoch=256, epochs=6, batch_size=8, lr=3e-4, recall_every_epochs=3),
     "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (REFERENCE §5); size/epochs our choice; GPU",
                   arch="resnet50", init="imagenet", image_size=224, n_negatives=10, bank_size=1000,
                   queries_per_epoch=5000, epochs=20, batch_size=16, lr=1e-5, num_workers=8),
@@ -113,25 +123,67 @@ class TripletDataset(Dataset):
         return torch.stack([self.transform(np.array(self.pool.image(int(j)))) for j in self.triplets[i]]), 0
 
 
-def mine_triplets(
-    *, pool: ImagePool, candidates: np.ndarray, descriptors: torch.Tensor, cfg: VPRConfig, rng: np.random.Generator
-) -> np.ndarray:
-    """(Q, 2 + n_negatives) pool indices: query, nearest positive of another drive, hardest negatives.
+def anchor_positives(pool: ImagePool, indices: np.ndarray, *, cfg: VPRConfig, chunk: int = 1024) -> dict[int, np.ndarray]:
+    """{pool index: pool indices of its positives} for the ``indices`` frames that have at least one.
 
-    ``candidates`` are the bank's pool indices and ``descriptors`` their cached descriptors.
+    Positives are frames of *another drive* among ``indices`` within ``pos_radius_m`` and ``pos_max_yaw_deg``
+    (REFERENCE §5). Only these frames can anchor a triplet, so an epoch's queries are drawn from them rather
+    than from a random bank that may hold few same-place pairs. Computed once per run, in query chunks so a
+    large pool never builds the full N x N mask.
     """
-    poses, towns, eps = pool.poses()[candidates], pool.column("town")[candidates], pool.column("episode")[candidates]
-    pos = positive_mask(poses, poses, query_towns=towns, db_towns=towns, query_episodes=eps, db_episodes=eps,
-                        radius_m=cfg.pos_radius_m, max_yaw_rad=np.deg2rad(cfg.pos_max_yaw_deg))
-    neg = negative_mask(poses, poses, query_towns=towns, db_towns=towns, radius_m=cfg.neg_radius_m)
-    ok = np.flatnonzero(pos.any(axis=1) & neg.any(axis=1))
-    if len(ok) == 0:
-        raise ValueError("no frame has a positive from another drive within pos_radius_m; collect revisits "
-                         "(several drives of the same routes) or raise pos_radius_m")
-    q = rng.choice(ok, size=min(cfg.queries_per_epoch, len(ok)), replace=False)
-    p = hardest(descriptors[q], descriptors, pos[q], n=1)[:, 0]  # nearest positive: NetVLAD's best positive
-    n = hardest(descriptors[q], descriptors, neg[q], n=cfg.n_negatives)
-    return np.concatenate([candidates[q][:, None], candidates[p.numpy()][:, None], candidates[n.numpy()]], axis=1)
+    indices = np.asarray(indices)
+    poses, towns, eps = pool.poses()[indices], pool.column("town")[indices], pool.column("episode")[indices]
+    out: dict[int, np.ndarray] = {}
+    for a in range(0, len(indices), chunk):
+        b = slice(a, a + chunk)
+        pos = positive_mask(poses[b], poses, query_towns=towns[b], db_towns=towns, query_episodes=eps[b],
+                            db_episodes=eps, radius_m=cfg.pos_radius_m, max_yaw_rad=np.deg2rad(cfg.pos_max_yaw_deg))
+        for i in np.flatnonzero(pos.any(axis=1)):
+            out[int(indices[a + i])] = indices[np.flatnonzero(pos[i])]
+    return out
+
+
+def epoch_frames(
+    *, anchors: dict[int, np.ndarray], train_idx: np.ndarray, cfg: VPRConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(queries, bank) of one epoch: ``queries_per_epoch`` anchors, and the sorted frames whose descriptors
+    to refresh: the queries, all their positives, and ``bank_size`` random training frames to mine
+    negatives from (NetVLAD samples its negatives' pool the same way)."""
+    keys = np.fromiter(anchors, dtype=np.int64, count=len(anchors))
+    if len(keys) == 0:
+        raise ValueError("no training frame has a positive from another drive within pos_radius_m; collect "
+                         "revisits (several drives of the same routes) or raise pos_radius_m")
+    queries = rng.choice(keys, size=min(cfg.queries_per_epoch, len(keys)), replace=False)
+    negatives = rng.choice(train_idx, size=min(cfg.bank_size, len(train_idx)), replace=False)
+    bank = np.unique(np.concatenate([queries, *[anchors[int(q)] for q in queries], negatives]))
+    return queries, bank
+
+
+def mine_triplets(
+    *, pool: ImagePool, queries: np.ndarray, bank: np.ndarray, descriptors: torch.Tensor,
+    anchors: dict[int, np.ndarray], cfg: VPRConfig,
+) -> np.ndarray:
+    """(Q', 2 + n_negatives) pool indices: query, nearest positive of another drive, hardest negatives.
+
+    ``bank`` are the pool indices whose current ``descriptors`` are cached (it holds every query's positives,
+    epoch_frames); negatives are bank frames farther than ``neg_radius_m`` (or in another town). Queries
+    without a negative in the bank are dropped.
+    """
+    poses, towns = pool.poses(), pool.column("town")
+    where = {int(j): k for k, j in enumerate(bank)}
+    qpos = np.array([where[int(q)] for q in queries])
+    pos = np.zeros((len(queries), len(bank)), dtype=bool)
+    for i, q in enumerate(queries):
+        pos[i, [where[int(j)] for j in anchors[int(q)]]] = True
+    neg = negative_mask(poses[queries], poses[bank], query_towns=towns[queries], db_towns=towns[bank],
+                        radius_m=cfg.neg_radius_m)
+    ok = neg.any(axis=1)
+    if not ok.any():
+        raise ValueError("no query has a negative in the bank; raise bank_size or lower neg_radius_m")
+    qd = descriptors[qpos[ok]]
+    p = hardest(qd, descriptors, pos[ok], n=1)[:, 0]  # nearest positive: NetVLAD's best positive
+    n = hardest(qd, descriptors, neg[ok], n=cfg.n_negatives)
+    return np.concatenate([queries[ok][:, None], bank[p.numpy()][:, None], bank[n.numpy()]], axis=1)
 
 
 def _descriptors(model: nn.Module, pool: ImagePool, indices: np.ndarray, *, size: int, device: torch.device) -> torch.Tensor:
@@ -143,13 +195,16 @@ def _descriptors(model: nn.Module, pool: ImagePool, indices: np.ndarray, *, size
 def evaluate_recall(model: nn.Module, pool: ImagePool, *, db_idx: np.ndarray, query_idx: np.ndarray, cfg: VPRConfig,
                     device: torch.device) -> dict[int, float]:
     """Recall@1/5/10 of ``query_idx`` frames against the ``db_idx`` database (module docstring)."""
-    db = _descriptors(model, pool, db_idx, size=cfg.image_size, device=device)
-    qd = _descriptors(model, pool, query_idx, size=cfg.image_size, device=device)
     poses, towns, eps = pool.poses(), pool.column("town"), pool.column("episode")
     positives = positive_mask(poses[query_idx], poses[db_idx], query_towns=towns[query_idx], db_towns=towns[db_idx],
                               query_episodes=eps[query_idx], db_episodes=eps[db_idx], radius_m=cfg.eval_radius_m,
                               max_yaw_rad=np.deg2rad(cfg.pos_max_yaw_deg))
-    return recall_at_k(qd, db, positives, ks=(1, 5, 10))
+    keep = positives.any(axis=1)  # queries without a true positive do not count (recall_at_k), so skip encoding them
+    if not keep.any():
+        raise ValueError("no held-out frame has a true positive in the database; widen eval_radius_m or collect revisits")
+    db = _descriptors(model, pool, db_idx, size=cfg.image_size, device=device)
+    qd = _descriptors(model, pool, np.asarray(query_idx)[keep], size=cfg.image_size, device=device)
+    return recall_at_k(qd, db, positives[keep], ks=(1, 5, 10))
 
 
 def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
@@ -169,7 +224,8 @@ def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
     loss_fn = TripletMarginLoss(margin=cfg.margin)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    steps_epoch = max(1, min(cfg.queries_per_epoch, cfg.bank_size, len(train_idx)) // cfg.batch_size)
+    anchors = anchor_positives(pool, train_idx, cfg=cfg)
+    steps_epoch = max(1, min(cfg.queries_per_epoch, len(anchors)) // cfg.batch_size)
 
     ckpt_path = out / "checkpoint.pth"
     ckpt = common.load_checkpoint(ckpt_path)
@@ -207,10 +263,10 @@ def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
                dynamic_ncols=True)
     while epoch < cfg.epochs and step < max_steps:
         if triplets is None:  # refresh the descriptor bank with the current model and mine (NetVLAD practice)
-            rng = np.random.default_rng([cfg.seed, epoch])
-            bank = np.sort(rng.choice(train_idx, size=min(cfg.bank_size, len(train_idx)), replace=False))
+            queries, bank = epoch_frames(anchors=anchors, train_idx=train_idx, cfg=cfg,
+                                         rng=np.random.default_rng([cfg.seed, epoch]))
             desc = _descriptors(model, pool, bank, size=cfg.image_size, device=device)
-            triplets = mine_triplets(pool=pool, candidates=bank, descriptors=desc, cfg=cfg, rng=rng)
+            triplets = mine_triplets(pool=pool, queries=queries, bank=bank, descriptors=desc, anchors=anchors, cfg=cfg)
             step_in_epoch = 0
         n_batches = len(triplets) // cfg.batch_size
         ds = TripletDataset(pool, triplets[step_in_epoch * cfg.batch_size:n_batches * cfg.batch_size], transform=train_t)
@@ -241,7 +297,8 @@ def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
                 break
         if step_in_epoch >= n_batches:  # epoch done: next one re-mines
             epoch, triplets, step_in_epoch = epoch + 1, None, 0
-            recalls.append((step, recall()))
+            if epoch % cfg.recall_every_epochs == 0 or epoch == cfg.epochs:
+                recalls.append((step, recall()))
         save()
     bar.close()
     if not recalls or recalls[-1][0] != step:

@@ -52,3 +52,29 @@ class ConstantPolicy:
 
     def act(self, obs):
         return np.array([0.5, 0.0], np.float32)
+
+
+def make_place_pool(root, *, n_places: int = 16, n_drives: int = 8, size: int = 32, pixel_noise: float = 70.0,
+                    rng: np.random.Generator):
+    """A toy pool where places are learnable but random features are poor: place p, 10 m apart on a line,
+    always shows the same coarse 2x4-block pattern (amplitude 40); each frame adds heavy per-pixel noise
+    (std ``pixel_noise``), which a random CNN's descriptor follows and a trained one learns to ignore."""
+    import cv2
+
+    from pretraining.pool import FrameRecord, ImagePool
+
+    def blocks():
+        return cv2.resize(rng.uniform(-1, 1, (2, 4, 3)).astype(np.float32), (size, size // 2),
+                          interpolation=cv2.INTER_NEAREST)
+
+    patterns = [blocks() for _ in range(n_places)]
+    pool = ImagePool(root, image_shape=(size, size, 3), shard_size=64)
+    for ep in range(n_drives):
+        for p in range(n_places):
+            img = 128 + 40 * np.concatenate([patterns[p], patterns[(7 * p + 3) % n_places]], axis=0)
+            img = img + rng.normal(0, pixel_noise, img.shape)
+            pool.append(img.clip(0, 255).astype(np.uint8),
+                        FrameRecord(episode=ep, frame=p, town="Town01", route="toy", weather="ClearNoon",
+                                    pose=(10.0 * p + float(rng.uniform(-0.5, 0.5)), 0.0, 0.0)))
+    pool.flush()
+    return pool
