@@ -57,10 +57,33 @@ def _read_log(run: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _config(run: Path) -> dict:
+    from agents.encoders import load_encoder_checkpoint
+
+    return load_encoder_checkpoint(run / "encoder.pth")["meta"].get("config", {})
+
+
 def _method(run: Path) -> str:
     from agents.encoders import load_encoder_checkpoint
 
     return load_encoder_checkpoint(run / "encoder.pth")["method"]
+
+
+def held_out_majority_share(cfg: dict) -> float | None:
+    """Share of the held-out frames in the training drives' most common scene class: the accuracy of always
+    predicting it, the floor beside k-NN / supervised accuracy. Re-derives the run's split (same pool, seed
+    and held-out fraction as pretraining.dino / pretraining.supervised); None for an ImageFolder run."""
+    import numpy as np
+
+    from pretraining.labels import scene_class
+    from pretraining.pool import ImagePool, split_by_episode
+
+    if not cfg.get("pool"):
+        return None
+    pool = ImagePool(cfg["pool"])
+    tr, ho = split_by_episode(pool, held_out_fraction=cfg["held_out_fraction"], rng=np.random.default_rng(cfg["seed"]))
+    labels = np.asarray([scene_class(r) for r in pool.records])
+    return float(np.mean(labels[ho] == np.bincount(labels[tr]).argmax()))
 
 
 def summarise_run(run: Path) -> dict:
@@ -82,7 +105,7 @@ def summarise_run(run: Path) -> dict:
            "encoder_loads": f"make_encoder({method!r}, {ckpt['arch']!r}) -> {sum(p.numel() for p in enc.parameters())} params"}
     if method == "dino":
         knn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
-        out.update(knn_first=knn[0][1], knn_last=knn[-1][1], images=f"{cfg['global_size']}/{cfg['local_size']} px",
+        out.update(knn_first=knn[0][1], knn_last=knn[-1][1], majority_share=held_out_majority_share(cfg), images=f"{cfg['global_size']}/{cfg['local_size']} px",
                    teacher_entropy_first=float(steps[0]["teacher_entropy"]), teacher_entropy_last=float(steps[-1]["teacher_entropy"]),
                    teacher_prototypes_last=int(steps[-1]["teacher_prototypes"]), teacher_std_last=float(steps[-1]["teacher_std"]))
     elif method == "vpr":
@@ -93,26 +116,32 @@ def summarise_run(run: Path) -> dict:
     else:
         acc = [r for r in rows if r["held_out_acc"]]
         out.update(acc_first=float(acc[0]["held_out_acc"]), acc_last=float(acc[-1]["held_out_acc"]),
-                   bacc_last=float(acc[-1]["held_out_balanced_acc"]), images=f"{cfg['image_size']} px")
+                   bacc_last=float(acc[-1]["held_out_balanced_acc"]), majority_share=held_out_majority_share(cfg), images=f"{cfg['image_size']} px")
     out["train_wall_s"] = sum(images / float(r["images_per_s"]) for r in steps)
     return out
+
+
+def _share(r: dict) -> str:
+    return "n/a" if r.get("majority_share") is None else f"{r['majority_share']:.3f}"
 
 
 def runs_table(runs: list[Path], *, docs: bool, out_dir: Path = RESULTS, docs_dir: Path = DOCS) -> Path:
     rows = [summarise_run(r) for r in runs]
     md = ["Read from each run folder (log.csv, encoder.pth). Loss: mean of the first / last `loss_window` logged "
-          "steps. Wall: sum of the logged step times (includes the monitors run between steps, not start-up).", "",
+          "steps. Wall: sum of the logged step times (includes the monitors run between steps, not start-up). Majority class: "
+          "share of the held-out frames in the training drives' most common scene class (always predicting it).", "",
           "| run | method | arch | images | steps | loss first -> last | monitor first -> last | wall [s] | encoder |",
           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["method"] == "dino":
-            mon = (f"k-NN {r['knn_first']:.3f} -> {r['knn_last']:.3f}; h(P_t) {r['teacher_entropy_first']:.2f} -> "
+            mon = (f"k-NN {r['knn_first']:.3f} -> {r['knn_last']:.3f} (majority class {_share(r)}); h(P_t) {r['teacher_entropy_first']:.2f} -> "
                    f"{r['teacher_entropy_last']:.2f}, {r['teacher_prototypes_last']} prototypes, std {r['teacher_std_last']:.3f}")
         elif r["method"] == "vpr":
             mon = "R@1/5/10 " + "/".join(f"{r[f'R@{k}_first']:.3f}" for k in (1, 5, 10)) + " -> " + \
                   "/".join(f"{r[f'R@{k}_last']:.3f}" for k in (1, 5, 10))
         else:
-            mon = f"held-out acc {r['acc_first']:.3f} -> {r['acc_last']:.3f} (balanced {r['bacc_last']:.3f})"
+            mon = (f"held-out acc {r['acc_first']:.3f} -> {r['acc_last']:.3f} (balanced {r['bacc_last']:.3f}; "
+                   f"majority class {_share(r)})")
         md.append(f"| {r['run']} | {r['method']} | {r['arch']} | {r['images']} | {r['steps']} | "
                   f"{r['loss_first']:.3f} -> {r['loss_last']:.3f} | {mon} | {r['train_wall_s']:.0f} | {r['encoder_loads']} |")
     if docs:
@@ -141,7 +170,11 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         a1.set_xlabel("step"); a1.set_ylabel("nats"); a1.legend(); a1.grid(alpha=0.3)
         a1.set_title("DINO loss = h(P_t) + KL")
         kn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
-        a2.plot(*zip(*kn), marker="o")
+        a2.plot(*zip(*kn), marker="o", label="k-NN accuracy")
+        share = held_out_majority_share(_config(run))
+        if share is not None:
+            a2.axhline(share, color="grey", ls="--", lw=1, label=f"majority class {share:.3f}")
+        a2.legend()
         a2.set_xlabel("step"); a2.set_ylabel("accuracy"); a2.grid(alpha=0.3)
         a2.set_title("weighted 20-NN, held-out drives (16 scene classes)")
         fig.suptitle(str(run)); fig.tight_layout(); fig.savefig(docs_dir / "pretraining_dino_curves.png", dpi=100); plt.close(fig)
@@ -151,7 +184,7 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         for k in (1, 5, 10):
             ax.plot([int(r["epoch"]) for r in rows], [float(r[f"recall@{k}"]) for r in rows], marker="o", label=f"R@{k}")
         ax.set_xlabel("epoch (0: before training)"); ax.set_ylabel("recall"); ax.grid(alpha=0.3); ax.legend()
-        ax.set_title("VPR Recall@K: held-out drives (queries) vs training drives (database)", fontsize=9)
+        ax.set_title(f"VPR Recall@K: held-out drives (queries) vs training drives (database)\n{run}", fontsize=9)
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_vpr_recall.png", dpi=100); plt.close(fig)
     for run in by_method.get("supervised", [])[:1]:
         rows = [r for r in _read_log(run) if r["held_out_acc"]]
@@ -159,7 +192,11 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         for col in ("held_out_acc", "held_out_balanced_acc"):
             ax.plot([float(r["epoch"]) for r in rows], [float(r[col]) for r in rows], marker="o", label=col)
         ax.set_xlabel("epoch"); ax.set_ylabel("accuracy"); ax.grid(alpha=0.3); ax.legend()
-        ax.set_title("supervised scene classes, held-out drives", fontsize=9)
+        share = held_out_majority_share(_config(run))
+        if share is not None:
+            ax.axhline(share, color="grey", ls="--", lw=1, label=f"majority class {share:.3f}")
+            ax.legend()
+        ax.set_title(f"supervised scene classes, held-out drives\n{run}", fontsize=9)
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_supervised_accuracy.png", dpi=100); plt.close(fig)
 
 
