@@ -34,6 +34,16 @@ def _chunks(fn, n_chunks, chunk):
     return float(np.median(rates))
 
 
+def _timed(fn, out_ms):
+    def wrapper(*a, **k):
+        t0 = time.perf_counter()
+        r = fn(*a, **k)
+        out_ms.append(1000 * (time.perf_counter() - t0))
+        return r
+
+    return wrapper
+
+
 def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
     """Median env.step() rate; the autopilot's actions are computed outside the timer."""
     env = gym.make("LeaderboardLite-v0", split="test" if town in ("Town02", "Town05") else "train", town=town,
@@ -42,6 +52,9 @@ def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
     ap = Autopilot(env)
     step_times, cpu_times, sensor_ms = [], [], {k: [] for k in ("camera", "bev") if k in obs_keys}
     n_veh, n_walk = env.world.traffic.n, env.world.walkers.n
+    for key in sensor_ms:  # time each sensor inside the steps it serves (its caches see real motion)
+        sensor = env._sensors[key]
+        sensor.observe = _timed(sensor.observe, sensor_ms[key])
     done = 0
     while done < steps:
         a = ap.act(obs)
@@ -52,12 +65,6 @@ def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
         done += 1
         if term or trunc:
             obs, _ = env.reset(seed=seed + done)
-    for key in sensor_ms:
-        s = env._sensors[key]
-        for _ in range(200):
-            t0 = time.perf_counter()
-            s.observe(env)
-            sensor_ms[key].append(1000 * (time.perf_counter() - t0))
     st, ct = np.array(step_times), np.array(cpu_times)
     rates = [len(c) / c.sum() for c in np.array_split(st, max(len(st) // chunk, 1))]
     cpu_rates = [len(c) / max(c.sum(), 1e-9) for c in np.array_split(ct, max(len(ct) // chunk, 1))]
