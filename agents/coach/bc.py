@@ -101,6 +101,7 @@ class CollectOptions:
     workers: int = 2  # parallel episode processes (one per core)
     driver: str = ""  # DAgger: a coach file that drives (labels still come from the autopilot); "": the autopilot drives
     expert_share: float = 0.5  # DAgger's beta: with a driver, share of steps where the autopilot's action is executed instead
+    shuffle_routes: int = 0  # 1: draw the routes in a seeded random order before max_frames cuts the list (0: split order)
 
 
 def _collect_episode(job) -> Dict:
@@ -175,6 +176,8 @@ def collect(options: CollectOptions) -> List[Dict]:
     jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.noise_corr, options.gamma, str(data),
              options.driver, options.expert_share)
             for i in range(options.episodes_per_route) for j, r in enumerate(routes)]
+    if options.shuffle_routes:
+        jobs = [jobs[i] for i in np.random.default_rng(options.seed).permutation(len(jobs))]
     jobs = jobs[: max(1, int(np.ceil(options.max_frames / 1600)))]  # ~1600 frames per busy train route
     _write_json(Path(options.out) / f"collect_options_seed{options.seed}.json", dataclasses.asdict(options))
     rows, frames, t0 = [], 0, time.time()
