@@ -80,26 +80,33 @@ def read_scalars(tensorboard: Path, tags: Sequence[str]) -> Dict[str, List[tuple
     return {t: sorted(set(v)) for t, v in out.items()}
 
 
-def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, title: str = "",
-                   bc_stdout: Optional[Path] = None) -> Path:
-    """BC losses vs gradient steps (left) and PPO episode reward / route completion vs env steps (right)."""
+def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], out: Path, title: str = "",
+                   bc_stdouts: Sequence[Path] = ()) -> Path:
+    """BC losses vs gradient steps (left; successive fits, e.g. DAgger rounds, one after the other) and PPO
+    episode reward / route completion vs env steps (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_bc_log(bc_log)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     ax = axes[0]
-    for split, style in (("train", "o"), ("val", "s")):
-        r = [x for x in rows if x["split"] == split]
-        if r:
-            ax.plot([x["step"] for x in r], [x["nll"] + x["mode_mse"] for x in r], style, ms=8,
-                    label=f"actor loss, {split} (before training / end of epoch)")
-    progress = read_bc_progress(bc_stdout) if bc_stdout else []
-    if progress:
-        ax.plot([x["step"] for x in progress], [x["nll"] + x["mode_mse"] for x in progress], "-", color="C0", alpha=0.6,
-                label="actor loss, train (running mean within the epoch)")
+    offset = 0
+    for i, bc_log in enumerate(bc_logs):
+        rows = read_bc_log(bc_log)
+        for split, style in (("train", "o"), ("val", "s")):
+            r = [x for x in rows if x["split"] == split]
+            if r:
+                ax.plot([offset + x["step"] for x in r], [x["nll"] + x["mode_mse"] for x in r], style, ms=8,
+                        color="C0" if split == "train" else "C1",
+                        label=f"actor loss, {split} (start / end of epoch)" if i == 0 else None)
+        progress = read_bc_progress(bc_stdouts[i]) if i < len(bc_stdouts) else []
+        if progress:
+            ax.plot([offset + x["step"] for x in progress], [x["nll"] + x["mode_mse"] for x in progress], "-", color="C0",
+                    alpha=0.6, label="actor loss, train (running mean in the epoch)" if i == 0 else None)
+        if i:
+            ax.axvline(offset, color="grey", ls=":", label=f"fit {i + 1} starts (more data)" if i == 1 else None)
+        offset += int(max(x["step"] for x in rows))
     ax.set_xlabel("BC gradient steps (batch 256)")
     ax.set_ylabel("Beta NLL + mode MSE")
     ax.set_title("behaviour cloning from the autopilot")
@@ -129,16 +136,26 @@ def learning_curve(*, bc_log: Path, ppo_tensorboard: Optional[Path], out: Path, 
     return out
 
 
-def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], commands: Sequence[str], shipped: str) -> dict:
+def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], commands: Sequence[str], shipped: str,
+               earlier_fits: Sequence[Path] = ()) -> dict:
     """What made the shipped coach, read from the run folders: commands, options, data, steps and wall times."""
     import hashlib
 
     def load(path: Path):
         return json.loads(path.read_text()) if path.is_file() else None
 
-    rows = read_bc_log(bc_run / "bc_log.csv")
-    train_rows = [r for r in rows if r["split"] == "train"]
-    val_rows = [r for r in rows if r["split"] == "val"]
+    def fit_summary(folder: Path) -> dict:
+        rows = read_bc_log(folder / "bc_log.csv")
+        train_rows = [r for r in rows if r["split"] == "train"]
+        val_rows = [r for r in rows if r["split"] == "val"]
+        return {"options": load(folder / "fit_options.json"), "gradient_steps": int(train_rows[-1]["step"]),
+                "epochs_done": int(train_rows[-1]["epoch"]), "wall_s": train_rows[-1]["wall_s"],
+                "train_loss_first_last": [train_rows[0]["loss"], train_rows[-1]["loss"]],
+                "train_nll_first_last": [train_rows[0]["nll"], train_rows[-1]["nll"]],
+                "train_mode_mse_first_last": [train_rows[0]["mode_mse"], train_rows[-1]["mode_mse"]],
+                "val_nll_first_last": [val_rows[0]["nll"], val_rows[-1]["nll"]] if val_rows else None,
+                "val_mode_mse_first_last": [val_rows[0]["mode_mse"], val_rows[-1]["mode_mse"]] if val_rows else None}
+
     passes = [{"options": load(o), "summary": {k: v for k, v in (load(o.with_name(o.name.replace("options", "summary"))) or {}).items()
                                                   if k != "episodes"}}
               for o in sorted(bc_run.glob("collect_options*.json"))]
@@ -149,11 +166,7 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
         "file": str(coach_file), "bytes": coach_file.stat().st_size,
         "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),
         "demonstrations": {"passes": passes, "frames": frames},
-        "behaviour_cloning": {"options": load(bc_run / "fit_options.json"), "gradient_steps": int(train_rows[-1]["step"]),
-                              "epochs_done": int(train_rows[-1]["epoch"]), "wall_s": train_rows[-1]["wall_s"],
-                              "train_loss_first_last": [train_rows[0]["loss"], train_rows[-1]["loss"]],
-                              "train_nll_first_last": [train_rows[0]["nll"], train_rows[-1]["nll"]],
-                              "val_nll_first_last": [val_rows[0]["nll"], val_rows[-1]["nll"]] if val_rows else None},
+        "behaviour_cloning": [fit_summary(f) for f in [*earlier_fits, bc_run]],  # in order; the last made the file
     }
     if ppo_run is not None and (ppo_run / "options.json").is_file():
         scalars = read_scalars(ppo_run / "tensorboard", ["time/overall_steps_per_s", "rollout/ep_rew_mean"])
@@ -176,11 +189,11 @@ def main(argv: Optional[Sequence[str]] = None):
     t.add_argument("--extra", nargs="*", default=[], help="more rows as NAME=PATH (e.g. coach_bc_only=...json)")
     t.add_argument("--out", default=None, help="also write the table here (Markdown)")
     c = sub.add_parser("curve", help="learning-curve PNG from the BC CSV log and PPO TensorBoard events")
-    c.add_argument("--bc-log", required=True, help="bc_log.csv written by agents.coach.bc fit")
+    c.add_argument("--bc-log", nargs="+", required=True, help="bc_log.csv of each agents.coach.bc fit, in order")
     c.add_argument("--ppo-tensorboard", default=None, help="the PPO run's tensorboard/ folder (optional)")
     c.add_argument("--out", default="docs/coach_learning_curve.png")
     c.add_argument("--title", default="")
-    c.add_argument("--bc-stdout", default=None, help="the fit's printed log, for the within-epoch running losses")
+    c.add_argument("--bc-stdout", nargs="*", default=[], help="each fit's printed log (same order), for running losses")
     p = sub.add_parser("provenance", help="JSON of what made the shipped coach (commands, options, steps, wall times)")
     p.add_argument("--coach-file", default="agents/coach/checkpoints/coach.zip")
     p.add_argument("--bc-run", default="runs/coach_bc")
@@ -188,10 +201,12 @@ def main(argv: Optional[Sequence[str]] = None):
     p.add_argument("--shipped", required=True, help="which policy the coach file holds and why (one line)")
     p.add_argument("--commands", nargs="+", required=True, help="the commands that made it, in order")
     p.add_argument("--out", default="agents/coach/checkpoints/coach_provenance.json")
+    p.add_argument("--earlier-fits", nargs="*", default=[], help="folders with the bc_log.csv / fit_options.json of earlier rounds")
     args = parser.parse_args(argv)
     if args.command == "provenance":
         info = provenance(coach_file=Path(args.coach_file), bc_run=Path(args.bc_run),
-                          ppo_run=args.ppo_run and Path(args.ppo_run), commands=args.commands, shipped=args.shipped)
+                          ppo_run=args.ppo_run and Path(args.ppo_run), commands=args.commands, shipped=args.shipped,
+                          earlier_fits=[Path(f) for f in args.earlier_fits])
         Path(args.out).write_text(json.dumps(info, indent=1) + "\n")
         print(json.dumps(info, indent=1))
         return
@@ -203,8 +218,9 @@ def main(argv: Optional[Sequence[str]] = None):
         if args.out:
             Path(args.out).write_text(f"<!-- made by: python -m agents.coach.report table (see Sources) -->\n\n{md}\n")
     else:
-        print(learning_curve(bc_log=Path(args.bc_log), ppo_tensorboard=args.ppo_tensorboard and Path(args.ppo_tensorboard),
-                             out=Path(args.out), title=args.title, bc_stdout=args.bc_stdout and Path(args.bc_stdout)))
+        print(learning_curve(bc_logs=[Path(p) for p in args.bc_log], out=Path(args.out), title=args.title,
+                             ppo_tensorboard=args.ppo_tensorboard and Path(args.ppo_tensorboard),
+                             bc_stdouts=[Path(p) for p in args.bc_stdout]))
 
 
 if __name__ == "__main__":
