@@ -67,8 +67,8 @@ class SupervisedConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_doc="resnet18 at 64 px, 3 epochs: 8.5 min on a 4000-frame pool, 2 loaded CPU cores", arch="resnet18", image_size=64,
                   epochs=3, batch_size=16, ckpt_every_steps=20),
-    "cpu": dict(_doc="resnet18 at 72 px (the 72x128 pool as is), 4 epochs, batch 32: ~15 min on 2 loaded CPU cores "
-                     "(pretraining/README.md)", arch="resnet18", image_size=72, epochs=4, batch_size=32),
+    "cpu": dict(_doc="resnet18 at 72 px (the 72x128 pool as is), 4 epochs, batch 32: 7.3 min (437 s) on a 5000-frame "
+                     "pool, 2 shared CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, epochs=4, batch_size=32),
     "paper": dict(_doc="resnet50 ImageNet-style: sgd 0.1 per 256, 90 epochs, 224 px; GPU", arch="resnet50",
                   image_size=224, epochs=90, batch_size=256, optimizer="sgd", lr=0.1, num_workers=8),
 }

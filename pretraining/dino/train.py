@@ -96,7 +96,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   n_local_crops=2, epochs=4, batch_size=16, lr=2e-3, warmup_epochs=0.5, momentum_teacher=0.996,
                   eval_size=64, ckpt_every_steps=20),
     "cpu": dict(_doc="resnet18, 72/32 px, 2 local crops, K 4096, 1 epoch of batch 16 with k-NN every 60 steps: "
-                     "~15-20 min on a 4000-frame pool, 2 loaded CPU cores (pretraining/README.md)",
+                     "9 min (539 s) on a 5000-frame pool, 2 shared CPU cores (pretraining/README.md)",
                 arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=72, local_size=32,
                 n_local_crops=2, epochs=1, batch_size=16, lr=2e-3, warmup_epochs=0.2, freeze_last_layer_epochs=0.25,
                 momentum_teacher=0.996, eval_size=72, knn_every_steps=60, ckpt_every_steps=20),

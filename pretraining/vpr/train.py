@@ -80,11 +80,11 @@ class VPRConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "smoke": dict(_doc="resnet18 at 64 px, 3 negatives, 2 epochs x 8 steps: a few minutes on 2 CPU cores", arch="resnet18",
+    "smoke": dict(_doc="resnet18 at 64 px, 3 negatives, 2 epochs x 8 steps, recall each epoch: a few minutes on 2 CPU cores", arch="resnet18",
                   image_size=64, n_negatives=3, bank_size=200, queries_per_epoch=64, epochs=2, batch_size=8, lr=3e-4,
                   recall_every_epochs=1, ckpt_every_steps=10),
-    "cpu": dict(_doc="resnet18 at 72 px, 5 negatives, 6 epochs x 32 steps, recall every 3 epochs: ~15-20 min on 2 "
-                     "loaded CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, n_negatives=5,
+    "cpu": dict(_doc="resnet18 at 72 px, 5 negatives, 6 epochs x 32 steps, recall every 3 epochs: 11 min (682 s) on "
+                     "a 5000-frame pool, 2 shared CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, n_negatives=5,
                 bank_size=1000, queries_per_epoch=256, epochs=6, batch_size=8, lr=3e-4, recall_every_epochs=3),
     "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (REFERENCE §5); size/epochs our choice; GPU",
                   arch="resnet50", init="imagenet", image_size=224, n_negatives=10, bank_size=1000,
