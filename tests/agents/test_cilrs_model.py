@@ -8,12 +8,6 @@ from agents.cilrs import CILRS, CILRSConfig, image_size_for, load_cilrs, save_ci
 from agents.cilrs.model import AGENT_FORMAT
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def tiny(arch="resnet18", **kw):

@@ -11,12 +11,6 @@ from agents.cilrs.model import read_cilrs_file
 from agents.cilrs.train import STATE_NAME, TrainOptions, cilrs_loss, lr_at, train_cilrs
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def record(rng, n, *, coach=False, hw=(16, 24)):

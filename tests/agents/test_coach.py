@@ -29,13 +29,6 @@ REPO = Path(__file__).resolve().parents[2]
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # Small batches: a second OpenMP thread mostly spins on a busy 2-core machine (see train.TorchThreads).
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
 
 
 @pytest.fixture

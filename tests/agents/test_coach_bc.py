@@ -14,12 +14,6 @@ from agents.coach.train import TrainOptions, load_policy_weights, train
 from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
 
 
 def synthetic_demos(rng, n_episodes=4, length=64, size=16):
