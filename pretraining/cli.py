@@ -14,6 +14,11 @@ from typing import Any, Mapping, Sequence, TypeVar
 C = TypeVar("C")
 
 
+def option(default: Any, help: str) -> Any:
+    """A config dataclass field with its one-line help (read by build_parser)."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 def build_parser(cls: type, *, prog: str, description: str, presets: Mapping[str, Mapping[str, Any]] | None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=description,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

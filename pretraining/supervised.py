@@ -35,8 +35,9 @@ from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split
 from pretraining.transforms import EvalTransform, TrainTransform
 
 
-def _opt(default: Any, help: str) -> Any:
-    return dataclasses.field(default=default, metadata={"help": help})
+from pretraining.cli import option
+
+_opt = option  # a field with its help text (pretraining/cli.py)
 
 
 @dataclasses.dataclass

@@ -36,8 +36,9 @@ from pretraining.schedules import cosine_schedule, teacher_temp_schedule, warmup
 from pretraining.transforms import EvalTransform
 
 
-def _opt(default: Any, help: str) -> Any:
-    return dataclasses.field(default=default, metadata={"help": help})
+from pretraining.cli import option
+
+_opt = option  # a field with its help text (pretraining/cli.py)
 
 
 @dataclasses.dataclass

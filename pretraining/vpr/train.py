@@ -40,8 +40,9 @@ from pretraining.vpr.mining import hardest, negative_mask, positive_mask
 from pretraining.vpr.recall import recall_at_k
 
 
-def _opt(default: Any, help: str) -> Any:
-    return dataclasses.field(default=default, metadata={"help": help})
+from pretraining.cli import option
+
+_opt = option  # a field with its help text (pretraining/cli.py)
 
 
 @dataclasses.dataclass
