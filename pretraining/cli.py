@@ -55,3 +55,13 @@ def parse_config(cls: type[C], *, prog: str, description: str, presets: Mapping[
         values.update({k: v for k, v in presets[preset].items() if not k.startswith("_")})  # type: ignore[index]
     values.update({k: (tuple(v) if isinstance(v, list) else v) for k, v in args.items() if v is not None})
     return cls(**values)
+
+
+def run_cli(cls: type, train, *, prog: str, description: str, presets: Mapping[str, Mapping[str, Any]] | None,
+            argv: Sequence[str] | None = None) -> dict:
+    """The whole of a method's CLI: options (with presets) -> train(config) -> its summary printed as JSON."""
+    import json
+
+    summary = train(parse_config(cls, prog=prog, description=description, presets=presets, argv=argv))
+    print(json.dumps(summary, indent=1))
+    return summary

@@ -226,16 +226,11 @@ def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    import json
+    from pretraining.cli import run_cli
 
-    from pretraining.cli import parse_config
-
-    cfg = parse_config(SupervisedConfig, prog="python -m pretraining.supervised", presets=PRESETS, argv=argv,
-                       description="Supervised classification pre-training of a ResNet encoder (ImageFolder or the "
+    return run_cli(SupervisedConfig, train_supervised, prog="python -m pretraining.supervised", presets=PRESETS,
+                   argv=argv, description="Supervised classification pre-training of a ResNet encoder (ImageFolder or the "
                                    "pool's scene classes). Writes OUT/encoder.pth for make_encoder('supervised', ...).")
-    summary = train_supervised(cfg)
-    print(json.dumps(summary, indent=1))
-    return summary
 
 
 if __name__ == "__main__":

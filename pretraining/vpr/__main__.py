@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
-from pretraining.cli import parse_config
+from pretraining.cli import run_cli
 from pretraining.vpr.train import PRESETS, VPRConfig, train_vpr
 
 
 def main(argv: list[str] | None = None) -> dict:
-    cfg = parse_config(VPRConfig, prog="python -m pretraining.vpr", presets=PRESETS, argv=argv,
-                       description="Place-recognition pre-training (GeM + triplet loss, hard negatives) of a ResNet "
+    return run_cli(VPRConfig, train_vpr, prog="python -m pretraining.vpr", presets=PRESETS, argv=argv,
+                   description="Place-recognition pre-training (GeM + triplet loss, hard negatives) of a ResNet "
                                    "encoder on a pool with revisits. Writes OUT/encoder.pth for make_encoder('vpr', ...).")
-    summary = train_vpr(cfg)
-    print(json.dumps(summary, indent=1))
-    return summary
 
 
 if __name__ == "__main__":
