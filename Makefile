@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
-	$(VENV)/bin/pip install -q -e '.[train,test]'
+	$(VENV)/bin/pip install -q --no-cache-dir -e '.[train,test]'
 	touch $(STAMP)
 
 .PHONY: setup demo test
