@@ -218,18 +218,60 @@ class DemoDataset:
         return len(self.shard_of)
 
     def gather(self, idx: np.ndarray) -> Dict[str, np.ndarray]:
-        idx = np.sort(idx)
+        """The frames at global indices idx (any order; returned sorted). Consecutive rows of a shard are read
+        as one slice: a memory map read row by row from a cold disk is ~50x slower than read in runs."""
+        idx = np.sort(np.asarray(idx, np.int64))
         out = {n: [] for n in SHARD_ARRAYS}
-        for s in np.unique(self.shard_of[idx]):
-            rows = self.row_of[idx[self.shard_of[idx] == s]]
+        if not len(idx):
+            return {n: np.zeros((0, *self.arrays[0][n].shape[1:]), self.arrays[0][n].dtype) for n in SHARD_ARRAYS}
+        shard, row = self.shard_of[idx], self.row_of[idx]
+        cut = np.flatnonzero((np.diff(shard) != 0) | (np.diff(row) != 1)) + 1
+        for a, b in zip(np.r_[0, cut].tolist(), np.r_[cut, len(idx)].tolist()):
+            s, r0 = int(shard[a]), int(row[a])
             for n in SHARD_ARRAYS:
-                out[n].append(self.arrays[s][n][rows])
+                out[n].append(self.arrays[s][n][r0:r0 + (b - a)])
         return {n: np.concatenate(v) for n, v in out.items()}
 
-    def batches(self, idx: np.ndarray, batch_size: int, rng: np.random.Generator) -> Iterator[Dict[str, np.ndarray]]:
-        idx = rng.permutation(idx)
-        for i in range(0, len(idx) - batch_size + 1, batch_size):  # drop the ragged last batch
-            yield self.gather(idx[i:i + batch_size])
+    def batches(self, idx: np.ndarray, batch_size: int, rng: np.random.Generator, *, block: int = 64,
+                buffer_frames: int = 8192, skip: int = 0) -> Iterator[Dict[str, np.ndarray]]:
+        """Minibatches over the frames idx, each frame once (the ragged last batch dropped), drawn from a shuffle
+        buffer: runs of up to ``block`` consecutive frames in random order fill a buffer of ``buffer_frames``, read
+        in runs, and batches are random rows of it (frames left over go to the next buffer). The order is a pure
+        function of rng's state; ``skip`` batches are passed over without reading their frames (resume)."""
+        idx = np.sort(np.asarray(idx, np.int64))
+        if not len(idx):
+            return
+        # blocks: runs of consecutive rows of one shard, cut every `block` frames
+        new_run = np.r_[True, (np.diff(self.shard_of[idx]) != 0) | (np.diff(self.row_of[idx]) != 1)]
+        run_id = np.cumsum(new_run) - 1
+        pos_in_run = np.arange(len(idx)) - np.flatnonzero(new_run)[run_id]
+        starts = np.flatnonzero(new_run | (pos_in_run % block == 0))
+        blocks = np.split(idx, starts[1:])
+        order = rng.permutation(len(blocks))
+        carry = np.zeros(0, np.int64)
+        n_batch = 0
+        i = 0
+        while i < len(order):
+            take = []
+            size = len(carry)
+            while i < len(order) and size < buffer_frames:
+                take.append(blocks[order[i]])
+                size += len(take[-1])
+                i += 1
+            buf_idx = np.concatenate([carry, *take])
+            perm = rng.permutation(len(buf_idx))
+            n_full = len(buf_idx) // batch_size
+            carry = buf_idx[perm[n_full * batch_size:]] if i < len(order) else np.zeros(0, np.int64)
+            if n_batch + n_full <= skip:  # all of this buffer's batches were done before: nothing to read
+                n_batch += n_full
+                continue
+            data = self.gather(buf_idx)  # sorted by global index
+            rank = np.searchsorted(np.sort(buf_idx), buf_idx)  # buf_idx[j] sits at data row rank[j]
+            for k in range(n_full):
+                if n_batch >= skip:
+                    rows = rank[perm[k * batch_size:(k + 1) * batch_size]]
+                    yield {n: v[rows] for n, v in data.items()}
+                n_batch += 1
 
     def observation_space(self) -> spaces.Dict:
         a = self.arrays[0]
@@ -258,6 +300,8 @@ class FitOptions:
     ignored_measurements: str = "3,4"  # measurement fields hidden from the coach, comma-separated (3,4 = last_acc, last_steer: against copycat); "" for none
     max_minutes: float = 0.0  # stop after this many minutes (0: no limit); the last finished epoch is kept
     init_from: str = ""  # continue from this coach file (its architecture; e.g. after a DAgger round); "": fresh weights
+    checkpoint_minutes: float = 5.0  # write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it
+    resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float
@@ -335,31 +379,60 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
         with th.no_grad():
             policy.value_net.bias.fill_(float(np.mean(data.gather(train_idx[:: max(1, len(train_idx) // 4096)])["returns"])))
     optimizer = th.optim.Adam(policy.parameters(), lr=options.learning_rate)
+    state_path = out / "bc_state.pt"
+    # what a resumed run must share with the one it continues (threads, time limits may differ)
+    same = {k: v for k, v in dataclasses.asdict(options).items()
+            if k not in ("threads", "max_minutes", "checkpoint_minutes", "resume")}
+    start_epoch, skip, step, wall_before, sums0 = 1, 0, 0, 0.0, ({}, 0)
+    if options.resume and state_path.exists():
+        st = th.load(state_path, weights_only=True)
+        if st["options"] != same:
+            raise ValueError(f"{state_path} was written by a fit with other options {st['options']}; "
+                             f"rerun with the same options, or --resume 0 to start over")
+        policy.load_state_dict(st["policy"])
+        optimizer.load_state_dict(st["optimizer"])
+        start_epoch, skip, step, wall_before = st["epoch"], st["batch_in_epoch"], st["step"], st["wall_s"]
+        sums0 = (dict(st["sums"]), st["n"])
+        print(f"resuming from {state_path}: epoch {start_epoch}, batch {skip}, step {step}", flush=True)
     _write_json(out / "fit_options.json", dataclasses.asdict(options))
     log_path = out / "bc_log.csv"
     fields = ["epoch", "step", "frames", "wall_s", "split", "loss", "nll", "mode_mse", "value_mse"]
     t0 = time.perf_counter()
-    step = 0
-    with open(log_path, "w", newline="") as f:
+    wall = lambda: wall_before + time.perf_counter() - t0  # noqa: E731  wall time of the whole fit, resumes included
+    resumed = step > 0
+
+    def save_state(epoch, batch_in_epoch, sums, n):
+        tmp = state_path.with_name(state_path.name + ".tmp")
+        th.save(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), epoch=epoch,
+                     batch_in_epoch=batch_in_epoch, step=step, wall_s=wall(), sums=sums, n=n, options=same), tmp)
+        os.replace(tmp, state_path)
+
+    with open(log_path, "a" if resumed else "w", newline="") as f:
         log = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        log.writeheader()
+        if not resumed:
+            log.writeheader()
 
         def record(epoch, split, terms):
-            row = dict(epoch=epoch, step=step, frames=step * options.batch_size, wall_s=round(time.perf_counter() - t0, 1),
+            row = dict(epoch=epoch, step=step, frames=step * options.batch_size, wall_s=round(wall(), 1),
                        split=split, **{k: round(v, 5) for k, v in terms.items()})
             log.writerow(row)
             f.flush()
             print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
 
-        record(0, "train", evaluate(policy, data, train_idx[rng.permutation(len(train_idx))[:2048]], options))
-        if len(val_idx):
-            record(0, "val", evaluate(policy, data, val_idx, options))
+        if not resumed:
+            record(0, "train", evaluate(policy, data, train_idx[rng.permutation(len(train_idx))[:2048]], options))
+            if len(val_idx):
+                record(0, "val", evaluate(policy, data, val_idx, options))
         print(f"BC on {len(train_idx)} train frames, {len(val_idx)} val frames ({n_shards} shards)", flush=True)
-        for epoch in range(1, options.epochs + 1):
+        last_save = time.perf_counter()
+        stopped = False
+        for epoch in range(start_epoch, options.epochs + 1):
             policy.set_training_mode(True)
-            sums: Dict[str, float] = {}
-            n = 0
-            for batch in data.batches(train_idx, options.batch_size, rng):
+            sums, n = sums0 if epoch == start_epoch else ({}, 0)
+            first = skip if epoch == start_epoch else 0
+            # the epoch's batch order is a pure function of (seed, epoch): a resumed epoch skips what was done
+            for batch in data.batches(train_idx, options.batch_size, np.random.default_rng([options.seed, epoch]),
+                                      skip=first):
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef)
                 optimizer.zero_grad()
                 loss.backward()
@@ -373,17 +446,26 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                     sums[k] = sums.get(k, 0.0) + v
                 if step % log_every == 0:  # running means over the epoch so far
                     print(f"epoch {epoch} step {step} " + " ".join(f"{k}={v / n:.4f}" for k, v in sums.items())
-                          + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+                          + f" ({wall():.0f} s)", flush=True)
+                if options.checkpoint_minutes and time.perf_counter() - last_save > 60 * options.checkpoint_minutes:
+                    save_state(epoch, n, sums, n)
+                    save_coach_file(policy, out / "bc_coach.zip")
+                    last_save = time.perf_counter()
                 if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:
+                    stopped = True
                     break
+            if stopped:  # mid-epoch: keep the place, so a rerun finishes this epoch
+                save_state(epoch, n, sums, n)
+                save_coach_file(policy, out / "bc_coach.zip")
+                print(f"time limit of {options.max_minutes} min reached in epoch {epoch}; rerun to resume", flush=True)
+                break
             record(epoch, "train", {k: v / max(n, 1) for k, v in sums.items()})
             if len(val_idx):
                 record(epoch, "val", evaluate(policy, data, val_idx, options))
             save_coach_file(policy, out / "bc_coach.zip")
-            if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:
-                print(f"time limit of {options.max_minutes} min reached after epoch {epoch}")
-                break
-    print(f"BC done: {step} steps in {time.perf_counter() - t0:.0f} s -> {out / 'bc_coach.zip'}")
+            save_state(epoch + 1, 0, {}, 0)
+            last_save = time.perf_counter()
+    print(f"BC done: {step} steps in {wall():.0f} s -> {out / 'bc_coach.zip'}")
     return policy
 
 

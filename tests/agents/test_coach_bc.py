@@ -54,6 +54,57 @@ def test_shards_round_trip_through_the_memory_mapped_dataset(rng, tmp_path):
     np.testing.assert_array_equal(batch["bev"][1], demos[1].bev[2])
 
 
+def test_batches_cover_each_frame_once_in_a_seeded_order_and_skip_resumes_it(rng, tmp_path):
+    demos = synthetic_demos(rng, n_episodes=3, length=50)
+    for i, demo in enumerate(demos):
+        write_shard(demo, tmp_path / f"ep{i}")
+    data = DemoDataset.from_folder(tmp_path)
+    idx = np.setdiff1d(np.arange(len(data)), [7, 60, 61])  # held-out frames break the runs
+    key = lambda b: (b["measurements"][:, 0] * 1e4).round().astype(np.int64)  # noqa: E731  a frame's identity
+    everything = key(data.gather(np.arange(len(data))))
+
+    def run(seed, skip=0):
+        return [key(b) for b in data.batches(idx, 16, np.random.default_rng(seed), block=8, buffer_frames=40, skip=skip)]
+
+    full = run(3)
+    seen = np.concatenate(full)
+    assert all(len(b) == 16 for b in full) and len(full) == len(idx) // 16  # full batches, the ragged rest dropped
+    assert len(np.unique(seen)) == len(seen) and np.isin(seen, everything[idx]).all()  # each frame at most once
+    assert not np.isin(everything[[7, 60, 61]], seen).any()
+    assert [b.tolist() for b in run(3)] == [b.tolist() for b in full]  # a pure function of the seed
+    assert [b.tolist() for b in run(4)] != [b.tolist() for b in full]
+    assert [b.tolist() for b in run(3, skip=5)] == [b.tolist() for b in full[5:]]
+
+
+def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch):
+    import agents.coach.bc as bc
+
+    demos = synthetic_demos(rng, n_episodes=3, length=48)
+    for run in ("whole", "killed"):
+        for i, demo in enumerate(demos):
+            write_shard(demo, tmp_path / run / "data" / f"ep{i}")
+    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9)
+    whole = fit(FitOptions(out=str(tmp_path / "whole"), **opts), log_every=10**9)
+    real, calls = bc.bc_losses, []
+
+    def dies_at_the_fifth_update(policy, batch, **kw):
+        if policy.training:
+            calls.append(1)
+            if len(calls) == 5:  # in epoch 2 (3 batches per epoch), after the state of batch 4 was written
+                raise KeyboardInterrupt
+        return real(policy, batch, **kw)
+
+    monkeypatch.setattr(bc, "bc_losses", dies_at_the_fifth_update)
+    with pytest.raises(KeyboardInterrupt):
+        fit(FitOptions(out=str(tmp_path / "killed"), **opts), log_every=10**9)
+    monkeypatch.setattr(bc, "bc_losses", real)
+    resumed = fit(FitOptions(out=str(tmp_path / "killed"), **opts), log_every=10**9)
+    for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        assert th.equal(a, b), name
+    with pytest.raises(ValueError, match="other options"):
+        fit(FitOptions(out=str(tmp_path / "killed"), **{**opts, "learning_rate": 1e-3}), log_every=10**9)
+
+
 def test_bc_lowers_the_nll_and_the_mode_approaches_the_labels(rng, tmp_path):
     demos = synthetic_demos(rng)
     for i, demo in enumerate(demos):
