@@ -513,7 +513,8 @@ class CameraSensor:
     @staticmethod
     def haze(d):
         """Share of haze colour at distance d [m]: none before HAZE_START, complete at MAX_DISTANCE."""
-        t = np.clip((np.asarray(d, float) - HAZE_START) / (MAX_DISTANCE - HAZE_START), 0.0, 1.0)
+        t = (np.asarray(d, float) - HAZE_START) * (1.0 / (MAX_DISTANCE - HAZE_START))
+        t = np.minimum(np.maximum(t, 0.0), 1.0)  # np.clip's Python wrapper costs more than the math here
         return t * t * (3 - 2 * t)
 
     def pose(self, world):
@@ -833,10 +834,16 @@ class CameraSensor:
         win = np.zeros((ns * 4, 2), np.int64)  # [start, end) in the points per (box in the set, face)
         near = np.flatnonzero((kind == K_BUILDING) & (np.hypot(*(self._s_centre[si, :2] - c[:2]).T)
                                                      - self._s_radius[si] < WINDOW_MAX_M + CULL_REUSE_M))
-        for b in near.tolist():
+        # the camera in each near box's frame, against its half sizes: a face whose plane the camera stays behind
+        # (by more than CULL_REUSE_M) while the set is kept never shows, nor its windows
+        lxy = rec[near, R_LOC:R_LIM].reshape(-1, 2, 3) @ np.array([c[0], c[1], 1.0])
+        out_by = np.column_stack([lxy[:, 0] - rec[near, R_LIM], -lxy[:, 0] - rec[near, R_LIM],
+                                  lxy[:, 1] - rec[near, R_LIM + 1], -lxy[:, 1] - rec[near, R_LIM + 1]])
+        can_show = (out_by > -CULL_REUSE_M).tolist()
+        for b, shows in zip(near.tolist(), can_show):
             for f in range(4):
                 a, e = self._win_start[si[b] * 4 + f], self._win_start[si[b] * 4 + f + 1]
-                if e > a:
+                if e > a and shows[f]:
                     pts.append(self._win_pts[a:e].reshape(-1, 3))
                     win[b * 4 + f] = n_pts, n_pts + 4 * (e - a)
                     n_pts += 4 * (e - a)
