@@ -9,7 +9,6 @@ carry no coefficient: RC simply stays partial.
 """
 from __future__ import annotations
 
-import numpy as np
 
 PENALTY = {  # Leaderboard 1.0 coefficients
     "collisions_pedestrian": 0.50,
@@ -47,11 +46,11 @@ class LeaderboardStatistics:
     @property
     def route_completion(self) -> float:
         """[%] of the route distance completed."""
-        return 100.0 if self.completed else float(np.clip(100.0 * self.progress_m / self.route_length, 0, 100))
+        return 100.0 if self.completed else min(max(100.0 * self.progress_m / self.route_length, 0.0), 100.0)
 
     @property
     def off_lane_pct(self) -> float:
-        return float(np.clip(100.0 * self.off_lane_m / self.route_length, 0, 100))
+        return min(max(100.0 * float(self.off_lane_m) / self.route_length, 0.0), 100.0)
 
     @property
     def infraction_penalty(self) -> float:

@@ -124,8 +124,8 @@ class WeatherAugmentation:
         # rain: fog peaked at the horizon, streak layers, drop layers
         fog = spec.rain * (0.06 + 0.30 * np.exp(-np.abs(rows - self.horizon_v) / (0.22 * H)))
         fog_col = np.array(SKY_OVERCAST[1], np.float32) * (0.75 if spec.time_of_day == "sunset" else 0.95)
-        self.fog_keep = _u8_map(np.broadcast_to((1 - fog)[:, None, None] * 255, (H, W, 3)))  # img * keep / 255
-        self.fog_add = _u8_map(np.broadcast_to(fog[:, None, None] * fog_col, (H, W, 3)))  # + fog colour
+        self.fog_keep_f = (1 - fog).astype(np.float32)  # img * keep (folded into the lens-drop maps) + fog colour
+        self.fog_add = _u8_map(np.broadcast_to(fog[:, None, None] * fog_col, (H, W, 3)))
         self.soften = 0.5 * spec.rain  # a slight blur: (1 - soften) identity + soften box 3x3
         # wet ground per surface value (0..255): reflection weight (times Fresnel per row) and darkening
         resp = np.arange(256, dtype=np.float32) / 250.0
@@ -188,7 +188,7 @@ class WeatherAugmentation:
                     p0 = (int((xi + ox) * 16), int((yi + oy) * 16))
                     p1 = (int((xi + ox + self.wind * li) * 16), int((yi + oy + li) * 16))
                     cv2.line(layer, p0, p1, int(vi), 1, cv2.LINE_AA, 4)
-        return np.tile(layer, (2, 2)), speed
+        return np.ascontiguousarray(np.tile(layer[..., None], (2, 2, 3))), speed  # RGB: no per-frame conversion
 
     def _drop_layer(self, epoch):
         if epoch not in self._drops:
@@ -198,8 +198,11 @@ class WeatherAugmentation:
                 c = (int(rng.uniform(0, self.W)), int(rng.uniform(0, self.H)))
                 cv2.circle(a, c, int(rng.uniform(2.5, 8.0)), float(rng.uniform(0.6, 0.95)), -1, cv2.LINE_AA)
             a = cv2.GaussianBlur(a, (0, 0), 1.2)[..., None]
-            # a drop shows the scene blurred and a little brighter (it gathers light)
-            self._drops = {epoch: (_u8_map(np.repeat(a, 3, -1) * 255 * 1.08), _u8_map(np.repeat(1 - a, 3, -1) * 255))}
+            # a drop shows the scene blurred and a little brighter (it gathers light); the rain fog's keep factor
+            # (per row) is folded into both weights: out = (img (1 - a) + blurred a) keep + fog colour
+            keep = self.fog_keep_f[:, None, None]
+            self._drops = {epoch: (_u8_map(np.repeat(a, 3, -1) * 255 * 1.08 * keep),
+                                   _u8_map(np.repeat(1 - a, 3, -1) * 255 * keep))}
         return self._drops[epoch]
 
     # ----------------------------------------------------------------------- apply
@@ -244,20 +247,17 @@ class WeatherAugmentation:
             img[g:] = cv2.add(cv2.multiply(img[g:], kw, scale=1 / 255), cv2.multiply(refl, ww, scale=1 / 255))
         # rain: fog towards the horizon, a slight blur, drops on the lens, falling streaks
         if spec.rain > 0:
-            cv2.add(cv2.multiply(img, self.fog_keep, img, scale=1 / 255), self.fog_add, img)
             img = cv2.addWeighted(img, 1.0 - self.soften, cv2.blur(img, (3, 3)), self.soften, 0.0)
             a, a_inv = self._drop_layer(int(step) // DROP_EPOCH)
             small = cv2.resize(img, (W // 8, H // 8), interpolation=cv2.INTER_AREA)  # 8: area's fast path
             heavy = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
             img = cv2.add(cv2.multiply(img, a_inv, scale=1 / 255), cv2.multiply(heavy, a, scale=1 / 255))
-            streaks = None
+            cv2.add(img, self.fog_add, img)  # the fog's colour (its keep factor is in the drop maps)
             for layer, speed in self.layers:  # tiled 2 x 2: a shifted window is a view, no copy
                 P = layer.shape[0] // 2
                 oy = int(round(step * speed)) % P
                 ox = int(round(step * speed * self.wind)) % W
-                sl = layer[P - oy:P - oy + H, W - ox:2 * W - ox]
-                streaks = sl if streaks is None else cv2.add(streaks, sl)
-            img = cv2.add(img, cv2.cvtColor(streaks, cv2.COLOR_GRAY2RGB))
+                cv2.add(img, layer[P - oy:P - oy + H, W - ox:2 * W - ox], img)
         return img
 
 
