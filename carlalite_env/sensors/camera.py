@@ -886,7 +886,7 @@ class CameraSensor:
         hl, hw = F[:, 0], F[:, 1]
         key = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0))
         gmin = np.minimum.reduceat(key, gstart)  # groups far to near by their nearest box
-        gk = np.repeat(gmin, np.diff(np.append(gstart, M)))
+        gk = gmin[gid]
         vis = np.empty((M, 5), bool)
         np.greater(lx, hl, out=vis[:, 0])
         np.less(lx, -hl, out=vis[:, 1])
@@ -937,7 +937,9 @@ class CameraSensor:
         """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
         uv = pc[..., :2] * (self.f * (1 << SHIFT) / np.maximum(pc[..., 2], NEAR))[..., None]
         uv += self._px_offset
-        return np.minimum(np.maximum(uv, -1e7, out=uv), 1e7, out=uv).astype(np.int32)
+        # no clamp needed for int32: |uv| <= f 2^SHIFT |x| / NEAR, ~1e4 x [m], far inside 2^31 for a town's extent;
+        # points nearer than NEAR get nonsense coordinates here and are drawn only through _fill_clipped
+        return uv.astype(np.int32)
 
     def _face_details(self, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns):
         """Windows of buildings and rear lights of vehicles, drawn right after their face: {face: [(fn, args)]}."""
