@@ -47,6 +47,7 @@ from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
+BRAKE_LABEL = -0.3  # a label acc below this is a braking frame (brake_weight): ~5 % of the autopilot's frames
 SHARD_ARRAYS = ("bev", "measurements", "actions", "returns")
 
 
@@ -292,6 +293,7 @@ class FitOptions:
     batch_size: int = 256  # minibatch
     learning_rate: float = 3e-4  # Adam
     mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
+    brake_weight: float = 1.0  # actor loss weight of braking frames (label acc < -0.3, ~5 % of the demos; a cloned coach brakes too softly) against 1 for the rest
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
     max_grad_norm: float = 0.5  # gradient clipping
@@ -304,9 +306,11 @@ class FitOptions:
     resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
 
 
-def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float
-              ) -> Tuple[th.Tensor, Dict[str, float]]:
-    """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features."""
+def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
+              brake_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
+    """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features.
+    brake_weight: the actor terms of frames whose label brakes (acc < BRAKE_LABEL) count this many times (the
+    weights normalised to mean 1 in the batch); the reported nll / mode_mse stay unweighted means."""
     obs, _ = policy.obs_to_tensor({BEV_KEY: batch["bev"], MEASUREMENTS_KEY: batch["measurements"]})
     target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP), dtype=th.float32)
     features = policy.extract_features(obs)
@@ -314,9 +318,15 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
         features = features[0]
     latent_pi = policy.mlp_extractor.forward_actor(features)
     dist = policy._get_action_dist_from_latent(latent_pi)
-    nll = -dist.log_prob(target).mean()
-    mode_mse = ((dist.mode() - target) ** 2).sum(dim=1).mean()
-    loss = nll + mode_coef * mode_mse
+    nll_i = -dist.log_prob(target)
+    mse_i = ((dist.mode() - target) ** 2).sum(dim=1)
+    nll, mode_mse = nll_i.mean(), mse_i.mean()
+    if brake_weight != 1.0:
+        w = th.where(target[:, 0] < BRAKE_LABEL, float(brake_weight), 1.0)
+        w = w / w.mean()
+        loss = (w * nll_i).mean() + mode_coef * (w * mse_i).mean()
+    else:
+        loss = nll + mode_coef * mode_mse
     terms = {"nll": nll.item(), "mode_mse": mode_mse.item()}
     if value_coef > 0:
         values = policy.value_net(policy.mlp_extractor.forward_critic(features.detach())).flatten()
@@ -433,7 +443,8 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
             # the epoch's batch order is a pure function of (seed, epoch): a resumed epoch skips what was done
             for batch in data.batches(train_idx, options.batch_size, np.random.default_rng([options.seed, epoch]),
                                       skip=first):
-                loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef)
+                loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
+                                        brake_weight=options.brake_weight)
                 optimizer.zero_grad()
                 loss.backward()
                 # Clipped apart: the return regression's large gradients must not shrink the actor's step.

@@ -212,3 +212,24 @@ def test_fit_continues_from_a_coach_file(rng, tmp_path):
         sums = [bc_losses(start, b, mode_coef=1.0, value_coef=0.5)[1]["nll"]
                 for b in data.batches(idx, 32, np.random.default_rng(0))]
     assert float(dict(zip(header, first))["nll"]) == pytest.approx(np.mean(sums), abs=1e-4)  # starts where the file is
+
+
+def test_brake_weight_counts_braking_frames_more_and_keeps_the_reported_terms(rng):
+    from agents.coach.bc import BRAKE_LABEL, bc_losses
+
+    demo = synthetic_demos(rng, n_episodes=1, length=40, size=96)[0]
+    batch = {"bev": demo.bev, "measurements": demo.measurements, "actions": demo.actions.copy(), "returns": demo.returns}
+    batch["actions"][:10, 0] = -0.8  # a quarter of the frames brake
+    policy = new_bc_policy(_fake_space(), seed=0)
+    policy.set_training_mode(False)
+    with th.no_grad():
+        plain, t1 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
+        heavy, t3 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=3.0)
+        obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
+        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
+        target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP))
+        per = -dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)
+    w = np.where(batch["actions"][:, 0] < BRAKE_LABEL, 3.0, 1.0)
+    assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
+    assert plain.item() == pytest.approx(per.mean().item(), rel=1e-5)
+    assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per.numpy()) / len(w)), rel=1e-5)
