@@ -47,7 +47,9 @@ from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
-BRAKE_LABEL = -0.3  # a label acc below this is a braking frame (brake_weight): ~5 % of the autopilot's frames
+BRAKE_LABEL = -0.3  # a label acc below this brakes (FitOptions.brake_weight)
+START_LABEL = 0.1  # a label acc above this drives off (FitOptions.start_weight)
+STOPPED_MPS = 0.5  # [m/s] slower than this counts as standing
 SHARD_ARRAYS = ("bev", "measurements", "actions", "returns")
 
 
@@ -293,7 +295,8 @@ class FitOptions:
     batch_size: int = 256  # minibatch
     learning_rate: float = 3e-4  # Adam
     mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
-    brake_weight: float = 1.0  # actor loss weight of braking frames (label acc < -0.3, ~5 % of the demos; a cloned coach brakes too softly) against 1 for the rest
+    brake_weight: float = 1.0  # actor loss weight of moving frames whose label brakes (acc < -0.3; ~5 % of the demos, a cloned coach brakes too softly), 1 for the rest
+    start_weight: float = 1.0  # actor loss weight of standing frames whose label drives off (acc > 0.1; ~1 per start against ~80 that wait, so a cloned coach stays stopped)
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
     max_grad_norm: float = 0.5  # gradient clipping
@@ -307,10 +310,15 @@ class FitOptions:
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
-              brake_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
+              brake_weight: float = 1.0, start_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
     """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features.
-    brake_weight: the actor terms of frames whose label brakes (acc < BRAKE_LABEL) count this many times (the
-    weights normalised to mean 1 in the batch); the reported nll / mode_mse stay unweighted means."""
+
+    The rare frames that decide safety and progress can count more in the actor terms (weights normalised to
+    mean 1 in the batch; the reported nll / mode_mse stay unweighted means): brake_weight for a moving car whose
+    label brakes (speed >= STOPPED_MPS, acc < BRAKE_LABEL: ~5 % of the autopilot's frames, which a cloned coach
+    brakes for too softly), start_weight for a standing car whose label drives off (speed < STOPPED_MPS,
+    acc > START_LABEL: about one frame per start against ~80 standing frames that brake, so a cloned coach
+    learns to stay stopped)."""
     obs, _ = policy.obs_to_tensor({BEV_KEY: batch["bev"], MEASUREMENTS_KEY: batch["measurements"]})
     target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP), dtype=th.float32)
     features = policy.extract_features(obs)
@@ -321,8 +329,11 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
     nll_i = -dist.log_prob(target)
     mse_i = ((dist.mode() - target) ** 2).sum(dim=1)
     nll, mode_mse = nll_i.mean(), mse_i.mean()
-    if brake_weight != 1.0:
-        w = th.where(target[:, 0] < BRAKE_LABEL, float(brake_weight), 1.0)
+    if brake_weight != 1.0 or start_weight != 1.0:
+        speed = th.as_tensor(batch["measurements"][:, 0], dtype=th.float32)
+        w = th.ones(len(target))
+        w = th.where((speed >= STOPPED_MPS) & (target[:, 0] < BRAKE_LABEL), float(brake_weight), w)
+        w = th.where((speed < STOPPED_MPS) & (target[:, 0] > START_LABEL), float(start_weight), w)
         w = w / w.mean()
         loss = (w * nll_i).mean() + mode_coef * (w * mse_i).mean()
     else:
@@ -444,7 +455,7 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
             for batch in data.batches(train_idx, options.batch_size, np.random.default_rng([options.seed, epoch]),
                                       skip=first):
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
-                                        brake_weight=options.brake_weight)
+                                        brake_weight=options.brake_weight, start_weight=options.start_weight)
                 optimizer.zero_grad()
                 loss.backward()
                 # Clipped apart: the return regression's large gradients must not shrink the actor's step.

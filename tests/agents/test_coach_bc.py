@@ -214,22 +214,26 @@ def test_fit_continues_from_a_coach_file(rng, tmp_path):
     assert float(dict(zip(header, first))["nll"]) == pytest.approx(np.mean(sums), abs=1e-4)  # starts where the file is
 
 
-def test_brake_weight_counts_braking_frames_more_and_keeps_the_reported_terms(rng):
-    from agents.coach.bc import BRAKE_LABEL, bc_losses
+def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_terms(rng):
+    from agents.coach.bc import bc_losses
 
     demo = synthetic_demos(rng, n_episodes=1, length=40, size=96)[0]
-    batch = {"bev": demo.bev, "measurements": demo.measurements, "actions": demo.actions.copy(), "returns": demo.returns}
-    batch["actions"][:10, 0] = -0.8  # a quarter of the frames brake
+    batch = {"bev": demo.bev, "measurements": demo.measurements.copy(), "actions": demo.actions.copy(), "returns": demo.returns}
+    batch["actions"][:10, 0] = -0.8  # a quarter of the frames brake, moving
+    batch["measurements"][:10, 0] = 5.0
+    batch["actions"][10:14, 0], batch["measurements"][10:14, 0] = 0.6, 0.0  # four drive off from standing
+    batch["actions"][14:20, 0], batch["measurements"][14:20, 0] = -0.8, 0.0  # six wait (weight 1)
+    batch["measurements"][20:, 0], batch["actions"][20:, 0] = 3.0, 0.05
     policy = new_bc_policy(_fake_space(), seed=0)
     policy.set_training_mode(False)
     with th.no_grad():
         plain, t1 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
-        heavy, t3 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=3.0)
+        heavy, t3 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=3.0, start_weight=5.0)
         obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
         dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
         target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP))
         per = -dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)
-    w = np.where(batch["actions"][:, 0] < BRAKE_LABEL, 3.0, 1.0)
+    w = np.r_[np.full(10, 3.0), np.full(4, 5.0), np.ones(26)]
     assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
     assert plain.item() == pytest.approx(per.mean().item(), rel=1e-5)
     assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per.numpy()) / len(w)), rel=1e-5)
