@@ -137,9 +137,15 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
 
 
 def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], commands: Sequence[str], shipped: str,
-               earlier_fits: Sequence[Path] = ()) -> dict:
-    """What made the shipped coach, read from the run folders: commands, options, data, steps and wall times."""
+               earlier_fits: Sequence[Path] = (), fit_stdouts: Sequence[Optional[Path]] = (),
+               previous: Optional[Path] = None) -> dict:
+    """What made the shipped coach, read from the run folders: commands, options, data, steps and wall times.
+
+    fit_stdouts: each fit's printed log, in the order of earlier_fits then bc_run (None where there is none): its
+    line "BC on N train frames, M val frames (K shards)" records what the fit read. previous: an earlier
+    provenance JSON whose fits came first (their logs may be overwritten since)."""
     import hashlib
+    import re
 
     def load(path: Path):
         return json.loads(path.read_text()) if path.is_file() else None
@@ -162,11 +168,20 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
     data = bc_run / "data"
     frames = sum(int(np.load(s / "actions.npy", mmap_mode="r").shape[0]) for s in data.iterdir()
                  if s.is_dir() and not s.name.endswith(".tmp")) if data.is_dir() else None
+    fits = [fit_summary(f) for f in [*earlier_fits, bc_run]]
+    for fit, out in zip(fits, fit_stdouts):
+        m = re.search(r"BC on (\d+) train frames, (\d+) val frames \((\d+) shards\)", out.read_text()) if out else None
+        if m:
+            fit["data"] = {"train_frames": int(m.group(1)), "val_frames": int(m.group(2)), "shards": int(m.group(3)),
+                           "source": str(out)}
+    if previous is not None:
+        before = json.loads(Path(previous).read_text()).get("behaviour_cloning", [])
+        fits = [*(before if isinstance(before, list) else [before]), *fits]
     info = {
         "file": str(coach_file), "bytes": coach_file.stat().st_size,
         "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),
         "demonstrations": {"passes": passes, "frames": frames},
-        "behaviour_cloning": [fit_summary(f) for f in [*earlier_fits, bc_run]],  # in order; the last made the file
+        "behaviour_cloning": fits,  # in order; the last made the file
     }
     if ppo_run is not None and (ppo_run / "options.json").is_file():
         scalars = read_scalars(ppo_run / "tensorboard", ["time/overall_steps_per_s", "rollout/ep_rew_mean"])
@@ -202,11 +217,14 @@ def main(argv: Optional[Sequence[str]] = None):
     p.add_argument("--commands", nargs="+", required=True, help="the commands that made it, in order")
     p.add_argument("--out", default="agents/coach/checkpoints/coach_provenance.json")
     p.add_argument("--earlier-fits", nargs="*", default=[], help="folders with the bc_log.csv / fit_options.json of earlier rounds")
+    p.add_argument("--fit-stdouts", nargs="*", default=[], help="each fit's printed log (earlier fits, then --bc-run), for the data it read")
+    p.add_argument("--previous", default=None, help="an earlier provenance JSON whose fits came first")
     args = parser.parse_args(argv)
     if args.command == "provenance":
         info = provenance(coach_file=Path(args.coach_file), bc_run=Path(args.bc_run),
                           ppo_run=args.ppo_run and Path(args.ppo_run), commands=args.commands, shipped=args.shipped,
-                          earlier_fits=[Path(f) for f in args.earlier_fits])
+                          earlier_fits=[Path(f) for f in args.earlier_fits],
+                          fit_stdouts=[Path(f) for f in args.fit_stdouts], previous=args.previous and Path(args.previous))
         Path(args.out).write_text(json.dumps(info, indent=1) + "\n")
         print(json.dumps(info, indent=1))
         return

@@ -237,3 +237,19 @@ def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_t
     assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
     assert plain.item() == pytest.approx(per.mean().item(), rel=1e-5)
     assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per.numpy()) / len(w)), rel=1e-5)
+
+
+def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tmp_path):
+    from agents.coach.report import provenance
+
+    run = tmp_path / "run"
+    write_shard(synthetic_demos(rng, n_episodes=1, length=8)[0], run / "data" / "ep0")
+    fit(FitOptions(out=str(run), epochs=1, batch_size=4, val_fraction=0.0, threads=1), log_every=10**9)
+    (tmp_path / "fit.log").write_text("...\nBC on 8 train frames, 0 val frames (1 shards)\n...")
+    (tmp_path / "old.json").write_text(json.dumps({"behaviour_cloning": {"gradient_steps": 705}}))
+    coach_file = run / "bc_coach.zip"
+    info = provenance(coach_file=coach_file, bc_run=run, ppo_run=None, commands=["c"], shipped="s",
+                      fit_stdouts=[tmp_path / "fit.log"], previous=tmp_path / "old.json")
+    first, last = info["behaviour_cloning"]
+    assert first == {"gradient_steps": 705} and last["gradient_steps"] == 2 and info["demonstrations"]["frames"] == 8
+    assert last["data"]["train_frames"] == 8 and last["data"]["shards"] == 1
