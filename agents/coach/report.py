@@ -105,12 +105,12 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
             ax.plot([offset + x["step"] for x in progress], [x["nll"] + x["mode_mse"] for x in progress], "-", color="C0",
                     alpha=0.6, label="actor loss, train (running mean in the epoch)" if i == 0 else None)
         if i:
-            ax.axvline(offset, color="grey", ls=":", label=f"fit {i + 1} starts (more data)" if i == 1 else None)
+            ax.axvline(offset, color="grey", ls=":", label="the next fit starts from the last one's weights" if i == 1 else None)
         offset += int(max(x["step"] for x in rows))
     ax.set_xlabel("BC gradient steps (batch 256)")
     ax.set_ylabel("Beta NLL + mode MSE")
     ax.set_title("behaviour cloning from the autopilot")
-    ax.legend()
+    ax.legend(loc="lower left", fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[1]
     scalars = read_scalars(ppo_tensorboard, ["rollout/ep_rew_mean", "rollout/route_completion"]) if ppo_tensorboard else {}
