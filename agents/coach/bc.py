@@ -276,6 +276,21 @@ class DemoDataset:
                     yield {n: v[rows] for n, v in data.items()}
                 n_batch += 1
 
+    def standing_mask(self, keep: int) -> np.ndarray:
+        """(N,) bool over all frames: False in the middle of a run of standing frames (speed < STOPPED_MPS) more
+        than 2 keep long, True elsewhere. A long wait at a light is hundreds of frames that all say "brake"; its
+        first and last frames (stopping, driving off) are the ones that decide."""
+        out = []
+        for a in self.arrays:
+            still = np.asarray(a["measurements"][:, 0]) < STOPPED_MPS
+            m = np.ones(len(still), bool)
+            edges = np.flatnonzero(np.diff(np.r_[0, still.astype(np.int8), 0]))
+            for r0, r1 in zip(edges[::2].tolist(), edges[1::2].tolist()):
+                if r1 - r0 > 2 * keep:
+                    m[r0 + keep:r1 - keep] = False
+            out.append(m)
+        return np.concatenate(out)
+
     def observation_space(self) -> spaces.Dict:
         a = self.arrays[0]
         return spaces.Dict({
@@ -296,6 +311,7 @@ class FitOptions:
     learning_rate: float = 3e-4  # Adam
     mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
     brake_weight: float = 1.0  # actor loss weight of moving frames whose label brakes (acc < -0.3; ~5 % of the demos, a cloned coach brakes too softly), 1 for the rest
+    standing_keep: int = 0  # keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all
     start_weight: float = 1.0  # actor loss weight of standing frames whose label drives off (acc > 0.1; ~1 per start against ~80 that wait, so a cloned coach stays stopped)
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
@@ -385,6 +401,11 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
     val_shards = rng.choice(n_shards, n_val, replace=False) if n_val else np.array([], int)
     is_val = np.isin(data.shard_of, val_shards)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    if options.standing_keep:
+        before = len(train_idx)
+        train_idx = train_idx[data.standing_mask(options.standing_keep)[train_idx]]
+        print(f"standing_keep={options.standing_keep}: {before - len(train_idx)} of {before} train frames dropped "
+              f"(the middles of standing runs)", flush=True)
     if policy is None and options.init_from:
         from agents.coach.coach_file import load_coach_file
 

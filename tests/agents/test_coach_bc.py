@@ -253,3 +253,14 @@ def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tm
     first, last = info["behaviour_cloning"]
     assert first == {"gradient_steps": 705} and last["gradient_steps"] == 2 and info["demonstrations"]["frames"] == 8
     assert last["data"]["train_frames"] == 8 and last["data"]["shards"] == 1
+
+
+def test_standing_mask_keeps_the_ends_of_each_standing_run(rng, tmp_path):
+    demo = synthetic_demos(rng, n_episodes=1, length=20)[0]
+    speed = np.r_[np.full(3, 5.0), np.zeros(10), np.full(2, 4.0), np.zeros(3), np.full(2, 6.0)].astype(np.float32)
+    demo.measurements[:, 0] = speed
+    write_shard(demo, tmp_path / "ep0")
+    mask = DemoDataset.from_folder(tmp_path).standing_mask(2)
+    expected = np.ones(20, bool)
+    expected[5:11] = False  # the standing run 3..12 keeps 3, 4 and 11, 12; the 3-frame run stays whole
+    np.testing.assert_array_equal(mask, expected)
