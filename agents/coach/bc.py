@@ -433,8 +433,8 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                              f"rerun with the same options, or --resume 0 to start over")
         policy.load_state_dict(st["policy"])
         optimizer.load_state_dict(st["optimizer"])
-        start_epoch, skip, step, wall_before = st["epoch"], st["batch_in_epoch"], st["step"], st["wall_s"]
-        sums0 = (dict(st["sums"]), st["n"])
+        start_epoch, skip, step, wall_before = st["epoch"], st["n"], st["step"], st["wall_s"]
+        sums0 = (dict(st["sums"]), st["n"])  # n: batches done in start_epoch
         print(f"resuming from {state_path}: epoch {start_epoch}, batch {skip}, step {step}", flush=True)
     _write_json(out / "fit_options.json", dataclasses.asdict(options))
     log_path = out / "bc_log.csv"
@@ -443,11 +443,13 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
     wall = lambda: wall_before + time.perf_counter() - t0  # noqa: E731  wall time of the whole fit, resumes included
     resumed = step > 0
 
-    def save_state(epoch, batch_in_epoch, sums, n):
+    def checkpoint(epoch, sums, n):
+        """The resumable state (n batches of epoch done, their running sums) and the coach file, both atomic."""
         tmp = state_path.with_name(state_path.name + ".tmp")
         th.save(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), epoch=epoch,
-                     batch_in_epoch=batch_in_epoch, step=step, wall_s=wall(), sums=sums, n=n, options=same), tmp)
+                     step=step, wall_s=wall(), sums=sums, n=n, options=same), tmp)
         os.replace(tmp, state_path)
+        save_coach_file(policy, out / "bc_coach.zip")
 
     with open(log_path, "a" if resumed else "w", newline="") as f:
         log = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
@@ -491,22 +493,19 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                     print(f"epoch {epoch} step {step} " + " ".join(f"{k}={v / n:.4f}" for k, v in sums.items())
                           + f" ({wall():.0f} s)", flush=True)
                 if options.checkpoint_minutes and time.perf_counter() - last_save > 60 * options.checkpoint_minutes:
-                    save_state(epoch, n, sums, n)
-                    save_coach_file(policy, out / "bc_coach.zip")
+                    checkpoint(epoch, sums, n)
                     last_save = time.perf_counter()
                 if options.max_minutes and time.perf_counter() - t0 > 60 * options.max_minutes:
                     stopped = True
                     break
             if stopped:  # mid-epoch: keep the place, so a rerun finishes this epoch
-                save_state(epoch, n, sums, n)
-                save_coach_file(policy, out / "bc_coach.zip")
+                checkpoint(epoch, sums, n)
                 print(f"time limit of {options.max_minutes} min reached in epoch {epoch}; rerun to resume", flush=True)
                 break
             record(epoch, "train", {k: v / max(n, 1) for k, v in sums.items()})
             if len(val_idx):
                 record(epoch, "val", evaluate(policy, data, val_idx, options))
-            save_coach_file(policy, out / "bc_coach.zip")
-            save_state(epoch + 1, 0, {}, 0)
+            checkpoint(epoch + 1, {}, 0)
             last_save = time.perf_counter()
     print(f"BC done: {step} steps in {wall():.0f} s -> {out / 'bc_coach.zip'}")
     return policy
