@@ -35,7 +35,7 @@ from ..render import MapCanvas
 from ..world.geometry import DS, offset
 from ..world.town import CROSSWALK_DEPTH, Town
 from ..world.traffic import VEHICLE_COLORS
-from .weather import SKY_NOON, WeatherAugmentation
+from .weather import SKY_NOON, WeatherAugmentation, rgba_grade
 
 GROUND_PPM = 6.0  # [px/m] ground texture (a 3.5 m lane is 21 texels; markings 1 texel)
 MIP_FACTOR = 4  # the far band samples a texture this many times coarser
@@ -190,9 +190,7 @@ def graded_ground_texture(town: Town, grade: tuple):
     offset, as WeatherAugmentation.grade), the surface channel kept. Kept for a few (town, grade) pairs: grading
     a town costs 10-50 ms, once per episode otherwise."""
     tex, coarse, _ = ground_texture(town)
-    m = np.zeros((4, 5), np.float32)
-    g = np.array(grade, np.float32).reshape(3, 4)
-    m[:3, :3], m[:3, 4], m[3, 3] = g[:, :3], g[:, 3], 1.0
+    m = rgba_grade(grade)
     return cv2.transform(tex, m), cv2.transform(coarse, m)
 
 

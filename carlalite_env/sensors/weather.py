@@ -68,6 +68,15 @@ def _u8_map(x):
     return np.ascontiguousarray(np.clip(np.round(x), 0, 255)).astype(np.uint8)
 
 
+def rgba_grade(grade) -> np.ndarray:
+    """A 3 x 4 colour grade (per channel: gains, offset) as cv2.transform's 4 x 5 matrix for RGBA images, the
+    fourth channel kept."""
+    g = np.asarray(grade, np.float32).reshape(3, 4)
+    m = np.zeros((4, 5), np.float32)
+    m[:3, :3], m[:3, 4], m[3, 3] = g[:, :3], g[:, 3], 1.0
+    return m
+
+
 def _gradient(top, horizon, rows):
     t = np.linspace(0, 1, max(rows, 1), dtype=np.float32)[:, None, None]
     return np.asarray(top, np.float32) * (1 - t) + np.asarray(horizon, np.float32) * t
@@ -155,11 +164,7 @@ class WeatherAugmentation:
         """The colour grade of a uint8 image (..., 3) or (..., 4) (a fourth channel is kept)."""
         if self.grade_identity:
             return img.copy()
-        if img.shape[-1] == 3:
-            return cv2.transform(img, self.grade)
-        m = np.zeros((4, 5), np.float32)
-        m[:3, :3], m[:3, 4], m[3, 3] = self.grade[:, :3], self.grade[:, 3], 1.0
-        return cv2.transform(img, m)
+        return cv2.transform(img, self.grade if img.shape[-1] == 3 else rgba_grade(self.grade))
 
     def sky(self, top: np.ndarray) -> np.ndarray:
         """This weather's sky from graded clean sky rows (ground_row, w, 3) uint8 of any width w: the gradient
