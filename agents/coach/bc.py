@@ -276,18 +276,25 @@ class DemoDataset:
                     yield {n: v[rows] for n, v in data.items()}
                 n_batch += 1
 
-    def standing_mask(self, keep: int) -> np.ndarray:
+    def standing_mask(self, keep: int, go_keep: int = 0) -> np.ndarray:
         """(N,) bool over all frames: False in the middle of a run of standing frames (speed < STOPPED_MPS) more
         than 2 keep long, True elsewhere. A long wait at a light is hundreds of frames that all say "brake"; its
-        first and last frames (stopping, driving off) are the ones that decide."""
+        first and last frames (stopping, driving off) are the ones that decide. go_keep: of the middle frames whose
+        label drives off (acc > START_LABEL: a learner stuck where the expert would go, DAgger's lesson), up to
+        go_keep per run stay, evenly spaced."""
         out = []
         for a in self.arrays:
             still = np.asarray(a["measurements"][:, 0]) < STOPPED_MPS
+            go = np.asarray(a["actions"][:, 0]) > START_LABEL if go_keep else None
             m = np.ones(len(still), bool)
             edges = np.flatnonzero(np.diff(np.r_[0, still.astype(np.int8), 0]))
             for r0, r1 in zip(edges[::2].tolist(), edges[1::2].tolist()):
                 if r1 - r0 > 2 * keep:
                     m[r0 + keep:r1 - keep] = False
+                    if go_keep:
+                        mid = r0 + keep + np.flatnonzero(go[r0 + keep:r1 - keep])
+                        if len(mid):
+                            m[mid[np.unique(np.linspace(0, len(mid) - 1, min(go_keep, len(mid))).round().astype(int))]] = True
             out.append(m)
         return np.concatenate(out)
 
@@ -312,6 +319,7 @@ class FitOptions:
     mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
     brake_weight: float = 1.0  # actor loss weight of moving frames whose label brakes (acc < -0.3; ~5 % of the demos, a cloned coach brakes too softly), 1 for the rest
     standing_keep: int = 0  # keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all
+    standing_go_keep: int = 0  # with standing_keep: also keep up to N (evenly spaced) of a run's middle frames whose label drives off (a stuck learner in DAgger data)
     start_weight: float = 1.0  # actor loss weight of standing frames whose label drives off (acc > 0.1; ~1 per start against ~80 that wait, so a cloned coach stays stopped)
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
@@ -403,7 +411,7 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     if options.standing_keep:
         before = len(train_idx)
-        train_idx = train_idx[data.standing_mask(options.standing_keep)[train_idx]]
+        train_idx = train_idx[data.standing_mask(options.standing_keep, options.standing_go_keep)[train_idx]]
         print(f"standing_keep={options.standing_keep}: {before - len(train_idx)} of {before} train frames dropped "
               f"(the middles of standing runs)", flush=True)
     if policy is None and options.init_from:
@@ -529,7 +537,7 @@ def _add_options(parser: argparse.ArgumentParser, cls) -> None:
     for field in dataclasses.fields(cls):
         kind = {"int": int, "float": float, "str": str}[field.type]
         parser.add_argument("--" + field.name.replace("_", "-"), type=kind, default=field.default,
-                            help=f"{docs.get(field.name, '')} (default: {field.default})")
+                            help=docs.get(field.name, "").replace("%", "%%") + " (default: %(default)s)")  # argparse %-formats help
 
 
 def main(argv: Optional[Sequence[str]] = None):

@@ -1,4 +1,5 @@
 """Tests of the coach's behaviour-cloning warm start, PPO's --init-from and the shipped coach file."""
+import dataclasses
 import json
 import zipfile
 
@@ -7,6 +8,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
+from agents.coach import bc
 from agents.coach import DEFAULT_COACH_PATH, Coach, CoachPolicy, load_coach
 from agents.coach.bc import LABEL_CLIP, DemoDataset, Demonstration, FitOptions, discounted_returns, fit, new_bc_policy, write_shard
 from agents.coach.report import comparison_table
@@ -259,8 +261,23 @@ def test_standing_mask_keeps_the_ends_of_each_standing_run(rng, tmp_path):
     demo = synthetic_demos(rng, n_episodes=1, length=20)[0]
     speed = np.r_[np.full(3, 5.0), np.zeros(10), np.full(2, 4.0), np.zeros(3), np.full(2, 6.0)].astype(np.float32)
     demo.measurements[:, 0] = speed
+    demo.actions[:, 0] = -0.8  # every standing frame brakes
+    demo.actions[6:9, 0] = 0.7  # but three in the middle of the long run would drive off (a stuck learner)
     write_shard(demo, tmp_path / "ep0")
-    mask = DemoDataset.from_folder(tmp_path).standing_mask(2)
+    data = DemoDataset.from_folder(tmp_path)
     expected = np.ones(20, bool)
     expected[5:11] = False  # the standing run 3..12 keeps 3, 4 and 11, 12; the 3-frame run stays whole
-    np.testing.assert_array_equal(mask, expected)
+    np.testing.assert_array_equal(data.standing_mask(2), expected)
+    expected[[6, 8]] = True  # go_keep=2: two of the three drive-off frames, the first and the last
+    np.testing.assert_array_equal(data.standing_mask(2, go_keep=2), expected)
+    expected[7] = True
+    np.testing.assert_array_equal(data.standing_mask(2, go_keep=10), expected)
+
+
+def test_cli_help_lists_every_fit_option(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bc.main(["fit", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for field in dataclasses.fields(FitOptions):
+        assert "--" + field.name.replace("_", "-") in text
