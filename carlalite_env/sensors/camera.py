@@ -626,8 +626,8 @@ class CameraSensor:
         return look
 
     def _sky(self, yaw):
-        """Sky rows (0..ground_row) from the panorama at this heading (whole panorama columns: the slice is
-        reused while the heading stays within a column, as it does on straight roads)."""
+        """The sky panorama (ground_row, pan_w) of RGBA pixels as uint32 and the panorama column of each image
+        column at this heading (whole columns; wrap them modulo pan_w)."""
         cache = self._look["sky"]
         if "pan" not in cache:
             hr = self.ground_row
@@ -644,13 +644,13 @@ class CameraSensor:
             wt = self._look["weather"]
             if wt is not None and not wt.identity:  # the weather's light and sky, as it would grade the frame
                 pan = wt.sky(wt.grade_image(pan))
-            cache["pan"] = np.dstack([pan, np.full(pan.shape[:2], LABEL_SKY, np.uint8)])
+            # RGBA pixels as one uint32 each: a column gather moves 4-byte items (~10x faster than 4 uint8 planes)
+            cache["pan"] = np.dstack([pan, np.full(pan.shape[:2], LABEL_SKY, np.uint8)]).view(np.uint32)[..., 0]
             cache["cols"] = np.round(self.col_angle * self.f).astype(np.int64)
         k = int(round(yaw * self.f))
         if cache.get("key") != k:
-            cols = (k - cache["cols"]) % self.pan_w
-            cache["key"], cache["rows"] = k, cache["pan"][:, cols]
-        return cache["rows"]
+            cache["key"], cache["ncols"] = k, k - cache["cols"]
+        return cache["pan"], cache["ncols"]
 
     def _ground(self, out, R, c):
         """Warp the ground texture into rows ground_row..H of out (three distance bands), then haze it by row; the
@@ -781,7 +781,8 @@ class CameraSensor:
         self._cam_xy, self._cam_fwd = c[:2], np.array([np.cos(yaw), np.sin(yaw)])
         out = np.empty((self.height, self.width, 4), np.uint8)
         if self.ground_row > 0:
-            out[:self.ground_row] = self._sky(yaw)
+            pan, cols = self._sky(yaw)
+            np.take(pan, cols, axis=1, out=out.view(np.uint32)[:self.ground_row, :, 0], mode="wrap")
         self._ground(out, R, c)
         self._draw_objects(out, world, R, c, yaw)
         return out
