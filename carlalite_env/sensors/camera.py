@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 
 import cv2
 import numpy as np
@@ -517,15 +518,13 @@ class CameraSensor:
 
     def pose(self, world):
         """Camera centre (3,) in the world and rotation R (3, 3) world -> camera (rows: right, down, forward)."""
-        x, y = world.ego.position
+        x, y = world.ego.position.tolist()
         h = float(world.ego.heading)
-        ch, sh = np.cos(h), np.sin(h)
-        cp, sp = np.cos(self.pitch), np.sin(self.pitch)
+        ch, sh = math.cos(h), math.sin(h)  # scalars: math, not numpy (a fifth of the time)
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
         c = np.array([x + self.mount_x * ch, y + self.mount_x * sh, self.mount_z])
-        right = np.array([sh, -ch, 0.0])
-        fwd = np.array([ch * cp, sh * cp, sp])
-        up = np.array([-ch * sp, -sh * sp, cp])
-        return c, np.stack([right, -up, fwd])
+        # rows: right (sh, -ch, 0), down (-up), forward (ch cp, sh cp, sp); up = (-ch sp, -sh sp, cp)
+        return c, np.array([[sh, -ch, 0.0], [ch * sp, sh * sp, -cp], [ch * cp, sh * cp, sp]])
 
     def project(self, points_world, world):
         """Pixel coordinates (N, 2) (u right, v down; continuous) and depth (N,) [m along the optical axis]."""
@@ -846,11 +845,18 @@ class CameraSensor:
                     pts.append(self._win_pts[a:e].reshape(-1, 3))
                     win[b * 4 + f] = n_pts, n_pts + 4 * (e - a)
                     n_pts += 4 * (e - a)
+        if lamps:  # lamp points are one run in pts: [first lamp's start, last lamp's end)
+            la0 = lamps[0][2]
+            lamp_arrays = (la0, np.array([lp[2] - la0 for lp in lamps]), np.array([lp[4] for lp in lamps]),
+                           np.array([lp[5] for lp in lamps]))
+            lamp_pts = range(la0, lamps[-1][3])
+        else:
+            lamp_arrays, lamp_pts = None, range(0)
         F = np.column_stack([rec[:, R_LIM:R_LIM + 3], rec[:, R_SHADE:R_LOC], look["s_fcol"][si]])
         self._static_set = v = dict(
             look=look, crown_col=crown_col, c=c.copy(), yaw=yaw, si=si, ns=ns, pts=np.concatenate(pts), F=F, loc=rec[:, R_LOC:R_LIM].reshape(-1, 3),
             kind=kind, gid=gid, gstart=np.flatnonzero(first), n_groups=int(first.sum()), cb=8 * np.arange(ns),
-            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, win=win, glass=look["s_glass"][si])
+            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, lamp_arrays=lamp_arrays, lamp_pts=lamp_pts, win=win, glass=look["s_glass"][si])
         return v
 
     def _draw_objects(self, out, world, R, c, yaw):
@@ -1008,16 +1014,19 @@ class CameraSensor:
                                                      cv2.LINE_8, SHIFT))]))
         if S["lamps"]:
             state = world.lights.state
-            cx, cy = float(c[0]), float(c[1])
+            # per lamp, in one pass: its nearest depth, and whether the camera is on the side its face looks to
+            a0, starts, normal, face = S["lamp_arrays"]
+            zmin_l = np.minimum.reduceat(z[a0:a0 + len(S["lamp_pts"])], starts).tolist()
+            facing_l = (np.einsum("ij,ij->i", c[:2] - face, normal) > 0).tolist()
             ops = {}
-            for g, light, a, e, normal, face, pos in S["lamps"]:
+            for j, (g, light, a, e, _, _, pos) in enumerate(S["lamps"]):
                 if not near[g]:
                     continue
-                zs = z[a:e]
-                zmin = float(zs.min())
+                zmin = zmin_l[j]
                 if zmin < NEAR:
                     continue
-                facing = (cx - face[0]) * normal[0] + (cy - face[1]) * normal[1] > 0
+                facing = facing_l[j]
+                zs = z[a:e]
                 uv = px[a:e]
                 if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
                     hz = float(self.haze(np.sqrt(np.sum((pos - c) ** 2))))
