@@ -10,7 +10,8 @@ from gymnasium import spaces
 
 from agents.coach import bc
 from agents.coach import DEFAULT_COACH_PATH, Coach, CoachPolicy, load_coach
-from agents.coach.bc import LABEL_CLIP, DemoDataset, Demonstration, FitOptions, discounted_returns, fit, new_bc_policy, write_shard
+from agents.coach.bc import LABEL_CLIP, FitOptions, discounted_returns, fit, new_bc_policy
+from agents.coach.demos import DemoDataset, Demonstration, write_shard
 from agents.coach.report import comparison_table
 from agents.coach.train import TrainOptions, load_policy_weights, train
 from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
@@ -206,8 +207,8 @@ def test_fit_continues_from_a_coach_file(rng, tmp_path):
     assert policy.features_extractor_kwargs["ignored_measurements"] == [3]  # the file's architecture
     first = (tmp_path / "bc_log.csv").read_text().splitlines()[1].split(",")
     header = (tmp_path / "bc_log.csv").read_text().splitlines()[0].split(",")
-    from agents.coach.bc import DemoDataset as _D, bc_losses
-    data = _D.from_folder(tmp_path / "data")
+    from agents.coach.bc import bc_losses
+    data = DemoDataset.from_folder(tmp_path / "data")
     idx = np.arange(len(data))
     with th.no_grad():
         start.set_training_mode(False)
