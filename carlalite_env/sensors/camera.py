@@ -940,7 +940,9 @@ class CameraSensor:
     # ------------------------------------------------------------------- details
     def _to_px(self, pc):
         """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
-        uv = pc[..., :2] * (self.f * (1 << SHIFT) / np.maximum(pc[..., 2], NEAR))[..., None]
+        s = np.maximum(pc[..., 2], NEAR)
+        np.divide(self.f * (1 << SHIFT), s, out=s)  # in place: one temporary fewer over ~2500 points
+        uv = pc[..., :2] * s[..., None]
         uv += self._px_offset
         # no clamp needed for int32: |uv| <= f 2^SHIFT |x| / NEAR, ~1e4 x [m], far inside 2^31 for a town's extent;
         # points nearer than NEAR get nonsense coordinates here and are drawn only through _fill_clipped
