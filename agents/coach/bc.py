@@ -258,6 +258,11 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
         train_idx = train_idx[data.standing_mask(options.standing_keep, options.standing_go_keep)[train_idx]]
         print(f"standing_keep={options.standing_keep}: {before - len(train_idx)} of {before} train frames dropped "
               f"(the middles of standing runs)", flush=True)
+    speed, acc = data.column("measurements", 0)[train_idx], data.column("actions", 0)[train_idx]
+    still = speed < STOPPED_MPS  # what the coach learns where it stands, and how often a moving car brakes
+    print(f"train frames: {int(still.sum())} standing ({int((still & (acc > START_LABEL)).sum())} labelled drive off, "
+          f"{int((still & (acc < BRAKE_LABEL)).sum())} brake), {int((~still & (acc < BRAKE_LABEL)).sum())} moving and "
+          f"labelled brake", flush=True)
     if policy is None and options.init_from:
         from agents.coach.coach_file import load_coach_file
 

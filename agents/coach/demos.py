@@ -142,6 +142,10 @@ class DemoDataset:
                     yield {n: v[rows] for n, v in data.items()}
                 n_batch += 1
 
+    def column(self, name: str, j: int) -> np.ndarray:
+        """(N,) column j of array name over all frames (e.g. speed: column 0 of measurements)."""
+        return np.concatenate([np.asarray(a[name][:, j]) for a in self.arrays])
+
     def standing_mask(self, keep: int, go_keep: int = 0) -> np.ndarray:
         """(N,) bool over all frames: False in the middle of a run of standing frames (speed < STOPPED_MPS) more
         than 2 keep long, True elsewhere. A long wait at a light is hundreds of frames that all say "brake"; its

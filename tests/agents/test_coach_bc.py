@@ -282,3 +282,12 @@ def test_cli_help_lists_every_fit_option(capsys):
     text = capsys.readouterr().out
     for field in dataclasses.fields(FitOptions):
         assert "--" + field.name.replace("_", "-") in text
+
+
+def test_fit_reports_what_the_standing_frames_it_trains_on_say(rng, tmp_path, capsys):
+    demo = synthetic_demos(rng, n_episodes=1, length=32, size=96)[0]
+    demo.measurements[:, 0] = np.r_[np.zeros(12), np.full(20, 5.0)]  # 12 standing frames, then moving
+    demo.actions[:, 0] = np.r_[np.full(8, -0.8), np.full(4, 0.6), np.full(5, -0.5), np.full(15, 0.2)]
+    write_shard(demo, tmp_path / "data" / "ep0")
+    fit(FitOptions(out=str(tmp_path), epochs=1, batch_size=32, val_fraction=0.0, threads=1), log_every=10**9)
+    assert "train frames: 12 standing (4 labelled drive off, 8 brake), 5 moving and labelled brake" in capsys.readouterr().out
