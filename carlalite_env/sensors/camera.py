@@ -822,10 +822,12 @@ class CameraSensor:
         pts.append(crown[:, :3])
         crown_at, n_pts = n_pts, n_pts + len(tree)
         # lamps (drawn after their group)
-        lamps = []
+        lamps, lamp_normal, lamp_face = [], [], []
         for g, gg in zip(gid[first].tolist(), grp[first].tolist()):
             for light, pw, normal, face in self._s_lamps.get(gg, ()):
-                lamps.append((g, light, n_pts, n_pts + len(pw), normal, face, pw.mean(0)))
+                lamps.append((g, light, n_pts, n_pts + len(pw), pw.mean(0)))
+                lamp_normal.append(normal)
+                lamp_face.append(face)
                 pts.append(pw)
                 n_pts += len(pw)
         # windows of the buildings that may come within WINDOW_MAX_M: each face's quads as a run of points
@@ -845,18 +847,14 @@ class CameraSensor:
                     pts.append(self._win_pts[a:e].reshape(-1, 3))
                     win[b * 4 + f] = n_pts, n_pts + 4 * (e - a)
                     n_pts += 4 * (e - a)
-        if lamps:  # lamp points are one run in pts: [first lamp's start, last lamp's end)
-            la0 = lamps[0][2]
-            lamp_arrays = (la0, np.array([lp[2] - la0 for lp in lamps]), np.array([lp[4] for lp in lamps]),
-                           np.array([lp[5] for lp in lamps]))
-            lamp_pts = range(la0, lamps[-1][3])
-        else:
-            lamp_arrays, lamp_pts = None, range(0)
+        # the lamps' points are one run in pts, [first lamp's start, last lamp's end): per-lamp tests in one pass
+        lamp_arrays = (lamps[0][2], lamps[-1][3], np.array([lp[2] for lp in lamps]) - lamps[0][2],
+                       np.array(lamp_normal), np.array(lamp_face)) if lamps else None
         F = np.column_stack([rec[:, R_LIM:R_LIM + 3], rec[:, R_SHADE:R_LOC], look["s_fcol"][si]])
         self._static_set = v = dict(
             look=look, crown_col=crown_col, c=c.copy(), yaw=yaw, si=si, ns=ns, pts=np.concatenate(pts), F=F, loc=rec[:, R_LOC:R_LIM].reshape(-1, 3),
             kind=kind, gid=gid, gstart=np.flatnonzero(first), n_groups=int(first.sum()), cb=8 * np.arange(ns),
-            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, lamp_arrays=lamp_arrays, lamp_pts=lamp_pts, win=win, glass=look["s_glass"][si])
+            crown_at=crown_at, crown=crown, tree_gid=gid[tree], lamps=lamps, lamp_arrays=lamp_arrays, win=win, glass=look["s_glass"][si])
         return v
 
     def _draw_objects(self, out, world, R, c, yaw):
@@ -1017,11 +1015,11 @@ class CameraSensor:
         if S["lamps"]:
             state = world.lights.state
             # per lamp, in one pass: its nearest depth, and whether the camera is on the side its face looks to
-            a0, starts, normal, face = S["lamp_arrays"]
-            zmin_l = np.minimum.reduceat(z[a0:a0 + len(S["lamp_pts"])], starts).tolist()
+            a0, a1, starts, normal, face = S["lamp_arrays"]
+            zmin_l = np.minimum.reduceat(z[a0:a1], starts).tolist()
             facing_l = (np.einsum("ij,ij->i", c[:2] - face, normal) > 0).tolist()
             ops = {}
-            for j, (g, light, a, e, _, _, pos) in enumerate(S["lamps"]):
+            for j, (g, light, a, e, pos) in enumerate(S["lamps"]):
                 if not near[g]:
                     continue
                 zmin = zmin_l[j]
