@@ -39,12 +39,11 @@ import torch as th
 from gymnasium import spaces
 
 from agents.coach.coach_file import save_coach_file
-from agents.coach.demos import START_LABEL, STOPPED_MPS, DemoDataset, Demonstration, write_shard
+from agents.coach.demos import BRAKE_LABEL, START_LABEL, STOPPED_MPS, DemoDataset, Demonstration, write_shard
 from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
-BRAKE_LABEL = -0.3  # a label acc below this brakes (FitOptions.brake_weight)
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:

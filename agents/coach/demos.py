@@ -18,6 +18,7 @@ from gymnasium import spaces
 from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY
 
 SHARD_ARRAYS = ("bev", "measurements", "actions", "returns")
+BRAKE_LABEL = -0.3  # a label acc below this brakes
 START_LABEL = 0.1  # a label acc above this drives off
 STOPPED_MPS = 0.5  # [m/s] slower than this counts as standing
 
@@ -78,6 +79,7 @@ class DemoDataset:
         sizes = np.array([len(a["actions"]) for a in self.arrays])
         self.shard_of = np.repeat(np.arange(len(sizes)), sizes)
         self.row_of = np.concatenate([np.arange(n) for n in sizes])
+        self._columns: Dict[tuple, np.ndarray] = {}
 
     @classmethod
     def from_folder(cls, folder: Path) -> "DemoDataset":
@@ -143,8 +145,10 @@ class DemoDataset:
                 n_batch += 1
 
     def column(self, name: str, j: int) -> np.ndarray:
-        """(N,) column j of array name over all frames (e.g. speed: column 0 of measurements)."""
-        return np.concatenate([np.asarray(a[name][:, j]) for a in self.arrays])
+        """(N,) column j of array name over all frames (e.g. speed: column 0 of measurements), read once."""
+        if (name, j) not in self._columns:
+            self._columns[name, j] = np.concatenate([np.asarray(a[name][:, j]) for a in self.arrays])
+        return self._columns[name, j]
 
     def standing_mask(self, keep: int, go_keep: int = 0) -> np.ndarray:
         """(N,) bool over all frames: False in the middle of a run of standing frames (speed < STOPPED_MPS) more
@@ -152,21 +156,21 @@ class DemoDataset:
         first and last frames (stopping, driving off) are the ones that decide. go_keep: of the middle frames whose
         label drives off (acc > START_LABEL: a learner stuck where the expert would go, DAgger's lesson), up to
         go_keep per run stay, evenly spaced."""
-        out = []
-        for a in self.arrays:
-            still = np.asarray(a["measurements"][:, 0]) < STOPPED_MPS
-            go = np.asarray(a["actions"][:, 0]) > START_LABEL if go_keep else None
-            m = np.ones(len(still), bool)
+        still_all = self.column("measurements", 0) < STOPPED_MPS
+        go_all = self.column("actions", 0) > START_LABEL
+        m = np.ones(len(still_all), bool)
+        bounds = np.r_[0, np.cumsum([len(a["actions"]) for a in self.arrays])]
+        for s0, s1 in zip(bounds[:-1].tolist(), bounds[1:].tolist()):  # standing runs end at a shard's end
+            still, go, ms = still_all[s0:s1], go_all[s0:s1], m[s0:s1]
             edges = np.flatnonzero(np.diff(np.r_[0, still.astype(np.int8), 0]))
             for r0, r1 in zip(edges[::2].tolist(), edges[1::2].tolist()):
                 if r1 - r0 > 2 * keep:
-                    m[r0 + keep:r1 - keep] = False
+                    ms[r0 + keep:r1 - keep] = False
                     if go_keep:
                         mid = r0 + keep + np.flatnonzero(go[r0 + keep:r1 - keep])
                         if len(mid):
-                            m[mid[np.unique(np.linspace(0, len(mid) - 1, min(go_keep, len(mid))).round().astype(int))]] = True
-            out.append(m)
-        return np.concatenate(out)
+                            ms[mid[np.unique(np.linspace(0, len(mid) - 1, min(go_keep, len(mid))).round().astype(int))]] = True
+        return m
 
     def observation_space(self) -> spaces.Dict:
         a = self.arrays[0]
