@@ -36,6 +36,7 @@ from ..render import MapCanvas
 from ..world.geometry import DS, offset
 from ..world.town import CROSSWALK_DEPTH, Town
 from ..world.traffic import VEHICLE_COLORS
+from .raster import DrawList
 from .weather import SKY_NOON, WeatherAugmentation, rgba_grade
 
 GROUND_PPM = 6.0  # [px/m] ground texture (a 3.5 m lane is 21 texels; markings 1 texel)
@@ -912,28 +913,24 @@ class CameraSensor:
         hz = self.haze(gk)
         hzf = hz[bb][:, None]
         fcol = F[bb[:, None], 8 + 3 * ff[:, None] + np.arange(3)]
-        colors = _clip255(fcol * (1 - hzf) + self._look["haze"] * hzf).astype(np.int64).tolist()  # 4th channel -> 0
-        post = self._face_details(world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns)
-        events = self._group_extras(world, S, c, pc, z, px, gmin)
+        colors = _clip255(fcol * (1 - hzf) + self._look["haze"] * hzf).astype(np.int64)
+        # painter's order: groups far to near, a group's boxes face by face, what a face carries (windows, rear
+        # lights) right after it, a group's extras (crowns, lamps) after its boxes
         rank = np.empty(len(gmin), np.int64)
         rank[np.argsort(-gmin, kind="stable")] = np.arange(len(gmin))
         span = 5 * M + 1
-        keys = rank[gid[bb]] * span + bb * 5 + ff
-        if events:
-            keys = np.concatenate([keys, rank[[g for g, _ in events]] * span + 5 * M])
-        fill, inside_l = cv2.fillConvexPoly, inside.tolist()
-        for k in np.argsort(keys).tolist():
-            if k < nf:
-                if inside_l[k]:
-                    fill(out, fp[k], colors[k], cv2.LINE_8, SHIFT)
-                else:
-                    self._fill_clipped(out, pc[fidx[k]].tolist(), colors[k])
-                ops = post.get(k)
-            else:
-                ops = events[k - nf][1]
-            if ops:
-                for fn, args in ops:
-                    fn(out, *args)
+        fkey = 4 * (rank[gid[bb]] * span + bb * 5 + ff)
+        dl = DrawList(SHIFT)
+        ins = np.flatnonzero(inside)
+        dl.polys(fkey[ins], fp[ins].reshape(-1, 2), 4, colors[ins])
+        clipped = [(k, self._clipped_px(pc[fidx[k]].tolist())) for k in np.flatnonzero(~inside).tolist()]
+        clipped = [(k, p) for k, p in clipped if p is not None]
+        if clipped:
+            kc = [k for k, _ in clipped]
+            dl.polys(fkey[kc], np.concatenate([p for _, p in clipped]), np.array([len(p) for _, p in clipped]), colors[kc])
+        self._face_details(dl, fkey + 1, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns)
+        self._group_extras(dl, 4 * (rank * span + 5 * M), world, S, c, pc, z, px, gmin)
+        dl.draw(out)
 
     # ------------------------------------------------------------------- details
     def _to_px(self, pc):
@@ -943,12 +940,11 @@ class CameraSensor:
         uv = pc[..., :2] * s[..., None]
         uv += self._px_offset
         # no clamp needed for int32: |uv| <= f 2^SHIFT |x| / NEAR, ~1e4 x [m], far inside 2^31 for a town's extent;
-        # points nearer than NEAR get nonsense coordinates here and are drawn only through _fill_clipped
+        # points nearer than NEAR get nonsense coordinates here and are drawn only through _clipped_px
         return uv.astype(np.int32)
 
-    def _face_details(self, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns):
-        """Windows of buildings and rear lights of vehicles, drawn right after their face: {face: [(fn, args)]}."""
-        post = {}
+    def _face_details(self, dl, keys, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns):
+        """Windows of buildings and rear lights of vehicles, drawn right after their face (keys: per face)."""
         # building windows, up to WINDOW_MAX_M (their points were projected with the rest)
         kk = np.flatnonzero((kind[bb] == K_BUILDING) & (ff < 4) & (gk[bb] < WINDOW_MAX_M))
         if len(kk):
@@ -959,101 +955,98 @@ class CameraSensor:
             if look["A"] is not None:
                 col += look["b"]
             a = hz[b][:, None]
-            col = _clip255(col * (1 - a) + look["haze"] * a).astype(np.int64).tolist()
+            col = _clip255(col * (1 - a) + look["haze"] * a).astype(np.int64)
             ins = inside[kk].tolist()
-            for j, k in enumerate(kk.tolist()):
+            sels, owner = [], []
+            for j in range(len(kk)):
                 p0, p1 = run[j]
                 if p1 > p0:
-                    sel = px[p0:p1].reshape(-1, 4, 2)
+                    sel = px[p0:p1]
                     if not ins[j]:  # the face crosses the near plane: only the windows wholly in front
-                        sel = sel[z[p0:p1].reshape(-1, 4).min(1) >= NEAR]
-                    if len(sel):
-                        post[k] = [(cv2.fillPoly, (sel, col[j], cv2.LINE_8, SHIFT))]
+                        sel = sel.reshape(-1, 4, 2)[z[p0:p1].reshape(-1, 4).min(1) >= NEAR].reshape(-1, 2)
+                    sels.append(sel)
+                    owner.append(j)
+            if sels:
+                n = np.array([len(q) for q in sels]) // 4
+                owner = np.repeat(owner, n)
+                dl.polys(keys[kk[owner]], np.concatenate(sels), 4, col[owner])
         # rear lights: two small red quads on the back of the body, bright when braking
         if dyn is not None:
             kk = np.flatnonzero((kind[bb] == K_VEHICLE) & (ff == 1) & (gk[bb] < 45.0))
             if len(kk):
                 b = bb[kk]
                 p0 = cb[b] - 8 + 24  # the body's corners follow the wheels'; the lights follow the cabin's
-                ok = (z[p0[:, None] + np.arange(8)].min(1) >= NEAR).tolist()
-                braking = world.traffic.accel[dyn[5][(b - ns) // 3]] < -1.0
-                col = np.where(braking[:, None], *self._look["rear"])
-                a = hz[b][:, None]
-                col = _clip255(col * (1 - a) + self._look["haze"] * a).astype(np.int64).tolist()
-                for j, (k, p) in enumerate(zip(kk.tolist(), p0.tolist())):
-                    if ok[j]:
-                        post[k] = [(cv2.fillPoly, (px[p:p + 8].reshape(2, 4, 2), col[j], cv2.LINE_8, SHIFT))]
-        return post
+                ok = np.flatnonzero(z[p0[:, None] + np.arange(8)].min(1) >= NEAR)
+                if len(ok):
+                    braking = world.traffic.accel[dyn[5][(b[ok] - ns) // 3]] < -1.0
+                    col = np.where(braking[:, None], *self._look["rear"])
+                    a = hz[b[ok]][:, None]
+                    col = _clip255(col * (1 - a) + self._look["haze"] * a).astype(np.int64)
+                    dl.polys(np.repeat(keys[kk[ok]], 2), px[p0[ok, None] + np.arange(8)].reshape(-1, 2), 4,
+                             np.repeat(col, 2, 0))
 
-    def _group_extras(self, world, S, c, pc, z, px, gmin):
-        """What is drawn after a group's boxes: tree crowns and the lamps of lights and stop signs.
-
-        Returns [(group, [(fn, args)])] for the groups nearer than MAX_DISTANCE."""
-        events = []
-        near = (gmin < MAX_DISTANCE).tolist()
+    def _group_extras(self, dl, keys, world, S, c, pc, z, px, gmin):
+        """What is drawn after a group's boxes (keys: per group): tree crowns and the lamps of lights and stop
+        signs, for the groups nearer than MAX_DISTANCE."""
+        near = gmin < MAX_DISTANCE
         SH = 1 << SHIFT
         # tree crowns: a sphere projects to (about) a disc; a lit cap on its upper left
         cr = S["crown"]
         if len(cr):
             a0 = S["crown_at"]
             zc = z[a0:a0 + len(cr)]
-            ok = (zc > 0.5 * cr[:, 3]).tolist()
-            pxc = px[a0:a0 + len(cr)].tolist()
-            rp = (self.f * SH * cr[:, 3] / np.maximum(zc, NEAR)).astype(np.int64).tolist()
-            p = pc[a0:a0 + len(cr)]
-            a = self.haze(np.sqrt(np.einsum("ij,ij->i", p, p)))[:, None]
-            cc, hc = S["crown_col"], self._look["haze"]
-            dark = _clip255(cc[:, :3] * (1 - a) + hc * a).astype(np.int64).tolist()
-            lit = _clip255(cc[:, 3:] * (1 - a) + hc * a).astype(np.int64).tolist()
-            for j, g in enumerate(S["tree_gid"].tolist()):
-                r = rp[j]
-                if near[g] and ok[j] and r > 0:
-                    u, v = pxc[j]
-                    events.append((g, [(cv2.circle, ((u, v), r, dark[j], -1, cv2.LINE_8, SHIFT)),
-                                       (cv2.circle, ((u - r // 6, v - r // 5), max(int(r * 0.68), 1), lit[j], -1,
-                                                     cv2.LINE_8, SHIFT))]))
+            rp = (self.f * SH * cr[:, 3] / np.maximum(zc, NEAR)).astype(np.int64)
+            g = S["tree_gid"]
+            t = np.flatnonzero(near[g] & (zc > 0.5 * cr[:, 3]) & (rp > 0))
+            if len(t):
+                p = pc[a0 + t]
+                a = self.haze(np.sqrt(np.einsum("ij,ij->i", p, p)))[:, None]
+                cc, hc = S["crown_col"][t], self._look["haze"]
+                r, uv = rp[t], px[a0 + t].astype(np.int64)
+                dl.discs(keys[g[t]], uv, r, _clip255(cc[:, :3] * (1 - a) + hc * a).astype(np.int64))
+                dl.discs(keys[g[t]], uv - np.column_stack([r // 6, r // 5]), np.maximum((r * 0.68).astype(np.int64), 1),
+                         _clip255(cc[:, 3:] * (1 - a) + hc * a).astype(np.int64))
         if S["lamps"]:
             state = world.lights.state
             # per lamp, in one pass: its nearest depth, and whether the camera is on the side its face looks to
             a0, a1, starts, normal, face = S["lamp_arrays"]
             zmin_l = np.minimum.reduceat(z[a0:a1], starts).tolist()
             facing_l = (np.einsum("ij,ij->i", c[:2] - face, normal) > 0).tolist()
-            ops = {}
+            near_l = near.tolist()
+            on, off = self._look["lamp_on"], self._look["lamp_off"]
+            signs, outlines, lamps = [], [], []  # (group, point run, colour) / (group, centre, radius, colour)
             for j, (g, light, a, e, pos) in enumerate(S["lamps"]):
-                if not near[g]:
-                    continue
                 zmin = zmin_l[j]
-                if zmin < NEAR:
+                if not near_l[g] or zmin < NEAR:
                     continue
                 facing = facing_l[j]
-                zs = z[a:e]
-                uv = px[a:e]
                 if light < 0:  # stop sign: an octagon facing the approach (its back is grey)
                     hz = float(self.haze(np.sqrt(np.sum((pos - c) ** 2))))
                     col = self._look["stop"][0 if facing else 1]
-                    col = _clip255(col * (1 - hz) + self._look["haze"] * hz).astype(np.int64).tolist()
-                    op = [(cv2.fillConvexPoly, (uv, col, cv2.LINE_8, SHIFT))]
+                    signs.append((g, a, e, _clip255(col * (1 - hz) + self._look["haze"] * hz).astype(np.int64)))
                     if facing and zmin < 25:
-                        op.append((cv2.polylines, ([uv], True, self._look["outline"], 1, cv2.LINE_8, SHIFT)))
+                        outlines.append((g, a, e, self._look["outline"]))
                 elif facing:
                     st = int(state[light])
-                    rp = max(int(self.f * 0.12 / float(zs[0]) * SH), SH)
-                    uv = uv.tolist()
-                    on, off = self._look["lamp_on"], self._look["lamp_off"]
-                    op = [(cv2.circle, (tuple(uv[i]), rp, on[s] if s == st else off[i], -1, cv2.LINE_8,
-                                        SHIFT)) for i, s in enumerate((2, 1, 0))]  # red on top, then yellow, green
-                else:
-                    continue
-                ops.setdefault(g, []).extend(op)
-            events += list(ops.items())
-        return events
+                    rp = max(int(self.f * 0.12 / float(z[a]) * SH), SH)
+                    for i, s in enumerate((2, 1, 0)):  # red on top, then yellow, green
+                        lamps.append((g, a + i, rp, on[s] if s == st else off[i]))
+            for add, shapes in ((dl.polys, signs), (dl.outlines, outlines)):
+                if shapes:
+                    g, a, e, col = zip(*shapes)
+                    n = np.subtract(e, a)
+                    add(keys[list(g)], px[np.concatenate([np.arange(x, y) for x, y in zip(a, e)])], n, np.array(col))
+            if lamps:
+                g, a, r, col = zip(*lamps)
+                dl.discs(keys[list(g)], px[list(a)], np.array(r), np.array(col))
 
-    def _fill_clipped(self, out, pts, col):
-        """A face crossing the near plane: clipped to z >= NEAR, then projected as _to_px does."""
+    def _clipped_px(self, pts):
+        """A face crossing the near plane: clipped to z >= NEAR, then projected as _to_px does; None if nothing
+        is left."""
         poly = _clip_near(pts)
-        if len(poly) >= 3:
-            s = self.f * (1 << SHIFT)
-            ox, oy = self._px_offset.tolist()
-            uv = [(int(min(max(x / z * s + ox, -1e7), 1e7)), int(min(max(y / z * s + oy, -1e7), 1e7)))
-                  for x, y, z in poly]
-            cv2.fillConvexPoly(out, np.array(uv, np.int32), col, cv2.LINE_8, SHIFT)
+        if len(poly) < 3:
+            return None
+        s = self.f * (1 << SHIFT)
+        ox, oy = self._px_offset.tolist()
+        return np.array([(int(min(max(x / z * s + ox, -1e7), 1e7)), int(min(max(y / z * s + oy, -1e7), 1e7)))
+                         for x, y, z in poly], np.int64)
