@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -82,6 +83,9 @@ class TrainOptions:
     progress: bool = True  # tqdm progress bar
     train_threads: int = 1  # torch threads for the PPO update (collection always uses 1); 2 helps only on idle cores
     init_from: str = ""  # fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc.py's, or a state-dict .pth)
+    bc_data: str = ""  # demonstrations folder (agents/coach/bc.py's OUT/data): after each PPO update, clone them for bc_steps steps
+    bc_steps: int = 8  # with bc_data: behaviour-cloning steps (minibatches of batch_size) after each PPO update
+    bc_standing: str = "10,200"  # with bc_data: bc.py fit's --standing-keep, --standing-go-keep for the frames cloned
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
@@ -89,7 +93,7 @@ class TrainOptions:
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "keep_checkpoints",
-                     "train_threads"):
+                     "train_threads", "bc_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -222,8 +226,53 @@ class ProgressAndSpeed(BaseCallback):
         self.bar.close()
 
 
+class PPOWithBC(PPO):
+    """PPO whose every update is followed by behaviour-cloning steps on demonstrations (the autopilot's labels, as
+    agents/coach/bc.py fits them): RL fine-tuning of a cloned coach drifts from the clone's stops and yields
+    faster than it learns them back (runs/coach_ppo1: red lights 0.04 -> 0.4-0.6 /km in 150-260k steps), and the
+    cloning steps hold it near them while PPO fixes what cloning missed. Not part of Roach; off unless bc_data is set.
+    The demonstrations are not saved with the model: ``attach_demonstrations`` again after ``load``."""
+
+    bc_data = None
+
+    def attach_demonstrations(self, folder: str, *, steps: int, standing: str, seed: int) -> None:
+        from agents.coach.demos import DemoDataset
+
+        self.bc_data = DemoDataset.from_folder(Path(folder))
+        keep, go_keep = (int(x) for x in standing.split(","))
+        self.bc_idx = np.flatnonzero(self.bc_data.standing_mask(keep, go_keep)) if keep else np.arange(len(self.bc_data))
+        self.bc_steps, self.bc_rng = steps, np.random.default_rng(seed)
+        print(f"behaviour cloning after each update: {steps} steps on {len(self.bc_idx)} frames of {folder}")
+
+    def _excluded_save_params(self):
+        return [*super()._excluded_save_params(), "bc_data", "bc_idx", "bc_steps", "bc_rng"]
+
+    def _bc_batch(self, run: int = 16):
+        """batch_size frames as runs of `run` consecutive demonstration frames (a cold memory map reads runs
+        ~50x faster than scattered rows)."""
+        first = self.bc_rng.choice(len(self.bc_idx) - run, self.batch_size // run)
+        return self.bc_data.gather(self.bc_idx[(first[:, None] + np.arange(run)).ravel()])
+
+    def train(self) -> None:
+        super().train()
+        if self.bc_data is None:
+            return
+        from agents.coach.bc import bc_losses
+
+        self.policy.set_training_mode(True)
+        nll = []
+        for _ in range(self.bc_steps):
+            loss, terms = bc_losses(self.policy, self._bc_batch(), mode_coef=1.0, value_coef=0.0)
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            nll.append(terms["nll"])
+        self.logger.record("train/bc_nll", float(np.mean(nll)))
+
+
 def new_model(options: TrainOptions, venv: VecEnv, out: Path) -> PPO:
-    return PPO(
+    return PPOWithBC(
         CoachPolicy,
         venv,
         learning_rate=options.learning_rate,
@@ -258,7 +307,7 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
     try:
         if checkpoints:
             # Our own checkpoint: PPO.load unpickles, which is acceptable here and only here.
-            model = PPO.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
+            model = PPOWithBC.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
             # New env seeds, so a resumed run does not replay the episodes it started with.
             model.set_random_seed(options.seed + model.num_timesteps)
             print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps "
@@ -271,6 +320,9 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
                 load_policy_weights(model.policy, options.init_from)
                 print(f"policy initialised from {options.init_from}")
             _write_json(out / "options.json", dataclasses.asdict(options))
+        if options.bc_data:
+            model.attach_demonstrations(options.bc_data, steps=options.bc_steps, standing=options.bc_standing,
+                                        seed=options.seed + model.num_timesteps)
         checkpoint = CheckpointAtUpdate(out=out, every=options.checkpoint_every, keep=options.keep_checkpoints)
         progress = ProgressAndSpeed(total_steps=options.total_steps, show_bar=options.progress)
         remaining = options.total_steps - model.num_timesteps

@@ -291,3 +291,28 @@ def test_fit_reports_what_the_standing_frames_it_trains_on_say(rng, tmp_path, ca
     write_shard(demo, tmp_path / "data" / "ep0")
     fit(FitOptions(out=str(tmp_path), epochs=1, batch_size=32, val_fraction=0.0, threads=1), log_every=10**9)
     assert "train frames: 12 standing (4 labelled drive off, 8 brake), 5 moving and labelled brake" in capsys.readouterr().out
+
+
+def test_ppo_with_bc_steps_clones_the_demonstrations_between_updates_and_resumes(rng, tmp_path):
+    data = tmp_path / "demos"
+    for i, d in enumerate(synthetic_demos(rng, n_episodes=2, length=128, size=96)):
+        write_shard(d, data / f"shard_{i:03d}")
+    demos = DemoDataset.from_folder(data)
+    batch = demos.gather(np.arange(len(demos)))
+    source = new_bc_policy(_fake_space(), seed=5)
+    path = Coach(policy=source).save(tmp_path / "init.zip")
+    nll0 = bc.bc_losses(source, batch, mode_coef=1.0, value_coef=0.0)[1]["nll"]
+    opts = dict(out=str(tmp_path / "run"), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64, batch_size=64,
+                n_epochs=1, checkpoint_every=64, progress=False, learning_rate=1e-3, init_from=str(path),
+                bc_data=str(data), bc_steps=15, bc_standing="0,0")
+    model = train(TrainOptions(**dict(opts, total_steps=128)))
+    nll1 = bc.bc_losses(model.policy, batch, mode_coef=1.0, value_coef=0.0)[1]["nll"]
+    assert nll1 < nll0 - 0.1  # 2 updates x 15 cloning steps moved the policy towards the labels
+    with zipfile.ZipFile(tmp_path / "run" / "checkpoints" / "step_000000128.zip") as z:
+        saved = json.loads(z.read("data"))
+    assert "num_timesteps" in saved and not {"bc_data", "bc_idx", "bc_rng"} & set(saved)  # demos stay out
+    resumed = train(TrainOptions(**dict(opts, total_steps=192, resume=True)))
+    assert resumed.num_timesteps == 192 and resumed.bc_data is not None and len(resumed.bc_idx) == len(demos)
+    # without demonstrations the same run clones nothing
+    plain = train(TrainOptions(**dict(opts, out=str(tmp_path / "plain"), total_steps=128, bc_data="")))
+    assert plain.bc_data is None
