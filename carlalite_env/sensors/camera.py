@@ -31,6 +31,7 @@ import math
 
 import cv2
 import numpy as np
+from numba import njit
 
 from ..render import MapCanvas
 from ..world.geometry import DS, offset
@@ -462,6 +463,121 @@ def building_windows(town: Town):
 
 
 # ----------------------------------------------------------------------------------------------- sensor
+@njit(cache=True, nogil=True)
+def _project_and_cull(pts, c, R, fs, off, loc, F, kind, gid, gstart, cb, haze_col):
+    """The projection and painter's bookkeeping of _draw_objects in one pass (numpy's ~25 small array ops cost
+    more than their arithmetic). pts (N, 3) world points; fs = f 2^SHIFT; off: pixel offset (fixed point); per box
+    (M): the camera in its frame (loc), F rows (half length, half width, top, shades, face colours), kind, group,
+    first point (cb); gstart: first box of each group (boxes of a group are consecutive).
+
+    Returns camera-frame points pc (N, 3), pixels px (N, 2) int64 fixed point, and per face that shows: box bb,
+    face ff, point rows fidx (n, 4), wholly in front of the near plane (inside), colour (n, 3) int64, sort key;
+    per group its key and distance gmin; per box its group's distance gk and haze share hz."""
+    N, M, G = len(pts), len(F), len(gstart)
+    pc = np.empty((N, 3))
+    px = np.empty((N, 2), np.int64)
+    for i in range(N):
+        d0, d1, d2 = pts[i, 0] - c[0], pts[i, 1] - c[1], pts[i, 2] - c[2]
+        for j in range(3):
+            pc[i, j] = R[j, 0] * d0 + R[j, 1] * d1 + R[j, 2] * d2
+        s = fs / max(pc[i, 2], NEAR)  # points nearer than NEAR: nonsense pixels, drawn only through _clipped_px
+        px[i, 0] = np.int64(pc[i, 0] * s + off[0])
+        px[i, 1] = np.int64(pc[i, 1] * s + off[1])
+    # the camera's distance to each box's footprint; a group's distance is its nearest box's
+    gmin = np.full(G, np.inf)
+    for b in range(M):
+        dx = max(abs(loc[b, 0]) - F[b, 0], 0.0)
+        dy = max(abs(loc[b, 1]) - F[b, 1], 0.0)
+        gmin[gid[b]] = min(gmin[gid[b]], np.sqrt(dx * dx + dy * dy))
+    rank = np.empty(G, np.int64)
+    rank[np.argsort(-gmin, kind="mergesort")] = np.arange(G)  # far to near, ties in group order
+    span = 5 * M + 1
+    gkey = 4 * (rank * span + 5 * M)
+    gk = np.empty(M)
+    hz = np.empty(M)
+    for b in range(M):
+        gk[b] = gmin[gid[b]]
+        t = min(max((gk[b] - HAZE_START) * (1.0 / (MAX_DISTANCE - HAZE_START)), 0.0), 1.0)
+        hz[b] = t * t * (3 - 2 * t)
+    n_max = 5 * M
+    bb = np.empty(n_max, np.int64)
+    ff = np.empty(n_max, np.int64)
+    fidx = np.empty((n_max, 4), np.int64)
+    inside = np.empty(n_max, np.bool_)
+    colors = np.empty((n_max, 3), np.int64)
+    fkey = np.empty(n_max, np.int64)
+    min_cross = 0.5 * (1 << 2 * SHIFT)  # faces under a quarter pixel are not worth drawing
+    n = 0
+    for b in range(M):
+        g = gk[b]
+        if g >= MAX_DISTANCE or (kind[b] == K_WHEELS and g > 30.0):  # no far wheels
+            continue
+        lx, ly, hl, hw = loc[b, 0], loc[b, 1], F[b, 0], F[b, 1]
+        for f in range(5):  # back-face culling: the camera on the outer side of the face's plane
+            if not ((f == 0 and lx > hl) or (f == 1 and lx < -hl) or (f == 2 and ly > hw) or (f == 3 and ly < -hw)
+                    or (f == 4 and F[b, 2] < c[2])):
+                continue
+            zmin, zmax = np.inf, -np.inf
+            for q in range(4):
+                r = cb[b] + FACES[f, q]
+                fidx[n, q] = r
+                zmin = min(zmin, pc[r, 2])
+                zmax = max(zmax, pc[r, 2])
+            if zmax < NEAR:
+                continue
+            ins = zmin >= NEAR
+            if ins:  # area of a quad: half its diagonals' cross
+                p0, p1, p2, p3 = fidx[n, 0], fidx[n, 1], fidx[n, 2], fidx[n, 3]
+                cross = (float(px[p2, 0] - px[p0, 0]) * float(px[p3, 1] - px[p1, 1])
+                         - float(px[p2, 1] - px[p0, 1]) * float(px[p3, 0] - px[p1, 0]))
+                if abs(cross) <= min_cross:
+                    continue
+            h = hz[b]
+            for k in range(3):  # the sun-lit face colour, hazed by the group's distance
+                colors[n, k] = np.int64(min(max(F[b, 8 + 3 * f + k] * (1 - h) + haze_col[k] * h, 0.0), 255.0))
+            bb[n], ff[n], inside[n] = b, f, ins
+            fkey[n] = 4 * (rank[gid[b]] * span + b * 5 + f)
+            n += 1
+    return pc, px, bb[:n], ff[:n], fidx[:n], inside[:n], colors[:n], fkey[:n], gkey, gmin, gk, hz
+
+
+@njit(cache=True, nogil=True)
+def _windows(keys, bb, ff, inside, kind, gk, hz, F, win, glass, grade_b, haze_col, z, px):
+    """The window quads of the building faces that show (within WINDOW_MAX_M): per quad its key (its face's),
+    its 4 pixels, and the glass colour, shaded as its face, graded (grade_b: the grade's offset; glass holds the
+    linear part) and hazed. A face crossing the near plane keeps only the windows wholly in front."""
+    n = 0
+    for k in range(len(bb)):
+        b, f = bb[k], ff[k]
+        if kind[b] == K_BUILDING and f < 4 and gk[b] < WINDOW_MAX_M:
+            n += (win[b * 4 + f, 1] - win[b * 4 + f, 0]) // 4
+    wk = np.empty(n, np.int64)
+    wp = np.empty((4 * n, 2), np.int64)
+    wc = np.empty((n, 3), np.int64)
+    m = 0
+    for k in range(len(bb)):
+        b, f = bb[k], ff[k]
+        if not (kind[b] == K_BUILDING and f < 4 and gk[b] < WINDOW_MAX_M):
+            continue
+        p0, p1 = win[b * 4 + f, 0], win[b * 4 + f, 1]
+        if p1 <= p0:
+            continue
+        h, shade = hz[b], 0.6 + 0.4 * F[b, 3 + f]
+        c0 = min(max((glass[b, 0] * shade + grade_b[0]) * (1 - h) + haze_col[0] * h, 0.0), 255.0)
+        c1 = min(max((glass[b, 1] * shade + grade_b[1]) * (1 - h) + haze_col[1] * h, 0.0), 255.0)
+        c2 = min(max((glass[b, 2] * shade + grade_b[2]) * (1 - h) + haze_col[2] * h, 0.0), 255.0)
+        for q in range(p0, p1, 4):
+            if not inside[k] and min(min(z[q], z[q + 1]), min(z[q + 2], z[q + 3])) < NEAR:
+                continue
+            wk[m] = keys[k]
+            for j in range(4):
+                wp[4 * m + j, 0] = px[q + j, 0]
+                wp[4 * m + j, 1] = px[q + j, 1]
+            wc[m, 0], wc[m, 1], wc[m, 2] = np.int64(c0), np.int64(c1), np.int64(c2)
+            m += 1
+    return wk[:m], wp[:4 * m], wc[:m]
+
+
 class CameraSensor:
     """Front RGB camera (see the module doc). observe(env) returns (H, W, 3) uint8 RGB under env.weather."""
 
@@ -881,95 +997,31 @@ class CameraSensor:
         M = len(F)
         if not M:
             return
-        # all points: world -> camera -> pixels (SHIFT fractional bits)
-        pc = (pts - c) @ R.T
+        # all points: world -> camera -> pixels (SHIFT fractional bits); the faces that show, their colours and
+        # painter's keys (groups far to near, a group's boxes face by face, what a face carries - windows, rear
+        # lights - right after it (key + 1), a group's extras - crowns, lamps - after its boxes (group key))
+        pc, px, bb, ff, fidx, inside, colors, fkey, gkey, gmin, gk, hz = _project_and_cull(
+            pts, c, R, self.f * (1 << SHIFT), self._px_offset, loc, F, kind, gid, gstart, cb, self._look["haze"])
         z = pc[:, 2]
-        px = self._to_px(pc)
-        # back-face culling and the painter's key: the camera in each box's frame, the closest footprint point
-        lx, ly = loc[:, 0], loc[:, 1]
-        hl, hw = F[:, 0], F[:, 1]
-        key = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0))
-        gmin = np.minimum.reduceat(key, gstart)  # groups far to near by their nearest box
-        gk = gmin[gid]
-        vis = np.empty((M, 5), bool)
-        np.greater(lx, hl, out=vis[:, 0])
-        np.less(lx, -hl, out=vis[:, 1])
-        np.greater(ly, hw, out=vis[:, 2])
-        np.less(ly, -hw, out=vis[:, 3])
-        np.less(F[:, 2], c[2], out=vis[:, 4])
-        vis &= ((gk < MAX_DISTANCE) & ((kind != K_WHEELS) | (gk <= 30.0)))[:, None]  # no far wheels
-        bb, ff = np.nonzero(vis)
-        fidx = cb[bb][:, None] + FACES[ff]  # (F, 4) point rows of each face
-        zf = z[fidx]
-        fp = px[fidx]  # (F, 4, 2) int32 for cv2
-        inside = zf.min(1) >= NEAR
-        # faces under a quarter pixel are not worth a draw call (area of a quad: half its diagonals' cross)
-        q = fp.astype(np.float64)
-        cross = (q[:, 2, 0] - q[:, 0, 0]) * (q[:, 3, 1] - q[:, 1, 1]) - (q[:, 2, 1] - q[:, 0, 1]) * (q[:, 3, 0] - q[:, 1, 0])
-        keep = (zf.max(1) >= NEAR) & ((np.abs(cross) > 0.5 * (1 << 2 * SHIFT)) | ~inside)
-        bb, ff, fidx, fp, inside = bb[keep], ff[keep], fidx[keep], fp[keep], inside[keep]
-        nf = len(bb)
-        # colours: the sun-lit face colour, hazed by the group's distance
-        hz = self.haze(gk)
-        hzf = hz[bb][:, None]
-        fcol = F[bb[:, None], 8 + 3 * ff[:, None] + np.arange(3)]
-        colors = _clip255(fcol * (1 - hzf) + self._look["haze"] * hzf).astype(np.int64)
-        # painter's order: groups far to near, a group's boxes face by face, what a face carries (windows, rear
-        # lights) right after it, a group's extras (crowns, lamps) after its boxes
-        rank = np.empty(len(gmin), np.int64)
-        rank[np.argsort(-gmin, kind="stable")] = np.arange(len(gmin))
-        span = 5 * M + 1
-        fkey = 4 * (rank[gid[bb]] * span + bb * 5 + ff)
         dl = DrawList(SHIFT)
         ins = np.flatnonzero(inside)
-        dl.polys(fkey[ins], fp[ins].reshape(-1, 2), 4, colors[ins])
+        dl.polys(fkey[ins], px[fidx[ins]].reshape(-1, 2), 4, colors[ins])
         clipped = [(k, self._clipped_px(pc[fidx[k]].tolist())) for k in np.flatnonzero(~inside).tolist()]
         clipped = [(k, p) for k, p in clipped if p is not None]
         if clipped:
             kc = [k for k, _ in clipped]
             dl.polys(fkey[kc], np.concatenate([p for _, p in clipped]), np.array([len(p) for _, p in clipped]), colors[kc])
         self._face_details(dl, fkey + 1, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns)
-        self._group_extras(dl, 4 * (rank * span + 5 * M), world, S, c, pc, z, px, gmin)
+        self._group_extras(dl, gkey, world, S, c, pc, z, px, gmin)
         dl.draw(out)
 
     # ------------------------------------------------------------------- details
-    def _to_px(self, pc):
-        """Camera-frame points (..., 3) -> int32 pixel coordinates with SHIFT fractional bits (cv2 centres)."""
-        s = np.maximum(pc[..., 2], NEAR)
-        np.divide(self.f * (1 << SHIFT), s, out=s)  # in place: one temporary fewer over ~2500 points
-        uv = pc[..., :2] * s[..., None]
-        uv += self._px_offset
-        # no clamp needed for int32: |uv| <= f 2^SHIFT |x| / NEAR, ~1e4 x [m], far inside 2^31 for a town's extent;
-        # points nearer than NEAR get nonsense coordinates here and are drawn only through _clipped_px
-        return uv.astype(np.int32)
-
     def _face_details(self, dl, keys, world, S, F, z, px, bb, ff, inside, gk, hz, kind, dyn, cb, ns):
         """Windows of buildings and rear lights of vehicles, drawn right after their face (keys: per face)."""
         # building windows, up to WINDOW_MAX_M (their points were projected with the rest)
-        kk = np.flatnonzero((kind[bb] == K_BUILDING) & (ff < 4) & (gk[bb] < WINDOW_MAX_M))
-        if len(kk):
-            b, f = bb[kk], ff[kk]
-            run = S["win"][b * 4 + f].tolist()
-            look = self._look
-            col = S["glass"][b] * (0.6 + 0.4 * F[b, 3 + f])[:, None]  # the linear part of the grade, then b
-            if look["A"] is not None:
-                col += look["b"]
-            a = hz[b][:, None]
-            col = _clip255(col * (1 - a) + look["haze"] * a).astype(np.int64)
-            ins = inside[kk].tolist()
-            sels, owner = [], []
-            for j in range(len(kk)):
-                p0, p1 = run[j]
-                if p1 > p0:
-                    sel = px[p0:p1]
-                    if not ins[j]:  # the face crosses the near plane: only the windows wholly in front
-                        sel = sel.reshape(-1, 4, 2)[z[p0:p1].reshape(-1, 4).min(1) >= NEAR].reshape(-1, 2)
-                    sels.append(sel)
-                    owner.append(j)
-            if sels:
-                n = np.array([len(q) for q in sels]) // 4
-                owner = np.repeat(owner, n)
-                dl.polys(keys[kk[owner]], np.concatenate(sels), 4, col[owner])
+        look = self._look
+        wk, wp, wc = _windows(keys, bb, ff, inside, kind, gk, hz, F, S["win"], S["glass"], look["b"], look["haze"], z, px)
+        dl.polys(wk, wp, 4, wc)
         # rear lights: two small red quads on the back of the body, bright when braking
         if dyn is not None:
             kk = np.flatnonzero((kind[bb] == K_VEHICLE) & (ff == 1) & (gk[bb] < 45.0))
@@ -1041,7 +1093,7 @@ class CameraSensor:
                 dl.discs(keys[list(g)], px[list(a)], np.array(r), np.array(col))
 
     def _clipped_px(self, pts):
-        """A face crossing the near plane: clipped to z >= NEAR, then projected as _to_px does; None if nothing
+        """A face crossing the near plane: clipped to z >= NEAR, then projected as _project_and_cull does; None if nothing
         is left."""
         poly = _clip_near(pts)
         if len(poly) < 3:
