@@ -578,6 +578,38 @@ def _windows(keys, bb, ff, inside, kind, gk, hz, F, win, glass, grade_b, haze_co
     return wk[:m], wp[:4 * m], wc[:m]
 
 
+@njit(cache=True, nogil=True)
+def _crowns(keys, near, crown, crown_col, tree_gid, a0, pc, px, fs, haze_col):
+    """Tree crowns as discs (DrawList.discs arguments): per tree in a near group, in front of the camera, its
+    crown (a sphere seen as a disc of radius f r / z) and a lit cap on its upper left, hazed by its distance."""
+    n = len(crown)
+    dk = np.empty(2 * n, np.int64)
+    dc = np.empty((2 * n, 2), np.int64)
+    dr = np.empty(2 * n, np.int64)
+    col = np.empty((2 * n, 3), np.int64)
+    m = 0
+    for t in range(n):
+        i = a0 + t
+        zc = pc[i, 2]
+        r = np.int64(fs * crown[t, 3] / max(zc, NEAR))
+        g = tree_gid[t]
+        if not (near[g] and zc > 0.5 * crown[t, 3] and r > 0):
+            continue
+        d = np.sqrt(pc[i, 0] ** 2 + pc[i, 1] ** 2 + pc[i, 2] ** 2)
+        h = min(max((d - HAZE_START) * (1.0 / (MAX_DISTANCE - HAZE_START)), 0.0), 1.0)
+        h = h * h * (3 - 2 * h)
+        for j in range(2):  # the crown (dark), then its lit cap
+            dk[m] = keys[g]
+            for k in range(3):
+                col[m, k] = np.int64(min(max(crown_col[t, 3 * j + k] * (1 - h) + haze_col[k] * h, 0.0), 255.0))
+            if j == 0:
+                dc[m, 0], dc[m, 1], dr[m] = px[i, 0], px[i, 1], r
+            else:
+                dc[m, 0], dc[m, 1], dr[m] = px[i, 0] - r // 6, px[i, 1] - r // 5, max(np.int64(r * 0.68), 1)
+            m += 1
+    return dk[:m], dc[:m], dr[:m], col[:m]
+
+
 class CameraSensor:
     """Front RGB camera (see the module doc). observe(env) returns (H, W, 3) uint8 RGB under env.weather."""
 
@@ -1043,21 +1075,9 @@ class CameraSensor:
         near = gmin < MAX_DISTANCE
         SH = 1 << SHIFT
         # tree crowns: a sphere projects to (about) a disc; a lit cap on its upper left
-        cr = S["crown"]
-        if len(cr):
-            a0 = S["crown_at"]
-            zc = z[a0:a0 + len(cr)]
-            rp = (self.f * SH * cr[:, 3] / np.maximum(zc, NEAR)).astype(np.int64)
-            g = S["tree_gid"]
-            t = np.flatnonzero(near[g] & (zc > 0.5 * cr[:, 3]) & (rp > 0))
-            if len(t):
-                p = pc[a0 + t]
-                a = self.haze(np.sqrt(np.einsum("ij,ij->i", p, p)))[:, None]
-                cc, hc = S["crown_col"][t], self._look["haze"]
-                r, uv = rp[t], px[a0 + t].astype(np.int64)
-                dl.discs(keys[g[t]], uv, r, _clip255(cc[:, :3] * (1 - a) + hc * a).astype(np.int64))
-                dl.discs(keys[g[t]], uv - np.column_stack([r // 6, r // 5]), np.maximum((r * 0.68).astype(np.int64), 1),
-                         _clip255(cc[:, 3:] * (1 - a) + hc * a).astype(np.int64))
+        if len(S["crown"]):
+            dl.discs(*_crowns(keys, near, S["crown"], S["crown_col"], S["tree_gid"], S["crown_at"], pc, px,
+                              self.f * SH, self._look["haze"]))
         if S["lamps"]:
             state = world.lights.state
             # per lamp, in one pass: its nearest depth, and whether the camera is on the side its face looks to
