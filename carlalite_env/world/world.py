@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
+from numba import njit
 
 from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
                        LeaderboardStatistics)
@@ -30,6 +31,27 @@ MAX_STEER = np.pi / 3  # [rad] front-wheel angle at |steer| = 1 (highway-env Con
 EGO_LENGTH, EGO_WIDTH = Vehicle.LENGTH, Vehicle.WIDTH  # [m]
 STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard RunningStopTest)
 STOP_ZONE_M = 6.0  # [m] before the stop line where the front bumper must come to a stop
+
+
+@njit(cache=True, nogil=True)
+def _nearest_on_path(xy, p, fwd, path, path_s, reach, half, max_m):
+    """Distance along the path ahead [m] to the nearest agent on it (within reach [m] of a path point past the
+    first, its half length `half` off), less half the ego's length; inf if none. Agents beyond max_m + 3 or more
+    than 3 m behind are skipped. (One compiled loop: the (agents x path points) numpy version cost ~10x.)"""
+    best = np.inf
+    for i in range(len(xy)):
+        dx, dy = xy[i, 0] - p[0], xy[i, 1] - p[1]
+        if not (dx * dx + dy * dy < (max_m + 3) ** 2 and dx * fwd[0] + dy * fwd[1] > -3.0):
+            continue
+        jb, db = 0, np.inf
+        for j in range(len(path)):
+            ex, ey = xy[i, 0] - path[j, 0], xy[i, 1] - path[j, 1]
+            d = ex * ex + ey * ey
+            if d < db:
+                jb, db = j, d
+        if db < reach * reach and jb > 0:
+            best = min(best, path_s[jb] - half[i])
+    return best - 0.5 * EGO_LENGTH if best < np.inf else np.inf
 
 
 class World:
@@ -300,20 +322,11 @@ class World:
         path = r.xy[self.k:self.k + int(max_m / 0.5):2]  # every metre of the path ahead
         path_s = r.s[self.k:self.k + int(max_m / 0.5):2] - r.s[self.k]
         fwd = np.array([np.cos(self.ego.heading), np.sin(self.ego.heading)])
-        for key, xy, n, reach, half in (("vehicle_m", self.traffic.xy, self.traffic.n, 1.9, None),
-                                        ("walker_m", self.walkers.xy, self.walkers.n, 2.2, 0.0)):
-            if not n:
-                continue
-            d = xy - p
-            near = np.flatnonzero((np.einsum("ij,ij->i", d, d) < (max_m + 3) ** 2) & (d @ fwd > -3.0))
-            if not len(near):
-                continue
-            d2 = np.sum((xy[near, None, :] - path[None, :, :]) ** 2, -1)  # (M, P) to the path ahead
-            j = np.argmin(d2, axis=1)
-            on = (d2[np.arange(len(near)), j] < reach ** 2) & (j > 0)
-            if np.any(on):
-                extra = 0.5 * self.traffic.length[near[on]] if half is None else half
-                out[key] = float(np.min(path_s[j[on]] - extra) - 0.5 * EGO_LENGTH)
+        tr, wk = self.traffic, self.walkers
+        if tr.n:
+            out["vehicle_m"] = _nearest_on_path(tr.xy, p, fwd, path, path_s, 1.9, 0.5 * tr.length, max_m)
+        if wk.n:
+            out["walker_m"] = _nearest_on_path(wk.xy, p, fwd, path, path_s, 2.2, np.zeros(wk.n), max_m)
         ahead = np.flatnonzero(self.route_stop_k > self.k - 2)
         for j in ahead:
             dist = r.s[self.route_stop_k[j]] - r.s[self.k] - 0.5 * EGO_LENGTH
