@@ -5,6 +5,7 @@ Frame: x east, y north [m]; headings counter-clockwise from +x [rad]. Traffic dr
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 DS = 0.5  # [m] spacing of every resampled polyline (lanes, sidewalks, routes)
 
@@ -69,6 +70,24 @@ def smooth_corners(pts: np.ndarray, radius: float) -> np.ndarray:
     return np.asarray(out)
 
 
+@njit(cache=True, nogil=True)
+def _interpolate(xy, heading, start, n_points, idx, s):
+    """PolylineSet.interpolate for 1-D idx, s: point j of polyline i is at arc length j DS, the position linear
+    between points, the heading the segment's. (One compiled loop: the numpy version's ~8 array ops cost ~5x.)"""
+    n = len(idx)
+    out = np.empty((n, 2))
+    h = np.empty(n)
+    for a in range(n):
+        f = max(s[a], 0.0) / DS
+        j = max(min(np.int64(f), n_points[idx[a]] - 2), 0)
+        t = min(max(f - j, 0.0), 1.0)
+        k = start[idx[a]] + j
+        out[a, 0] = xy[k, 0] * (1 - t) + xy[k + 1, 0] * t
+        out[a, 1] = xy[k, 1] * (1 - t) + xy[k + 1, 1] * t
+        h[a] = heading[k]
+    return out, h
+
+
 class PolylineSet:
     """Many polylines packed in flat arrays so that positions of many agents interpolate in one numpy call.
 
@@ -88,12 +107,15 @@ class PolylineSet:
         return self.xy[self.start[i]:self.start[i + 1]]
 
     def interpolate(self, idx: np.ndarray, s: np.ndarray):
-        """Positions (N, 2) and headings (N,) at arc length s along polylines idx (vectorised)."""
-        f = np.clip(s, 0.0, None) / DS
-        j = np.maximum(np.minimum(f.astype(np.int64), self.n_points[idx] - 2), 0)
-        t = np.clip(f - j, 0.0, 1.0)[..., None]
-        k = self.start[idx] + j
-        return self.xy[k] * (1 - t) + self.xy[k + 1] * t, self.heading[k]
+        """Positions (..., 2) and headings (...) at arc lengths s along polylines idx (arrays of one shape, or
+        broadcast to one)."""
+        idx, s = np.asarray(idx, np.int64), np.asarray(s, np.float64)
+        if idx.ndim == 1 and idx.shape == s.shape:  # every agent each step: no reshaping
+            return _interpolate(self.xy, self.heading, self.start, self.n_points, idx, s)
+        shape = np.broadcast_shapes(idx.shape, s.shape)
+        xy, h = _interpolate(self.xy, self.heading, self.start, self.n_points,
+                             np.broadcast_to(idx, shape).ravel(), np.broadcast_to(s, shape).ravel())
+        return xy.reshape(*shape, 2), h.reshape(shape)
 
     def project(self, i: int, p: np.ndarray, lo: int = 0, hi: int | None = None):
         """Nearest point of polyline i to p within vertex window [lo, hi): (vertex index, distance)."""
