@@ -14,11 +14,11 @@ from numba import njit
 
 from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
                        LeaderboardStatistics)
-from .collision import obb_overlap, points_in_box
+from .collision import ego_contacts, obb_overlap
 from .geometry import wrap_angle
 from .lights import RED, YELLOW, TrafficLights
 from .routes import Route
-from .town import Town, box_corners
+from .town import RASTER_RES, Town, box_corners
 from .traffic import Traffic
 from .walkers import RADIUS as WALKER_RADIUS
 from .walkers import Walkers
@@ -198,31 +198,23 @@ class World:
         t, tr, wk = self.town, self.traffic, self.walkers
         p, h = self.ego.position, self.ego.heading
         corners = self.ego_corners()
-        hit_v = set()
-        if tr.n:
-            near = np.flatnonzero(np.sum((tr.xy - p) ** 2, axis=1) < 6.0 ** 2)  # broad phase: bounding discs
-            if len(near):
-                hit = obb_overlap(np.broadcast_to(corners, (len(near), 4, 2)), tr.corners(near))
-                hit_v = set(near[hit].tolist())
+        hv, hw, hit_s = ego_contacts(corners, p[0], p[1], h, EGO_LENGTH, EGO_WIDTH, tr.xy, tr.heading, tr.length,
+                                     tr.width, wk.xy, WALKER_RADIUS, t.raster_static, t.raster_origin[0],
+                                     t.raster_origin[1], 1 / RASTER_RES)
+        hit_v = set(hv.tolist())
         for i in hit_v - self._contact_vehicle:
             self.stats.add("collisions_vehicle", self.time, actor=int(i))
             self.events.append("collisions_vehicle")
             tr.v[i] = 0.0
             self.ego.speed = 0.0
         self._contact_vehicle = hit_v
-        hit_w = set()
-        if wk.n:
-            near = np.flatnonzero(np.sum((wk.xy - p) ** 2, axis=1) < 4.0 ** 2)
-            if len(near):
-                inside = points_in_box(wk.xy[near], p[0], p[1], h, EGO_LENGTH, EGO_WIDTH, WALKER_RADIUS)
-                hit_w = set(near[inside].tolist())
+        hit_w = set(hw.tolist())
         for i in hit_w - self._contact_walker:
             self.stats.add("collisions_pedestrian", self.time, actor=int(i))
             self.events.append("collisions_pedestrian")
             self.ego.speed = 0.0
         self._contact_walker = hit_w
-        probe = np.concatenate([corners, 0.5 * (corners + corners[[3, 0, 1, 2]])])  # corners and edge midpoints
-        hit_s = bool(t.lookup(t.raster_static, probe).any())
+        hit_s = bool(hit_s)
         if hit_s and not self._contact_static:
             self.stats.add("collisions_layout", self.time)
             self.events.append("collisions_layout")
