@@ -33,7 +33,8 @@ _SY = np.array([0.5, 0.5, -0.5, -0.5])
 
 
 @njit(cache=True, nogil=True)
-def _box(cx, cy, yaw, length, width):
+def box(cx, cy, yaw, length, width):
+    """(4, 2) corners of one box, as town.box_corners."""
     c, s = np.cos(yaw), np.sin(yaw)
     out = np.empty((4, 2))
     for k in range(4):
@@ -69,7 +70,7 @@ def ego_contacts(corners, px, py, yaw, length, width, veh_xy, veh_heading, veh_l
     for i in range(len(veh_xy)):
         dx, dy = veh_xy[i, 0] - px, veh_xy[i, 1] - py
         if dx * dx + dy * dy < 6.0 ** 2:  # broad phase: bounding discs
-            b = _box(veh_xy[i, 0], veh_xy[i, 1], veh_heading[i], veh_length[i], veh_width[i])
+            b = box(veh_xy[i, 0], veh_xy[i, 1], veh_heading[i], veh_length[i], veh_width[i])
             if not (_separated_on(corners, corners, b) or _separated_on(b, corners, b)):
                 hits.append(i)
     walk = []

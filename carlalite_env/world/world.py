@@ -14,11 +14,11 @@ from numba import njit
 
 from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
                        LeaderboardStatistics)
-from .collision import ego_contacts, obb_overlap
+from .collision import box, ego_contacts, obb_overlap
 from .geometry import wrap_angle
 from .lights import RED, YELLOW, TrafficLights
 from .routes import Route
-from .town import RASTER_RES, Town, box_corners
+from .town import RASTER_RES, Town
 from .traffic import Traffic
 from .walkers import RADIUS as WALKER_RADIUS
 from .walkers import Walkers
@@ -192,7 +192,8 @@ class World:
 
     # -------------------------------------------------------- infractions
     def ego_corners(self):
-        return box_corners(self.ego.position[0], self.ego.position[1], self.ego.heading, EGO_LENGTH, EGO_WIDTH)
+        """(4, 2) corners of the ego box, as town.box_corners (compiled: its numpy version costs ~10x for one box)."""
+        return box(float(self.ego.position[0]), float(self.ego.position[1]), float(self.ego.heading), EGO_LENGTH, EGO_WIDTH)
 
     def _check_collisions(self):
         t, tr, wk = self.town, self.traffic, self.walkers
