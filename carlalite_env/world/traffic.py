@@ -9,6 +9,7 @@ The ego can be inserted as a pseudo-vehicle so that NPCs follow and yield to it.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .town import Town, box_corners
 
@@ -25,6 +26,102 @@ STUCK_RESPAWN_S = 60.0  # [s] a vehicle stopped this long, away from the ego, is
 RESPAWN_MIN_DIST = 80.0  # [m] respawns and initial spawns stay this far from the ego (no pop-in in view)
 VEHICLE_COLORS = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [25, 25, 25], [120, 120, 125],
                            [200, 170, 40], [40, 120, 60], [150, 60, 140], [220, 110, 30], [90, 160, 200]], np.uint8)
+
+
+@njit(cache=True, nogil=True)
+def _idm_step(lane, s, v, length, free, next_lane, granted, e_lane, e_s, e_v, e_len, lane_len, n_lanes,
+              conn_exit, succ_mat, enters_junction, stop_s, blocked_lane, blocked_s, dt):
+    """Leaders, virtual obstacles and the IDM update of every NPC in one compiled pass (numpy needed ~40 small
+    array ops for it). The ego (e_lane >= 0) is a pseudo-vehicle that NPCs follow. free: IDM's free-road term.
+
+    Per NPC returns: acceleration, new speed, new arc length, distance driven, whether it has a same-lane leader,
+    distance of its front to its lane's stop line; the leader index of every vehicle (NPCs, then the ego), and the
+    NPCs that touch a same-lane NPC leader (rear-end contacts)."""
+    n = len(lane)
+    N = n + 1 if e_lane >= 0 else n
+    lanes, ss, vv, ll = np.empty(N, np.int64), np.empty(N), np.empty(N), np.empty(N)
+    lanes[:n], ss[:n], vv[:n], ll[:n] = lane, s, v, length
+    if N > n:
+        lanes[n], ss[n], vv[n], ll[n] = e_lane, e_s, e_v, e_len
+    # sort everyone by lane, then arc length (two stable passes: np.lexsort((ss, lanes)))
+    o1 = np.argsort(ss, kind="mergesort")
+    order = o1[np.argsort(lanes[o1], kind="mergesort")]
+    leader = np.full(N, -1, np.int64)
+    first_on = np.full(n_lanes, -1, np.int64)
+    for k in range(N):
+        if k + 1 < N and lanes[order[k + 1]] == lanes[order[k]]:
+            leader[order[k]] = order[k + 1]
+        if k == 0 or lanes[order[k]] != lanes[order[k - 1]]:
+            first_on[lanes[order[k]]] = order[k]
+    acc, v_new, s_new, ds = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    has, dist_line = np.empty(n, np.bool_), np.empty(n)
+    touch = []
+    for i in range(n):
+        li = lane[i]
+        gap, dv = np.inf, 0.0
+        has[i] = leader[i] >= 0
+        if has[i]:
+            j = leader[i]
+            gap = ss[j] - s[i] - 0.5 * (ll[j] + length[i])
+            dv = v[i] - vv[j]
+            if gap < 0.0 and j < n:
+                touch.append(i)
+        else:
+            # leader on the next lane (and, through a connector, on the lane after it)
+            nl = next_lane[i]
+            j = first_on[nl]
+            rem = lane_len[li] - s[i]
+            g1, d1 = np.inf, 0.0
+            if j >= 0:
+                g1 = rem + ss[j] - 0.5 * (ll[j] + length[i])
+                d1 = v[i] - vv[j]
+            nn = conn_exit[nl]
+            j2 = first_on[nn] if (j < 0 and nn >= 0) else -1
+            g2, d2 = np.inf, 0.0
+            if j2 >= 0:
+                g2 = rem + lane_len[nl] + ss[j2] - 0.5 * (ll[j2] + length[i])
+                d2 = v[i] - vv[j2]
+            gap = min(g1, g2)
+            dv = d1 if g1 <= g2 else d2
+            # vehicles in the first metres of a sibling connector
+            fsk, jk = np.inf, -1
+            for c in range(succ_mat.shape[1]):
+                sib = succ_mat[li, c]
+                if sib >= 0 and first_on[sib] >= 0:
+                    f = ss[first_on[sib]]
+                    if f < SIBLING_M and f < fsk:
+                        fsk, jk = f, first_on[sib]
+            if jk >= 0:
+                g3 = rem + fsk - 0.5 * (ll[jk] + length[i])
+                if g3 < gap:
+                    gap, dv = g3, v[i] - vv[jk]
+        if gap > LOOKAHEAD:
+            gap, dv = np.inf, 0.0
+        # virtual obstacles: the stop line of a junction not yet granted
+        dist_line[i] = stop_s[li] - s[i] - 0.5 * length[i]
+        if enters_junction[li] and not granted[i]:
+            g_stop = lane_len[li] - s[i] - 0.5 * length[i] if dist_line[i] < -1.0 else dist_line[i]
+            if g_stop < gap:
+                gap, dv = g_stop, v[i]
+        # occupied crossings (walkers): an obstacle 1.5 m before the crossing on this or the next lane
+        g = np.inf
+        for b in range(len(blocked_lane)):
+            if blocked_lane[b] == li:
+                g_same = blocked_s[b] - 1.5 - s[i] - 0.5 * length[i]
+                if g_same > -1.0:
+                    g = min(g, g_same)
+            if blocked_lane[b] == next_lane[i]:
+                g = min(g, (lane_len[li] - s[i]) + blocked_s[b] - 1.5 - 0.5 * length[i])
+        if g < gap:
+            gap, dv = g, v[i]
+        # IDM (Treiber et al. 2000); free: 1 - (v / v0) ** delta, per NPC
+        s_star = IDM_S0 + max(v[i] * IDM_T + v[i] * dv / (2 * np.sqrt(IDM_A * IDM_B)), 0.0)
+        inter = (s_star / max(gap, 0.1)) ** 2 if np.isfinite(gap) else 0.0
+        acc[i] = min(max(IDM_A * (free[i] - inter), -MAX_DECEL), IDM_A)
+        v_new[i] = max(v[i] + acc[i] * dt, 0.0)
+        ds[i] = 0.5 * (v[i] + v_new[i]) * dt
+        s_new[i] = s[i] + ds[i]
+    return acc, v_new, s_new, ds, has, dist_line, leader, np.array(touch, np.int64)
 
 
 class Traffic:
@@ -132,93 +229,21 @@ class Traffic:
             self.rear_end_pairs = set()
             return
         lane_len = t.lane_length
-        # ---- leaders: sort everyone (NPCs + ego) by lane then arc length
-        if ego is not None and ego["lane"] >= 0:
-            lanes = np.append(self.lane, ego["lane"])
-            ss = np.append(self.s, ego["s"])
-            vv = np.append(self.v, ego["v"])
-            ll = np.append(self.length, ego["length"])
-        else:
-            lanes, ss, vv, ll = self.lane, self.s, self.v, self.length
-        order = np.lexsort((ss, lanes))
-        sl = lanes[order]
-        leader = np.full(len(lanes), -1, np.int64)
-        same = sl[1:] == sl[:-1]
-        leader[order[:-1][same]] = order[1:][same]
-        first_on = np.full(t.n_lanes, -1, np.int64)
-        starts = np.flatnonzero(np.concatenate(([True], ~same)))  # first of each lane in sorted order
-        first_on[sl[starts]] = order[starts]
-        leader = leader[:n]
-        s, v, length, lane = self.s, self.v, self.length, self.lane
-        gap = np.full(n, np.inf)
-        dv = np.zeros(n)
-        has = leader >= 0
-        li = leader[has]
-        gap[has] = ss[li] - s[has] - 0.5 * (ll[li] + length[has])
-        dv[has] = v[has] - vv[li]
-        # leader on the next lane (and, through a connector, on the lane after it)
-        nl = self.next_lane
-        no = ~has
-        j = first_on[nl[no]]
-        rem = lane_len[lane[no]] - s[no]
-        g1 = np.where(j >= 0, rem + ss[np.maximum(j, 0)] - 0.5 * (ll[np.maximum(j, 0)] + length[no]), np.inf)
-        d1 = np.where(j >= 0, v[no] - vv[np.maximum(j, 0)], 0.0)
-        nn = self.conn_exit[nl[no]]
-        j2 = np.where((j < 0) & (nn >= 0), first_on[np.maximum(nn, 0)], -1)
-        g2 = np.where(j2 >= 0, rem + lane_len[nl[no]] + ss[np.maximum(j2, 0)] - 0.5 * (ll[np.maximum(j2, 0)] + length[no]), np.inf)
-        d2 = np.where(j2 >= 0, v[no] - vv[np.maximum(j2, 0)], 0.0)
-        gap[no] = np.minimum(g1, g2)
-        dv[no] = np.where(g1 <= g2, d1, d2)
-        # vehicles in the first metres of a sibling connector
-        sib = self.succ_mat[lane[no]]  # (M, width)
-        fj = np.where(sib >= 0, first_on[np.maximum(sib, 0)], -1)
-        fs = np.where(fj >= 0, ss[np.maximum(fj, 0)], np.inf)
-        fs = np.where(fs < SIBLING_M, fs, np.inf)
-        k = np.argmin(fs, axis=1)
-        fsk = fs[np.arange(len(k)), k]
-        jk = fj[np.arange(len(k)), k]
-        g3 = np.where(np.isfinite(fsk), rem + fsk - 0.5 * (ll[np.maximum(jk, 0)] + length[no]), np.inf)
-        closer = g3 < gap[no]
-        idx_no = np.flatnonzero(no)
-        gap[idx_no[closer]] = g3[closer]
-        dv[idx_no[closer]] = v[no][closer] - vv[jk[closer]]
+        e_lane, e_s, e_v, e_len = (-1, 0.0, 0.0, 0.0) if ego is None else (ego["lane"], ego["s"], ego["v"], ego["length"])
+        if len(blocked_lane) == 0:
+            blocked_lane, blocked_s = np.zeros(0, np.int64), np.zeros(0)
+        # IDM's free-road term stays in numpy: its ** 4 (SVML's pow) and libm's differ in the last bit
+        free = 1.0 - (self.v / np.maximum(t.lane_speed_limit[self.lane] * self.speed_factor, 0.1)) ** IDM_DELTA
+        acc, v_new, s_new, ds, has, dist_line, leader, touch = _idm_step(
+            self.lane, self.s, self.v, self.length, free, self.next_lane, self.granted,
+            int(e_lane), float(e_s), float(e_v), float(e_len), lane_len, t.n_lanes, self.conn_exit, self.succ_mat,
+            t.lane_enters_junction, t.lane_stop_s, np.asarray(blocked_lane, np.int64),
+            np.asarray(blocked_s, np.float64), dt)
         # touching the same-lane leader already: a rear-end contact (reported by the world as NPC-NPC)
-        touch = np.flatnonzero(has & (gap < 0.0))
-        self.rear_end_pairs = {(int(min(i, leader[i])), int(max(i, leader[i]))) for i in touch
-                               if leader[i] < n}
-        far = gap > LOOKAHEAD
-        gap[far], dv[far] = np.inf, 0.0
-
-        # ---- virtual obstacles: stop lines of junctions not yet granted
-        enters = t.lane_enters_junction[lane]
-        dist_line = t.lane_stop_s[lane] - s - 0.5 * length
-        past = dist_line < -1.0
-        wait = enters & ~self.granted
-        g_stop = np.where(past, lane_len[lane] - s - 0.5 * length, dist_line)
-        use = wait & (g_stop < gap)
-        gap[use], dv[use] = g_stop[use], v[use]
-        # occupied crossings (walkers): obstacle 1.5 m before the crossing on this or the next lane
-        if len(blocked_lane):
-            m_same = lane[:, None] == blocked_lane[None, :]
-            g_same = blocked_s[None, :] - 1.5 - s[:, None] - 0.5 * length[:, None]
-            m_next = nl[:, None] == blocked_lane[None, :]
-            g_next = (lane_len[lane] - s)[:, None] + blocked_s[None, :] - 1.5 - 0.5 * length[:, None]
-            g = np.where(m_same & (g_same > -1.0), g_same, np.inf)
-            g = np.minimum(g, np.where(m_next, g_next, np.inf)).min(axis=1)
-            use = g < gap
-            gap[use], dv[use] = g[use], v[use]
-
-        # ---- IDM
-        v0 = t.lane_speed_limit[lane] * self.speed_factor
-        s_star = IDM_S0 + np.maximum(v * IDM_T + v * dv / (2 * np.sqrt(IDM_A * IDM_B)), 0.0)
-        free = 1.0 - (v / np.maximum(v0, 0.1)) ** IDM_DELTA
-        inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-        acc = np.clip(IDM_A * (free - inter), -MAX_DECEL, IDM_A)
+        self.rear_end_pairs = {(int(min(i, leader[i])), int(max(i, leader[i]))) for i in touch.tolist()}
         self.accel = acc
-        v_new = np.maximum(v + acc * dt, 0.0)
-        ds = 0.5 * (v + v_new) * dt
         self.v = v_new
-        self.s = s + ds
+        self.s = s_new
         self.distance_m += float(ds.sum())
 
         # ---- junction gate: the front vehicle of each approach asks for its connector
