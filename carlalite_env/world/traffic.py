@@ -124,6 +124,61 @@ def _idm_step(lane, s, v, length, free, next_lane, granted, e_lane, e_s, e_v, e_
     return acc, v_new, s_new, ds, has, dist_line, leader, np.array(touch, np.int64)
 
 
+@njit(cache=True, nogil=True)
+def _gate_pass(lane, s, v, length, next_lane, granted, stopped_at_line, occ, has_leader, dist_line, light_state, ego_c,
+               ego_s, enters_junction, is_connector, light_of_lane, is_stop, connector_of_lane, conflict, conn_exit,
+               pred_start, pred_lanes):
+    """Junction reservation, in place on granted, stopped_at_line and occ: the front vehicle of each approach
+    asks for its connector once within braking distance + GATE_EXTRA of the line, and gets it when its light
+    allows (or it has stopped at a stop sign), no conflicting connector is occupied (nor the ego's), and its exit
+    lane has room beyond what is queued for it. Grants are revoked at a light that turns while the vehicle can
+    still stop comfortably. ego_c: the ego's connector (-1: none), ego_s its arc length on it."""
+    n = len(lane)
+    cand = []
+    for i in range(n):
+        # stop signs: remember a full stop at the line
+        if dist_line[i] < 3.0 and dist_line[i] > -1.0 and v[i] < 0.1:
+            stopped_at_line[i] = True
+        if (enters_junction[lane[i]] and not granted[i] and not has_leader[i]
+                and dist_line[i] < v[i] * v[i] / (2 * IDM_B) + GATE_EXTRA):
+            cand.append(i)
+    for i in range(n):
+        if granted[i] and not is_connector[lane[i]]:
+            k = light_of_lane[lane[i]]
+            if k >= 0 and light_state[k] != 0 and dist_line[i] > v[i] * v[i] / (2 * IDM_B) + 2.0:
+                granted[i] = False
+                occ[connector_of_lane[next_lane[i]]] -= 1
+    for i in cand:
+        li = lane[i]
+        k = light_of_lane[li]
+        if k >= 0:
+            st = light_state[k]
+            if st == 2 or (st == 1 and dist_line[i] > v[i] * v[i] / (2 * MAX_DECEL * 0.5) + 1.0):
+                continue
+        elif is_stop[li] and not stopped_at_line[i]:
+            continue
+        nxt = next_lane[i]
+        c = connector_of_lane[nxt]
+        blocked = ego_c >= 0 and conflict[c, ego_c]
+        for o in range(len(occ)):
+            if conflict[c, o] and occ[o] > 0:
+                blocked = True
+        if blocked or (ego_c >= 0 and ego_c == c and ego_s < 3.0):
+            continue
+        ex = conn_exit[nxt]
+        room = np.inf
+        for j in range(n):
+            if lane[j] == ex:
+                room = min(room, s[j] - 0.5 * length[j])
+        queued = 0
+        for q in range(pred_start[ex], pred_start[ex + 1]):
+            queued += occ[connector_of_lane[pred_lanes[q]]]
+        if room - queued * 7.0 < length[i] + 3.0:
+            continue
+        granted[i] = True
+        occ[c] += 1
+
+
 class Traffic:
     def __init__(self, town: Town):
         self.town = town
@@ -139,6 +194,10 @@ class Traffic:
         self.succ_mat = np.full((L, width), -1, np.int64)
         for li, succ in enumerate(t.successors):
             self.succ_mat[li, :len(succ)] = succ
+        self.lane_is_stop = np.array([ln.control == "stop" for ln in t.lanes], bool)
+        # each lane's predecessors, packed: pred_lanes[pred_start[l]:pred_start[l + 1]]
+        self.pred_start = np.cumsum([0] + [len(ln.predecessors) for ln in t.lanes]).astype(np.int64)
+        self.pred_lanes = np.array([p for ln in t.lanes for p in ln.predecessors], np.int64)
         self.n = 0
 
     # ------------------------------------------------------------------ spawn
@@ -266,47 +325,12 @@ class Traffic:
 
     def _gate(self, light_state, ego, has_same_lane_leader, dist_line):
         t = self.town
-        lane = self.lane
-        v = self.v
-        # stop signs: remember a full stop at the line
-        near = (dist_line < 3.0) & (dist_line > -1.0) & (v < 0.1)
-        self.stopped_at_line |= near
-        cand = np.flatnonzero(t.lane_enters_junction[lane] & ~self.granted & ~has_same_lane_leader
-                              & (dist_line < v * v / (2 * IDM_B) + GATE_EXTRA))
-        # revoke grants at a light that turned yellow/red while the vehicle can still stop comfortably
-        granted_app = np.flatnonzero(self.granted & ~t.lane_is_connector[lane])
-        for i in granted_app:
-            k = t.light_of_lane[lane[i]]
-            if k >= 0 and light_state[k] != 0 and dist_line[i] > v[i] * v[i] / (2 * IDM_B) + 2.0:
-                self.granted[i] = False
-                self.occ[t.connector_of_lane[self.next_lane[i]]] -= 1
-        if not len(cand):
-            return
         ego_c = ego["connector"] if ego is not None else -1
-        for i in cand:
-            li = lane[i]
-            k = t.light_of_lane[li]
-            if k >= 0:
-                st = light_state[k]
-                if st == 2 or (st == 1 and dist_line[i] > v[i] * v[i] / (2 * MAX_DECEL * 0.5) + 1.0):
-                    continue
-            elif t.lanes[li].control == "stop" and not self.stopped_at_line[i]:
-                continue
-            nxt = self.next_lane[i]
-            c = t.connector_of_lane[nxt]
-            conf = t.conflict[c]
-            if np.any(conf & (self.occ > 0)) or (ego_c >= 0 and conf[ego_c]):
-                continue
-            if ego is not None and ego_c >= 0 and ego_c == c and ego["s"] < 3.0:
-                continue
-            ex = self.conn_exit[nxt]
-            on_exit = np.flatnonzero(self.lane == ex)
-            room = np.min(self.s[on_exit] - 0.5 * self.length[on_exit]) if len(on_exit) else np.inf
-            queued = np.sum(self.occ[t.connector_of_lane[t.lanes[ex].predecessors]]) if t.lanes[ex].predecessors else 0
-            if room - queued * 7.0 < self.length[i] + 3.0:
-                continue
-            self.granted[i] = True
-            self.occ[c] += 1
+        _gate_pass(self.lane, self.s, self.v, self.length, self.next_lane, self.granted, self.stopped_at_line, self.occ,
+              has_same_lane_leader, dist_line, np.asarray(light_state, np.int64), int(ego_c),
+              float(ego["s"]) if ego is not None else np.inf, t.lane_enters_junction, t.lane_is_connector,
+              t.light_of_lane, self.lane_is_stop, t.connector_of_lane, t.conflict, self.conn_exit, self.pred_start,
+              self.pred_lanes)
 
     def _advance(self, i):
         t = self.town
