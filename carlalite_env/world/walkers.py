@@ -3,6 +3,7 @@ then mid-block) when the gap in traffic is long enough and, at signalised juncti
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .town import Town
 
@@ -14,10 +15,73 @@ RADIUS = 0.35  # [m] walker body radius for collisions
 LOOK_EVERY = 5  # [steps] how often a waiting walker re-checks the traffic
 
 
+def _packed(arrays, dtype):
+    """Arrays of varying length as (start (n + 1,), values): values[start[i]:start[i + 1]] is arrays[i]."""
+    start = np.cumsum([0] + [len(a) for a in arrays]).astype(np.int64)
+    return start, (np.concatenate(arrays).astype(dtype) if len(arrays) else np.zeros(0, dtype))
+
+
+@njit(cache=True, nogil=True)
+def _occupied(seg, state, crossing_of_segment, cl_start, cl_lanes, cl_s):
+    """(lanes, s) of every crossing point that a walker is on now, crossings in index order."""
+    on = np.zeros(len(cl_start) - 1, np.bool_)
+    for i in range(len(seg)):
+        c = crossing_of_segment[seg[i]]
+        if c >= 0 and state[i] == WALK:
+            on[c] = True
+    n = 0
+    for c in range(len(on)):
+        if on[c]:
+            n += cl_start[c + 1] - cl_start[c]
+    lanes, s = np.empty(n, np.int64), np.empty(n)
+    m = 0
+    for c in range(len(on)):
+        if on[c]:
+            for q in range(cl_start[c], cl_start[c + 1]):
+                lanes[m], s[m] = cl_lanes[q], cl_s[q]
+                m += 1
+    return lanes, s
+
+
+@njit(cache=True, nogil=True)
+def _safe_to_cross(segs, crossing_of_segment, seg_mid, sig_start, sig_lanes, cl_start, cl_lanes, cl_s, light_state,
+                   light_of_lane, ego_x, ego_y, ego_speed, tr_lane, tr_s, tr_v):
+    """Per walker segment in segs (crossings): whether a waiting walker may start across now. Not until the
+    cars' light of a signalised crossing is red, the ego is farther than max(15 m, GAP_S x its speed + 5 m) (NaN
+    ego_x: no ego), and no NPC approaching a crossing point is within 8 m or GAP_S seconds of it (40 m at most)."""
+    out = np.ones(len(segs), np.bool_)
+    for w in range(len(segs)):
+        sg = segs[w]
+        c = crossing_of_segment[sg]
+        for q in range(sig_start[c], sig_start[c + 1]):
+            if light_state[light_of_lane[sig_lanes[q]]] != 2:
+                out[w] = False
+        if not out[w]:
+            continue
+        if not np.isnan(ego_x):
+            dx, dy = ego_x - seg_mid[sg, 0], ego_y - seg_mid[sg, 1]
+            if np.sqrt(dx * dx + dy * dy) < max(15.0, GAP_S * ego_speed + 5.0):
+                out[w] = False
+                continue
+        for q in range(cl_start[c], cl_start[c + 1]):
+            for j in range(len(tr_lane)):
+                if tr_lane[j] == cl_lanes[q]:
+                    d = cl_s[q] - tr_s[j]
+                    if d > -3.0 and (d < 8.0 or d / max(tr_v[j], 0.5) < GAP_S) and d < 40.0:
+                        out[w] = False
+    return out
+
+
 class Walkers:
     def __init__(self, town: Town):
         self.town = town
         self.n = 0
+        t = town
+        # the crossings' lanes, their arc lengths and signal lanes packed as arrays, for the compiled passes
+        cr = t.crossings
+        self._sig = _packed([c.signal_lanes for c in cr], np.int64)
+        self._cl = (*_packed([c.lanes for c in cr], np.int64), _packed([c.s for c in cr], np.float64)[1])
+        self._mid = np.array([t.walk.points(i)[len(t.walk.points(i)) // 2] for i in range(t.walk.count)]).reshape(-1, 2)
 
     def reset(self, rng: np.random.Generator, n: int):
         t = self.town
@@ -67,12 +131,7 @@ class Walkers:
         t = self.town
         if self.n == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        cr = t.crossing_of_segment[self.seg]
-        on = np.unique(cr[(cr >= 0) & (self.state == WALK)])
-        if not len(on):
-            return np.zeros(0, np.int64), np.zeros(0)
-        return (np.concatenate([t.crossings[c].lanes for c in on]),
-                np.concatenate([t.crossings[c].s for c in on]))
+        return _occupied(self.seg, self.state, t.crossing_of_segment, *self._cl)
 
     def step(self, dt, traffic, light_state, ego_xy, ego_speed=0.0):
         if self.n == 0:
@@ -89,8 +148,10 @@ class Walkers:
         self._tick = getattr(self, "_tick", 0) + 1
         if self._tick % LOOK_EVERY:
             waiting = waiting[:0]  # walkers look at the traffic every LOOK_EVERY steps (0.5 s)
-        for i in waiting:
-            if self._safe_to_cross(self.next_seg[i], traffic, light_state, ego_xy, ego_speed) or self.wait_s[i] > 90.0:
+        safe = self._safe_to_cross(self.next_seg[waiting], traffic, light_state, ego_xy, ego_speed).tolist() \
+            if len(waiting) else []
+        for i, ok in zip(waiting.tolist(), safe):
+            if ok or self.wait_s[i] > 90.0:
                 if self.wait_s[i] > 90.0:  # a walker stuck at a kerb for 90 s turns back instead
                     self.dir[i] *= -1
                     self.state[i] = WALK
@@ -125,20 +186,10 @@ class Walkers:
         self.s[i] = 0.0 if d > 0 else self.town.walk.length[sg]
         self.state[i] = WALK
 
-    def _safe_to_cross(self, sg, traffic, light_state, ego_xy, ego_speed=0.0):
+    def _safe_to_cross(self, segs, traffic, light_state, ego_xy, ego_speed=0.0):
+        """Per crossing segment in segs: whether a walker waiting at it may start now (see _safe_to_cross)."""
         t = self.town
-        cr = t.crossings[t.crossing_of_segment[sg]]
-        if len(cr.signal_lanes) and np.any(light_state[t.light_of_lane[cr.signal_lanes]] != 2):
-            return False  # wait for the cars' red
-        mid = t.walk.points(sg)[len(t.walk.points(sg)) // 2]
-        if ego_xy is not None and np.linalg.norm(ego_xy - mid) < max(15.0, GAP_S * ego_speed + 5.0):
-            return False
-        if traffic.n:
-            for lane, s_c in zip(cr.lanes, cr.s):
-                on = traffic.lane == lane
-                if np.any(on):
-                    d = s_c - traffic.s[on]
-                    ahead = (d > -3.0) & ((d < 8.0) | (d / np.maximum(traffic.v[on], 0.5) < GAP_S))
-                    if np.any(ahead & (d < 40.0)):
-                        return False
-        return True
+        ex, ey = (np.nan, np.nan) if ego_xy is None else (float(ego_xy[0]), float(ego_xy[1]))
+        tl, ts, tv = (traffic.lane, traffic.s, traffic.v) if traffic.n else (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+        return _safe_to_cross(np.asarray(segs, np.int64), t.crossing_of_segment, self._mid, *self._sig, *self._cl,
+                              np.asarray(light_state, np.int64), t.light_of_lane, ex, ey, float(ego_speed), tl, ts, tv)
