@@ -464,6 +464,54 @@ def building_windows(town: Town):
 
 # ----------------------------------------------------------------------------------------------- sensor
 @njit(cache=True, nogil=True)
+def _agents_in_view(tab, xy, hd, cam_xy, cam_fwd, tan_h, c, shade_lut, b15):
+    """_dynamic's work on the agent table (see _agent_table for its columns) in one compiled pass: the agents in
+    view (within their max distance and the horizontal field of view, by their radius), their template points
+    placed in the world, per box its F row (half sizes, top, face shades, shaded face colours plus the grade's
+    offset b15), the camera in each box's frame, box kinds; per owner its type and agent index. None if no agent
+    is in view."""
+    f0, f1 = cam_fwd[0], cam_fwd[1]
+    iv = []
+    for a in range(len(tab)):
+        dx, dy = xy[a, 0] - cam_xy[0], xy[a, 1] - cam_xy[1]
+        fwd, lat = dx * f0 + dy * f1, dx * f1 - dy * f0
+        if fwd > tab[a, 157] and fwd * fwd + lat * lat < tab[a, 158] and abs(lat) < fwd * tan_h + tab[a, 159]:
+            iv.append(a)
+    n = len(iv)
+    if n == 0:
+        return None
+    pts = np.empty((n * OWNER_PTS, 3))
+    F = np.empty((3 * n, 23))
+    loc = np.empty((3 * n, 2))
+    kinds = np.empty(3 * n, np.int64)
+    typ = np.empty(n, np.int64)
+    for o in range(n):
+        a = iv[o]
+        cs, sn = np.cos(hd[a]), np.sin(hd[a])
+        X, Y = xy[a, 0], xy[a, 1]
+        for q in range(OWNER_PTS):  # template x + iy rotated by the heading, then placed
+            tx, ty = tab[a, 2 * q], tab[a, 2 * q + 1]
+            pts[o * OWNER_PTS + q, 0] = tx * cs - ty * sn + X
+            pts[o * OWNER_PTS + q, 1] = tx * sn + ty * cs + Y
+            pts[o * OWNER_PTS + q, 2] = tab[a, 64 + q]
+        ux, uy = c[0] - X, c[1] - Y  # the camera in the owner's frame: (c - xy) e^{-i heading}
+        u_re, u_im = ux * cs - uy * -sn, ux * -sn + uy * cs
+        shade = shade_lut[np.int64(hd[a] * (SHADE_BINS / (2 * np.pi))) % SHADE_BINS]
+        for bx in range(3):
+            r = 3 * o + bx
+            loc[r, 0], loc[r, 1] = u_re + tab[a, 105 + bx], u_im
+            for j in range(3):
+                F[r, j] = tab[a, 96 + 3 * bx + j]
+            for f in range(5):
+                F[r, 3 + f] = shade[f]
+                for ch in range(3):
+                    F[r, 8 + 3 * f + ch] = tab[a, 108 + 15 * bx + 3 * f + ch] * shade[f] + b15[3 * f + ch]
+            kinds[r] = np.int64(tab[a, 153 + bx])
+        typ[o] = np.int64(tab[a, 156])
+    return pts, F, loc, kinds, typ, np.array(iv, np.int64)
+
+
+@njit(cache=True, nogil=True)
 def _project_and_cull(pts, c, R, fs, off, loc, F, kind, gid, gstart, cb, haze_col):
     """The projection and painter's bookkeeping of _draw_objects in one pass (numpy's ~25 small array ops cost
     more than their arithmetic). pts (N, 3) world points; fs = f 2^SHIFT; off: pixel offset (fixed point); per box
@@ -886,35 +934,7 @@ class CameraSensor:
             xy, hd = wk.xy, wk.heading
         else:
             xy, hd = np.concatenate([tr.xy, wk.xy]), np.concatenate([tr.heading, wk.heading])
-        # in view (as _in_view): within max_d and the horizontal field of view, by each agent's radius
-        f0, f1 = self._cam_fwd.tolist()
-        fl = (xy - self._cam_xy) @ np.array([[f0, f1], [f1, -f0]])  # forward, lateral (right)
-        fwd, lat = fl[:, 0], fl[:, 1]
-        ok = (fwd > tab[:, 157]) & (np.einsum("ij,ij->i", fl, fl) < tab[:, 158])
-        ok &= np.abs(lat) < fwd * self._tan_h + tab[:, 159]
-        iv = np.flatnonzero(ok)
-        n = len(iv)
-        if not n:
-            return None
-        t = tab[iv]
-        typ = t[:, 156].astype(np.int64)
-        rot = np.exp(1j * hd[iv])
-        xyc = xy[iv].view(np.complex128)  # (n, 1)
-        pts = np.empty((n, OWNER_PTS, 3))
-        pts[..., :2] = (t[:, :64].view(np.complex128) * rot[:, None] + xyc).view(np.float64).reshape(n, OWNER_PTS, 2)
-        pts[..., 2] = t[:, 64:96]
-        u = (complex(c[0], c[1]) - xyc[:, 0]) * rot.conj()  # the camera in each owner's frame
-        loc = np.empty((n, 3, 2))
-        loc[..., 0] = u.real[:, None] + t[:, 105:108]
-        loc[..., 1] = u.imag[:, None]
-        F = np.empty((n, 3, 23))
-        F[..., :3] = t[:, 96:105].reshape(n, 3, 3)
-        shade = SHADE_LUT[(hd[iv] * (SHADE_BINS / (2 * np.pi))).astype(np.int64) % SHADE_BINS]  # (n, 5)
-        F[..., 3:8] = shade[:, None]
-        F[..., 8:] = (t[:, 108:153].reshape(n, 3, 5, 3) * shade[:, None, :, None]).reshape(n, 3, 15)
-        if self._look["A"] is not None:  # the grade's offset after the shade (the table holds its linear part)
-            F[..., 8:] += self._look["b15"]
-        return pts.reshape(-1, 3), F.reshape(-1, 23), loc.reshape(-1, 2), t[:, 153:156].astype(np.int64).ravel(), typ, iv
+        return _agents_in_view(tab, xy, hd, self._cam_xy, self._cam_fwd, self._tan_h, c, SHADE_LUT, self._look["b15"])
 
     def render_labelled(self, world, lit: bool = False) -> np.ndarray:
         """(H, W, 4) uint8: RGB and the surface channel (0 object, 1..250 ground response, 255 sky). lit: drawn in
