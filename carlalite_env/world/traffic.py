@@ -1,9 +1,10 @@
 """NPC vehicles, vectorised over all of them: IDM car following on lane polylines, random routes, junction
 reservation (conflicting connectors, traffic lights, stop signs, room on the exit), yielding to walkers.
 
-Every NPC lives at (lane, s) on a lane polyline; one numpy pass per step finds leaders (a sort by lane and
-arc length), applies IDM (Treiber et al. 2000) against the leader or the nearest virtual obstacle (stop line,
-occupied crossing), and integrates. Only vehicles that reach a lane end or a junction gate go through Python.
+Every NPC lives at (lane, s) on a lane polyline; one compiled (numba) pass per step finds leaders (a sort by lane
+and arc length), applies IDM (Treiber et al. 2000) against the leader or the nearest virtual obstacle (stop
+line, occupied crossing), and integrates; a second one runs the junction gate. Only vehicles that reach a lane
+end or are respawned go through Python.
 The ego can be inserted as a pseudo-vehicle so that NPCs follow and yield to it.
 """
 from __future__ import annotations
