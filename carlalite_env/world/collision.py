@@ -93,3 +93,26 @@ def ego_contacts(corners, px, py, yaw, length, width, veh_xy, veh_heading, veh_l
         row = min(max(np.int64((oy - y) * inv_res + 0.5), 0), H - 1)
         static |= raster[row, col] != 0
     return np.array(hits, np.int64), np.array(walk, np.int64), static
+
+
+@njit(cache=True, nogil=True)
+def npc_junction_contacts(xy, heading, length, width, on_connector, near_lane_end):
+    """NPC pairs (i < j) whose boxes overlap, i on a junction connector and j on a connector or within 6 m of a
+    lane end, their centres closer than 6 m: (K, 2) indices, as obb_overlap over those pairs would find."""
+    out = []
+    for i in range(len(xy)):
+        if not on_connector[i]:
+            continue
+        bi = box(xy[i, 0], xy[i, 1], heading[i], length[i], width[i])
+        for j in range(len(xy)):
+            if j == i or not near_lane_end[j]:
+                continue
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            if dx * dx + dy * dy < 6.0 ** 2:
+                bj = box(xy[j, 0], xy[j, 1], heading[j], length[j], width[j])
+                if not (_separated_on(bi, bi, bj) or _separated_on(bj, bi, bj)):
+                    out.append((min(i, j), max(i, j)))
+    res = np.empty((len(out), 2), np.int64)
+    for k in range(len(out)):
+        res[k, 0], res[k, 1] = out[k]
+    return res

@@ -14,7 +14,7 @@ from numba import njit
 
 from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
                        LeaderboardStatistics)
-from .collision import box, ego_contacts, obb_overlap
+from .collision import box, ego_contacts, npc_junction_contacts
 from .geometry import wrap_angle
 from .lights import RED, YELLOW, TrafficLights
 from .routes import Route
@@ -262,19 +262,10 @@ class World:
         tr, t = self.traffic, self.town
         if tr.n < 2:
             return
-        on_conn = np.flatnonzero(t.lane_is_connector[tr.lane])
-        pairs = set()
-        if len(on_conn):
-            near_end = np.flatnonzero(t.lane_is_connector[tr.lane] | (tr.s < 6.0)
-                                      | (t.lane_length[tr.lane] - tr.s < 6.0))
-            d2 = np.sum((tr.xy[on_conn, None] - tr.xy[None, near_end]) ** 2, -1)
-            a, b = np.nonzero(d2 < 6.0 ** 2)
-            a, b = on_conn[a], near_end[b]
-            keep = a != b
-            a, b = a[keep], b[keep]
-            if len(a):
-                hit = obb_overlap(tr.corners(a), tr.corners(b))
-                pairs = {(int(min(i, j)), int(max(i, j))) for i, j in zip(a[hit], b[hit])}
+        on_conn = t.lane_is_connector[tr.lane]
+        near_end = on_conn | (tr.s < 6.0) | (t.lane_length[tr.lane] - tr.s < 6.0)
+        pairs = set(map(tuple, npc_junction_contacts(tr.xy, tr.heading, tr.length, tr.width, on_conn,
+                                                     near_end).tolist()))
         pairs |= tr.rear_end_pairs
         self.npc_collisions += len(pairs - self._npc_contacts)
         self._npc_contacts = pairs

@@ -38,3 +38,28 @@ def test_no_agents_no_contacts():
     hv, hw, hs = ego_contacts(corners, 0.0, 0.0, 0.3, L, W, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
                               np.zeros((0, 2)), R, np.zeros((4, 4), np.uint8), -1.0, 1.0, 2.0)
     assert len(hv) == 0 and len(hw) == 0 and not hs
+
+
+def test_npc_junction_contacts_match_the_numpy_pairs():
+    from carlalite_env.world.collision import npc_junction_contacts
+
+    rng = np.random.default_rng(1)
+    found = 0
+    for _ in range(200):
+        n = 14
+        xy, hd = rng.uniform(-7, 7, (n, 2)), rng.uniform(-np.pi, np.pi, n)
+        ln, wd = rng.uniform(3.9, 5.2, n), rng.uniform(1.75, 2.05, n)
+        on_conn, near_end = rng.random(n) < 0.4, rng.random(n) < 0.5
+        near_end |= on_conn
+        got = {tuple(p) for p in npc_junction_contacts(xy, hd, ln, wd, on_conn, near_end).tolist()}
+        a_idx, b_idx = np.flatnonzero(on_conn), np.flatnonzero(near_end)
+        d2 = np.sum((xy[a_idx, None] - xy[None, b_idx]) ** 2, -1)
+        a, b = np.nonzero(d2 < 36.0)
+        a, b = a_idx[a], b_idx[b]
+        a, b = a[a != b], b[a != b]
+        hit = obb_overlap(box_corners(xy[a, 0], xy[a, 1], hd[a], ln[a], wd[a]),
+                          box_corners(xy[b, 0], xy[b, 1], hd[b], ln[b], wd[b])) if len(a) else np.zeros(0, bool)
+        ref = {(int(min(i, j)), int(max(i, j))) for i, j in zip(a[hit], b[hit])}
+        assert got == ref
+        found += len(ref)
+    assert found > 100
