@@ -116,3 +116,14 @@ def npc_junction_contacts(xy, heading, length, width, on_connector, near_lane_en
     for k in range(len(out)):
         res[k, 0], res[k, 1] = out[k]
     return res
+
+
+@njit(cache=True, nogil=True)
+def within(xy, px, py, radius):
+    """Indices of the points xy (N, 2) closer than radius to (px, py)."""
+    out = []
+    for i in range(len(xy)):
+        dx, dy = xy[i, 0] - px, xy[i, 1] - py
+        if dx * dx + dy * dy < radius * radius:
+            out.append(i)
+    return np.array(out, np.int64)

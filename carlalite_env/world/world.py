@@ -14,7 +14,7 @@ from numba import njit
 
 from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTRA_S, TIMEOUT_S_PER_M,
                        LeaderboardStatistics)
-from .collision import box, ego_contacts, npc_junction_contacts
+from .collision import box, ego_contacts, npc_junction_contacts, within
 from .geometry import wrap_angle
 from .lights import RED, YELLOW, TrafficLights
 from .routes import Route
@@ -228,7 +228,7 @@ class World:
         if not len(t.stopline_lane):
             return
         p1 = self.ego.position
-        near = np.flatnonzero(np.sum((t.stopline_xy - p1) ** 2, 1) < 12.0 ** 2)
+        near = within(t.stopline_xy, float(p1[0]), float(p1[1]), 12.0)
         if not len(near):
             return
         xy, hd = t.stopline_xy[near], t.stopline_heading[near]
