@@ -1,0 +1,117 @@
+"""Where and why a coach stands still when the autopilot would drive: a probe for the coach's blocked episodes.
+
+Drives the coach (deterministic) over one route, and finds the first run of >= --min-steps standing steps in
+which the autopilot, asked at the same states, says "go" (acc > 0.2). Then it prints the junction nearest the
+stop, the distance to the nearest stop line ahead, and what the coach does with parts of that BEV blanked
+(counterfactuals: which input holds it back), and writes a picture: camera and BEV composite at the stop.
+
+    python tools/coach_stops.py --split test --route Town02-test-02 --traffic empty --out docs/coach_stops/Town02-test-02.png
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+import cv2
+import numpy as np
+import torch
+
+from agents import load_coach
+from agents.autopilot import Autopilot
+from carlalite_env.env import LeaderboardLiteEnv
+
+GO = 0.2  # autopilot acc above this: "drive"
+STOPPED = 0.1  # [m/s] the Leaderboard's blocked threshold
+
+
+def composite(b: np.ndarray) -> np.ndarray:
+    """Roach-style colour picture of a (15, S, S) BEV (the README's colours)."""
+    c = np.zeros((b.shape[1], b.shape[2], 3), np.uint8)
+    c[b[0] > 0] = (90, 90, 90)
+    c[b[2] == 120] = (180, 180, 180)
+    c[b[2] == 255] = (255, 255, 255)
+    c[b[1] > 0] = (60, 120, 255)
+    c[b[3] > 0] = (250, 250, 80)
+    c[b[7] > 0] = (250, 120, 200)
+    c[b[11] == 80] = (60, 220, 60)
+    c[b[11] == 170] = (250, 210, 40)
+    c[b[11] == 255] = (240, 40, 40)
+    return cv2.resize(c, (288, 288), interpolation=cv2.INTER_NEAREST)
+
+
+def counterfactuals(coach, obs) -> dict:
+    """The coach's deterministic acc with parts of the BEV blanked."""
+    def acc(edit):
+        o = {k: np.copy(v) if isinstance(v, np.ndarray) else v for k, v in obs.items()}
+        edit(o["bev"])
+        return float(coach.predict(o, deterministic=True)[0][0])
+
+    S = obs["bev"].shape[1]
+    out = {"as seen": acc(lambda b: None), "no lights/stop lines": acc(lambda b: b[11:15].fill(0)),
+           "no vehicles": acc(lambda b: b[3:7].fill(0)), "no walkers": acc(lambda b: b[7:11].fill(0)),
+           "no lane markings": acc(lambda b: b[2].fill(0))}
+    for frac in (0.125, 0.25, 0.375, 0.5):
+        rows = int(S * frac)
+        out[f"top {rows} rows blanked"] = acc(lambda b, r=rows: b[:, :r].fill(0))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--coach", default=None, help="coach file (default: the shipped coach)")
+    ap.add_argument("--split", default="test", choices=["train", "eval", "test"])
+    ap.add_argument("--route", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--traffic", default="empty", choices=["empty", "regular", "dense", "busy"])
+    ap.add_argument("--min-steps", type=int, default=600, help="standing steps (10 Hz) that count as a stop")
+    ap.add_argument("--out", default=None, help="PNG of the stop (camera + BEV)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    coach = load_coach(a.coach)
+    env = LeaderboardLiteEnv(split=a.split, traffic=a.traffic,
+                             obs_keys=["camera", "bev", "measurements", "speed", "command"])
+    expert = Autopilot(env)
+    obs, info = env.reset(seed=a.seed, options={"route": a.route})
+    run, found = 0, None
+    while True:
+        act = coach.predict(obs, deterministic=True)[0]
+        wants_go = expert.act(obs)[0] > GO
+        run = run + 1 if float(obs["speed"][0]) < STOPPED and wants_go else 0
+        if run == a.min_steps:
+            found = (obs, act, expert.act(obs), env.world.ego.position.copy(), env.world.ego.heading)
+            break
+        obs, _, term, trunc, info = env.step(act)
+        if term or trunc:
+            break
+    if found is None:
+        print(f"{a.route} seed {a.seed} ({a.traffic}): no stop of {a.min_steps} steps against the autopilot's go;"
+              f" ended {info['termination']}, RC {info['metrics']['route_completion']:.1f}")
+        return
+    obs, act, ref, xy, hd = found
+    town = env.world.town
+    name, node = min(town.nodes.items(), key=lambda kv: np.hypot(*(np.asarray(kv[1]["xy"]) - xy)))
+    fwd = np.array([np.cos(hd), np.sin(hd)])
+    rel = town.stopline_xy - xy
+    ahead = (rel @ fwd > 0) & (np.abs(rel @ np.array([-fwd[1], fwd[0]])) < town.lane_width / 2)
+    d_line = float((rel @ fwd)[ahead].min()) if ahead.any() else float("nan")
+    print(f"{a.route} seed {a.seed} ({a.traffic}), {env.world.town.name}: standing {a.min_steps} steps at "
+          f"({xy[0]:.1f}, {xy[1]:.1f}); nearest junction {name} {tuple(node['xy'])} ({node['control']}, "
+          f"{np.hypot(*(np.asarray(node['xy']) - xy)):.1f} m); stop line ahead in its lane: {d_line:.1f} m; "
+          f"command {int(obs['command'])}")
+    print(f"  coach acc {act[0]:+.2f} steer {act[1]:+.2f} | autopilot acc {ref[0]:+.2f} steer {ref[1]:+.2f}")
+    for k, v in counterfactuals(coach, obs).items():
+        print(f"  coach acc, {k}: {v:+.2f}")
+    if a.out:
+        cam = cv2.resize(obs["camera"], (288 * obs["camera"].shape[1] // obs["camera"].shape[0], 288))
+        img = np.concatenate([cam, composite(obs["bev"])], 1)
+        cv2.putText(img, f"{a.route} ({a.traffic}): coach acc {act[0]:+.2f}, autopilot {ref[0]:+.2f}", (6, 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
+        tmp = a.out + ".tmp.png"
+        cv2.imwrite(tmp, img[:, :, ::-1])
+        os.replace(tmp, a.out)
+        print(f"  wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
