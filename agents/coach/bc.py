@@ -174,6 +174,7 @@ class FitOptions:
     init_from: str = ""  # continue from this coach file (its architecture; e.g. after a DAgger round); "": fresh weights
     checkpoint_minutes: float = 5.0  # write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it
     resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
+    layout_shift_px: int = 0  # augmentation: shift the road and lane-marking channels of each training frame by a random whole number of rows in [-N, N] (route, agents, stop lines stay), so the coach stops at stop lines, not at a junction's outline; 0: off
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
@@ -213,6 +214,22 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
         terms["value_mse"] = value_mse.item()
     terms["loss"] = loss.item()
     return loss, terms
+
+
+def shift_layout(bev: np.ndarray, max_rows: int, rng: np.random.Generator) -> np.ndarray:
+    """Copy of a (B, C, S, S) BEV batch whose static layout (road, lane markings: channels 0 and 2) is moved
+    along the heading by a random whole number of rows in [-max_rows, max_rows] per frame, edge rows repeated.
+
+    The label depends on the stop lines, agents and route, which stay where they are; a coach that cloned the
+    junction's outline as its cue to stop (and then stood 8-10 m short of the stop line at the test towns'
+    junction kinds: tools/coach_stops.py) sees that outline at the wrong distance often enough to stop using it."""
+    out = bev.copy()
+    S = bev.shape[2]
+    shifts = rng.integers(-max_rows, max_rows + 1, len(bev))
+    for i in np.flatnonzero(shifts):
+        rows = np.clip(np.arange(S) - shifts[i], 0, S - 1)  # > 0: the layout moves down, towards the ego
+        out[i, [0, 2]] = bev[i, [0, 2]][:, rows]
+    return out
 
 
 def new_bc_policy(observation_space: spaces.Dict, *, seed: int, ignored_measurements: Sequence[int] = (3, 4)) -> CoachPolicy:
@@ -333,6 +350,10 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
             # the epoch's batch order is a pure function of (seed, epoch): a resumed epoch skips what was done
             for batch in data.batches(train_idx, options.batch_size, np.random.default_rng([options.seed, epoch]),
                                       skip=first):
+                if options.layout_shift_px:
+                    # seeded by the batch's place in the epoch, so a resumed fit replays the same shifts
+                    aug = np.random.default_rng([options.seed, epoch, n, 7])
+                    batch = dict(batch, bev=shift_layout(batch["bev"], options.layout_shift_px, aug))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
                                         brake_weight=options.brake_weight, start_weight=options.start_weight)
                 optimizer.zero_grad()

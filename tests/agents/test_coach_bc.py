@@ -79,14 +79,16 @@ def test_batches_cover_each_frame_once_in_a_seeded_order_and_skip_resumes_it(rng
     assert [b.tolist() for b in run(3, skip=5)] == [b.tolist() for b in full[5:]]
 
 
-def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch):
+@pytest.mark.parametrize("shift", [0, 3])
+def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift):
     import agents.coach.bc as bc
 
     demos = synthetic_demos(rng, n_episodes=3, length=48)
     for run in ("whole", "killed"):
         for i, demo in enumerate(demos):
             write_shard(demo, tmp_path / run / "data" / f"ep{i}")
-    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9)
+    # with the layout augmentation on too: its shifts replay after a resume
+    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9, layout_shift_px=shift)
     whole = fit(FitOptions(out=str(tmp_path / "whole"), **opts), log_every=10**9)
     real, calls = bc.bc_losses, []
 
@@ -256,6 +258,22 @@ def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tm
     first, last = info["behaviour_cloning"]
     assert first == {"gradient_steps": 705} and last["gradient_steps"] == 2 and info["demonstrations"]["frames"] == 8
     assert last["data"]["train_frames"] == 8 and last["data"]["shards"] == 1
+
+
+def test_shift_layout_moves_only_road_and_markings_by_at_most_the_bound():
+    S = 24
+    bev = np.zeros((64, 15, S, S), np.uint8)
+    bev[:, 0, 10, :] = 255  # a road edge across the view at row 10
+    bev[:, 2, 12, :] = 120  # a broken marking at row 12
+    bev[:, 1, :, 11:13] = 255  # the route straight ahead
+    bev[:, 3:15, 5, 5] = 200  # agents and stop lines
+    out = bc.shift_layout(bev, 4, np.random.default_rng(0))
+    np.testing.assert_array_equal(out[:, [1] + list(range(3, 15))], bev[:, [1] + list(range(3, 15))])
+    moved = np.array([np.flatnonzero(out[i, 0, :, 0] == 255) - 10 for i in range(64)]).ravel()
+    assert set(moved.tolist()) == set(range(-4, 5))  # every shift in [-4, 4] drawn, none beyond
+    for i in range(64):  # the markings move with the road
+        assert np.flatnonzero(out[i, 2, :, 0] == 120).tolist() == [12 + moved[i]]
+    assert bev[:, 0, 10].all()  # the input is left alone
 
 
 def test_standing_mask_keeps_the_ends_of_each_standing_run(rng, tmp_path):
