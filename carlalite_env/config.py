@@ -17,7 +17,7 @@ MEASUREMENT_FIELDS = ("speed", "vx", "vy", "last_acc", "last_steer", "heading_er
 DEFAULT_CONFIG = {
     "split": "train",  # train | eval (train routes, eval weathers) | test
     "town": None,  # restrict route draws to this town of the split (None: all towns of the split)
-    "route": None,  # a route id (carlalite_env.list_routes); None: drawn from the split by the reset seed
+    "route": None,  # a route id (carlalite_env.list_routes); "random": a fresh random route in the split's towns each reset (train/eval only); None: drawn from the split by the reset seed
     "weather": None,  # a weather name of the split; None: drawn by the reset seed
     "traffic": "busy",  # empty | regular | dense | busy
     "mode": "eval",  # eval | train

@@ -7,6 +7,8 @@ Observation (a Dict; `obs_keys` picks a subset):
 Action: Box(-1, 1, (2,)) = (acc, steer), see carlalite_env.world.world for the physical mapping. Values outside
 [-1, 1] are clipped (documented behaviour); a wrong shape or a NaN raises ValueError.
 Control at 10 Hz (dt = 0.1 s).
+Routes: a benchmark route id (reset option or config "route"), or "random" for a fresh route in the split's
+towns each reset, as Roach trains its coach (train/eval split only; never a test-only junction movement).
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from .reward import roach_reward
 from .sensors.weather import SPLIT_WEATHERS, WEATHERS
 from .world.geometry import DS
 from .world.lights import RED
-from .world.routes import all_routes, build_route, routes_of_split
+from .world.routes import RANDOM_ROUTE, all_routes, build_route, random_route, routes_of_split
 from .world.town import load_town
 from .world.world import DT, EGO_LENGTH, EGO_WIDTH, MAX_STEER, World
 
@@ -65,6 +67,10 @@ class LeaderboardLiteEnv(gym.Env):
         return spaces.Dict({k: all_spaces[k] for k in self.obs_keys})
 
     def _check_route(self, route_id):
+        if route_id == RANDOM_ROUTE:
+            if self.config["split"] == "test":
+                raise ValueError(f"route {RANDOM_ROUTE!r} is for training: the train or eval split, not 'test'")
+            return
         valid = [r.id for r in self._routes]
         if route_id not in valid:
             raise ValueError(f"route {route_id!r} is not a {self.config['split']} route"
@@ -92,7 +98,12 @@ class LeaderboardLiteEnv(gym.Env):
             ws = SPLIT_WEATHERS[self.config["split"]]
             weather = ws[int(rng.integers(len(ws)))]
         self._check_weather(weather)
-        spec = all_routes()[route_id]
+        if route_id == RANDOM_ROUTE:  # training on fresh routes of the split's towns (Roach)
+            towns = sorted({r.town for r in self._routes})
+            spec = random_route(self.config["split"], towns[int(rng.integers(len(towns)))], rng)
+            route_id = spec.id
+        else:
+            spec = all_routes()[route_id]
         town = load_town(spec.town)
         if spec.town not in self._worlds:
             self._worlds[spec.town] = World(town)

@@ -73,6 +73,7 @@ class CollectOptions:
     driver: str = ""  # DAgger: a coach file that drives (labels still come from the autopilot); "": the autopilot drives
     expert_share: float = 0.5  # DAgger's beta: with a driver, share of steps where the autopilot's action is executed instead
     shuffle_routes: int = 0  # 1: draw the routes in a seeded random order before max_frames cuts the list (0: split order)
+    random_routes: int = 0  # N > 0: drive N fresh random train-town routes (the env's route "random") instead of the 50 benchmark routes
 
 
 def _collect_episode(job) -> Dict:
@@ -126,6 +127,8 @@ def collect(options: CollectOptions) -> List[Dict]:
 
     data = Path(options.out) / "data"
     routes = carlalite_env.list_routes("train")
+    if options.random_routes:  # the reset seed draws each route (carlalite_env.world.routes.random_route)
+        routes = ["random"] * options.random_routes
     jobs = [(r, options.seed + 1000 * i + j, options.noise_std, options.noise_corr, options.gamma, str(data),
              options.driver, options.expert_share)
             for i in range(options.episodes_per_route) for j, r in enumerate(routes)]

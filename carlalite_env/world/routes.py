@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import zlib
 from dataclasses import dataclass
 from importlib import resources
 
@@ -184,6 +185,31 @@ def routes_of_split(split: str, town: str | None = None) -> list[RouteSpec]:
         raise ValueError(f"unknown split {split!r}; valid: {SPLITS}")
     src = "test" if split == "test" else "train"
     return [r for r in all_routes().values() if r.split == src and (town is None or r.town == town)]
+
+
+RANDOM_ROUTE = "random"  # reset option / config value: a fresh route drawn in the split's towns (training only)
+
+
+def random_route(split: str, town_name: str, rng: np.random.Generator) -> RouteSpec:
+    """A random route in a train town, as Roach's coach trains on (REFERENCE.md s3), not a benchmark route.
+
+    Town04 holds both train and test routes (offline Leaderboard): a random route never takes a junction
+    movement (connector lane) that only the town's test routes take, so training does not drive the test
+    routes' turns."""
+    if split == "test":
+        raise ValueError(f"random routes are for training; valid splits: ['train', 'eval'], not {split!r}")
+    town = load_town(town_name)
+    movements = lambda specs: {town.lane_by_id(i) for r in specs for i in r.lanes  # noqa: E731
+                               if town.lane_is_connector[town.lane_by_id(i)]}
+    test_only = movements(routes_of_split("test", town_name)) - movements(routes_of_split("train", town_name))
+    for _ in range(200):
+        path, start_s, goal_s, length = generate_routes(town, 1, rng)[0]
+        if not test_only.intersection(path):
+            lanes = tuple(town.lanes[i].id for i in path)
+            rid = f"{RANDOM_ROUTE}-{town_name}-{zlib.crc32(' '.join(lanes).encode()):08x}"  # stable across runs
+            return RouteSpec(id=rid, town=town_name, split="train", lanes=lanes, start_s=start_s, goal_s=goal_s,
+                             length_m=length)
+    raise RuntimeError(f"{town_name}: no random route avoids the test routes' junction movements")
 
 
 def build_route(spec: RouteSpec) -> Route:

@@ -120,3 +120,34 @@ def test_commands_follow_the_route():
         if np.any((r.command == CHANGELANELEFT) | (r.command == CHANGELANERIGHT)):
             saw_change = True
     assert saw_change
+
+
+def test_random_routes_are_drawn_in_train_towns_and_avoid_the_test_routes_movements():
+    from carlalite_env.world.routes import random_route, routes_of_split
+    from carlalite_env.world.town import load_town
+
+    env = gym.make("LeaderboardLite-v0", split="train", traffic="empty", obs_keys=["speed"]).unwrapped
+    seen = {}
+    for seed in range(12):
+        env.reset(seed=seed, options={"route": "random"})
+        seen[env.route_id] = env.town_name
+        assert env.route_id.startswith(f"random-{env.town_name}-")
+        assert 300.0 <= env.world.route.length <= 1500.0
+    assert set(seen.values()) <= {"Town01", "Town03", "Town04", "Town06"} and len(set(seen.values())) >= 3
+    env.reset(seed=3, options={"route": "random"})
+    again = env.route_id
+    env.reset(seed=3, options={"route": "random"})
+    assert env.route_id == again  # the reset seed draws the route
+    t = load_town("Town04")
+    moves = lambda split: {t.lane_by_id(i) for r in routes_of_split(split, "Town04") for i in r.lanes  # noqa: E731
+                           if t.lane_is_connector[t.lane_by_id(i)]}
+    test_only = moves("test") - moves("train")
+    assert test_only  # the check below means something
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        spec = random_route("train", "Town04", rng)
+        assert not test_only & {t.lane_by_id(i) for i in spec.lanes}
+    with pytest.raises(ValueError, match="train or eval split"):
+        gym.make("LeaderboardLite-v0", split="test", route="random")
+    with pytest.raises(ValueError, match="valid splits"):
+        random_route("test", "Town02", rng)
