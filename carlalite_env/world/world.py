@@ -30,7 +30,10 @@ DRAG_CONST, DRAG_QUAD = 0.15, 0.0012  # [m/s2], [1/m]: rolling resistance and ai
 MAX_STEER = np.pi / 3  # [rad] front-wheel angle at |steer| = 1 (highway-env ControlledVehicle.MAX_STEERING_ANGLE)
 EGO_LENGTH, EGO_WIDTH = Vehicle.LENGTH, Vehicle.WIDTH  # [m]
 STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard RunningStopTest)
-STOP_ZONE_M = 6.0  # [m] before the stop line where the front bumper must come to a stop
+# Leaderboard 1.0 RunningStopTest (scenario_runner atomic_criteria): a stop sign affects the ego once its location
+# or one of its next 20 waypoints, 1 m apart, lies in the sign's trigger volume at the line; any stop below
+# STOP_SPEED while affected completes it. So a stop counts with the centre anywhere up to 20 m before the line.
+STOP_LOOKAHEAD_M = 20.0  # [m] multi_step 20 x WAYPOINT_STEP 1 m
 
 
 @njit(cache=True, nogil=True)
@@ -228,7 +231,7 @@ class World:
         if not len(t.stopline_lane):
             return
         p1 = self.ego.position
-        near = within(t.stopline_xy, float(p1[0]), float(p1[1]), 12.0)
+        near = within(t.stopline_xy, float(p1[0]), float(p1[1]), STOP_LOOKAHEAD_M + 2.0)
         if not len(near):
             return
         xy, hd = t.stopline_xy[near], t.stopline_heading[near]
@@ -238,9 +241,8 @@ class World:
         lat = np.abs((p1 - xy)[:, 0] * d[:, 1] - (p1 - xy)[:, 1] * d[:, 0])
         inside = lat < t.lane_width / 2 + 0.3
         heading_ok = np.abs(wrap_angle(self.ego.heading - hd)) < np.pi / 2
-        # a full stop with the front bumper in the zone before a stop sign
-        front = a1 + 0.5 * EGO_LENGTH
-        zone = inside & heading_ok & (front > -STOP_ZONE_M) & (front <= 1.0) & t.stopline_is_stop[near]
+        # a full stop while the stop sign affects the ego: centre less than STOP_LOOKAHEAD_M before its line
+        zone = inside & heading_ok & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & t.stopline_is_stop[near]
         if self.ego.speed < STOP_SPEED:
             self.stop_done[near[zone]] = True
         crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]

@@ -137,6 +137,37 @@ def test_stop_sign_run_and_respected():
     assert m["infraction_penalty"] == pytest.approx(PENALTY["stop_infraction"] * (1 - m["off_lane_pct"] / 100))
 
 
+def _stop_short_of_the_first_stop_sign(env, centre_m):
+    """Drive towards the route's first stop sign, stand still with the centre ~centre_m before its line, then
+    drive through; returns (where it stood, the stop infractions counted)."""
+    from tests.carlalite_env.helpers import follow
+
+    w = env.world
+    j = next(i for i, line in enumerate(w.route_stop_line) if w.town.stopline_is_stop[line])
+    line_s = w.route.s[w.route_stop_k[j]]
+    stood, info = None, None
+    for _ in range(3000):
+        to_line = line_s - w.route.s[w.k]  # centre to line along the route
+        if stood is None and to_line < centre_m + 0.5 * w.ego.speed ** 2 / 8.0 + 0.3:
+            act = np.array([-1.0, follow(env)[1]], np.float32)  # full brake (8 m/s2)
+            if w.ego.speed < 0.01:
+                stood = to_line
+        else:
+            act = follow(env, 0.6)
+        _, _, term, trunc, info = env.step(act)
+        if term or trunc or to_line < -10.0:
+            break
+    return stood, info["metrics"]["infractions"]["stop_infraction"]
+
+
+def test_a_stop_counts_anywhere_the_stop_sign_affects_the_ego():
+    # Leaderboard 1.0 RunningStopTest: affected from 20 m (20 waypoints, 1 m apart) before the sign's volume
+    stood, n = _stop_short_of_the_first_stop_sign(_route_with_line(True), 15.0)
+    assert 13.0 < stood < 17.0 and n == 0
+    stood, n = _stop_short_of_the_first_stop_sign(_route_with_line(True), 26.0)
+    assert 24.0 < stood < 28.0 and n == 1
+
+
 def test_off_lane_driving_scales_the_penalty():
     env = make_env("Town01-train-00")
     w = env.world
