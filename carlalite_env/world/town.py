@@ -469,6 +469,10 @@ class Town:
         pos, hd = self.polylines.interpolate(self.stopline_lane, self.lane_stop_s[self.stopline_lane])
         self.stopline_xy, self.stopline_heading = pos.reshape(-1, 2), np.asarray(hd).reshape(-1)
         self.stopline_is_stop = np.array([ln.control == "stop" for ln in ctrl], bool)
+        # the stop sign (CARLA: one per approach, its trigger volume across the approach's lanes) of each line
+        approach = {}
+        self.stopline_sign = np.array([approach.setdefault((ln.road, ln.direction, ln.node_to), len(approach))
+                                       for ln in ctrl], np.int64)
 
     # --------------------------------------------------------------- scenery
     def _build_scenery(self):

@@ -243,8 +243,8 @@ class World:
         heading_ok = np.abs(wrap_angle(self.ego.heading - hd)) < np.pi / 2
         # a full stop while the stop sign affects the ego: centre less than STOP_LOOKAHEAD_M before its line
         zone = inside & heading_ok & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & t.stopline_is_stop[near]
-        if self.ego.speed < STOP_SPEED:
-            self.stop_done[near[zone]] = True
+        if self.ego.speed < STOP_SPEED and zone.any():  # serves the sign: every lane line of its approach
+            self.stop_done[np.isin(t.stopline_sign, t.stopline_sign[near[zone]])] = True
         crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]
         for j in crossed:
             lane = t.stopline_lane[j]
@@ -252,7 +252,7 @@ class World:
                 if not self.stop_done[j]:
                     self.stats.add("stop_infraction", self.time, lane=t.lanes[lane].id)
                     self.events.append("stop_infraction")
-                self.stop_done[j] = False
+                self.stop_done[t.stopline_sign == t.stopline_sign[j]] = False
             else:
                 k = t.light_of_lane[lane]
                 if k >= 0 and light_state[k] == RED:

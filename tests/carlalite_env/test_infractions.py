@@ -137,9 +137,9 @@ def test_stop_sign_run_and_respected():
     assert m["infraction_penalty"] == pytest.approx(PENALTY["stop_infraction"] * (1 - m["off_lane_pct"] / 100))
 
 
-def _stop_short_of_the_first_stop_sign(env, centre_m):
+def _stop_short_of_the_first_stop_sign(env, centre_m, then_drive=True):
     """Drive towards the route's first stop sign, stand still with the centre ~centre_m before its line, then
-    drive through; returns (where it stood, the stop infractions counted)."""
+    drive through (unless then_drive is False); returns (where it stood, the stop infractions counted)."""
     from tests.carlalite_env.helpers import follow
 
     w = env.world
@@ -152,6 +152,8 @@ def _stop_short_of_the_first_stop_sign(env, centre_m):
             act = np.array([-1.0, follow(env)[1]], np.float32)  # full brake (8 m/s2)
             if w.ego.speed < 0.01:
                 stood = to_line
+                if not then_drive:
+                    break
         else:
             act = follow(env, 0.6)
         _, _, term, trunc, info = env.step(act)
@@ -166,6 +168,23 @@ def test_a_stop_counts_anywhere_the_stop_sign_affects_the_ego():
     assert 13.0 < stood < 17.0 and n == 0
     stood, n = _stop_short_of_the_first_stop_sign(_route_with_line(True), 26.0)
     assert 24.0 < stood < 28.0 and n == 1
+
+
+def test_a_stop_serves_the_stop_sign_of_every_lane_of_its_approach():
+    # Town05's two-lane approaches: one sign per approach (CARLA), so the line beside the ego clears too
+    def two_lane_stop(w):
+        t = w.town
+        return any(t.stopline_is_stop[j] and (t.stopline_sign == t.stopline_sign[j]).sum() > 1
+                   for j in w.route_stop_line)
+
+    env = _first_route_with(two_lane_stop, split="test")
+    w, t = env.world, env.world.town
+    j = next(line for line in w.route_stop_line if t.stopline_is_stop[line])
+    group = np.flatnonzero(t.stopline_sign == t.stopline_sign[j])
+    assert len(group) == 2 and not w.stop_done[group].any()
+    stood, _ = _stop_short_of_the_first_stop_sign(env, 5.0, then_drive=False)
+    assert 0.0 < stood < 7.0 and w.stop_done[group].all()
+    assert w.stop_done.sum() == len(group)  # no other sign
 
 
 def test_off_lane_driving_scales_the_penalty():
