@@ -47,7 +47,8 @@ class Autopilot:
             kappa = float(np.max(np.convolve(dh, np.ones(6) / 6, "valid")) / DS) if len(dh) >= 6 else float(dh.max() / DS)
             v0 = min(v0, np.sqrt(A_LAT / max(kappa, 1e-4)))
         hz = w.hazards()
-        gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_m"] + IDM_S0 - 1.5)  # stop signs: front ~1.5 m short
+        # stop signs: front ~1.5 m short of the line, even where a stop in the queue behind served the sign
+        gap = min(hz["vehicle_m"] - 1.0, hz["walker_m"] - 3.0, hz["stop_line_m"] + IDM_S0 - 1.5)
         if hz["light_state"] in (RED, YELLOW):
             if hz["light_m"] >= 0.0:
                 if hz["light_state"] == RED or hz["light_m"] > v * v / (2 * 6.0):  # stop if it still can
@@ -87,6 +88,6 @@ class Autopilot:
         if np.any(t.conflict[c] & (w.traffic.occ > 0)):
             entry = float(r.s[w.k + j] - r.s[w.k] - 0.5 * EGO_LENGTH - 0.5)
             hz = w.hazards()
-            line = min(hz["light_m"], hz["stop_m"])  # wait behind the stop line where there is one
+            line = min(hz["light_m"], hz["stop_line_m"])  # wait behind the stop line where there is one
             return min(entry, line - 0.5) if 0.0 <= line < entry + 0.5 else entry
         return None

@@ -34,6 +34,7 @@ STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard R
 # or one of its next 20 waypoints, 1 m apart, lies in the sign's trigger volume at the line; any stop below
 # STOP_SPEED while affected completes it. So a stop counts with the centre anywhere up to 20 m before the line.
 STOP_LOOKAHEAD_M = 20.0  # [m] multi_step 20 x WAYPOINT_STEP 1 m
+STOP_AT_LINE_M = 6.0  # [m] a careful driver's stop: the front bumper this close to the line (hazards' stop_line_m)
 
 
 @njit(cache=True, nogil=True)
@@ -86,7 +87,8 @@ class World:
         self._contact_vehicle, self._contact_walker, self._contact_static = set(), set(), False
         self._npc_contacts: set = set()
         self.npc_collisions = 0
-        self.stop_done = np.zeros(len(self.town.stopline_lane), bool)
+        self.stop_done = np.zeros(len(self.town.stopline_lane), bool)  # the Leaderboard's: served
+        self.stop_at_line = np.zeros(len(self.town.stopline_lane), bool)  # stopped at the line itself
         self._route_stoplines()
         self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
         self.events: list[str] = []
@@ -245,6 +247,8 @@ class World:
         zone = inside & heading_ok & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & t.stopline_is_stop[near]
         if self.ego.speed < STOP_SPEED and zone.any():  # serves the sign: every lane line of its approach
             self.stop_done[np.isin(t.stopline_sign, t.stopline_sign[near[zone]])] = True
+            front = a1 + 0.5 * EGO_LENGTH
+            self.stop_at_line[near[zone & (front > -STOP_AT_LINE_M)]] = True
         crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]
         for j in crossed:
             lane = t.stopline_lane[j]
@@ -253,6 +257,7 @@ class World:
                     self.stats.add("stop_infraction", self.time, lane=t.lanes[lane].id)
                     self.events.append("stop_infraction")
                 self.stop_done[t.stopline_sign == t.stopline_sign[j]] = False
+                self.stop_at_line[j] = False
             else:
                 k = t.light_of_lane[lane]
                 if k >= 0 and light_state[k] == RED:
@@ -303,7 +308,8 @@ class World:
 
     def _compute_hazards(self, max_m):
         p = self.ego.position
-        out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf}
+        out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf,
+               "stop_line_m": np.inf}
         r = self.route
         path = r.xy[self.k:self.k + int(max_m / 0.5):2]  # every metre of the path ahead
         path_s = r.s[self.k:self.k + int(max_m / 0.5):2] - r.s[self.k]
@@ -324,7 +330,9 @@ class World:
                 continue  # the centre is past this line already (the Leaderboard tests the centre)
             if self.town.stopline_is_stop[line]:
                 if not self.stop_done[line] and out["stop_m"] == np.inf:
-                    out["stop_m"] = float(dist)
+                    out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's and the BEV's
+                if not self.stop_at_line[line] and out["stop_line_m"] == np.inf:
+                    out["stop_line_m"] = float(dist)  # not stopped at the line yet: the autopilot's
             elif out["light_state"] < 0:
                 out["light_m"], out["light_state"] = float(dist), self.lights.lane_state(lane)
         return out

@@ -130,7 +130,7 @@ def _autopilot_run(env, n, ignore=(), stop_when=None):
 
 def test_stop_sign_run_and_respected():
     env = _route_with_line(True)
-    info = _autopilot_run(env, 3000, ignore=("stop_m",),
+    info = _autopilot_run(env, 3000, ignore=("stop_m", "stop_line_m"),
                           stop_when=lambda i: i["metrics"]["infractions"]["stop_infraction"] > 0)
     m = info["metrics"]
     assert m["infractions"]["stop_infraction"] == 1
