@@ -144,3 +144,19 @@ def render_frame(env, map_half_m: float = 40.0, ppm: float = 4.0) -> np.ndarray:
     scale = h / frame.shape[0]
     frame = cv2.resize(frame, (int(frame.shape[1] * scale), h), interpolation=cv2.INTER_LINEAR)
     return np.concatenate([frame, local], axis=1)
+
+
+def bev_composite(bev: np.ndarray) -> np.ndarray:
+    """(S, S, 3) uint8 colour picture of a (15, S, S) BEV, Roach style: road grey, markings white, route blue,
+    vehicles yellow, walkers pink, stop lines in their light's colour (the current frame of each)."""
+    c = np.zeros((bev.shape[1], bev.shape[2], 3), np.uint8)
+    c[bev[0] > 0] = (90, 90, 90)
+    c[bev[2] == 120] = (180, 180, 180)
+    c[bev[2] == 255] = (255, 255, 255)
+    c[bev[1] > 0] = (60, 120, 255)
+    c[bev[3] > 0] = (250, 250, 80)
+    c[bev[7] > 0] = (250, 120, 200)
+    c[bev[11] == 80] = (60, 220, 60)
+    c[bev[11] == 170] = (250, 210, 40)
+    c[bev[11] == 255] = (240, 40, 40)
+    return c

@@ -20,24 +20,10 @@ import torch
 from agents import load_coach
 from agents.autopilot import Autopilot
 from carlalite_env.env import LeaderboardLiteEnv
+from carlalite_env.render import bev_composite
 
 GO = 0.2  # autopilot acc above this: "drive"
 STOPPED = 0.1  # [m/s] the Leaderboard's blocked threshold
-
-
-def composite(b: np.ndarray) -> np.ndarray:
-    """Roach-style colour picture of a (15, S, S) BEV (the README's colours)."""
-    c = np.zeros((b.shape[1], b.shape[2], 3), np.uint8)
-    c[b[0] > 0] = (90, 90, 90)
-    c[b[2] == 120] = (180, 180, 180)
-    c[b[2] == 255] = (255, 255, 255)
-    c[b[1] > 0] = (60, 120, 255)
-    c[b[3] > 0] = (250, 250, 80)
-    c[b[7] > 0] = (250, 120, 200)
-    c[b[11] == 80] = (60, 220, 60)
-    c[b[11] == 170] = (250, 210, 40)
-    c[b[11] == 255] = (240, 40, 40)
-    return cv2.resize(c, (288, 288), interpolation=cv2.INTER_NEAREST)
 
 
 def counterfactuals(coach, obs) -> dict:
@@ -104,7 +90,8 @@ def main(argv=None):
         print(f"  coach acc, {k}: {v:+.2f}")
     if a.out:
         cam = cv2.resize(obs["camera"], (288 * obs["camera"].shape[1] // obs["camera"].shape[0], 288))
-        img = np.concatenate([cam, composite(obs["bev"])], 1)
+        bev = cv2.resize(bev_composite(obs["bev"]), (288, 288), interpolation=cv2.INTER_NEAREST)
+        img = np.concatenate([cam, bev], 1)
         cv2.putText(img, f"{a.route} ({a.traffic}): coach acc {act[0]:+.2f}, autopilot {ref[0]:+.2f}", (6, 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
         tmp = a.out + ".tmp.png"

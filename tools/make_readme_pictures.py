@@ -9,7 +9,7 @@ import numpy as np
 
 from agents.autopilot import Autopilot
 from carlalite_env.env import LeaderboardLiteEnv
-from carlalite_env.render import render_map, world_layers
+from carlalite_env.render import bev_composite, render_map, world_layers
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -56,16 +56,7 @@ def bev_channels():
                    names[c], (4, 14), 0.4) for c in range(15)]
     grid = np.concatenate([np.concatenate(tiles[r * 5:(r + 1) * 5], 1) for r in range(3)], 0)
     # a colour composite, Roach style
-    comp = np.zeros((b.shape[1], b.shape[2], 3), np.uint8)
-    comp[b[0] > 0] = (90, 90, 90)
-    comp[b[2] == 120] = (180, 180, 180)
-    comp[b[2] == 255] = (255, 255, 255)
-    comp[b[1] > 0] = (60, 120, 255)
-    comp[b[3] > 0] = (250, 250, 80)
-    comp[b[7] > 0] = (250, 120, 200)
-    comp[b[11] == 80] = (60, 220, 60)
-    comp[b[11] == 170] = (250, 210, 40)
-    comp[b[11] == 255] = (240, 40, 40)
+    comp = bev_composite(b)
     comp = label(cv2.resize(comp, (384, 384), interpolation=cv2.INTER_NEAREST), "BEV composite", (4, 16), 0.5)
     left = comp
     if "camera" in best:
