@@ -62,10 +62,10 @@ def main(argv=None):
     run, found = 0, None
     while True:
         act = coach.predict(obs, deterministic=True)[0]
-        wants_go = expert.act(obs)[0] > GO
-        run = run + 1 if float(obs["speed"][0]) < STOPPED and wants_go else 0
+        ref = expert.act(obs)
+        run = run + 1 if float(obs["speed"][0]) < STOPPED and ref[0] > GO else 0
         if run == a.min_steps:
-            found = (obs, act, expert.act(obs), env.world.ego.position.copy(), env.world.ego.heading)
+            found = (obs, act, ref, env.world.ego.position.copy(), env.world.ego.heading)
             break
         obs, _, term, trunc, info = env.step(act)
         if term or trunc:

@@ -125,7 +125,7 @@ class BevSensor:
             by_value = {}
             for j in np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2).tolist():
                 if t.stopline_is_stop[j]:
-                    if not w.stop_done[j]:
+                    if not w.sign_done[t.stopline_sign[j]]:
                         by_value.setdefault(255, []).append(j)
                 else:
                     by_value.setdefault(LIGHT_VALUE[w.lights.lane_state(t.stopline_lane[j])], []).append(j)

@@ -6,6 +6,7 @@ and through it; a lane-change command from LANE_CHANGE_LEAD_M before the change 
 """
 from __future__ import annotations
 
+import functools
 import heapq
 import json
 import zlib
@@ -190,6 +191,18 @@ def routes_of_split(split: str, town: str | None = None) -> list[RouteSpec]:
 RANDOM_ROUTE = "random"  # reset option / config value: a fresh route drawn in the split's towns (training only)
 
 
+@functools.lru_cache(maxsize=None)
+def test_only_movements(town_name: str) -> frozenset:
+    """Connector lanes (junction movements) that the town's test routes take and its train routes do not."""
+    town = load_town(town_name)
+
+    def movements(split):
+        lanes = (town.lane_by_id(i) for r in routes_of_split(split, town_name) for i in r.lanes)
+        return {i for i in lanes if town.lane_is_connector[i]}
+
+    return frozenset(movements("test") - movements("train"))
+
+
 def random_route(split: str, town_name: str, rng: np.random.Generator) -> RouteSpec:
     """A random route in a train town, as Roach's coach trains on (REFERENCE.md s3), not a benchmark route.
 
@@ -198,10 +211,7 @@ def random_route(split: str, town_name: str, rng: np.random.Generator) -> RouteS
     routes' turns."""
     if split == "test":
         raise ValueError(f"random routes are for training; valid splits: ['train', 'eval'], not {split!r}")
-    town = load_town(town_name)
-    movements = lambda specs: {town.lane_by_id(i) for r in specs for i in r.lanes  # noqa: E731
-                               if town.lane_is_connector[town.lane_by_id(i)]}
-    test_only = movements(routes_of_split("test", town_name)) - movements(routes_of_split("train", town_name))
+    town, test_only = load_town(town_name), test_only_movements(town_name)
     for _ in range(200):
         path, start_s, goal_s, length = generate_routes(town, 1, rng)[0]
         if not test_only.intersection(path):

@@ -473,6 +473,7 @@ class Town:
         approach = {}
         self.stopline_sign = np.array([approach.setdefault((ln.road, ln.direction, ln.node_to), len(approach))
                                        for ln in ctrl], np.int64)
+        self.n_stop_signs = len(approach)
 
     # --------------------------------------------------------------- scenery
     def _build_scenery(self):

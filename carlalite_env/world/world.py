@@ -87,7 +87,7 @@ class World:
         self._contact_vehicle, self._contact_walker, self._contact_static = set(), set(), False
         self._npc_contacts: set = set()
         self.npc_collisions = 0
-        self.stop_done = np.zeros(len(self.town.stopline_lane), bool)  # the Leaderboard's: served
+        self.sign_done = np.zeros(self.town.n_stop_signs, bool)  # per stop sign (approach): served, Leaderboard
         self.stop_at_line = np.zeros(len(self.town.stopline_lane), bool)  # stopped at the line itself
         self._route_stoplines()
         self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
@@ -246,17 +246,17 @@ class World:
         # a full stop while the stop sign affects the ego: centre less than STOP_LOOKAHEAD_M before its line
         zone = inside & heading_ok & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & t.stopline_is_stop[near]
         if self.ego.speed < STOP_SPEED and zone.any():  # serves the sign: every lane line of its approach
-            self.stop_done[np.isin(t.stopline_sign, t.stopline_sign[near[zone]])] = True
+            self.sign_done[t.stopline_sign[near[zone]]] = True
             front = a1 + 0.5 * EGO_LENGTH
             self.stop_at_line[near[zone & (front > -STOP_AT_LINE_M)]] = True
         crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]
         for j in crossed:
             lane = t.stopline_lane[j]
             if t.stopline_is_stop[j]:
-                if not self.stop_done[j]:
+                if not self.sign_done[t.stopline_sign[j]]:
                     self.stats.add("stop_infraction", self.time, lane=t.lanes[lane].id)
                     self.events.append("stop_infraction")
-                self.stop_done[t.stopline_sign == t.stopline_sign[j]] = False
+                self.sign_done[t.stopline_sign[j]] = False
                 self.stop_at_line[j] = False
             else:
                 k = t.light_of_lane[lane]
@@ -329,13 +329,18 @@ class World:
             if dist < -0.5 * EGO_LENGTH:
                 continue  # the centre is past this line already (the Leaderboard tests the centre)
             if self.town.stopline_is_stop[line]:
-                if not self.stop_done[line] and out["stop_m"] == np.inf:
+                if not self.sign_done[self.town.stopline_sign[line]] and out["stop_m"] == np.inf:
                     out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's and the BEV's
                 if not self.stop_at_line[line] and out["stop_line_m"] == np.inf:
                     out["stop_line_m"] = float(dist)  # not stopped at the line yet: the autopilot's
             elif out["light_state"] < 0:
                 out["light_m"], out["light_state"] = float(dist), self.lights.lane_state(lane)
         return out
+
+    @property
+    def stop_done(self) -> np.ndarray:
+        """Per stop line: has its stop sign been served (the line's approach shares one sign)."""
+        return self.sign_done[self.town.stopline_sign]
 
     @property
     def in_junction(self) -> bool:

@@ -123,7 +123,7 @@ def test_commands_follow_the_route():
 
 
 def test_random_routes_are_drawn_in_train_towns_and_avoid_the_test_routes_movements():
-    from carlalite_env.world.routes import random_route, routes_of_split
+    from carlalite_env.world.routes import random_route, test_only_movements
     from carlalite_env.world.town import load_town
 
     env = gym.make("LeaderboardLite-v0", split="train", traffic="empty", obs_keys=["speed"]).unwrapped
@@ -139,9 +139,7 @@ def test_random_routes_are_drawn_in_train_towns_and_avoid_the_test_routes_moveme
     env.reset(seed=3, options={"route": "random"})
     assert env.route_id == again  # the reset seed draws the route
     t = load_town("Town04")
-    moves = lambda split: {t.lane_by_id(i) for r in routes_of_split(split, "Town04") for i in r.lanes  # noqa: E731
-                           if t.lane_is_connector[t.lane_by_id(i)]}
-    test_only = moves("test") - moves("train")
+    test_only = test_only_movements("Town04")
     assert test_only  # the check below means something
     rng = np.random.default_rng(0)
     for _ in range(40):
