@@ -178,6 +178,13 @@ class FitOptions:
     checkpoint_minutes: float = 5.0  # write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it
     resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
     layout_shift_px: int = 0  # augmentation: shift the road and lane-marking channels of each training frame by a random whole number of rows in [-N, N] (route, agents, stop lines stay), so the coach stops at stop lines, not at a junction's outline; 0: off
+    layout_mirror: float = 0.0  # augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off
+
+    def __post_init__(self):
+        if not 0.0 <= self.layout_mirror <= 1.0:
+            raise ValueError(f"layout_mirror is a share of frames in [0, 1], got {self.layout_mirror}")
+        if self.layout_shift_px < 0:
+            raise ValueError(f"layout_shift_px must be >= 0, got {self.layout_shift_px}")
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
@@ -232,6 +239,28 @@ def shift_layout(bev: np.ndarray, max_rows: int, rng: np.random.Generator) -> np
     for i in np.flatnonzero(shifts):
         rows = np.clip(np.arange(S) - shifts[i], 0, S - 1)  # > 0: the layout moves down, towards the ego
         out[i, [0, 2]] = bev[i, [0, 2]][:, rows]
+    return out
+
+
+LANE_PX = 3.5 * 2.5  # [px] a lane of every town (3.5 m) at the BEV's 2.5 px/m
+
+
+def mirror_layout(bev: np.ndarray, share: float, rng: np.random.Generator, lane_px: float = LANE_PX) -> np.ndarray:
+    """Copy of a (B, C, S, S) BEV batch in which a random `share` of the frames has its static layout (road,
+    lane markings: channels 0 and 2) overlaid with its own mirror image about the centre line of a one-lane-each-
+    way road (half a lane left of the ego, who is centred in column S/2): a T-junction's bar gains its missing
+    arm, a road a phantom lane beside it.
+
+    Why: the cloned coach keys on a junction's outline; at the test towns' junction kinds that no train town has
+    (Town02's one-lane 4-way crossing S) it stands at a green light (tools/coach_stops.py), and the same overlay
+    on a Town01 T-junction turns its drive-off (+0.3 to +0.7) into a brake (0.0 to -1.0). The label stays right:
+    it depends on the route, agents and stop lines, which stay as they are, and no agent is on a phantom arm."""
+    out = bev.copy()
+    S = bev.shape[2]
+    axis = S / 2 - lane_px / 2  # continuous pixel coordinate; pixel j's centre is j + 0.5
+    cols = np.clip(np.round(2 * axis - np.arange(S) - 1).astype(np.int64), 0, S - 1)
+    for i in np.flatnonzero(rng.random(len(bev)) < share):
+        out[i, [0, 2]] = np.maximum(bev[i, [0, 2]], bev[i, [0, 2]][:, :, cols])
     return out
 
 
@@ -357,6 +386,9 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                     # seeded by the batch's place in the epoch, so a resumed fit replays the same shifts
                     aug = np.random.default_rng([options.seed, epoch, n, 7])
                     batch = dict(batch, bev=shift_layout(batch["bev"], options.layout_shift_px, aug))
+                if options.layout_mirror:
+                    aug = np.random.default_rng([options.seed, epoch, n, 11])  # replayed on a resume, as above
+                    batch = dict(batch, bev=mirror_layout(batch["bev"], options.layout_mirror, aug))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
                                         brake_weight=options.brake_weight, start_weight=options.start_weight)
                 optimizer.zero_grad()

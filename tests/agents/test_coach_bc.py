@@ -79,16 +79,17 @@ def test_batches_cover_each_frame_once_in_a_seeded_order_and_skip_resumes_it(rng
     assert [b.tolist() for b in run(3, skip=5)] == [b.tolist() for b in full[5:]]
 
 
-@pytest.mark.parametrize("shift", [0, 3])
-def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift):
+@pytest.mark.parametrize("shift,mirror", [(0, 0.0), (3, 0.5)])
+def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift, mirror):
     import agents.coach.bc as bc
 
     demos = synthetic_demos(rng, n_episodes=3, length=48)
     for run in ("whole", "killed"):
         for i, demo in enumerate(demos):
             write_shard(demo, tmp_path / run / "data" / f"ep{i}")
-    # with the layout augmentation on too: its shifts replay after a resume
-    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9, layout_shift_px=shift)
+    # with the layout augmentations on too: their shifts and mirrors replay after a resume
+    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9, layout_shift_px=shift,
+                layout_mirror=mirror)
     whole = fit(FitOptions(out=str(tmp_path / "whole"), **opts), log_every=10**9)
     real, calls = bc.bc_losses, []
 
@@ -274,6 +275,32 @@ def test_shift_layout_moves_only_road_and_markings_by_at_most_the_bound():
     for i in range(64):  # the markings move with the road
         assert np.flatnonzero(out[i, 2, :, 0] == 120).tolist() == [12 + moved[i]]
     assert bev[:, 0, 10].all()  # the input is left alone
+
+
+def test_mirror_layout_adds_the_missing_arm_of_a_t_junction_and_nothing_else():
+    S, lane = 96, bc.LANE_PX
+    bev = np.zeros((200, 15, S, S), np.uint8)
+    bev[:, 0, :, 35:53] = 255  # a one-lane-each-way road (2 x 8.75 px) straight up, the ego in its right lane
+    bev[:, 0, 20:30, 48:] = 255  # a T-junction's arm to the right only
+    bev[:, 2, 20, 60:] = 120  # a broken marking on that arm
+    bev[:, 1, :, 44:52] = 255  # the route straight ahead
+    bev[:, 3:15, 50, 50] = 200  # agents and stop lines
+    out = bc.mirror_layout(bev, 0.5, np.random.default_rng(0))
+    np.testing.assert_array_equal(out[:, [1] + list(range(3, 15))], bev[:, [1] + list(range(3, 15))])
+    changed = (out != bev).any(axis=(1, 2, 3))
+    assert 70 < changed.sum() < 130  # about half of the frames
+    assert (out >= bev).all()  # an overlay: nothing of the real layout is lost
+    for i in np.flatnonzero(changed):
+        axis = S / 2 - lane / 2
+        # the arm reappears on the left, mirrored about the road's centre line, rows unchanged
+        left = np.flatnonzero(out[i, 0, 25] == 255)
+        assert left.min() == 0 and left.max() == S - 1
+        assert out[i, 0, 25, : int(2 * axis - 48)].all() and not out[i, 0, 40, :33].any()  # the road itself barely widens
+        assert out[i, 2, 20, : int(2 * axis - 60)].all() and not out[i, 2, 21].any()
+    assert (out[~changed] == bev[~changed]).all()
+    np.testing.assert_array_equal(bc.mirror_layout(bev, 0.0, np.random.default_rng(0)), bev)
+    with pytest.raises(ValueError, match="layout_mirror"):
+        FitOptions(layout_mirror=1.5)
 
 
 def test_standing_mask_keeps_the_ends_of_each_standing_run(rng, tmp_path):
