@@ -87,7 +87,10 @@ class World:
         self._contact_vehicle, self._contact_walker, self._contact_static = set(), set(), False
         self._npc_contacts: set = set()
         self.npc_collisions = 0
-        self.sign_done = np.zeros(self.town.n_stop_signs, bool)  # per stop sign (approach): served, Leaderboard
+        # per stop sign (approach): no longer affects the ego, because a stop served it or the ego has crossed its
+        # line (Leaderboard RunningStopTest drops its target sign then; Roach's BEV draws only the target sign)
+        self.sign_done = np.zeros(self.town.n_stop_signs, bool)
+        self._passed_sign: dict[int, int] = {}  # sign -> the line crossed; re-armed once the ego is away from it
         self.stop_at_line = np.zeros(len(self.town.stopline_lane), bool)  # stopped at the line itself
         self._route_stoplines()
         self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
@@ -233,6 +236,10 @@ class World:
         if not len(t.stopline_lane):
             return
         p1 = self.ego.position
+        for sign, line in list(self._passed_sign.items()):  # a later visit to the same approach must stop again
+            if np.hypot(*(t.stopline_xy[line] - p1)) > STOP_LOOKAHEAD_M + 2.0:
+                self.sign_done[sign] = False
+                del self._passed_sign[sign]
         near = within(t.stopline_xy, float(p1[0]), float(p1[1]), STOP_LOOKAHEAD_M + 2.0)
         if not len(near):
             return
@@ -256,7 +263,10 @@ class World:
                 if not self.sign_done[t.stopline_sign[j]]:
                     self.stats.add("stop_infraction", self.time, lane=t.lanes[lane].id)
                     self.events.append("stop_infraction")
-                self.sign_done[t.stopline_sign[j]] = False
+                # behind the ego now: not drawn in the BEV (else a car that stops in the junction sees a red line
+                # under itself and waits for ever) until the ego has left it
+                self.sign_done[t.stopline_sign[j]] = True
+                self._passed_sign[int(t.stopline_sign[j])] = int(j)
                 self.stop_at_line[j] = False
             else:
                 k = t.light_of_lane[lane]
@@ -339,7 +349,7 @@ class World:
 
     @property
     def stop_done(self) -> np.ndarray:
-        """Per stop line: has its stop sign been served (the line's approach shares one sign)."""
+        """Per stop line: has its stop sign been served or its line crossed (the line's approach shares one sign)."""
         return self.sign_done[self.town.stopline_sign]
 
     @property

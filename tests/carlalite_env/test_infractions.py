@@ -137,6 +137,35 @@ def test_stop_sign_run_and_respected():
     assert m["infraction_penalty"] == pytest.approx(PENALTY["stop_infraction"] * (1 - m["off_lane_pct"] / 100))
 
 
+def test_a_stop_sign_run_leaves_the_bev_until_the_ego_has_left_it():
+    # Leaderboard RunningStopTest drops its target sign once the ego is through; Roach's BEV draws only the target.
+    # Drawn red again at once, the line behind the ego's centre would hold a coach that stops in the junction.
+    import carlalite_env
+    from tests.carlalite_env.helpers import follow
+
+    for rid in carlalite_env.list_routes("train"):
+        env = make_env(rid, obs_keys=["bev"])
+        w, t = env.world, env.world.town
+        stops = [line for line in w.route_stop_line if t.stopline_is_stop[line]]
+        if stops:
+            break
+    j, sensor = stops[0], env._sensors["bev"]
+    sign = t.stopline_sign[j]
+    for _ in range(3000):
+        obs, _, term, trunc, info = env.step(follow(env, 0.6))  # never stops
+        if info["metrics"]["infractions"]["stop_infraction"] or term or trunc:
+            break
+    assert info["metrics"]["infractions"]["stop_infraction"] == 1 and w.sign_done[sign]
+    col, row = (int(v) for v in sensor.pixel_of(env, t.stopline_xy[j]))
+    assert abs(row - sensor.ego_row) < 3  # just crossed: the line is under the ego, and not drawn
+    assert obs["bev"][11, row - 3:row + 4, col - 5:col + 6].max() < 255
+    while np.hypot(*(t.stopline_xy[j] - w.ego.position)) < 23.0:
+        _, _, term, trunc, info = env.step(follow(env, 0.6))
+        assert not (term or trunc)
+    assert not w.sign_done[sign]  # re-armed for a later visit to that approach
+    assert info["metrics"]["infractions"]["stop_infraction"] == 1
+
+
 def _stop_short_of_the_first_stop_sign(env, centre_m, then_drive=True):
     """Drive towards the route's first stop sign, stand still with the centre ~centre_m before its line, then
     drive through (unless then_drive is False); returns (where it stood, the stop infractions counted)."""
