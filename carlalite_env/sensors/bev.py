@@ -3,8 +3,9 @@
 Ego-centred, heading up, ego `ego_from_bottom` px above the bottom edge; channel-first uint8 (15, S, S):
   0 road (drivable area) 255 | 1 route 255 | 2 lane markings: solid 255, broken 120
   3-6 vehicles at t, -0.5, -1.0, -1.5 s | 7-10 walkers at the same ages (drawn at 2x size, as Roach)
-  11-14 traffic-light stop lines at the same ages: green 80, yellow 170, red 255; a stop sign the ego has not
-  yet stopped for is drawn as 255 (red) too.
+  11-14 traffic-light stop lines at the same ages: green 80, yellow 170, red 255; the stop sign that affects the
+  ego is drawn as 255 (red) too, until a stop serves it: as Roach, only the Leaderboard's target sign (on the
+  ego's route, its centre less than STOP_LOOKAHEAD_M before the line), every lane of its approach.
 Static layers are warped out of per-town rasters (one cv2.warpAffine each); agents are drawn as polygons.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ import cv2
 import numpy as np
 
 from ..world.geometry import offset
+from ..world.world import EGO_LENGTH, STOP_LOOKAHEAD_M
 from ..world.town import Town
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
@@ -123,9 +125,12 @@ class BevSensor:
                 n += 4 * len(m)
         if len(t.stopline_lane):
             by_value = {}
+            hz = w.hazards()
+            # the other approaches' signs are the cross traffic's, and a sign farther ahead does not affect the ego yet
+            target = hz["stop_sign"] if hz["stop_m"] + 0.5 * EGO_LENGTH < STOP_LOOKAHEAD_M else -1
             for j in np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2).tolist():
                 if t.stopline_is_stop[j]:
-                    if not w.sign_done[t.stopline_sign[j]]:
+                    if t.stopline_sign[j] == target:
                         by_value.setdefault(255, []).append(j)
                 else:
                     by_value.setdefault(LIGHT_VALUE[w.lights.lane_state(t.stopline_lane[j])], []).append(j)

@@ -319,7 +319,7 @@ class World:
     def _compute_hazards(self, max_m):
         p = self.ego.position
         out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf,
-               "stop_line_m": np.inf}
+               "stop_line_m": np.inf, "stop_sign": -1}
         r = self.route
         path = r.xy[self.k:self.k + int(max_m / 0.5):2]  # every metre of the path ahead
         path_s = r.s[self.k:self.k + int(max_m / 0.5):2] - r.s[self.k]
@@ -341,6 +341,7 @@ class World:
             if self.town.stopline_is_stop[line]:
                 if not self.sign_done[self.town.stopline_sign[line]] and out["stop_m"] == np.inf:
                     out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's and the BEV's
+                    out["stop_sign"] = int(self.town.stopline_sign[line])
                 if not self.stop_at_line[line] and out["stop_line_m"] == np.inf:
                     out["stop_line_m"] = float(dist)  # not stopped at the line yet: the autopilot's
             elif out["light_state"] < 0:

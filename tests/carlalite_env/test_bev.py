@@ -66,6 +66,39 @@ def test_red_light_lights_the_light_channel_with_its_value():
         assert patch.max() == LIGHT_VALUE[state]
 
 
+def test_only_the_stop_sign_that_affects_the_ego_is_drawn():
+    # Roach draws the Leaderboard's target stop sign only: on the ego's route, centre < 20 m before its line
+    import carlalite_env
+
+    for rid in carlalite_env.list_routes("train"):
+        env = _bev_env(rid)
+        w, t = env.world, env.world.town
+        stops = [(j, k) for j, k in zip(w.route_stop_line, w.route_stop_k) if t.stopline_is_stop[j]]
+        others = [i for i in np.flatnonzero(t.stopline_is_stop) if stops
+                  and t.stopline_sign[i] != t.stopline_sign[stops[0][0]]
+                  and np.hypot(*(t.stopline_xy[i] - t.stopline_xy[stops[0][0]])) < 25.0]
+        if others:
+            break
+    (j, k), sensor = stops[0], env._sensors["bev"]
+
+    def red_at(line, metres_before):
+        w.k = k - int(metres_before / 0.5)  # route points 0.5 m apart
+        w.ego.position = w.route.xy[w.k].copy()
+        w.ego.heading = float(w.route.heading[w.k])
+        w._hazards_key = None
+        sensor.reset(env)
+        obs = sensor.observe(env)
+        col, row = (int(v) for v in sensor.pixel_of(env, t.stopline_xy[line]))
+        assert 3 <= row < sensor.size - 3 and 3 <= col < sensor.size - 3  # in view
+        return obs[11, row - 2:row + 3, col - 2:col + 3].max() == 255
+
+    assert red_at(j, 12.0)  # affects the ego: drawn
+    assert not red_at(others[0], 12.0)  # another approach of the same junction: the cross traffic's sign
+    assert not red_at(j, 25.0)  # too far ahead to affect the ego yet
+    w.sign_done[t.stopline_sign[j]] = True
+    assert not red_at(j, 12.0)  # served
+
+
 def test_bev_is_unaffected_by_weather():
     a = make_env("Town01-train-00", obs_keys=["bev"], weather="ClearNoon")
     b = make_env("Town01-train-00", obs_keys=["bev"], weather="HardRainNoon")
