@@ -41,6 +41,7 @@ from gymnasium import spaces
 from agents.coach.coach_file import save_coach_file
 from agents.coach.demos import BRAKE_LABEL, START_LABEL, STOPPED_MPS, DemoDataset, Demonstration, write_shard
 from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
+from carlalite_env.config import DEFAULT_CONFIG
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
@@ -242,7 +243,7 @@ def shift_layout(bev: np.ndarray, max_rows: int, rng: np.random.Generator) -> np
     return out
 
 
-LANE_PX = 3.5 * 2.5  # [px] a lane of every town (3.5 m) at the BEV's 2.5 px/m
+LANE_PX = 3.5 * DEFAULT_CONFIG["bev"]["pixels_per_m"]  # [px] a lane of every town (3.5 m) in the default BEV
 
 
 def mirror_layout(bev: np.ndarray, share: float, rng: np.random.Generator, lane_px: float = LANE_PX) -> np.ndarray:
@@ -259,8 +260,9 @@ def mirror_layout(bev: np.ndarray, share: float, rng: np.random.Generator, lane_
     S = bev.shape[2]
     axis = S / 2 - lane_px / 2  # continuous pixel coordinate; pixel j's centre is j + 0.5
     cols = np.clip(np.round(2 * axis - np.arange(S) - 1).astype(np.int64), 0, S - 1)
-    for i in np.flatnonzero(rng.random(len(bev)) < share):
-        out[i, [0, 2]] = np.maximum(bev[i, [0, 2]], bev[i, [0, 2]][:, :, cols])
+    sel = np.flatnonzero(rng.random(len(bev)) < share)
+    layout = bev[np.ix_(sel, [0, 2])]
+    out[np.ix_(sel, [0, 2])] = np.maximum(layout, layout[..., cols])
     return out
 
 

@@ -5,7 +5,7 @@ Ego-centred, heading up, ego `ego_from_bottom` px above the bottom edge; channel
   3-6 vehicles at t, -0.5, -1.0, -1.5 s | 7-10 walkers at the same ages (drawn at 2x size, as Roach)
   11-14 traffic-light stop lines at the same ages: green 80, yellow 170, red 255; the stop sign that affects the
   ego is drawn as 255 (red) too, until a stop serves it: as Roach, only the Leaderboard's target sign (on the
-  ego's route, its centre less than STOP_LOOKAHEAD_M before the line), every lane of its approach.
+  ego's route, its centre less than 20 m before the line: hazards' stop_sign), every lane of its approach.
 Static layers are warped out of per-town rasters (one cv2.warpAffine each); agents are drawn as polygons.
 """
 from __future__ import annotations
@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 
 from ..world.geometry import offset
-from ..world.world import EGO_LENGTH, STOP_LOOKAHEAD_M
 from ..world.town import Town
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
@@ -125,9 +124,8 @@ class BevSensor:
                 n += 4 * len(m)
         if len(t.stopline_lane):
             by_value = {}
-            hz = w.hazards()
-            # the other approaches' signs are the cross traffic's, and a sign farther ahead does not affect the ego yet
-            target = hz["stop_sign"] if hz["stop_m"] + 0.5 * EGO_LENGTH < STOP_LOOKAHEAD_M else -1
+            # the Leaderboard's target sign only: not the cross traffic's, nor one too far ahead to affect the ego
+            target = w.hazards()["stop_sign"]
             for j in np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2).tolist():
                 if t.stopline_is_stop[j]:
                     if t.stopline_sign[j] == target:

@@ -340,8 +340,9 @@ class World:
                 continue  # the centre is past this line already (the Leaderboard tests the centre)
             if self.town.stopline_is_stop[line]:
                 if not self.sign_done[self.town.stopline_sign[line]] and out["stop_m"] == np.inf:
-                    out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's and the BEV's
-                    out["stop_sign"] = int(self.town.stopline_sign[line])
+                    out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's
+                    if dist + 0.5 * EGO_LENGTH < STOP_LOOKAHEAD_M:  # and it affects the ego: the target sign (BEV)
+                        out["stop_sign"] = int(self.town.stopline_sign[line])
                 if not self.stop_at_line[line] and out["stop_line_m"] == np.inf:
                     out["stop_line_m"] = float(dist)  # not stopped at the line yet: the autopilot's
             elif out["light_state"] < 0:
