@@ -143,7 +143,7 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
 
     fit_stdouts: each fit's printed log, in the order of earlier_fits then bc_run (None where there is none): its
     line "BC on N train frames, M val frames (K shards)" records what the fit read. previous: an earlier
-    provenance JSON whose fits came first (their logs may be overwritten since)."""
+    provenance JSON whose fits and demonstration passes came first (their logs may be overwritten since)."""
     import hashlib
     import re
 
@@ -174,9 +174,11 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
         if m:
             fit["data"] = {"train_frames": int(m.group(1)), "val_frames": int(m.group(2)), "shards": int(m.group(3)),
                            "source": str(out)}
-    if previous is not None:
-        before = json.loads(Path(previous).read_text()).get("behaviour_cloning", [])
+    if previous is not None:  # its fits and passes came first; its commands are passed again by the caller
+        prev = json.loads(Path(previous).read_text())
+        before = prev.get("behaviour_cloning", [])
         fits = [*(before if isinstance(before, list) else [before]), *fits]
+        passes = [*prev.get("demonstrations", {}).get("passes", []), *passes]
     info = {
         "file": str(coach_file), "bytes": coach_file.stat().st_size,
         "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),

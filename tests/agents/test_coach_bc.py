@@ -252,13 +252,19 @@ def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tm
     write_shard(synthetic_demos(rng, n_episodes=1, length=8)[0], run / "data" / "ep0")
     fit(FitOptions(out=str(run), epochs=1, batch_size=4, val_fraction=0.0, threads=1), log_every=10**9)
     (tmp_path / "fit.log").write_text("...\nBC on 8 train frames, 0 val frames (1 shards)\n...")
-    (tmp_path / "old.json").write_text(json.dumps({"behaviour_cloning": {"gradient_steps": 705}}))
+    (run / "collect_options_seed7.json").write_text(json.dumps({"seed": 7}))
+    (run / "collect_summary_seed7.json").write_text(json.dumps({"frames": 8, "episodes": [{"shard": "ep0"}]}))
+    (tmp_path / "old.json").write_text(json.dumps({"behaviour_cloning": {"gradient_steps": 705},
+                                                   "demonstrations": {"passes": [{"options": {"seed": 0}}]}}))
     coach_file = run / "bc_coach.zip"
     info = provenance(coach_file=coach_file, bc_run=run, ppo_run=None, commands=["c"], shipped="s",
                       fit_stdouts=[tmp_path / "fit.log"], previous=tmp_path / "old.json")
     first, last = info["behaviour_cloning"]
     assert first == {"gradient_steps": 705} and last["gradient_steps"] == 2 and info["demonstrations"]["frames"] == 8
     assert last["data"]["train_frames"] == 8 and last["data"]["shards"] == 1
+    # the earlier record's passes come first, then this run's (without the per-episode rows)
+    assert info["demonstrations"]["passes"] == [{"options": {"seed": 0}},
+                                                {"options": {"seed": 7}, "summary": {"frames": 8}}]
 
 
 def test_shift_layout_moves_only_road_and_markings_by_at_most_the_bound():
