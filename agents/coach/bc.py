@@ -179,9 +179,12 @@ class FitOptions:
     checkpoint_minutes: float = 5.0  # write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it
     resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
     layout_shift_px: int = 0  # augmentation: shift the road and lane-marking channels of each training frame by a random whole number of rows in [-N, N] (route, agents, stop lines stay), so the coach stops at stop lines, not at a junction's outline; 0: off
+    layout_mix: float = 0.0  # augmentation: share of training frames that gain, where they have no road, the road and lane markings of another frame of the batch (flipped left-right half of the time): junction kinds and links the train towns lack (Town05's X1); 0: off
     layout_mirror: float = 0.0  # augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off
 
     def __post_init__(self):
+        if not 0.0 <= self.layout_mix <= 1.0:
+            raise ValueError(f"layout_mix is a share of frames in [0, 1], got {self.layout_mix}")
         if not 0.0 <= self.layout_mirror <= 1.0:
             raise ValueError(f"layout_mirror is a share of frames in [0, 1], got {self.layout_mirror}")
         if self.layout_shift_px < 0:
@@ -263,6 +266,30 @@ def mirror_layout(bev: np.ndarray, share: float, rng: np.random.Generator, lane_
     sel = np.flatnonzero(rng.random(len(bev)) < share)
     layout = bev[np.ix_(sel, [0, 2])]
     out[np.ix_(sel, [0, 2])] = np.maximum(layout, layout[..., cols])
+    return out
+
+
+def mix_layout(bev: np.ndarray, share: float, rng: np.random.Generator) -> np.ndarray:
+    """Copy of a (B, C, S, S) BEV batch in which a random `share` of the frames gains, off its own road, the road
+    and lane markings (channels 0 and 2) of another frame of the batch (a random one, flipped left-right half
+    of the time): phantom roads, junction arms and links of other places, where the frame has no road.
+
+    Why: the mirror overlay (`mirror_layout`) taught the coach to cross S, a junction kind the train towns lack;
+    the test towns have more (Town05's X1, a wide curved link onto the expressway, holds the coach 24 m short of
+    it with nothing but the road in view: tools/coach_stops.py). The frame's own road, its markings, the route,
+    agents and stop lines stay as they are, so the label (the autopilot's, which reads none of the layout off
+    the route) stays right."""
+    out = bev.copy()
+    sel = np.flatnonzero(rng.random(len(bev)) < share)
+    if len(bev) < 2 or not len(sel):
+        return out
+    other = (sel + rng.integers(1, len(bev), len(sel))) % len(bev)  # never the frame itself
+    layout = bev[np.ix_(other, [0, 2])]
+    flip = rng.random(len(sel)) < 0.5
+    layout[flip] = layout[flip][..., ::-1]
+    off_road = bev[sel, 0] == 0  # (n, S, S): where the frame itself has no road
+    for c, k in ((0, 0), (2, 1)):
+        out[sel, c] = np.where(off_road, np.maximum(bev[sel, c], layout[:, k]), bev[sel, c])
     return out
 
 
@@ -391,6 +418,9 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                 if options.layout_mirror:
                     aug = np.random.default_rng([options.seed, epoch, n, 11])  # replayed on a resume, as above
                     batch = dict(batch, bev=mirror_layout(batch["bev"], options.layout_mirror, aug))
+                if options.layout_mix:
+                    aug = np.random.default_rng([options.seed, epoch, n, 13])  # replayed on a resume, as above
+                    batch = dict(batch, bev=mix_layout(batch["bev"], options.layout_mix, aug))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
                                         brake_weight=options.brake_weight, start_weight=options.start_weight)
                 optimizer.zero_grad()

@@ -79,8 +79,8 @@ def test_batches_cover_each_frame_once_in_a_seeded_order_and_skip_resumes_it(rng
     assert [b.tolist() for b in run(3, skip=5)] == [b.tolist() for b in full[5:]]
 
 
-@pytest.mark.parametrize("shift,mirror", [(0, 0.0), (3, 0.5)])
-def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift, mirror):
+@pytest.mark.parametrize("shift,mirror,mix", [(0, 0.0, 0.0), (3, 0.5, 0.5)])
+def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift, mirror, mix):
     import agents.coach.bc as bc
 
     demos = synthetic_demos(rng, n_episodes=3, length=48)
@@ -89,7 +89,7 @@ def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_pa
             write_shard(demo, tmp_path / run / "data" / f"ep{i}")
     # with the layout augmentations on too: their shifts and mirrors replay after a resume
     opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9, layout_shift_px=shift,
-                layout_mirror=mirror)
+                layout_mirror=mirror, layout_mix=mix)
     whole = fit(FitOptions(out=str(tmp_path / "whole"), **opts), log_every=10**9)
     real, calls = bc.bc_losses, []
 
@@ -307,6 +307,32 @@ def test_mirror_layout_adds_the_missing_arm_of_a_t_junction_and_nothing_else():
     np.testing.assert_array_equal(bc.mirror_layout(bev, 0.0, np.random.default_rng(0)), bev)
     with pytest.raises(ValueError, match="layout_mirror"):
         FitOptions(layout_mirror=1.5)
+
+
+def test_mix_layout_adds_another_frames_roads_only_where_the_frame_has_none():
+    S = 32
+    bev = np.zeros((200, 15, S, S), np.uint8)
+    bev[:100, 0, :, 12:20] = 255  # half the frames: a road straight up
+    bev[:100, 2, :, 16] = 120  # its centre marking
+    bev[100:, 0, 4:10, :] = 255  # the other half: a road across the view
+    bev[100:, 2, 7, :] = 120
+    bev[:, 1, :, 14:18] = 255  # the route
+    bev[:, 3:15, 20, 20] = 200  # agents and stop lines
+    out = bc.mix_layout(bev, 0.5, np.random.default_rng(0))
+    np.testing.assert_array_equal(out[:, [1] + list(range(3, 15))], bev[:, [1] + list(range(3, 15))])
+    own = bev[:, 0] > 0
+    np.testing.assert_array_equal(out[:, 2][own], bev[:, 2][own])  # the frame's own road and markings stay
+    assert (out >= bev).all()
+    changed = (out != bev).any(axis=(1, 2, 3))
+    assert 25 < changed.sum() < 80  # half chosen, half of those paired with the other layout
+    up, across = np.flatnonzero(changed[:100]), 100 + np.flatnonzero(changed[100:])
+    # a vertical-road frame gained the crossing road (the only layout it can gain), off its own road only
+    assert len(up) and (out[up, 0, 4:10] == 255).all() and (out[up][:, 2, 7, :12] == 120).all()
+    assert (out[up][:, 2, 7, 12:16] == 0).all()  # the crossing's marking stops at the frame's own road
+    assert len(across) and (out[across][:, 0, 12:, 12:20] == 255).all()
+    np.testing.assert_array_equal(bc.mix_layout(bev, 0.0, np.random.default_rng(0)), bev)
+    with pytest.raises(ValueError, match="layout_mix"):
+        FitOptions(layout_mix=-0.1)
 
 
 def test_standing_mask_keeps_the_ends_of_each_standing_run(rng, tmp_path):
