@@ -87,6 +87,7 @@ class TrainOptions:
     bc_steps: int = 8  # with bc_data: behaviour-cloning steps (minibatches of batch_size) after each PPO update
     bc_standing: str = "10,200"  # with bc_data: bc.py fit's --standing-keep, --standing-go-keep for the frames cloned
     bc_layout_mirror: float = 0.0  # with bc_data: bc.py fit's --layout-mirror for the frames cloned (share of frames whose road gains its mirror image)
+    bc_layout_mix: float = 0.0  # with bc_data: bc.py fit's --layout-mix for the frames cloned (share of frames that gain another frame's road off their own)
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
@@ -97,8 +98,9 @@ class TrainOptions:
                      "train_threads", "bc_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.bc_layout_mirror <= 1.0:
-            raise ValueError(f"bc_layout_mirror is a share of frames in [0, 1], got {self.bc_layout_mirror}")
+        for name in ("bc_layout_mirror", "bc_layout_mix"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} is a share of frames in [0, 1], got {getattr(self, name)}")
 
 
 def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym.Env]:
@@ -238,17 +240,20 @@ class PPOWithBC(PPO):
 
     bc_data = None
 
-    def attach_demonstrations(self, folder: str, *, steps: int, standing: str, seed: int, layout_mirror: float = 0.0) -> None:
+    def attach_demonstrations(self, folder: str, *, steps: int, standing: str, seed: int, layout_mirror: float = 0.0,
+                              layout_mix: float = 0.0) -> None:
         from agents.coach.demos import DemoDataset
 
         self.bc_data = DemoDataset.from_folder(Path(folder))
         keep, go_keep = (int(x) for x in standing.split(","))
         self.bc_idx = np.flatnonzero(self.bc_data.standing_mask(keep, go_keep)) if keep else np.arange(len(self.bc_data))
         self.bc_steps, self.bc_rng, self.bc_layout_mirror = steps, np.random.default_rng(seed), layout_mirror
+        self.bc_layout_mix = layout_mix
         print(f"behaviour cloning after each update: {steps} steps on {len(self.bc_idx)} frames of {folder}")
 
     def _excluded_save_params(self):
-        return [*super()._excluded_save_params(), "bc_data", "bc_idx", "bc_steps", "bc_rng", "bc_layout_mirror"]
+        return [*super()._excluded_save_params(), "bc_data", "bc_idx", "bc_steps", "bc_rng", "bc_layout_mirror",
+                "bc_layout_mix"]
 
     def _bc_batch(self, run: int = 16):
         """batch_size frames as runs of `run` consecutive demonstration frames (a cold memory map reads runs
@@ -259,6 +264,10 @@ class PPOWithBC(PPO):
             from agents.coach.bc import mirror_layout
 
             batch = dict(batch, bev=mirror_layout(batch["bev"], self.bc_layout_mirror, self.bc_rng))
+        if self.bc_layout_mix:
+            from agents.coach.bc import mix_layout
+
+            batch = dict(batch, bev=mix_layout(batch["bev"], self.bc_layout_mix, self.bc_rng))
         return batch
 
     def train(self) -> None:
@@ -330,7 +339,8 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
             _write_json(out / "options.json", dataclasses.asdict(options))
         if options.bc_data:
             model.attach_demonstrations(options.bc_data, steps=options.bc_steps, standing=options.bc_standing,
-                                        seed=options.seed + model.num_timesteps, layout_mirror=options.bc_layout_mirror)
+                                        seed=options.seed + model.num_timesteps, layout_mirror=options.bc_layout_mirror,
+                                        layout_mix=options.bc_layout_mix)
         checkpoint = CheckpointAtUpdate(out=out, every=options.checkpoint_every, keep=options.keep_checkpoints)
         progress = ProgressAndSpeed(total_steps=options.total_steps, show_bar=options.progress)
         remaining = options.total_steps - model.num_timesteps

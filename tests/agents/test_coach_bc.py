@@ -398,3 +398,14 @@ def test_ppo_with_bc_steps_clones_the_demonstrations_between_updates_and_resumes
     layout = mirrored._bc_batch()["bev"][:, [0, 2], :, :87]  # columns 0..86 mirror onto 86..0 (S 96, lane 8.75 px)
     np.testing.assert_array_equal(layout, layout[..., ::-1])  # overlaid with its mirror: symmetric
     assert not np.array_equal(batch["bev"][:, [0, 2], :, :87], batch["bev"][:, [0, 2], :, :87][..., ::-1])
+    # and its layout mix: every cloned frame gains road off its own (the synthetic frames' roads differ)
+    mixed = train(TrainOptions(**dict(opts, out=str(tmp_path / "mix"), total_steps=64, bc_layout_mix=1.0)))
+    mixed.bc_rng = np.random.default_rng(0)
+    out = mixed._bc_batch()
+    mixed.bc_rng = np.random.default_rng(0)
+    mixed.bc_layout_mix = 0.0
+    plain_batch = mixed._bc_batch()
+    assert (out["bev"] >= plain_batch["bev"]).all() and (out["bev"][:, 0] > plain_batch["bev"][:, 0]).any()
+    np.testing.assert_array_equal(out["bev"][:, 1], plain_batch["bev"][:, 1])  # the route stays
+    with pytest.raises(ValueError, match="bc_layout_mix"):
+        TrainOptions(bc_layout_mix=2.0)
