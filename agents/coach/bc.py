@@ -183,10 +183,9 @@ class FitOptions:
     layout_mirror: float = 0.0  # augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off
 
     def __post_init__(self):
-        if not 0.0 <= self.layout_mix <= 1.0:
-            raise ValueError(f"layout_mix is a share of frames in [0, 1], got {self.layout_mix}")
-        if not 0.0 <= self.layout_mirror <= 1.0:
-            raise ValueError(f"layout_mirror is a share of frames in [0, 1], got {self.layout_mirror}")
+        for name in ("layout_mix", "layout_mirror"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} is a share of frames in [0, 1], got {getattr(self, name)}")
         if self.layout_shift_px < 0:
             raise ValueError(f"layout_shift_px must be >= 0, got {self.layout_shift_px}")
 
@@ -291,6 +290,19 @@ def mix_layout(bev: np.ndarray, share: float, rng: np.random.Generator) -> np.nd
     for c, k in ((0, 0), (2, 1)):
         out[sel, c] = np.where(off_road, np.maximum(bev[sel, c], layout[:, k]), bev[sel, c])
     return out
+
+
+def augment_layout(bev: np.ndarray, rng_for, *, shift_px: int = 0, mirror: float = 0.0, mix: float = 0.0) -> np.ndarray:
+    """The layout augmentations that are on, in their fixed order (shift, mirror, mix), for fit and for PPO's
+    cloning steps alike. rng_for(tag) gives each one's generator (tags 7, 11, 13): fit seeds them per batch, so a
+    resumed fit replays them."""
+    if shift_px:
+        bev = shift_layout(bev, shift_px, rng_for(7))
+    if mirror:
+        bev = mirror_layout(bev, mirror, rng_for(11))
+    if mix:
+        bev = mix_layout(bev, mix, rng_for(13))
+    return bev
 
 
 def new_bc_policy(observation_space: spaces.Dict, *, seed: int, ignored_measurements: Sequence[int] = (3, 4)) -> CoachPolicy:
@@ -411,16 +423,10 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
             # the epoch's batch order is a pure function of (seed, epoch): a resumed epoch skips what was done
             for batch in data.batches(train_idx, options.batch_size, np.random.default_rng([options.seed, epoch]),
                                       skip=first):
-                if options.layout_shift_px:
-                    # seeded by the batch's place in the epoch, so a resumed fit replays the same shifts
-                    aug = np.random.default_rng([options.seed, epoch, n, 7])
-                    batch = dict(batch, bev=shift_layout(batch["bev"], options.layout_shift_px, aug))
-                if options.layout_mirror:
-                    aug = np.random.default_rng([options.seed, epoch, n, 11])  # replayed on a resume, as above
-                    batch = dict(batch, bev=mirror_layout(batch["bev"], options.layout_mirror, aug))
-                if options.layout_mix:
-                    aug = np.random.default_rng([options.seed, epoch, n, 13])  # replayed on a resume, as above
-                    batch = dict(batch, bev=mix_layout(batch["bev"], options.layout_mix, aug))
+                # seeded by the batch's place in the epoch, so a resumed fit replays the same augmentations
+                batch = dict(batch, bev=augment_layout(
+                    batch["bev"], lambda tag: np.random.default_rng([options.seed, epoch, n, tag]),
+                    shift_px=options.layout_shift_px, mirror=options.layout_mirror, mix=options.layout_mix))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
                                         brake_weight=options.brake_weight, start_weight=options.start_weight)
                 optimizer.zero_grad()

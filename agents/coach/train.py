@@ -259,16 +259,11 @@ class PPOWithBC(PPO):
         """batch_size frames as runs of `run` consecutive demonstration frames (a cold memory map reads runs
         ~50x faster than scattered rows)."""
         first = self.bc_rng.choice(len(self.bc_idx) - run, self.batch_size // run)
+        from agents.coach.bc import augment_layout
+
         batch = self.bc_data.gather(self.bc_idx[(first[:, None] + np.arange(run)).ravel()])
-        if self.bc_layout_mirror:
-            from agents.coach.bc import mirror_layout
-
-            batch = dict(batch, bev=mirror_layout(batch["bev"], self.bc_layout_mirror, self.bc_rng))
-        if self.bc_layout_mix:
-            from agents.coach.bc import mix_layout
-
-            batch = dict(batch, bev=mix_layout(batch["bev"], self.bc_layout_mix, self.bc_rng))
-        return batch
+        return dict(batch, bev=augment_layout(batch["bev"], lambda _: self.bc_rng, mirror=self.bc_layout_mirror,
+                                              mix=self.bc_layout_mix))
 
     def train(self) -> None:
         super().train()
