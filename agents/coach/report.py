@@ -48,6 +48,15 @@ def comparison_table(results: Dict[str, dict], sources: Dict[str, str]) -> str:
     return "\n".join(lines)
 
 
+def read_sources(table_md: str) -> Dict[str, str]:
+    """{agent: results JSON} from the Sources line `comparison_table` wrote, in its order: a regenerated table
+    can keep every row of the last one without retyping them."""
+    import re
+
+    line = next((ln for ln in table_md.splitlines() if "Sources: " in ln), "")
+    return dict(re.findall(r"(?:Sources: |; )([\w.+-]+): `([^`]+)`", line))
+
+
 def read_bc_log(path: Path) -> List[dict]:
     with open(path) as f:
         return [{k: (float(v) if k != "split" and v != "" else v) for k, v in row.items()} for row in csv.DictReader(f)]
@@ -204,6 +213,8 @@ def main(argv: Optional[Sequence[str]] = None):
     t.add_argument("--coach", required=True, help="the coach's results JSON (benchmarks/results/<name>.json)")
     t.add_argument("--autopilot", required=True, help="the autopilot's results JSON")
     t.add_argument("--extra", nargs="*", default=[], help="more rows as NAME=PATH (e.g. coach_bc_only=...json)")
+    t.add_argument("--extra-from", default=None,
+                   help="an earlier table (Markdown) whose rows stay, after --extra's and without its coach/autopilot")
     t.add_argument("--out", default=None, help="also write the table here (Markdown)")
     c = sub.add_parser("curve", help="learning-curve PNG from the BC CSV log and PPO TensorBoard events")
     c.add_argument("--bc-log", nargs="+", required=True, help="bc_log.csv of each agents.coach.bc fit, in order")
@@ -231,7 +242,12 @@ def main(argv: Optional[Sequence[str]] = None):
         print(json.dumps(info, indent=1))
         return
     if args.command == "table":
-        sources = {"coach": args.coach, **dict(e.split("=", 1) for e in args.extra), "autopilot": args.autopilot}
+        extras = dict(e.split("=", 1) for e in args.extra)
+        if args.extra_from:  # the earlier rows, except those now given again (by name or by file)
+            given = {args.coach, args.autopilot, *extras.values()}
+            extras.update({a: p for a, p in read_sources(Path(args.extra_from).read_text()).items()
+                           if a not in ("coach", "autopilot") and a not in extras and p not in given})
+        sources = {"coach": args.coach, **extras, "autopilot": args.autopilot}
         results = {a: json.loads(Path(p).read_text()) for a, p in sources.items()}
         md = comparison_table(results, sources)
         print(md)

@@ -172,6 +172,14 @@ def test_comparison_table_reads_the_numbers_from_the_results():
     rows = [line for line in md.splitlines() if line.startswith("| train")]
     assert "96.2" in rows[0] and rows[0].endswith("| yes |") and rows[1].endswith("| no |")
 
+    # the Sources line reads back as the table's rows, in order
+    from agents.coach.report import read_sources
+
+    md = comparison_table({"coach": result(96.25), "fit5_seed0": result(90.0), "autopilot": result(50.0)},
+                          {"coach": "c.json", "fit5_seed0": "results/f5.json", "autopilot": "a.json"})
+    assert list(read_sources(md).items()) == [("coach", "c.json"), ("fit5_seed0", "results/f5.json"),
+                                              ("autopilot", "a.json")]
+
 
 @pytest.mark.skipif(not DEFAULT_COACH_PATH.is_file(), reason="no shipped coach file yet")
 def test_the_shipped_coach_loads_and_acts():
