@@ -1,0 +1,95 @@
+"""What the coach's collisions look like: a probe for the DS the coach loses to contacts.
+
+Drives a coach (deterministic, the benchmark's weather and seed) over routes and, at each new collision,
+prints where the other actor was in the ego frame (x ahead, y left), the relative heading, both speeds,
+the ego's speed 1 s and 2 s before, and what the autopilot would have done 1 s before (acc < 0: brake).
+Kinds: "rear-end" (ego runs into an actor ahead, same way), "hit from behind", "crossing", "oncoming",
+"walker".
+
+    python tools/coach_collisions.py --split test --routes Town05-test-08 Town04-test-04 --seeds 0 1 2
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+import numpy as np
+import torch
+
+from agents import load_coach
+from agents.autopilot import Autopilot
+from carlalite_env.env import LeaderboardLiteEnv
+from carlalite_env.sensors.weather import SPLIT_WEATHERS
+
+
+def kind_of(rel_xy, rel_heading, walker):
+    if walker:
+        return "walker"
+    dh = abs((rel_heading + np.pi) % (2 * np.pi) - np.pi)
+    if dh > 3 * np.pi / 4:
+        return "oncoming"
+    if dh > np.pi / 4:
+        return "crossing"
+    return "rear-end" if rel_xy[0] > 0 else "hit from behind"
+
+
+def probe(coach, split, route, seed, traffic):
+    env = LeaderboardLiteEnv(split=split, traffic=traffic, obs_keys=["bev", "measurements", "speed", "command"])
+    expert = Autopilot(env)
+    ws = SPLIT_WEATHERS[split]
+    obs, info = env.reset(seed=seed, options={"route": route, "weather": ws[(seed + sum(map(ord, route))) % len(ws)]})
+    w = env.world
+    history = collections.deque(maxlen=21)  # (ego speed, autopilot acc) over the last 2 s at 10 Hz
+    seen_v, seen_w, found = set(), set(), []
+    while True:
+        act = coach.predict(obs, deterministic=True)[0]
+        history.append((float(obs["speed"][0]), float(expert.act(obs)[0]), float(act[0])))
+        obs, _, term, trunc, info = env.step(act)
+        p, h = w.ego.position, w.ego.heading
+        rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])
+        for ids, seen, walker in ((w._contact_vehicle, seen_v, False), (w._contact_walker, seen_w, True)):
+            for i in ids - seen:
+                xy = w.walkers.xy[i] if walker else w.traffic.xy[i]
+                rel = rot @ (np.asarray(xy) - p)
+                rh = 0.0 if walker else float(w.traffic.heading[i] - h)
+                v_other = 0.0 if walker else float(w.traffic.v[i])
+                speeds = [s for s, _, _ in history]
+                found.append(dict(route=route, seed=seed, t=round(w.time, 1), kind=kind_of(rel, rh, walker),
+                                  x=round(float(rel[0]), 1), y=round(float(rel[1]), 1),
+                                  v_ego_1s=round(speeds[-11] if len(speeds) > 10 else speeds[0], 1),
+                                  v_ego_2s=round(speeds[0], 1), v_ego=round(speeds[-1], 1), v_other=round(v_other, 1),
+                                  autopilot_acc_1s=round(history[-11][1] if len(history) > 10 else history[0][1], 2),
+                                  coach_acc_1s=round(history[-11][2] if len(history) > 10 else history[0][2], 2),
+                                  command=int(obs["command"])))
+            seen.clear()
+            seen.update(ids)
+        if term or trunc:
+            break
+    return found, info["metrics"]["driving_score"]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--coach", default=None, help="coach file (default: the shipped coach)")
+    ap.add_argument("--split", default="test", choices=["train", "test"])
+    ap.add_argument("--routes", nargs="+", required=True)
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--traffic", default="busy", choices=["empty", "regular", "dense", "busy"])
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    coach = load_coach(a.coach)
+    kinds = collections.Counter()
+    for route in a.routes:
+        for seed in a.seeds:
+            found, ds = probe(coach, a.split, route, seed, a.traffic)
+            print(f"{route} seed {seed}: DS {ds:.1f}, {len(found)} collisions")
+            for f in found:
+                kinds[f["kind"]] += 1
+                print("   ", " ".join(f"{k}={v}" for k, v in f.items() if k not in ("route", "seed")))
+    print("kinds:", dict(kinds))
+
+
+if __name__ == "__main__":
+    main()
