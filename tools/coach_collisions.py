@@ -35,17 +35,28 @@ def kind_of(rel_xy, rel_heading, walker):
     return "rear-end" if rel_xy[0] > 0 else "hit from behind"
 
 
+def blanked(coach, obs) -> str:
+    """The coach's acc 1.5 s before, as seen and with walkers / vehicles / lights blanked (does it see the hazard?)."""
+    def acc(channels):
+        o = dict(obs, bev=np.copy(obs["bev"]))
+        o["bev"][channels] = 0
+        return float(coach.predict(o, deterministic=True)[0][0])
+    return (f"seen{acc(slice(0, 0)):+.2f}/noveh{acc(slice(3, 7)):+.2f}/nowalk{acc(slice(7, 11)):+.2f}"
+            f"/nolight{acc(slice(11, 15)):+.2f}")
+
+
 def probe(coach, split, route, seed, traffic):
     env = LeaderboardLiteEnv(split=split, traffic=traffic, obs_keys=["bev", "measurements", "speed", "command"])
     expert = Autopilot(env)
     ws = SPLIT_WEATHERS[split]
     obs, info = env.reset(seed=seed, options={"route": route, "weather": ws[(seed + sum(map(ord, route))) % len(ws)]})
     w = env.world
-    history = collections.deque(maxlen=21)  # (ego speed, autopilot acc) over the last 2 s at 10 Hz
+    history = collections.deque(maxlen=31)  # (ego speed, autopilot acc, coach acc, bev) over the last 3 s at 10 Hz
     seen_v, seen_w, found = set(), set(), []
     while True:
         act = coach.predict(obs, deterministic=True)[0]
-        history.append((float(obs["speed"][0]), float(expert.act(obs)[0]), float(act[0])))
+        history.append((float(obs["speed"][0]), float(expert.act(obs)[0]), float(act[0]),
+                        {k: np.copy(v) if isinstance(v, np.ndarray) else v for k, v in obs.items()}))
         obs, _, term, trunc, info = env.step(act)
         p, h = w.ego.position, w.ego.heading
         rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])
@@ -55,14 +66,18 @@ def probe(coach, split, route, seed, traffic):
                 rel = rot @ (np.asarray(xy) - p)
                 rh = 0.0 if walker else float(w.traffic.heading[i] - h)
                 v_other = 0.0 if walker else float(w.traffic.v[i])
-                speeds = [s for s, _, _ in history]
+                speeds = [s[0] for s in history]
+                timeline = " ".join(f"{(j - len(history) + 1) / 10:+.1f}s:v{s[0]:.1f}/ap{s[1]:+.1f}/c{s[2]:+.1f}"
+                                    for j, s in enumerate(history) if (len(history) - 1 - j) % 5 == 0)
+                early = history[max(0, len(history) - 16)][3]  # 1.5 s before
                 found.append(dict(route=route, seed=seed, t=round(w.time, 1), kind=kind_of(rel, rh, walker),
                                   x=round(float(rel[0]), 1), y=round(float(rel[1]), 1),
                                   v_ego_1s=round(speeds[-11] if len(speeds) > 10 else speeds[0], 1),
                                   v_ego_2s=round(speeds[0], 1), v_ego=round(speeds[-1], 1), v_other=round(v_other, 1),
                                   autopilot_acc_1s=round(history[-11][1] if len(history) > 10 else history[0][1], 2),
                                   coach_acc_1s=round(history[-11][2] if len(history) > 10 else history[0][2], 2),
-                                  command=int(obs["command"])))
+                                  command=int(obs["command"]), timeline=timeline,
+                                  blanked_1_5s=blanked(coach, early)))
             seen.clear()
             seen.update(ids)
         if term or trunc:
@@ -87,7 +102,8 @@ def main(argv=None):
             print(f"{route} seed {seed}: DS {ds:.1f}, {len(found)} collisions")
             for f in found:
                 kinds[f["kind"]] += 1
-                print("   ", " ".join(f"{k}={v}" for k, v in f.items() if k not in ("route", "seed")))
+                print("   ", " ".join(f"{k}={v}" for k, v in f.items() if k not in ("route", "seed", "timeline")))
+                print("      ", f["timeline"])
     print("kinds:", dict(kinds))
 
 

@@ -44,6 +44,11 @@ from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
 from carlalite_env.config import DEFAULT_CONFIG
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
+# Hazard frames (bc_losses' hazard_weight): a walker or vehicle of BEV channel 7 / 3 (now) on the route (channel 1)
+# within HAZARD_AHEAD_M ahead of the ego, while moving. ~3 % of the autopilot's frames; a cloned coach drives on
+# through most of them (it brakes in 24 % of the frames where a walker stands on its route and the label brakes).
+HAZARD_AHEAD_M = 15.0
+ROUTE_CHANNEL, VEHICLE_CHANNEL, WALKER_CHANNEL = 1, 3, 7
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
 
 
@@ -168,6 +173,7 @@ class FitOptions:
     standing_keep: int = 0  # keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all
     standing_go_keep: int = 0  # with standing_keep: also keep up to N (evenly spaced) of a run's middle frames whose label drives off (a stuck learner in DAgger data)
     start_weight: float = 1.0  # actor loss weight of standing frames whose label drives off (acc > 0.1; ~1 per start against ~80 that wait, so a cloned coach stays stopped)
+    hazard_weight: float = 1.0  # actor loss weight (times brake_weight where that applies) of moving frames with a walker or vehicle on the route within 15 m ahead, whatever the label (~3 % of the demos; a cloned coach drives on through most of the walkers ahead)
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
     max_grad_norm: float = 0.5  # gradient clipping
@@ -183,6 +189,9 @@ class FitOptions:
     layout_mirror: float = 0.0  # augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off
 
     def __post_init__(self):
+        for name in ("brake_weight", "start_weight", "hazard_weight"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("layout_mix", "layout_mirror"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} is a share of frames in [0, 1], got {getattr(self, name)}")
@@ -190,8 +199,20 @@ class FitOptions:
             raise ValueError(f"layout_shift_px must be >= 0, got {self.layout_shift_px}")
 
 
+def hazard_frames(bev: np.ndarray, speed: np.ndarray, bev_cfg: Optional[dict] = None) -> np.ndarray:
+    """(N,) bool: moving frames (speed >= STOPPED_MPS) with a walker or vehicle (now) on the route within
+    HAZARD_AHEAD_M ahead of the ego (the BEV rows between the ego and that distance)."""
+    cfg = DEFAULT_CONFIG["bev"] if bev_cfg is None else bev_cfg
+    ego_row = int(cfg["size"]) - int(cfg["ego_from_bottom"])
+    rows = slice(max(ego_row - int(round(HAZARD_AHEAD_M * float(cfg["pixels_per_m"]))), 0), ego_row)
+    route = bev[:, ROUTE_CHANNEL, rows] > 0
+    actors = (bev[:, VEHICLE_CHANNEL, rows] > 0) | (bev[:, WALKER_CHANNEL, rows] > 0)
+    return (np.asarray(speed) >= STOPPED_MPS) & (route & actors).any(axis=(1, 2))
+
+
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
-              brake_weight: float = 1.0, start_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
+              brake_weight: float = 1.0, start_weight: float = 1.0,
+              hazard_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
     """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features.
 
     The rare frames that decide safety and progress can count more in the actor terms (weights normalised to
@@ -199,7 +220,8 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
     label brakes (speed >= STOPPED_MPS, acc < BRAKE_LABEL: ~5 % of the autopilot's frames, which a cloned coach
     brakes for too softly), start_weight for a standing car whose label drives off (speed < STOPPED_MPS,
     acc > START_LABEL: about one frame per start against ~80 standing frames that brake, so a cloned coach
-    learns to stay stopped)."""
+    learns to stay stopped); hazard_weight (a factor on top) for a moving car with a walker or vehicle on its
+    route close ahead (``hazard_frames``), braking or not, so that it learns which of them it must brake for."""
     obs, _ = policy.obs_to_tensor({BEV_KEY: batch["bev"], MEASUREMENTS_KEY: batch["measurements"]})
     target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP), dtype=th.float32)
     features = policy.extract_features(obs)
@@ -210,11 +232,14 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
     nll_i = -dist.log_prob(target)
     mse_i = ((dist.mode() - target) ** 2).sum(dim=1)
     nll, mode_mse = nll_i.mean(), mse_i.mean()
-    if brake_weight != 1.0 or start_weight != 1.0:
+    if brake_weight != 1.0 or start_weight != 1.0 or hazard_weight != 1.0:
         speed = th.as_tensor(batch["measurements"][:, 0], dtype=th.float32)
         w = th.ones(len(target))
         w = th.where((speed >= STOPPED_MPS) & (target[:, 0] < BRAKE_LABEL), float(brake_weight), w)
         w = th.where((speed < STOPPED_MPS) & (target[:, 0] > START_LABEL), float(start_weight), w)
+        if hazard_weight != 1.0:
+            hazard = th.as_tensor(hazard_frames(batch["bev"], batch["measurements"][:, 0]))
+            w = th.where(hazard, w * float(hazard_weight), w)
         w = w / w.mean()
         loss = (w * nll_i).mean() + mode_coef * (w * mse_i).mean()
     else:
@@ -428,7 +453,8 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                     batch["bev"], lambda tag: np.random.default_rng([options.seed, epoch, n, tag]),
                     shift_px=options.layout_shift_px, mirror=options.layout_mirror, mix=options.layout_mix))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
-                                        brake_weight=options.brake_weight, start_weight=options.start_weight)
+                                        brake_weight=options.brake_weight, start_weight=options.start_weight,
+                                        hazard_weight=options.hazard_weight)
                 optimizer.zero_grad()
                 loss.backward()
                 # Clipped apart: the return regression's large gradients must not shrink the actor's step.

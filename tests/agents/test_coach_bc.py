@@ -253,6 +253,41 @@ def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_t
     assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per.numpy()) / len(w)), rel=1e-5)
 
 
+def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(rng):
+    from agents.coach.bc import HAZARD_AHEAD_M, bc_losses, hazard_frames
+
+    # BEV 96 px, 2.5 px/m, ego row 76: 15 m ahead are rows 38..75
+    bev = np.zeros((6, 15, 96, 96), np.uint8)
+    bev[:, 1, :, 46:50] = 255  # the route straight ahead
+    bev[0, 7, 60:62, 47:49] = 255  # a walker on the route 6 m ahead: hazard
+    bev[1, 3, 40:45, 46:49] = 255  # a vehicle on the route 14 m ahead: hazard
+    bev[2, 7, 60:62, 60:62] = 255  # a walker off the route: none
+    bev[3, 3, 20:25, 46:49] = 255  # a vehicle on the route 22 m ahead: beyond the reach
+    bev[4, 3, 80:85, 46:49] = 255  # a vehicle behind: none
+    bev[5, 7, 60:62, 47:49] = 255  # the walker of frame 0, but the ego stands
+    speed = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 0.0])
+    assert HAZARD_AHEAD_M == 15.0
+    np.testing.assert_array_equal(hazard_frames(bev, speed), [True, True, False, False, False, False])
+
+    batch = {"bev": bev, "measurements": np.zeros((6, 8), np.float32), "returns": np.zeros(6, np.float32),
+             "actions": np.array([[-0.8, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [-0.8, 0.0]], np.float32)}
+    batch["measurements"][:, 0] = speed
+    policy = new_bc_policy(_fake_space(), seed=0)
+    policy.set_training_mode(False)
+    with th.no_grad():
+        plain, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
+        heavy, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=2.0, hazard_weight=4.0)
+        obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
+        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
+        target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP))
+        per = (-dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)).numpy()
+    w = np.array([2.0 * 4.0, 4.0, 1.0, 1.0, 1.0, 1.0])  # frame 0 brakes and is a hazard: both factors
+    assert heavy.item() == pytest.approx(float(np.mean(w / w.mean() * per)), rel=1e-5)
+    assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="hazard_weight must be > 0"):
+        FitOptions(hazard_weight=0.0)
+
+
 def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tmp_path):
     from agents.coach.report import provenance
 
