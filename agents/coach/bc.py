@@ -48,7 +48,8 @@ DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["be
 # within HAZARD_AHEAD_M ahead of the ego, while moving. ~3 % of the autopilot's frames; a cloned coach drives on
 # through most of them (it brakes in 24 % of the frames where a walker stands on its route and the label brakes).
 HAZARD_AHEAD_M = 15.0
-ROUTE_CHANNEL, VEHICLE_CHANNEL, WALKER_CHANNEL = 1, 3, 7
+ROUTE_CHANNEL = 1
+HAZARD_CHANNELS = {"vehicles": 3, "walkers": 7}  # the BEV's actor channels at age 0
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
 
 
@@ -173,7 +174,8 @@ class FitOptions:
     standing_keep: int = 0  # keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all
     standing_go_keep: int = 0  # with standing_keep: also keep up to N (evenly spaced) of a run's middle frames whose label drives off (a stuck learner in DAgger data)
     start_weight: float = 1.0  # actor loss weight of standing frames whose label drives off (acc > 0.1; ~1 per start against ~80 that wait, so a cloned coach stays stopped)
-    hazard_weight: float = 1.0  # actor loss weight (times brake_weight where that applies) of moving frames with a walker or vehicle on the route within 15 m ahead, whatever the label (~3 % of the demos; a cloned coach drives on through most of the walkers ahead)
+    hazard_weight: float = 1.0  # actor loss weight (times brake_weight where that applies) of moving frames with a walker or vehicle on the route within 15 m ahead, whatever the label (~4 % of the demos, walkers alone ~0.4 %; a cloned coach drives on through most of the walkers ahead)
+    hazard_actors: str = "vehicles,walkers"  # which actors on the route make a hazard frame for hazard_weight, comma-separated: vehicles, walkers
     value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
     val_fraction: float = 0.05  # share of shards held out for the validation loss
     max_grad_norm: float = 0.5  # gradient clipping
@@ -192,6 +194,7 @@ class FitOptions:
         for name in ("brake_weight", "start_weight", "hazard_weight"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        hazard_actors(self.hazard_actors)
         for name in ("layout_mix", "layout_mirror"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} is a share of frames in [0, 1], got {getattr(self, name)}")
@@ -199,20 +202,30 @@ class FitOptions:
             raise ValueError(f"layout_shift_px must be >= 0, got {self.layout_shift_px}")
 
 
-def hazard_frames(bev: np.ndarray, speed: np.ndarray, bev_cfg: Optional[dict] = None) -> np.ndarray:
-    """(N,) bool: moving frames (speed >= STOPPED_MPS) with a walker or vehicle (now) on the route within
+def hazard_actors(names: str) -> List[int]:
+    """The BEV channels of a comma-separated list of HAZARD_CHANNELS names."""
+    chosen = [n.strip() for n in names.split(",") if n.strip()]
+    bad = [n for n in chosen if n not in HAZARD_CHANNELS]
+    if bad or not chosen:
+        raise ValueError(f"hazard_actors {names!r}: give one or more of {sorted(HAZARD_CHANNELS)}, comma-separated")
+    return [HAZARD_CHANNELS[n] for n in chosen]
+
+
+def hazard_frames(bev: np.ndarray, speed: np.ndarray, bev_cfg: Optional[dict] = None,
+                  actors: str = "vehicles,walkers") -> np.ndarray:
+    """(N,) bool: moving frames (speed >= STOPPED_MPS) with one of ``actors`` (now) on the route within
     HAZARD_AHEAD_M ahead of the ego (the BEV rows between the ego and that distance)."""
     cfg = DEFAULT_CONFIG["bev"] if bev_cfg is None else bev_cfg
     ego_row = int(cfg["size"]) - int(cfg["ego_from_bottom"])
     rows = slice(max(ego_row - int(round(HAZARD_AHEAD_M * float(cfg["pixels_per_m"]))), 0), ego_row)
     route = bev[:, ROUTE_CHANNEL, rows] > 0
-    actors = (bev[:, VEHICLE_CHANNEL, rows] > 0) | (bev[:, WALKER_CHANNEL, rows] > 0)
+    actors = (bev[:, hazard_actors(actors), rows] > 0).any(axis=1)
     return (np.asarray(speed) >= STOPPED_MPS) & (route & actors).any(axis=(1, 2))
 
 
 def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: float, value_coef: float,
               brake_weight: float = 1.0, start_weight: float = 1.0,
-              hazard_weight: float = 1.0) -> Tuple[th.Tensor, Dict[str, float]]:
+              hazard_weight: float = 1.0, hazard_actors: str = "vehicles,walkers") -> Tuple[th.Tensor, Dict[str, float]]:
     """(total loss, named terms) of one batch: Beta NLL + mode MSE (actor), value MSE on detached features.
 
     The rare frames that decide safety and progress can count more in the actor terms (weights normalised to
@@ -238,7 +251,7 @@ def bc_losses(policy: CoachPolicy, batch: Dict[str, np.ndarray], *, mode_coef: f
         w = th.where((speed >= STOPPED_MPS) & (target[:, 0] < BRAKE_LABEL), float(brake_weight), w)
         w = th.where((speed < STOPPED_MPS) & (target[:, 0] > START_LABEL), float(start_weight), w)
         if hazard_weight != 1.0:
-            hazard = th.as_tensor(hazard_frames(batch["bev"], batch["measurements"][:, 0]))
+            hazard = th.as_tensor(hazard_frames(batch["bev"], batch["measurements"][:, 0], actors=hazard_actors))
             w = th.where(hazard, w * float(hazard_weight), w)
         w = w / w.mean()
         loss = (w * nll_i).mean() + mode_coef * (w * mse_i).mean()
@@ -454,7 +467,7 @@ def fit(options: FitOptions, *, data: Optional[DemoDataset] = None, policy: Opti
                     shift_px=options.layout_shift_px, mirror=options.layout_mirror, mix=options.layout_mix))
                 loss, terms = bc_losses(policy, batch, mode_coef=options.mode_coef, value_coef=options.value_coef,
                                         brake_weight=options.brake_weight, start_weight=options.start_weight,
-                                        hazard_weight=options.hazard_weight)
+                                        hazard_weight=options.hazard_weight, hazard_actors=options.hazard_actors)
                 optimizer.zero_grad()
                 loss.backward()
                 # Clipped apart: the return regression's large gradients must not shrink the actor's step.

@@ -268,6 +268,9 @@ def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(
     speed = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 0.0])
     assert HAZARD_AHEAD_M == 15.0
     np.testing.assert_array_equal(hazard_frames(bev, speed), [True, True, False, False, False, False])
+    np.testing.assert_array_equal(hazard_frames(bev, speed, actors="walkers"), [True, False, False, False, False, False])
+    with pytest.raises(ValueError, match="one or more of"):
+        hazard_frames(bev, speed, actors="cyclists")
 
     batch = {"bev": bev, "measurements": np.zeros((6, 8), np.float32), "returns": np.zeros(6, np.float32),
              "actions": np.array([[-0.8, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [-0.8, 0.0]], np.float32)}
@@ -286,6 +289,8 @@ def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(
     assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
     with pytest.raises(ValueError, match="hazard_weight must be > 0"):
         FitOptions(hazard_weight=0.0)
+    with pytest.raises(ValueError, match="vehicles"):
+        FitOptions(hazard_actors="bikes")
 
 
 def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tmp_path):
