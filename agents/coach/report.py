@@ -92,13 +92,15 @@ def read_scalars(tensorboard: Path, tags: Sequence[str]) -> Dict[str, List[tuple
 def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], out: Path, title: str = "",
                    bc_stdouts: Sequence[Path] = ()) -> Path:
     """BC losses vs gradient steps (left; successive fits, e.g. DAgger rounds, one after the other) and PPO
-    episode reward / route completion vs env steps (right)."""
+    episode reward / route completion vs env steps (right; left out when there is no PPO log)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2 if ppo_tensorboard else 1, figsize=(11, 4) if ppo_tensorboard else (6.5, 4),
+                             squeeze=False)
+    axes = axes[0]
     ax = axes[0]
     offset = 0
     for i, bc_log in enumerate(bc_logs):
@@ -121,8 +123,10 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
     ax.set_title("behaviour cloning from the autopilot")
     ax.legend(loc="lower left", fontsize=8)
     ax.grid(alpha=0.3)
+    if not ppo_tensorboard:
+        return _save_figure(fig, out, title)
     ax = axes[1]
-    scalars = read_scalars(ppo_tensorboard, ["rollout/ep_rew_mean", "rollout/route_completion"]) if ppo_tensorboard else {}
+    scalars = read_scalars(ppo_tensorboard, ["rollout/ep_rew_mean", "rollout/route_completion"])
     rew, rc = scalars.get("rollout/ep_rew_mean", []), scalars.get("rollout/route_completion", [])
     if rew:
         ax.plot(*zip(*rew), "-o", color="C0", label="episode reward (mean)")
@@ -134,6 +138,12 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
         ax2.plot(*zip(*rc), "-s", color="C1", label="route completion %")
         ax2.set_ylabel("route completion % (train mode)", color="C1")
     ax.set_title("PPO fine-tuning (train split, train-mode terminations)" if rew else "PPO fine-tuning: no log")
+    return _save_figure(fig, out, title)
+
+
+def _save_figure(fig, out: Path, title: str) -> Path:
+    import matplotlib.pyplot as plt
+
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -141,7 +151,7 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
     tmp = out.with_name(out.stem + ".tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out)
+    os.replace(tmp, out)  # atomic: a reader never sees half a PNG
     return out
 
 

@@ -315,6 +315,24 @@ def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tm
                                                 {"options": {"seed": 7}, "summary": {"frames": 8}}]
 
 
+def test_learning_curve_without_a_ppo_log_draws_one_panel_from_the_bc_log_and_stdout(tmp_path):
+    from PIL import Image
+
+    from agents.coach.report import learning_curve
+
+    log = tmp_path / "bc_log.csv"
+    log.write_text("epoch,step,frames,wall_s,split,loss,nll,mode_mse,value_mse\n"
+                   "0,0,0,1.0,train,5.0,-1.0,0.1,2.0\n0,0,0,2.0,val,5.0,-0.9,0.1,2.0\n"
+                   "1,100,25600,9.0,train,4.0,-2.0,0.05,1.0\n1,100,25600,10.0,val,4.5,-1.5,0.08,1.0\n")
+    stdout = tmp_path / "fit.log"
+    stdout.write_text("epoch 1 step 50 nll=-1.5 mode_mse=0.07 value_mse=1.5 loss=4.5 (5 s)\n")
+    one = learning_curve(bc_logs=[log], ppo_tensorboard=None, out=tmp_path / "one.png", bc_stdouts=[stdout])
+    two = learning_curve(bc_logs=[log, log], ppo_tensorboard=tmp_path / "no_tb", out=tmp_path / "two.png")
+    assert not list(tmp_path.glob("*.tmp.png"))  # written under a temp name, then renamed
+    w1, w2 = Image.open(one).size[0], Image.open(two).size[0]
+    assert w1 < 0.7 * w2  # the PPO panel is left out when there is no PPO log
+
+
 def test_shift_layout_moves_only_road_and_markings_by_at_most_the_bound():
     S = 24
     bev = np.zeros((64, 15, S, S), np.uint8)
