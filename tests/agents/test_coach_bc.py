@@ -243,14 +243,20 @@ def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_t
     with th.no_grad():
         plain, t1 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
         heavy, t3 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=3.0, start_weight=5.0)
+    per = _per_frame_actor_loss(policy, batch)
+    w = np.r_[np.full(10, 3.0), np.full(4, 5.0), np.ones(26)]
+    assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
+    assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
+    assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per) / len(w)), rel=1e-5)
+
+
+def _per_frame_actor_loss(policy, batch) -> np.ndarray:
+    """Beta NLL + mode MSE of each frame, unweighted: what bc_losses weights and averages."""
+    with th.no_grad():
         obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
         dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
         target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP))
-        per = -dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)
-    w = np.r_[np.full(10, 3.0), np.full(4, 5.0), np.ones(26)]
-    assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
-    assert plain.item() == pytest.approx(per.mean().item(), rel=1e-5)
-    assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per.numpy()) / len(w)), rel=1e-5)
+        return (-dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)).numpy()
 
 
 def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(rng):
@@ -280,10 +286,7 @@ def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(
     with th.no_grad():
         plain, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
         heavy, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=2.0, hazard_weight=4.0)
-        obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
-        dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
-        target = th.as_tensor(np.clip(batch["actions"], -LABEL_CLIP, LABEL_CLIP))
-        per = (-dist.log_prob(target) + ((dist.mode() - target) ** 2).sum(1)).numpy()
+    per = _per_frame_actor_loss(policy, batch)
     w = np.array([2.0 * 4.0, 4.0, 1.0, 1.0, 1.0, 1.0])  # frame 0 brakes and is a hazard: both factors
     assert heavy.item() == pytest.approx(float(np.mean(w / w.mean() * per)), rel=1e-5)
     assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
