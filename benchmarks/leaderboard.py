@@ -49,6 +49,14 @@ def make_agent(name: str):
     raise ValueError(f"unknown agent {name!r}; valid: autopilot, coach[:path], cilrs:path")
 
 
+def benchmark_weather(split: str, route: str, seed: int) -> str:
+    """The weather of (route, seed) in this benchmark: the split's weathers cycle over routes and seeds."""
+    from carlalite_env.sensors.weather import SPLIT_WEATHERS
+
+    ws = SPLIT_WEATHERS[split]
+    return ws[(seed + sum(map(ord, route))) % len(ws)]
+
+
 def run_route(job):
     """One (split, route, seed, weather) episode; returns its row."""
     agent_name, split, route, seed, traffic = job
@@ -57,13 +65,11 @@ def run_route(job):
 
         torch.set_num_threads(1)  # one worker per core: a second OpenMP thread only competes
     from carlalite_env.env import LeaderboardLiteEnv
-    from carlalite_env.sensors.weather import SPLIT_WEATHERS
 
     keys, factory = make_agent(agent_name)
     env = LeaderboardLiteEnv(split=split, traffic=traffic, obs_keys=list(keys))
     act = factory(env)
-    ws = SPLIT_WEATHERS[split]
-    weather = ws[(seed + sum(map(ord, route))) % len(ws)]  # weathers cycle over routes and seeds
+    weather = benchmark_weather(split, route, seed)
     obs, info = env.reset(seed=seed, options={"route": route, "weather": weather})
     t0 = time.perf_counter()
     steps = 0

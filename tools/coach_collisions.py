@@ -20,8 +20,9 @@ import torch
 
 from agents import load_coach
 from agents.autopilot import Autopilot
+from benchmarks.leaderboard import benchmark_weather
 from carlalite_env.env import LeaderboardLiteEnv
-from carlalite_env.sensors.weather import SPLIT_WEATHERS
+from coach_stops import counterfactuals  # tools/ is this script's folder, first on sys.path
 
 
 def kind_of(rel_xy, rel_heading, walker):
@@ -37,19 +38,15 @@ def kind_of(rel_xy, rel_heading, walker):
 
 def blanked(coach, obs) -> str:
     """The coach's acc 1.5 s before, as seen and with walkers / vehicles / lights blanked (does it see the hazard?)."""
-    def acc(channels):
-        o = dict(obs, bev=np.copy(obs["bev"]))
-        o["bev"][channels] = 0
-        return float(coach.predict(o, deterministic=True)[0][0])
-    return (f"seen{acc(slice(0, 0)):+.2f}/noveh{acc(slice(3, 7)):+.2f}/nowalk{acc(slice(7, 11)):+.2f}"
-            f"/nolight{acc(slice(11, 15)):+.2f}")
+    cf = counterfactuals(coach, obs)
+    return (f"seen{cf['as seen']:+.2f}/noveh{cf['no vehicles']:+.2f}/nowalk{cf['no walkers']:+.2f}"
+            f"/nolight{cf['no lights/stop lines']:+.2f}")
 
 
 def probe(coach, split, route, seed, traffic):
     env = LeaderboardLiteEnv(split=split, traffic=traffic, obs_keys=["bev", "measurements", "speed", "command"])
     expert = Autopilot(env)
-    ws = SPLIT_WEATHERS[split]
-    obs, info = env.reset(seed=seed, options={"route": route, "weather": ws[(seed + sum(map(ord, route))) % len(ws)]})
+    obs, info = env.reset(seed=seed, options={"route": route, "weather": benchmark_weather(split, route, seed)})
     w = env.world
     history = collections.deque(maxlen=31)  # (ego speed, autopilot acc, coach acc, bev) over the last 3 s at 10 Hz
     seen_v, seen_w, found = set(), set(), []

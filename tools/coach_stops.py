@@ -21,6 +21,7 @@ from agents import load_coach
 from agents.autopilot import Autopilot
 from carlalite_env.env import LeaderboardLiteEnv
 from carlalite_env.render import bev_composite
+from carlalite_env.sensors import bev
 
 GO = 0.2  # autopilot acc above this: "drive"
 STOPPED = 0.1  # [m/s] the Leaderboard's blocked threshold
@@ -34,9 +35,9 @@ def counterfactuals(coach, obs) -> dict:
         return float(coach.predict(o, deterministic=True)[0][0])
 
     S = obs["bev"].shape[1]
-    out = {"as seen": acc(lambda b: None), "no lights/stop lines": acc(lambda b: b[11:15].fill(0)),
-           "no vehicles": acc(lambda b: b[3:7].fill(0)), "no walkers": acc(lambda b: b[7:11].fill(0)),
-           "no lane markings": acc(lambda b: b[2].fill(0))}
+    out = {"as seen": acc(lambda b: None), "no lights/stop lines": acc(lambda b: b[bev.LIGHTS].fill(0)),
+           "no vehicles": acc(lambda b: b[bev.VEHICLES].fill(0)), "no walkers": acc(lambda b: b[bev.WALKERS].fill(0)),
+           "no lane markings": acc(lambda b: b[bev.MARKINGS].fill(0))}
     for frac in (0.125, 0.25, 0.375, 0.5):
         rows = int(S * frac)
         out[f"top {rows} rows blanked"] = acc(lambda b, r=rows: b[:, :r].fill(0))

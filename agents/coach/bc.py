@@ -42,14 +42,14 @@ from agents.coach.coach_file import save_coach_file
 from agents.coach.demos import BRAKE_LABEL, START_LABEL, STOPPED_MPS, DemoDataset, Demonstration, write_shard
 from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY, CoachPolicy
 from carlalite_env.config import DEFAULT_CONFIG
+from carlalite_env.sensors import bev as bev_channels
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 # Hazard frames (bc_losses' hazard_weight): a walker or vehicle of BEV channel 7 / 3 (now) on the route (channel 1)
 # within HAZARD_AHEAD_M ahead of the ego, while moving. ~3 % of the autopilot's frames; a cloned coach drives on
 # through most of them (it brakes in 24 % of the frames where a walker stands on its route and the label brakes).
 HAZARD_AHEAD_M = 15.0
-ROUTE_CHANNEL = 1
-HAZARD_CHANNELS = {"vehicles": 3, "walkers": 7}  # the BEV's actor channels at age 0
+HAZARD_CHANNELS = {"vehicles": bev_channels.VEHICLES.start, "walkers": bev_channels.WALKERS.start}  # age 0 (now)
 LABEL_CLIP = 0.98  # Beta targets inside (-1, 1): its log-density is -inf at the box's ends
 
 
@@ -218,7 +218,7 @@ def hazard_frames(bev: np.ndarray, speed: np.ndarray, bev_cfg: Optional[dict] = 
     cfg = DEFAULT_CONFIG["bev"] if bev_cfg is None else bev_cfg
     ego_row = int(cfg["size"]) - int(cfg["ego_from_bottom"])
     rows = slice(max(ego_row - int(round(HAZARD_AHEAD_M * float(cfg["pixels_per_m"]))), 0), ego_row)
-    route = bev[:, ROUTE_CHANNEL, rows] > 0
+    route = bev[:, bev_channels.ROUTE, rows] > 0
     actors = (bev[:, hazard_actors(actors), rows] > 0).any(axis=1)
     return (np.asarray(speed) >= STOPPED_MPS) & (route & actors).any(axis=(1, 2))
 

@@ -100,8 +100,7 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
 
     fig, axes = plt.subplots(1, 2 if ppo_tensorboard else 1, figsize=(11, 4) if ppo_tensorboard else (6.5, 4),
                              squeeze=False)
-    axes = axes[0]
-    ax = axes[0]
+    ax = axes[0, 0]
     offset = 0
     for i, bc_log in enumerate(bc_logs):
         rows = read_bc_log(bc_log)
@@ -125,7 +124,7 @@ def learning_curve(*, bc_logs: Sequence[Path], ppo_tensorboard: Optional[Path], 
     ax.grid(alpha=0.3)
     if not ppo_tensorboard:
         return _save_figure(fig, out, title)
-    ax = axes[1]
+    ax = axes[0, 1]
     scalars = read_scalars(ppo_tensorboard, ["rollout/ep_rew_mean", "rollout/route_completion"])
     rew, rc = scalars.get("rollout/ep_rew_mean", []), scalars.get("rollout/route_completion", [])
     if rew:

@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
-import zipfile
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
 import torch as th
 
-from agents.coach.coach_file import CONFIG_NAME, load_coach_file, save_coach_file
+from agents.coach.coach_file import load_coach_file, policy_config, save_coach_file
 from agents.coach.policy import CoachPolicy
 
 
@@ -28,8 +26,8 @@ def average_coach_files(paths: Sequence[Union[str, Path]]) -> CoachPolicy:
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ValueError(f"a soup needs at least 2 coach files, got {len(paths)}")
-    configs = [json.loads(zipfile.ZipFile(p).read(CONFIG_NAME)) if zipfile.is_zipfile(p) else None for p in paths]
     policies = [load_coach_file(p) for p in paths]  # clear errors for missing/corrupt files
+    configs = [policy_config(p) for p in policies]
     for path, config in zip(paths[1:], configs[1:]):
         if config != configs[0]:
             raise ValueError(f"{path} holds another architecture than {paths[0]} (config.json differs); "

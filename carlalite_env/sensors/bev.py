@@ -21,6 +21,9 @@ from ..world.town import Town
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
 N_CHANNELS = 15
+# The channel layout of the docstring, for code that reads the BEV (probes, loss weights, augmentations)
+ROAD, ROUTE, MARKINGS = 0, 1, 2
+VEHICLES, WALKERS, LIGHTS = slice(3, 7), slice(7, 11), slice(11, 15)  # ages t, -0.5, -1.0, -1.5 s each
 HISTORY_STEPS_PER_S = 10  # the env runs at 10 Hz
 
 
