@@ -229,8 +229,6 @@ def test_fit_continues_from_a_coach_file(rng, tmp_path):
 
 
 def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_terms(rng):
-    from agents.coach.bc import bc_losses
-
     demo = synthetic_demos(rng, n_episodes=1, length=40, size=96)[0]
     batch = {"bev": demo.bev, "measurements": demo.measurements.copy(), "actions": demo.actions.copy(), "returns": demo.returns}
     batch["actions"][:10, 0] = -0.8  # a quarter of the frames brake, moving
@@ -238,16 +236,23 @@ def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_t
     batch["actions"][10:14, 0], batch["measurements"][10:14, 0] = 0.6, 0.0  # four drive off from standing
     batch["actions"][14:20, 0], batch["measurements"][14:20, 0] = -0.8, 0.0  # six wait (weight 1)
     batch["measurements"][20:, 0], batch["actions"][20:, 0] = 3.0, 0.05
-    policy = new_bc_policy(_fake_space(), seed=0)
-    policy.set_training_mode(False)
-    with th.no_grad():
-        plain, t1 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
-        heavy, t3 = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=3.0, start_weight=5.0)
-    per = _per_frame_actor_loss(policy, batch)
+    (plain, t1), (heavy, t3), per = _plain_weighted_and_per_frame(batch, brake_weight=3.0, start_weight=5.0)
     w = np.r_[np.full(10, 3.0), np.full(4, 5.0), np.ones(26)]
     assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
     assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
     assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per) / len(w)), rel=1e-5)
+
+
+def _plain_weighted_and_per_frame(batch, **weights):
+    """bc_losses of one fresh policy without and with ``weights``, and its unweighted per-frame actor loss."""
+    from agents.coach.bc import bc_losses
+
+    policy = new_bc_policy(_fake_space(), seed=0)
+    policy.set_training_mode(False)
+    with th.no_grad():
+        plain = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
+        heavy = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, **weights)
+    return plain, heavy, _per_frame_actor_loss(policy, batch)
 
 
 def _per_frame_actor_loss(policy, batch) -> np.ndarray:
@@ -260,7 +265,7 @@ def _per_frame_actor_loss(policy, batch) -> np.ndarray:
 
 
 def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(rng):
-    from agents.coach.bc import HAZARD_AHEAD_M, bc_losses, hazard_frames
+    from agents.coach.bc import HAZARD_AHEAD_M, hazard_frames
 
     # BEV 96 px, 2.5 px/m, ego row 76: 15 m ahead are rows 38..75
     bev = np.zeros((6, 15, 96, 96), np.uint8)
@@ -281,12 +286,7 @@ def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(
     batch = {"bev": bev, "measurements": np.zeros((6, 8), np.float32), "returns": np.zeros(6, np.float32),
              "actions": np.array([[-0.8, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [-0.8, 0.0]], np.float32)}
     batch["measurements"][:, 0] = speed
-    policy = new_bc_policy(_fake_space(), seed=0)
-    policy.set_training_mode(False)
-    with th.no_grad():
-        plain, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0)
-        heavy, _ = bc_losses(policy, batch, mode_coef=1.0, value_coef=0.0, brake_weight=2.0, hazard_weight=4.0)
-    per = _per_frame_actor_loss(policy, batch)
+    (plain, _), (heavy, _), per = _plain_weighted_and_per_frame(batch, brake_weight=2.0, hazard_weight=4.0)
     w = np.array([2.0 * 4.0, 4.0, 1.0, 1.0, 1.0, 1.0])  # frame 0 brakes and is a hazard: both factors
     assert heavy.item() == pytest.approx(float(np.mean(w / w.mean() * per)), rel=1e-5)
     assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
