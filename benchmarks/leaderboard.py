@@ -1,53 +1,104 @@
 """The offline Leaderboard (lite): run an agent over every route of a split, for several seeds, and report the
-Leaderboard metrics (REFERENCE.md s2) the way the paper names them.
+Leaderboard metrics (README "Metrics") the way the paper names them.
 
     python -m benchmarks.leaderboard --agent autopilot --splits train test --seeds 0 1 2
-writes benchmarks/results/leaderboard_<agent>.{json,csv,md}: one row per (split, route, seed), and a summary
-per split with mean +- std over seeds of:
-- success rate [%]        (the paper's "route completion": routes fully completed)
-- RC [%]                  (the paper's "distance completion": route distance completed, mean over routes)
-- driving score DS, infraction penalty, infractions per km by type
-- NPC-NPC collisions per km and blocked episodes (checks that the traffic itself is sane)
-Agents: autopilot | coach[:path] (agents.load_coach) | cilrs:path. Routes run in parallel worker processes.
+    python -m benchmarks.leaderboard --agent cilrs:runs/cilrs_dino/agents/round_05/agent.pt --out runs/leaderboard/dino
+writes into the run folder --out (default benchmarks/results for the autopilot and the coach, as their documented
+commands; runs/leaderboard/<name> for a CILRS agent):
+- <name>.episodes.jsonl  one row per finished (split, route, seed) episode, appended (and flushed) as it ends;
+                         a rerun of the same command resumes from it and only runs the missing episodes;
+- <name>.{json,csv,md}   once every episode is in: the rows, and a summary per split with mean +- std over
+                         seeds of
+  - success rate [%]        (the paper's "route completion": routes fully completed)
+  - RC [%]                  (the paper's "distance completion": route distance completed, mean over routes)
+  - driving score DS, infraction penalty, infractions per km by type
+  - NPC-NPC collisions per km and blocked episodes (checks that the traffic itself is sane)
+Agents: autopilot | coach[:path] (agents.load_coach) | cilrs:path. Episodes run in worker processes
+(benchmarks/evaluation.py); a CILRS agent drives --episodes-per-worker episodes per worker on one batched
+forward per step. --routes N takes N routes of each split spread over its towns in proportion.
 """
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
+import dataclasses
+import hashlib
+import json
 import os
 import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
-from benchmarks.results_io import write_results
+from benchmarks.evaluation import AGENT_CHOICES, INFRACTION_KEYS, EpisodeJob, run_episodes
+from benchmarks.results_io import RESULTS, write_results
 
-INFRACTION_KEYS = ("collisions_pedestrian", "collisions_vehicle", "collisions_layout", "red_light",
-                   "stop_infraction", "outside_route_lanes", "route_dev", "vehicle_blocked", "route_timeout")
+__all__ = ["INFRACTION_KEYS", "LeaderboardOptions", "benchmark_weather", "run_leaderboard", "stratified_routes"]
+
+SPLITS = ("train", "eval", "test")
+TRAFFIC_CHOICES = ("empty", "regular", "dense", "busy")
 SPLIT_WEATHER_NOTE = {"train": "train towns/routes, train weathers", "eval": "train routes, eval weathers",
                       "test": "test towns/routes, test weathers"}
 
 
-def make_agent(name: str):
-    """(observation keys the agent reads, a function env -> act(obs))."""
-    if name == "autopilot":
-        from agents.autopilot import Autopilot
+def _opt(default, help, **kw):
+    return field(default=default, metadata={"help": help, **kw})
 
-        return ("speed",), lambda env: Autopilot(env).act
-    if name.startswith("coach"):
-        from agents import load_coach
 
-        coach = load_coach(name.split(":", 1)[1] if ":" in name else None)
-        return ("bev", "measurements", "speed", "command"), lambda env: (
-            lambda obs: coach.predict(obs, deterministic=True)[0])
-    if name.startswith("cilrs:"):
-        from agents.cilrs import load_cilrs
+@dataclass(frozen=True)
+class LeaderboardOptions:
+    """Options of python -m benchmarks.leaderboard (each field's help is its --flag's)."""
 
-        agent = load_cilrs(name.split(":", 1)[1])
-        return ("camera", "speed", "command"), lambda env: (lambda obs: agent.predict(obs, deterministic=True)[0])
-    raise ValueError(f"unknown agent {name!r}; valid: autopilot, coach[:path], cilrs:path")
+    agent: str = _opt("autopilot", AGENT_CHOICES)
+    splits: tuple[str, ...] = _opt(("train", "test"), "splits to run", choices=SPLITS)
+    seeds: tuple[int, ...] = _opt((0, 1, 2), "env reset seeds (the paper uses 3)")
+    traffic: str = _opt("busy", "traffic density", choices=TRAFFIC_CHOICES)
+    routes: Optional[int] = _opt(None, "N routes of each split, spread over its towns in proportion (a quick look; "
+                                       "None: all)")
+    workers: int = _opt(os.cpu_count() or 1, "worker processes (0: this process)")
+    episodes_per_worker: int = _opt(8, "episodes a worker drives at once on one batched forward (agents with "
+                                       "act_batch: CILRS); the others drive one at a time")
+    max_episode_steps: Optional[int] = _opt(None, "cap on an episode's env steps (a quick look; it changes the "
+                                                  "results; None: the Leaderboard's own ends only)")
+    max_episodes: Optional[int] = _opt(None, "run at most N new episodes now, then stop; rerunning resumes")
+    name: Optional[str] = _opt(None, "results file stem (None: leaderboard_<agent>)")
+    out: Optional[str] = _opt(None, "run folder (None: benchmarks/results for autopilot/coach, "
+                                    "runs/leaderboard/<name> otherwise)")
 
+    def __post_init__(self):
+        object.__setattr__(self, "splits", tuple(self.splits))
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        bad = [s for s in self.splits if s not in SPLITS]
+        if bad or not self.splits:
+            raise ValueError(f"splits {list(self.splits)}; valid: {list(SPLITS)}")
+        if self.traffic not in TRAFFIC_CHOICES:
+            raise ValueError(f"traffic {self.traffic!r}; valid: {list(TRAFFIC_CHOICES)}")
+        if not self.seeds:
+            raise ValueError("seeds: give at least one")
+        for k, low in (("routes", 1), ("max_episode_steps", 1), ("max_episodes", 0)):
+            v = getattr(self, k)
+            if v is not None and v < low:
+                raise ValueError(f"{k} must be >= {low} (or left out), got {v}")
+        if self.workers < 0 or self.episodes_per_worker < 1:
+            raise ValueError(f"workers must be >= 0 and episodes_per_worker >= 1, got {self.workers}, "
+                             f"{self.episodes_per_worker}")
+
+    @property
+    def stem(self) -> str:
+        return self.name or "leaderboard_" + self.agent.split(":")[0]
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out:
+            return Path(self.out)
+        return RESULTS if self.agent.split(":")[0] in ("autopilot", "coach") else Path("runs/leaderboard") / self.stem
+
+
+# ------------------------------------------------------------------------------------------------ jobs
 
 def benchmark_weather(split: str, route: str, seed: int) -> str:
     """The weather of (route, seed) in this benchmark: the split's weathers cycle over routes and seeds."""
@@ -57,40 +108,110 @@ def benchmark_weather(split: str, route: str, seed: int) -> str:
     return ws[(seed + sum(map(ord, route))) % len(ws)]
 
 
-def run_route(job):
-    """One (split, route, seed, weather) episode; returns its row."""
-    agent_name, split, route, seed, traffic = job
-    if agent_name != "autopilot":
-        import torch
+def stratified_routes(split: str, n: Optional[int] = None) -> list[str]:
+    """N route ids of ``split`` spread over its towns in proportion to their route counts (all if n is None).
 
-        torch.set_num_threads(1)  # one worker per core: a second OpenMP thread only competes
-    from carlalite_env.env import LeaderboardLiteEnv
+    Deterministic: the k-th route of a town with m routes is ranked at (k + 0.5) / m (ties in town order), a
+    weighted round-robin, so any N takes the first routes of each town in the towns' shares (train N=4: one
+    route of each of Town01/03/04/06; N=5 adds Town03's second, Town03 having 20 of the 50 routes).
+    """
+    from carlalite_env.world.routes import routes_of_split
 
-    keys, factory = make_agent(agent_name)
-    env = LeaderboardLiteEnv(split=split, traffic=traffic, obs_keys=list(keys))
-    act = factory(env)
-    weather = benchmark_weather(split, route, seed)
-    obs, info = env.reset(seed=seed, options={"route": route, "weather": weather})
-    t0 = time.perf_counter()
-    steps = 0
-    while True:
-        obs, _, term, trunc, info = env.step(act(obs))
-        steps += 1
-        if term or trunc:
-            break
-    m = info["metrics"]
-    km = m["distance_m"] / 1000.0
-    row = {"split": split, "route": route, "town": info["town"], "seed": seed, "weather": weather,
-           "success": int(m["success"]), "route_completion": round(m["route_completion"], 2),
-           "driving_score": round(m["driving_score"], 2), "infraction_penalty": round(m["infraction_penalty"], 4),
-           "off_lane_pct": round(m["off_lane_pct"], 3), "distance_km": round(km, 4),
-           "termination": info["termination"], "npc_collisions": info["npc_collisions"],
-           "npc_km": round(info["npc_km"], 3),
-           "sim_s": round(info["time_s"], 1), "steps_per_s": round(steps / (time.perf_counter() - t0), 1)}
-    for k in INFRACTION_KEYS:
-        row[k] = m["infractions"][k]
-    return row
+    specs = routes_of_split(split)
+    if n is None or n >= len(specs):
+        return [r.id for r in specs]
+    towns = sorted({r.town for r in specs})
+    by_town = {t: [r.id for r in specs if r.town == t] for t in towns}
+    ranked = sorted(((k + 0.5) / len(by_town[t]), ti, rid) for ti, t in enumerate(towns) for k, rid in enumerate(by_town[t]))
+    chosen = {rid for _, _, rid in ranked[:n]}
+    return [r.id for r in specs if r.id in chosen]
 
+
+def subset_note(split: str, routes: list[str]) -> str:
+    """'all 26 routes' or '8 of 50 routes, town-stratified (Town01 2, ...)'."""
+    from carlalite_env.world.routes import all_routes, routes_of_split
+
+    total = len(routes_of_split(split))
+    if len(routes) == total:
+        return f"all {total} routes"
+    towns = [all_routes()[r].town for r in routes]
+    counts = ", ".join(f"{t} {towns.count(t)}" for t in sorted(set(towns)))
+    return f"{len(routes)} of {total} routes, town-stratified ({counts})"
+
+
+def make_jobs(opts: LeaderboardOptions) -> tuple[list[EpisodeJob], dict]:
+    """The (split, route, seed) episodes of a run, and the route ids per split."""
+    routes = {split: stratified_routes(split, opts.routes) for split in opts.splits}
+    jobs = [EpisodeJob(split=split, route=r, seed=s, weather=benchmark_weather(split, r, s), traffic=opts.traffic,
+                       max_episode_steps=opts.max_episode_steps)
+            for split in opts.splits for s in opts.seeds for r in routes[split]]
+    return jobs, routes
+
+
+# ------------------------------------------------------------------------------------------------ episode log
+
+def agent_fingerprint(agent: str) -> Optional[str]:
+    """sha256 of the agent's file (None for the autopilot): a resumed run must score the same weights."""
+    kind, _, path = agent.partition(":")
+    if kind == "autopilot":
+        return None
+    if kind == "coach" and not path:
+        from agents.coach.coach import DEFAULT_COACH_PATH
+
+        path = str(DEFAULT_COACH_PATH)
+    p = Path(path)
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+class EpisodeLog:
+    """``<name>.episodes.jsonl``: a header line (what produced the rows), then one JSON row per episode."""
+
+    def __init__(self, path: Path, header: dict):
+        self.path = path
+        self.rows: dict[tuple, dict] = {}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_file():
+            self._resume(header)
+        else:
+            self._rewrite(header)
+
+    def _resume(self, header: dict):
+        text = self.path.read_text()
+        lines = text.split("\n")
+        complete, tail = lines[:-1], lines[-1]  # a kill mid-write leaves a last line without its newline
+        if not complete:
+            self._rewrite(header)
+            return
+        old = json.loads(complete[0]).get("header")
+        if old != header:
+            raise ValueError(f"{self.path} holds episodes of another run ({old}); this command is {header}. "
+                             f"Give another --out or --name, or delete the file to start over")
+        for i, line in enumerate(complete[1:], start=2):
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{self.path} line {i} is not JSON ({e}); fix or delete the file") from e
+            self.rows.setdefault((row["split"], row["route"], row["seed"]), row)
+        if tail:  # drop the torn line so the next row starts on a line of its own
+            self._rewrite(header)
+
+    def _rewrite(self, header: dict):
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w") as f:
+            f.write(json.dumps({"header": header}) + "\n")
+            for row in self.rows.values():
+                f.write(json.dumps(row) + "\n")
+        os.replace(tmp, self.path)
+
+    def append(self, row: dict):
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.rows.setdefault((row["split"], row["route"], row["seed"]), row)
+
+
+# ------------------------------------------------------------------------------------------------ tables
 
 def summarise(rows, split):
     """Mean +- std over seeds of per-seed split means (as the paper's tables)."""
@@ -137,35 +258,90 @@ def markdown(agent, traffic, summ):
     return "\n".join(lines)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--agent", default="autopilot", help="autopilot | coach[:path] | cilrs:path")
-    ap.add_argument("--splits", nargs="+", default=["train", "test"], choices=["train", "eval", "test"])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="the paper uses 3 seeds")
-    ap.add_argument("--traffic", default="busy", choices=["empty", "regular", "dense", "busy"])
-    ap.add_argument("--workers", type=int, default=os.cpu_count(), help="parallel episode processes")
-    ap.add_argument("--routes", type=int, default=None, help="first N routes of each split only (a quick look)")
-    ap.add_argument("--name", default=None, help="results file stem (default leaderboard_<agent>)")
-    args = ap.parse_args()
-    import carlalite_env
+# ------------------------------------------------------------------------------------------------ run
 
-    jobs = []
-    for split in args.splits:
-        routes = carlalite_env.list_routes(split)[: args.routes]
-        jobs += [(args.agent, split, r, s, args.traffic) for s in args.seeds for r in routes]
+def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
+    """Run (or resume) the episodes of ``opts`` in its run folder; once all are in, write the tables and return
+    the JSON payload (None while episodes are missing, after a --max-episodes stop)."""
+    jobs, routes = make_jobs(opts)
+    header = {"agent": opts.agent, "agent_sha256": agent_fingerprint(opts.agent), "traffic": opts.traffic,
+              "max_episode_steps": opts.max_episode_steps}
+    out = opts.out_dir
+    episodes = EpisodeLog(out / f"{opts.stem}.episodes.jsonl", header)
+    pending = [j for j in jobs if j.key not in episodes.rows]
+    resumed = len(jobs) - len(pending)
+    if resumed:
+        log(f"resuming {episodes.path}: {resumed} of {len(jobs)} episodes already done")
+    todo = pending if opts.max_episodes is None else pending[:opts.max_episodes]
     t0 = time.time()
-    rows = []
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        for i, row in enumerate(pool.imap_unordered(run_route, jobs)):
-            rows.append(row)
-            print(f"[{i + 1}/{len(jobs)}] {row['split']} {row['route']} seed {row['seed']}: RC {row['route_completion']}"
-                  f" DS {row['driving_score']} {row['termination']}", flush=True)
-    rows.sort(key=lambda r: (r["split"], r["route"], r["seed"]))
-    summ = {s: summarise(rows, s) for s in args.splits}
-    name = args.name or "leaderboard_" + args.agent.split(":")[0]
-    md = markdown(args.agent, args.traffic, summ) + f"\n\nWall time: {time.time() - t0:.0f} s with {args.workers} workers."
-    write_results(name, {"agent": args.agent, "traffic": args.traffic, "summary": summ}, md, rows)
-    print(md)
+    progress = _progress(len(todo))
+    say = getattr(progress, "write", log)  # tqdm.write keeps its bar below the episode lines
+    for i, row in enumerate(run_episodes(opts.agent, todo, workers=opts.workers,
+                                         episodes_per_worker=opts.episodes_per_worker)):
+        episodes.append(row)
+        progress.update(1)
+        say(f"[{resumed + i + 1}/{len(jobs)}] {row['split']} {row['route']} seed {row['seed']}: "
+                              f"RC {row['route_completion']} DS {row['driving_score']} {row['termination']}")
+    progress.close()
+    missing = len(pending) - len(todo)
+    if missing:
+        log(f"stopped after {len(todo)} new episodes (--max-episodes); {missing} left: rerun the same command")
+        return None
+    keys = {j.key for j in jobs}
+    rows = sorted((r for k, r in episodes.rows.items() if k in keys), key=lambda r: (r["split"], r["route"], r["seed"]))
+    summ = {s: summarise(rows, s) for s in opts.splits}
+    notes = [f"- {s}: {subset_note(s, routes[s])}" for s in opts.splits]
+    if opts.max_episode_steps is not None:
+        notes.append(f"- episodes capped at {opts.max_episode_steps} env steps (a quick look, not the Leaderboard)")
+    md = (markdown(opts.agent, opts.traffic, summ) + "\n\nRoutes:\n" + "\n".join(notes)
+          + f"\n\nWall time: {time.time() - t0:.0f} s with {opts.workers} workers, {opts.episodes_per_worker} episodes "
+            f"per worker for batched agents (this invocation ran {len(todo)} episodes; {resumed} came from "
+            f"`{episodes.path.name}`).")
+    payload = {"agent": opts.agent, "agent_sha256": header["agent_sha256"], "traffic": opts.traffic,
+               "max_episode_steps": opts.max_episode_steps, "routes": routes,
+               "routes_note": {s: subset_note(s, routes[s]) for s in opts.splits}, "summary": summ}
+    write_results(opts.stem, payload, md, rows, out_dir=out)
+    log(md)
+    return payload
+
+
+def _progress(total: int):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm comes with the train extra; the autopilot needs only the core set
+        return _NoProgress()
+    return tqdm(total=total, unit="episode", smoothing=0.0)
+
+
+class _NoProgress:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+def build_parser() -> argparse.ArgumentParser:
+    """argparse from LeaderboardOptions' fields (types, defaults, help, choices), as pretraining/cli.py does."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.leaderboard", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    hints = typing.get_type_hints(LeaderboardOptions)
+    for f in dataclasses.fields(LeaderboardOptions):
+        kind, kw = hints[f.name], {"default": f.default, "help": f.metadata["help"] + f" (default {f.default})"}
+        if "choices" in f.metadata:
+            kw["choices"] = f.metadata["choices"]
+        if typing.get_origin(kind) is tuple:
+            kw.update(nargs="+", type=typing.get_args(kind)[0])
+        else:
+            kw["type"] = next(a for a in typing.get_args(kind) if a is not type(None)) if typing.get_args(kind) else kind
+        ap.add_argument("--" + f.name.replace("_", "-"), **kw)
+    return ap
+
+
+def main(argv=None):
+    run_leaderboard(LeaderboardOptions(**vars(build_parser().parse_args(argv))))
 
 
 if __name__ == "__main__":

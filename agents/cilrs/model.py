@@ -208,6 +208,31 @@ class CILRS(nn.Module):
         action = np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
         return (action if batched else action[0]), None
 
+    def act_batch(self, obs_list: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """Actions (N, 2) in [-1, 1]^2 for N Dict observations of N episodes, in one forward (eval mode, no
+        autograd): the batched evaluation of benchmarks.evaluation. Row i equals ``predict(obs_list[i])`` up to
+        float rounding (a batch of N runs other conv kernels than a batch of 1: ~1e-8 apart on this CPU)."""
+        if not len(obs_list):
+            return np.zeros((0, 2), np.float32)
+        missing = [k for k in OBS_KEYS if k not in obs_list[0]]
+        if missing:
+            raise KeyError(f"observation lacks {missing}; the CILRS agent reads {list(OBS_KEYS)}, got {list(obs_list[0])}")
+        camera = np.stack([np.asarray(o["camera"]) for o in obs_list])
+        if camera.ndim != 4 or camera.shape[-1] != 3:
+            raise ValueError(f"each camera must be (H, W, 3) uint8, got {camera.shape[1:]}")
+        speed = np.array([np.asarray(o["speed"], np.float32).reshape(()) for o in obs_list], np.float32)
+        command = np.array([int(np.asarray(o["command"]).reshape(())) for o in obs_list], np.int64)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode():
+                device = next(self.parameters()).device
+                out = self(torch.as_tensor(camera, device=device), torch.as_tensor(speed, device=device),
+                           torch.as_tensor(command, device=device))
+        finally:
+            self.train(was_training)
+        return np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
+
 
 # ----------------------------------------------------------------------------------------------- files
 
