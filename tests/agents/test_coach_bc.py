@@ -1,4 +1,5 @@
 """Tests of the coach's behaviour-cloning warm start, PPO's --init-from and the shipped coach file."""
+import csv
 import dataclasses
 import json
 import zipfile
@@ -114,14 +115,20 @@ def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_pa
 def test_bc_lowers_the_nll_and_the_mode_approaches_the_labels(rng, tmp_path):
     demos = synthetic_demos(rng)
     for i, demo in enumerate(demos):
+        # Returns a function of the measurements, so the critic can fit them: synthetic_demos' returns depend on
+        # the frame's time index alone, which the random observation does not show, and their MSE hovers at ~180.
+        demo = dataclasses.replace(demo, returns=(20.0 + 5.0 * demo.measurements[:, 0]).astype(np.float32))
         write_shard(demo, tmp_path / "data" / f"ep{i}")
     data = DemoDataset.from_folder(tmp_path / "data")
     options = FitOptions(out=str(tmp_path), epochs=20, batch_size=64, learning_rate=2e-3, val_fraction=0.0, threads=1)
     policy = fit(options, data=data, log_every=10**9)
-    log = [row for row in (tmp_path / "bc_log.csv").read_text().splitlines()[1:]]
-    first, last = (dict(zip((tmp_path / "bc_log.csv").read_text().splitlines()[0].split(","), r.split(","))) for r in (log[0], log[-1]))
+    with open(tmp_path / "bc_log.csv", newline="") as f:
+        log = list(csv.DictReader(f))
+    first, last = log[0], log[-1]
     assert float(last["nll"]) < float(first["nll"]) - 0.5
-    assert float(last["value_mse"]) < float(first["value_mse"])
+    # the critic starts at the returns' mean (MSE ~25, their variance); the mean of the last 5 logged rows, not
+    # one noisy row, fell to 0.07-0.34 of that over 10 seeds of this data
+    assert np.mean([float(r["value_mse"]) for r in log[-5:]]) < 0.5 * float(first["value_mse"])
     batch = data.gather(np.arange(len(data)))
     obs, _ = policy.obs_to_tensor({"bev": batch["bev"], "measurements": batch["measurements"]})
     with th.no_grad():
