@@ -31,6 +31,7 @@ both halves of a class are written (rerun = top up the unmarked classes), and OU
 seed and the classes' maps.
 
 CLI: python -m pretraining.fractal --out runs/fractaldb --classes 100 --per-class 300 --size 72 --seed 0
+(``write_contact_sheet`` draws docs/fractal_classes.png from a written folder.)
 """
 
 from __future__ import annotations
@@ -412,6 +413,27 @@ def write_fractal_folder(out: str | os.PathLike, *, n_classes: int, images_per_c
                "render_and_write_images_per_s": round(n_images / (render_s + write_s), 1) if n_images else None}
     write_meta(True, last_run=summary)
     return summary
+
+
+def write_contact_sheet(root: str | os.PathLike, path: str | os.PathLike, *, n_classes: int = 10, per_class: int = 6,
+                        scale: int = 2, gap: int = 2) -> Path:
+    """A PNG of the first ``per_class`` training images of the first ``n_classes`` classes of a written folder
+    (one row per class), each tile enlarged ``scale`` x (nearest), for docs."""
+    rows = []
+    for k in range(n_classes):
+        files = sorted((Path(root) / "train" / class_name(k)).glob("*.png"))[:per_class]
+        if len(files) < per_class:
+            raise ValueError(f"class {class_name(k)} of {root} has {len(files)} training images, fewer than {per_class}")
+        tiles = [cv2.imread(str(f)) for f in files]
+        tiles = [cv2.resize(t, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) for t in tiles]
+        pad = np.full((tiles[0].shape[0], gap, 3), 255, dtype=np.uint8)
+        rows.append(np.concatenate([x for t in tiles for x in (t, pad)][:-1], axis=1))
+        rows.append(np.full((gap, rows[-1].shape[1], 3), 255, dtype=np.uint8))
+    ok, buf = cv2.imencode(".png", np.concatenate(rows[:-1], axis=0))
+    if not ok:
+        raise RuntimeError(f"PNG encoding failed for {path}")
+    _write_bytes(Path(path), buf.tobytes())
+    return Path(path)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI

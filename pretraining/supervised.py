@@ -6,10 +6,15 @@ Two data sources:
   * a pool: the 16 scene classes of pretraining/labels.py (traffic-light state x in junction x vehicle
     within 20 m), derived from the simulator's labels, on held-out drives for accuracy.
 
+The `fractal` preset is the offline stand-in for the paper's ImageNet baseline (large, out-of-domain,
+task-agnostic): an ImageFolder of FractalDB-style IFS classes written by pretraining/fractal.py
+(`python -m pretraining.fractal --out runs/fractaldb`, then `--image-folder runs/fractaldb --preset fractal`).
+
 Output folder: checkpoint.pth (resume: rerun the same command), log.csv, loss.png, accuracy.png and
 encoder.pth (agents.encoders checkpoint format, method "supervised").
 
 CLI: python -m pretraining.supervised --pool POOL --preset smoke|cpu|paper --out DIR
+     python -m pretraining.supervised --image-folder runs/fractaldb --preset fractal --out DIR
 """
 
 from __future__ import annotations
@@ -72,6 +77,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                      "pool, 2 shared CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, epochs=4, batch_size=32),
     "paper": dict(_doc="resnet50 ImageNet-style: sgd 0.1 per 256, 90 epochs, 224 px; GPU", arch="resnet50",
                   image_size=224, epochs=90, batch_size=256, optimizer="sgd", lr=0.1, num_workers=8),
+    "fractal": dict(_doc="resnet18 at 72 px on pretraining/fractal.py's 100 classes x 300 images (27000 train, 3000 "
+                         "val), 6 epochs of batch 64 = 2526 steps: 47 min at 60 img/s on one thread, 88 min at the "
+                         "32 img/s measured on 2 loaded cores (pretraining/README.md)", arch="resnet18", image_size=72,
+                    epochs=6, batch_size=64, balanced_loss=False),
 }
 
 

@@ -119,3 +119,14 @@ def test_bad_settings_name_the_valid_range():
         fractal.RenderSettings(weight=1.5)
     with pytest.raises(ValueError, match="images_per_class must be"):
         fractal.write_fractal_folder("unused", n_classes=1, images_per_class=1, seed=0)
+
+
+def test_supervised_fractal_preset_trains_on_the_folder(tmp_path):
+    from pretraining.supervised import config_from_preset, train_supervised
+
+    fractal.write_fractal_folder(tmp_path / "fdb", n_classes=3, images_per_class=10, seed=0, progress=False, **TINY)
+    cfg = config_from_preset("fractal", image_folder=str(tmp_path / "fdb"), out=str(tmp_path / "sup"), image_size=16,
+                             batch_size=8, max_steps=2, device="cpu")
+    assert cfg.arch == "resnet18" and cfg.epochs == 6 and cfg.batch_size == 8
+    summary = train_supervised(cfg, progress=False)
+    assert summary["steps"] == 2 and (tmp_path / "sup" / "encoder.pth").exists()
