@@ -1,11 +1,14 @@
 """The coach's report: the coach vs autopilot table (from the benchmark JSONs) and the learning-curve PNG.
 
-    python -m agents.coach.report table --coach benchmarks/results/coach_seed0.json \\
-        --autopilot benchmarks/results/leaderboard_autopilot.json --out benchmarks/results/coach_vs_autopilot.md
+    python -m agents.coach.report table --coach benchmarks/results/coach_d4b_seed012.json \\
+        --autopilot benchmarks/results/leaderboard_autopilot.json \\
+        --extra-from benchmarks/results/coach_vs_autopilot.md --out benchmarks/results/coach_vs_autopilot.md
     python -m agents.coach.report curve --bc-log runs/coach_bc/bc_log.csv --ppo-tensorboard runs/coach_ppo/tensorboard \\
         --out docs/coach_learning_curve.png
 
-Every number comes from the files named on the command line (which the output cites); none is typed in.
+Every number comes from the files named on the command line (which the output cites); none is typed in. A
+results JSON can sit inside an archive: ``docs/history/coach_runs.tar.gz/coach_bc8_seed012.json`` is that member
+of the archive ``tools/archive_results.py`` moved the per-experiment runs into.
 """
 from __future__ import annotations
 
@@ -55,6 +58,28 @@ def read_sources(table_md: str) -> Dict[str, str]:
 
     line = next((ln for ln in table_md.splitlines() if "Sources: " in ln), "")
     return dict(re.findall(r"(?:Sources: |; )([\w.+-]+): `([^`]+)`", line))
+
+
+ARCHIVE_SUFFIXES = (".tar.gz", ".tgz")
+
+
+def load_result(path: str) -> dict:
+    """A benchmarks.leaderboard JSON: a file, or ``ARCHIVE.tar.gz/MEMBER`` (a member of that archive)."""
+    if Path(path).is_file():
+        return json.loads(Path(path).read_text())
+    parts = Path(path).parts
+    for i in range(len(parts) - 1, 0, -1):
+        archive, member = Path(*parts[:i]), "/".join(parts[i:])
+        if archive.name.endswith(ARCHIVE_SUFFIXES) and archive.is_file():
+            import tarfile
+
+            with tarfile.open(archive, "r:gz") as tar:
+                try:
+                    return json.loads(tar.extractfile(member).read())
+                except KeyError:
+                    raise FileNotFoundError(f"{archive} has no member {member!r}") from None
+    raise FileNotFoundError(f"no results file {path}: give a JSON file or ARCHIVE{ARCHIVE_SUFFIXES[0]}/MEMBER.json "
+                            f"(archived coach runs: docs/history/coach_runs.tar.gz, listed in docs/history/coach_runs.md)")
 
 
 def read_bc_log(path: Path) -> List[dict]:
@@ -221,7 +246,8 @@ def main(argv: Optional[Sequence[str]] = None):
     t = sub.add_parser("table", help="coach vs autopilot Markdown table from benchmarks.leaderboard JSONs")
     t.add_argument("--coach", required=True, help="the coach's results JSON (benchmarks/results/<name>.json)")
     t.add_argument("--autopilot", required=True, help="the autopilot's results JSON")
-    t.add_argument("--extra", nargs="*", default=[], help="more rows as NAME=PATH (e.g. coach_bc_only=...json)")
+    t.add_argument("--extra", nargs="*", default=[],
+                   help="more rows as NAME=PATH (a JSON, or ARCHIVE.tar.gz/MEMBER.json; e.g. coach_bc_only=...json)")
     t.add_argument("--extra-from", default=None,
                    help="an earlier table (Markdown) whose rows stay, after --extra's and without its coach/autopilot")
     t.add_argument("--out", default=None, help="also write the table here (Markdown)")
@@ -257,7 +283,7 @@ def main(argv: Optional[Sequence[str]] = None):
             extras.update({a: p for a, p in read_sources(Path(args.extra_from).read_text()).items()
                            if a not in ("coach", "autopilot") and a not in extras and p not in given})
         sources = {"coach": args.coach, **extras, "autopilot": args.autopilot}
-        results = {a: json.loads(Path(p).read_text()) for a, p in sources.items()}
+        results = {a: load_result(p) for a, p in sources.items()}
         md = comparison_table(results, sources)
         print(md)
         if args.out:

@@ -166,15 +166,18 @@ def test_init_from_loads_the_weights_into_ppo(rng, tmp_path):
         load_policy_weights(gaussian, str(path))
 
 
-def test_comparison_table_reads_the_numbers_from_the_results():
-    def result(rc):
-        metric = {"mean": rc, "std": 0.0}
-        summary = {k: dict(metric) for k in ("success_rate", "route_completion", "driving_score", "infraction_penalty",
-                                              "collisions_vehicle_per_km", "collisions_pedestrian_per_km",
-                                              "collisions_layout_per_km", "red_light_per_km", "stop_infraction_per_km",
-                                              "route_dev_per_km", "blocked_episodes")}
-        return {"traffic": "busy", "command": "cmd", "summary": {"train": dict(summary, seeds=[0])}}
+def _leaderboard_result(rc):
+    """A benchmarks.leaderboard payload with every table metric at ``rc``, train split, seed 0."""
+    metric = {"mean": rc, "std": 0.0}
+    summary = {k: dict(metric) for k in ("success_rate", "route_completion", "driving_score", "infraction_penalty",
+                                          "collisions_vehicle_per_km", "collisions_pedestrian_per_km",
+                                          "collisions_layout_per_km", "red_light_per_km", "stop_infraction_per_km",
+                                          "route_dev_per_km", "blocked_episodes")}
+    return {"traffic": "busy", "command": "cmd", "summary": {"train": dict(summary, seeds=[0])}}
 
+
+def test_comparison_table_reads_the_numbers_from_the_results():
+    result = _leaderboard_result
     md = comparison_table({"coach": result(96.25), "autopilot": result(50.0)}, {"coach": "c.json", "autopilot": "a.json"})
     rows = [line for line in md.splitlines() if line.startswith("| train")]
     assert "96.2" in rows[0] and rows[0].endswith("| yes |") and rows[1].endswith("| no |")
@@ -186,6 +189,35 @@ def test_comparison_table_reads_the_numbers_from_the_results():
                           {"coach": "c.json", "fit5_seed0": "results/f5.json", "autopilot": "a.json"})
     assert list(read_sources(md).items()) == [("coach", "c.json"), ("fit5_seed0", "results/f5.json"),
                                               ("autopilot", "a.json")]
+
+
+def test_table_keeps_earlier_rows_whose_results_json_sits_in_an_archive(tmp_path, monkeypatch, capsys):
+    import io
+    import tarfile
+
+    from agents.coach.report import load_result, main
+
+    monkeypatch.chdir(tmp_path)  # the Sources paths are relative, as the repository's are
+    for name, rc in (("coach", 96.0), ("auto", 99.0)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(_leaderboard_result(rc)))
+    with tarfile.open(tmp_path / "runs.tar.gz", "w:gz") as tar:
+        data = json.dumps(_leaderboard_result(42.5)).encode()
+        info = tarfile.TarInfo("old_seed0.json")
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+    assert load_result("runs.tar.gz/old_seed0.json")["summary"]["train"]["success_rate"]["mean"] == 42.5
+    with pytest.raises(FileNotFoundError, match="no member"):
+        load_result("runs.tar.gz/gone.json")
+    with pytest.raises(FileNotFoundError, match="coach_runs"):
+        load_result("results/gone.json")
+    earlier = comparison_table({"coach": _leaderboard_result(90.0), "old_fit": _leaderboard_result(42.5),
+                                "autopilot": _leaderboard_result(99.0)},
+                               {"coach": "coach.json", "old_fit": "runs.tar.gz/old_seed0.json", "autopilot": "auto.json"})
+    (tmp_path / "table.md").write_text(earlier)
+    main(["table", "--coach", "coach.json", "--autopilot", "auto.json", "--extra-from", "table.md", "--out", "new.md"])
+    rows = [line.split(" | ")[1] for line in (tmp_path / "new.md").read_text().splitlines() if line.startswith("| train")]
+    assert rows == ["coach", "old_fit", "autopilot"]
+    assert "| old_fit | busy | 1 | 42.5 +- 0.0" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(not DEFAULT_COACH_PATH.is_file(), reason="no shipped coach file yet")
