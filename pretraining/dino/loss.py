@@ -38,7 +38,9 @@ class DINOLoss(nn.Module):
         center_init: "zeros" (DINO) or "first_batch" (c starts at the first teacher batch's mean; module doc).
     After each call ``last_teacher_entropy`` holds h(P_t) of that call's targets (nats, log K if uniform):
     the loss is h(P_t) + KL(P_t || P_s), and DINO's paper (§5.3, Fig. 7) tells collapse apart by the two terms
-    (uniform: h -> log K; one prototype: h -> 0; the KL goes to 0 in both).
+    (uniform: h -> log K; one prototype: h -> 0; the KL goes to 0 in both). ``last_mean_entropy`` holds
+    h(mean_batch P_t), the entropy of the batch's average target: near log K while the images spread over the
+    prototypes, near 0 when they all pick one. No collapse = h(P_t) well below log K *and* h(mean P_t) high.
     """
 
     def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9,
@@ -52,6 +54,7 @@ class DINOLoss(nn.Module):
         self.register_buffer("center", torch.zeros(1, out_dim))
         self.register_buffer("center_initialized", torch.tensor(center_init == "zeros"))
         self.last_teacher_entropy: float = float("nan")
+        self.last_mean_entropy: float = float("nan")
 
     def forward(
         self,
@@ -81,6 +84,8 @@ class DINOLoss(nn.Module):
         with torch.no_grad():
             self.last_teacher_entropy = float(torch.stack(
                 [-(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1).mean() for p in teacher_probs]).mean())
+            mean_p = torch.cat(teacher_probs).mean(dim=0)
+            self.last_mean_entropy = float(-(mean_p * torch.log(mean_p.clamp_min(1e-12))).sum())
         self.update_center(torch.cat([t.detach().float() for t in teacher_output]))
         return total / n_pairs
 

@@ -29,7 +29,7 @@ from agents.encoders import ARCHS, ResNetBackbone, make_encoder, save_encoder_ch
 from pretraining import common
 from pretraining.dino.head import DINOHead
 from pretraining.dino.loss import DINOLoss
-from pretraining.dino.transform import DINOTransform
+from pretraining.dino.transform import DINOCrops, DINOPhotometric
 from pretraining.labels import scene_class
 from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
 from pretraining.schedules import cosine_schedule, teacher_temp_schedule, warmup_cosine_schedule
@@ -83,6 +83,8 @@ class DINOConfig:
     knn_every_steps: int = _opt(0, "also run it every this many steps (0: only per epoch); for curves of short runs")
     knn_k: int = _opt(20, "k of the weighted k-NN monitor (DINO eval_knn uses 20)")
     knn_temp: float = _opt(0.07, "temperature of the k-NN vote weights")
+    knn_max_frames: int = _opt(0, "cap the k-NN bank and query sets at this many frames each (a fixed random subset, "
+                                  "by seed): the monitor's cost on a big pool; 0 uses every frame")
     eval_size: int = _opt(96, "shorter side [px] of frames for the k-NN monitor (use the agent's image_size)")
     ckpt_every_steps: int = _opt(100, "write checkpoint.pth every this many steps (and at each epoch end)")
     num_workers: int = _opt(0, "DataLoader workers; 0 on a 2-core machine (augmentation then shares the core)")
@@ -101,6 +103,15 @@ PRESETS: dict[str, dict[str, Any]] = {
                 arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=72, local_size=32,
                 n_local_crops=2, epochs=1, batch_size=16, lr=2e-3, warmup_epochs=0.2, freeze_last_layer_epochs=0.25,
                 momentum_teacher=0.996, eval_size=72, knn_every_steps=60, ckpt_every_steps=20),
+    "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, batch 32, AdamW 1e-3, teacher EMA 0.99, 10 epochs: "
+                      "the CPU recipe that learns (pretraining/README.md, 'DINO on CPU'); ~2 h on one core for a "
+                      "16000-frame pool",
+                 arch="resnet18", out_dim=1024, hidden_dim=1024, bottleneck_dim=128, global_size=64, local_size=32,
+                 n_local_crops=4, global_scale=(0.25, 1.0), local_scale=(0.05, 0.25), epochs=10, batch_size=32,
+                 lr=8e-3, min_lr=1e-5, warmup_epochs=0.5, freeze_last_layer_epochs=0.5, momentum_teacher=0.99,
+                 teacher_temp=0.04, warmup_teacher_temp=0.04, eval_size=72, knn_every_epochs=1, knn_every_steps=200,
+                 knn_max_frames=2000,
+                 ckpt_every_steps=50),
     "long": dict(_doc="resnet18, 96/48 px, 4 local crops, K 4096, 30 epochs: hours on 2 CPU cores (not measured)",
                  arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=96, local_size=48,
                  n_local_crops=4, epochs=30, batch_size=32),
@@ -141,8 +152,8 @@ class DINOModel(nn.Module):
 
 def build_datasets(cfg: DINOConfig, *, rng: np.random.Generator) -> tuple[Dataset, Dataset, Dataset]:
     """(train views dataset, k-NN bank dataset, k-NN query dataset), the last two with eval transforms."""
-    transform = DINOTransform(global_size=cfg.global_size, local_size=cfg.local_size, n_local_crops=cfg.n_local_crops,
-                              global_scale=cfg.global_scale, local_scale=cfg.local_scale)
+    transform = DINOCrops(global_size=cfg.global_size, local_size=cfg.local_size, n_local_crops=cfg.n_local_crops,
+                          global_scale=cfg.global_scale, local_scale=cfg.local_scale)
     eval_t = EvalTransform(size=cfg.eval_size)
     if (cfg.pool is None) == (cfg.image_folder is None):
         raise ValueError("give exactly one of pool= or image_folder=")
@@ -150,8 +161,8 @@ def build_datasets(cfg: DINOConfig, *, rng: np.random.Generator) -> tuple[Datase
         pool = ImagePool(cfg.pool)
         train_idx, held_idx = split_by_episode(pool, held_out_fraction=cfg.held_out_fraction, rng=rng)
         train = PoolDataset(pool, transform=transform, target=scene_class, indices=train_idx)
-        bank = PoolDataset(pool, transform=eval_t, target=scene_class, indices=train_idx)
-        query = PoolDataset(pool, transform=eval_t, target=scene_class, indices=held_idx)
+        bank = PoolDataset(pool, transform=eval_t, target=scene_class, indices=_cap(train_idx, cfg.knn_max_frames, rng))
+        query = PoolDataset(pool, transform=eval_t, target=scene_class, indices=_cap(held_idx, cfg.knn_max_frames, rng))
         return train, bank, query
     full_train = image_folder_dataset(cfg.image_folder, transform=transform)
     full_eval = image_folder_dataset(cfg.image_folder, transform=eval_t)
@@ -159,6 +170,14 @@ def build_datasets(cfg: DINOConfig, *, rng: np.random.Generator) -> tuple[Datase
     n_held = max(1, int(cfg.held_out_fraction * len(perm)))
     held_idx, train_idx = np.sort(perm[:n_held]), np.sort(perm[n_held:])
     return Subset(full_train, train_idx.tolist()), Subset(full_eval, train_idx.tolist()), Subset(full_eval, held_idx.tolist())
+
+
+def _cap(indices, n: int, rng: np.random.Generator):
+    """A sorted random subset of ``n`` indices (all of them when n is 0 or not smaller)."""
+    indices = np.asarray(indices)
+    if n <= 0 or n >= len(indices):
+        return indices
+    return np.sort(rng.choice(indices, size=n, replace=False))
 
 
 def _param_groups(model: nn.Module) -> list[dict]:
@@ -212,8 +231,9 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
         scaler.load_state_dict(ckpt["scaler"])
         step = int(ckpt["step"])
         torch.set_rng_state(ckpt["torch_rng"])
-    fields = ["step", "epoch", "loss", "teacher_entropy", "kl", "lr", "momentum", "teacher_temp", "teacher_std",
-              "teacher_prototypes", "images_per_s", "knn_acc"]
+    fields = ["step", "epoch", "loss", "teacher_entropy", "mean_entropy", "kl", "lr", "momentum", "teacher_temp", "teacher_std",
+              "teacher_prototypes", "images_per_s", "knn_acc",
+              "heldout_entropy", "heldout_mean_entropy", "heldout_prototypes"]
     log = common.CSVLog(out / "log.csv", fields=fields, resume_step=step if ckpt is not None else None)
 
     def save() -> None:
@@ -223,18 +243,36 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
             "torch_rng": torch.get_rng_state(), "config": common.config_dict(cfg),
         }, ckpt_path)
 
-    def knn() -> float:
+    def knn() -> dict[str, str]:
+        """k-NN accuracy of the teacher backbone on held-out drives, and the teacher's targets P_t on them.
+
+        The held-out set is large enough that h(mean P_t) can reach log K (a training batch of B images caps
+        it near log 2B), so the collapse check reads these two entropies, not the per-step batch figures."""
         kw = dict(batch_size=64, num_workers=cfg.num_workers)
         bank_f, bank_y = common.extract_features(teacher.backbone, DataLoader(bank_set, **kw), device=device)
         q_f, q_y = common.extract_features(teacher.backbone, DataLoader(query_set, **kw), device=device)
-        return common.knn_accuracy(bank_f, bank_y, q_f, q_y, k=cfg.knn_k, temperature=cfg.knn_temp)
+        acc = common.knn_accuracy(bank_f, bank_y, q_f, q_y, k=cfg.knn_k, temperature=cfg.knn_temp)
+        with torch.no_grad():
+            t_temp = teacher_temp_schedule(step, warmup_steps=int(cfg.warmup_teacher_temp_epochs * n_steps_epoch),
+                                           warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
+            head = teacher.head.eval()
+            logits = torch.cat([head(f.to(device)).float() for f in q_f.split(256)])
+            head.train()
+            p = torch.softmax((logits - loss_fn.center) / t_temp, dim=-1)
+            h_img = float(-(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1).mean())
+            p_mean = p.mean(dim=0)
+            h_mean = float(-(p_mean * torch.log(p_mean.clamp_min(1e-12))).sum())
+            n_protos = int(torch.unique(p.argmax(dim=1)).numel())
+        return {"knn_acc": f"{acc:.4f}", "heldout_entropy": f"{h_img:.4f}", "heldout_mean_entropy": f"{h_mean:.4f}",
+                "heldout_prototypes": str(n_protos)}
 
     knn_hist: list[tuple[int, float]] = []
     if step == 0:
-        acc = knn()
-        knn_hist.append((0, acc))
-        log.write(step=0, epoch=0, knn_acc=f"{acc:.4f}")
+        mon = knn()
+        knn_hist.append((0, float(mon["knn_acc"])))
+        log.write(step=0, epoch=0, **mon)
         save()  # the initial state: a reference for the run, and resuming from it is the same run
+    photometric = DINOPhotometric()
     losses: list[float] = []
     bar = tqdm(total=last_step, initial=step, desc="dino", disable=not progress, dynamic_ncols=True)
     student.train()
@@ -254,7 +292,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
                                            warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            views = [v.to(device, non_blocking=True) for v in views]
+            views = photometric([v.to(device, non_blocking=True) for v in views])  # batched colour work
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
                 with torch.no_grad():
                     teacher_out = teacher(views[:2])  # only the global views go through the teacher
@@ -286,7 +324,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
             t0 = time.perf_counter()
             losses.append(loss.item())
             log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}",
-                      teacher_entropy=f"{t_entropy:.5f}", kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}",
+                      teacher_entropy=f"{t_entropy:.5f}", mean_entropy=f"{loss_fn.last_mean_entropy:.5f}", kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}",
                       momentum=f"{momentum:.6f}", teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}",
                       teacher_prototypes=n_protos, images_per_s=f"{cfg.batch_size / dt:.1f}")
             bar.update(1)
@@ -294,9 +332,9 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
             end_of_epoch = step % n_steps_epoch == 0
             if ((end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == last_step
                     or (cfg.knn_every_steps > 0 and step % cfg.knn_every_steps == 0)):
-                acc = knn()
-                knn_hist.append((step, acc))
-                log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", knn_acc=f"{acc:.4f}")
+                mon = knn()
+                knn_hist.append((step, float(mon["knn_acc"])))
+                log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", **mon)
             if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == last_step:
                 save()
             if step >= last_step:
