@@ -3,11 +3,17 @@
 Every pre-training method gives the *same* torchvision ResNet backbone (paper §4: "exactly the same number
 of parameters, only differ in the values"); only where its weights come from differs:
 
-    imagenet    torchvision's ImageNet classification weights (a local file; this machine never downloads)
-    supervised  this project's classification pre-training (pretraining/supervised.py)
-    dino        official ``dino_resnet50_pretrain.pth`` or this project's DINO runs (pretraining/dino)
-    vpr         this project's place-recognition pre-training (pretraining/vpr)
-    random      torchvision's default initialisation
+    imagenet          torchvision's ImageNet classification weights (a local file; this machine never downloads)
+    supervised        classification pre-training on an out-of-domain labelled corpus (pretraining/supervised.py
+                      on an ImageFolder: the generated fractals of pretraining/fractal.py stand in for ImageNet)
+    supervised_scene  classification pre-training on the simulator's 16 scene classes of driving frames
+                      (pretraining/supervised.py on a pool; in-domain supervision)
+    dino              official ``dino_resnet50_pretrain.pth`` or this project's DINO runs (pretraining/dino)
+    vpr               this project's place-recognition pre-training (pretraining/vpr)
+    random            torchvision's default initialisation
+
+Shipped weights: ``agents/encoder_weights/<method>_<arch>.pth`` (half precision, cards in that folder's
+README.md) are what ``make_encoder(method, arch)`` loads when no ``weights`` is given.
 
 The backbone takes ImageNet-normalised float images (B, 3, H, W) and returns the global-average-pooled
 feature vector (B, out_dim); its state-dict keys are torchvision's (``conv1.weight``, ``layer1.0...``)
@@ -39,7 +45,8 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-ENCODER_METHODS = ("imagenet", "supervised", "dino", "vpr", "random")
+ENCODER_METHODS = ("imagenet", "supervised", "supervised_scene", "dino", "vpr", "random")
+SHIPPED_DIR = Path(__file__).resolve().parent / "encoder_weights"
 ARCHS = ("resnet18", "resnet34", "resnet50")
 FREEZE_CHOICES = ("none", "all", "bn", "0..5 (number of stages frozen: stem, layer1..layer4)")
 CHECKPOINT_FORMAT = "leaderboardlite.encoder/1"
@@ -150,6 +157,11 @@ def imagenet_weights_path(arch: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / filename
 
 
+def shipped_weights_path(method: str, arch: str) -> Path:
+    """Where the package keeps the shipped encoder of (method, arch): agents/encoder_weights/<method>_<arch>.pth."""
+    return SHIPPED_DIR / f"{method}_{arch}.pth"
+
+
 def make_encoder(
     method: str,
     arch: str = "resnet18",
@@ -163,8 +175,9 @@ def make_encoder(
         arch: one of ARCHS.
         weights: checkpoint path. ``imagenet``: optional (defaults to torchvision's hub-cache file);
             ``dino``: the official ``dino_resnet50_pretrain.pth``-style state dict, a DINO training
-            checkpoint (its ``teacher``), or a project encoder checkpoint; ``supervised``/``vpr``: a project
-            encoder checkpoint; ``random``: must be None.
+            checkpoint (its ``teacher``), or a project encoder checkpoint; ``supervised``/``supervised_scene``/
+            ``vpr``: a project encoder checkpoint; ``random``: must be None. None for a pre-trained method
+            loads the shipped file ``shipped_weights_path(method, arch)`` when there is one.
         kw: ``seed`` (int) for a reproducible ``random`` init.
     """
     _check_choice("method", method, ENCODER_METHODS)
@@ -194,11 +207,15 @@ def make_encoder(
         _load_state(encoder, _drop_fc(state), path)
         return encoder
 
+    if weights is None and shipped_weights_path(method, arch).is_file():
+        weights = shipped_weights_path(method, arch)
     if weights is None:
+        trainer = "supervised" if method.startswith("supervised") else method
         raise ValueError(
-            f"method={method!r} needs weights=<path to a checkpoint> (write one with python -m pretraining.{method}"
+            f"method={method!r} needs weights=<path to a checkpoint>: no shipped {shipped_weights_path(method, arch).name}"
+            f" for arch={arch!r} (shipped: {[p.name for p in sorted(SHIPPED_DIR.glob('*.pth'))]}); write one with "
+            f"python -m pretraining.{trainer}"
             + (", or use the official dino_resnet50_pretrain.pth" if method == "dino" else "")
-            + ")"
         )
     path = Path(weights)
     if not path.is_file():

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 from pathlib import Path
 
 import torch
@@ -162,21 +163,30 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         by_method.setdefault(_method(r), []).append(r)
     for run in by_method.get("dino", [])[:1]:
         rows = _read_log(run)
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.6))
+        fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(15, 3.8))
         st = [r for r in rows if r["loss"]]
         x = [int(r["step"]) for r in st]
-        for col, lab in (("loss", "loss (eq. 5)"), ("teacher_entropy", "h(P_t)"), ("kl", "KL(P_t || P_s)")):
+        for col, lab in (("loss", "loss (eq. 5)"), ("teacher_entropy", "h(P_t), batch"), ("kl", "KL(P_t || P_s)")):
             a1.plot(x, [float(r[col]) for r in st], label=lab, lw=1)
         a1.set_xlabel("step"); a1.set_ylabel("nats"); a1.legend(); a1.grid(alpha=0.3)
-        a1.set_title("DINO loss = h(P_t) + KL")
+        a1.set_title("DINO loss = h(P_t) + KL (training batches)")
+        ln_k = math.log(int(_config(run)["out_dim"]))
+        mon = [r for r in rows if r.get("heldout_entropy")]
+        if mon:  # runs before the held-out statistics existed have none
+            xm = [int(r["step"]) for r in mon]
+            a2.plot(xm, [float(r["heldout_entropy"]) for r in mon], marker="o", label="h(P_t) per image")
+            a2.plot(xm, [float(r["heldout_mean_entropy"]) for r in mon], marker="s", label="h(mean P_t)")
+        a2.axhline(ln_k, color="grey", ls="--", lw=1, label=f"ln K = {ln_k:.2f} (uniform)")
+        a2.set_ylim(0, ln_k * 1.08); a2.legend(); a2.grid(alpha=0.3); a2.set_xlabel("step"); a2.set_ylabel("nats")
+        a2.set_title("teacher targets on held-out drives: collapse check")
         kn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
-        a2.plot(*zip(*kn), marker="o", label="k-NN accuracy")
+        a3.plot(*zip(*kn), marker="o", label="k-NN accuracy")
         share = held_out_majority_share(_config(run))
         if share is not None:
-            a2.axhline(share, color="grey", ls="--", lw=1, label=f"majority class {share:.3f}")
-        a2.legend()
-        a2.set_xlabel("step"); a2.set_ylabel("accuracy"); a2.grid(alpha=0.3)
-        a2.set_title("weighted 20-NN, held-out drives (16 scene classes)")
+            a3.axhline(share, color="grey", ls="--", lw=1, label=f"majority class {share:.3f}")
+        a3.legend()
+        a3.set_xlabel("step"); a3.set_ylabel("accuracy"); a3.grid(alpha=0.3)
+        a3.set_title("weighted 20-NN, held-out drives (16 scene classes)")
         fig.suptitle(str(run)); fig.tight_layout(); fig.savefig(docs_dir / "pretraining_dino_curves.png", dpi=100); plt.close(fig)
     for run in by_method.get("vpr", [])[:1]:
         rows = [r for r in _read_log(run) if r["recall@1"]]
@@ -186,9 +196,11 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         ax.set_xlabel("epoch (0: before training)"); ax.set_ylabel("recall"); ax.grid(alpha=0.3); ax.legend()
         ax.set_title(f"VPR Recall@K: held-out drives (queries) vs training drives (database)\n{run}", fontsize=9)
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_vpr_recall.png", dpi=100); plt.close(fig)
-    for run in by_method.get("supervised", [])[:1]:
+    sup_runs = by_method.get("supervised", [])[:1] + by_method.get("supervised_scene", [])[:1]
+    if sup_runs:
+        fig, axes = plt.subplots(1, len(sup_runs), figsize=(6 * len(sup_runs), 3.6), squeeze=False)
+    for ax, run in zip(axes[0] if sup_runs else [], sup_runs):
         rows = [r for r in _read_log(run) if r["held_out_acc"]]
-        fig, ax = plt.subplots(figsize=(6, 3.6))
         for col in ("held_out_acc", "held_out_balanced_acc"):
             ax.plot([float(r["epoch"]) for r in rows], [float(r[col]) for r in rows], marker="o", label=col)
         ax.set_xlabel("epoch"); ax.set_ylabel("accuracy"); ax.grid(alpha=0.3); ax.legend()
@@ -196,7 +208,9 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         if share is not None:
             ax.axhline(share, color="grey", ls="--", lw=1, label=f"majority class {share:.3f}")
             ax.legend()
-        ax.set_title(f"supervised scene classes, held-out drives\n{run}", fontsize=9)
+        what = "scene classes, held-out drives" if _method(run) == "supervised_scene" else "image classes, held-out images"
+        ax.set_title(f"{_method(run)}: {what}\n{run}", fontsize=9)
+    if sup_runs:
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_supervised_accuracy.png", dpi=100); plt.close(fig)
 
 

@@ -78,9 +78,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(_doc="resnet50 ImageNet-style: sgd 0.1 per 256, 90 epochs, 224 px; GPU", arch="resnet50",
                   image_size=224, epochs=90, batch_size=256, optimizer="sgd", lr=0.1, num_workers=8),
     "fractal": dict(_doc="resnet18 at 72 px on pretraining/fractal.py's 100 classes x 300 images (27000 train, 3000 "
-                         "val), 6 epochs of batch 64 = 2526 steps: 47 min at 60 img/s on one thread, 88 min at the "
+                         "val), 4 epochs of batch 64 = 1684 steps: 31 min at 60 img/s on one thread, 59 min at the "
                          "32 img/s measured on 2 loaded cores (pretraining/README.md)", arch="resnet18", image_size=72,
-                    epochs=6, batch_size=64, balanced_loss=False),
+                    epochs=4, batch_size=64, balanced_loss=False),
 }
 
 
@@ -226,7 +226,10 @@ def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
                        title="held-out accuracy")
     losses = [float(r["loss"]) for r in rows if r["loss"]]
     accs = [(int(r["step"]), float(r["held_out_acc"]), float(r["held_out_balanced_acc"])) for r in rows if r["held_out_acc"]]
-    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method="supervised",
+    # An ImageFolder is the out-of-domain corpus (ImageNet, or the fractals standing in for it); a pool's
+    # scene classes are in-domain supervision, a method of their own (agents/encoders.py).
+    method = "supervised" if cfg.image_folder is not None else "supervised_scene"
+    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method=method,
                                            meta={"config": common.config_dict(cfg), "step": step, "classes": classes,
                                                  "held_out_acc": accs[-1][1] if accs else None})
     model.to(device)

@@ -87,6 +87,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(_doc="resnet18 at 72 px, 5 negatives, 6 epochs x 32 steps, recall every 3 epochs: 11 min (682 s) on "
                      "a 5000-frame pool, 2 shared CPU cores (pretraining/README.md)", arch="resnet18", image_size=72, n_negatives=5,
                 bank_size=1000, queries_per_epoch=256, epochs=6, batch_size=8, lr=3e-4, recall_every_epochs=3),
+    "lite": dict(_doc="resnet18 at 72 px, 5 negatives, 30 epochs x 32 steps, recall every 3 epochs: the cpu preset run "
+                      "to its plateau on a 16000-frame pool (pretraining/README.md)", arch="resnet18", image_size=72,
+                 n_negatives=5, bank_size=1000, queries_per_epoch=256, epochs=30, batch_size=8, lr=3e-4,
+                 recall_every_epochs=3),
     "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (REFERENCE §5); size/epochs our choice; GPU",
                   arch="resnet50", init="imagenet", image_size=224, n_negatives=10, bank_size=1000,
                   queries_per_epoch=5000, epochs=20, batch_size=16, lr=1e-5, num_workers=8),

@@ -146,8 +146,8 @@ def test_project_checkpoint_method_and_arch_are_checked(tmp_path):
         make_encoder("dino", "resnet18", weights=path)
     with pytest.raises(ValueError, match="resnet18 encoder, but arch='resnet34'"):
         make_encoder("vpr", "resnet34", weights=path)
-    with pytest.raises(ValueError, match="needs weights="):
-        make_encoder("vpr", "resnet18")
+    with pytest.raises(ValueError, match="needs weights=.*no shipped vpr_resnet34.pth"):
+        make_encoder("vpr", "resnet34")  # resnet18 is shipped (tests/agents/test_shipped_encoders.py)
     torch.save(make_encoder("random", "resnet18").state_dict(), tmp_path / "plain.pth")
     with pytest.raises(ValueError, match="not a LeaderboardLite encoder checkpoint"):
         make_encoder("supervised", "resnet18", weights=tmp_path / "plain.pth")

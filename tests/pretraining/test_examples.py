@@ -12,8 +12,8 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 def test_pretrain_encoders_example_tiny_and_its_runs_table(tmp_path):
     mod = runpy.run_path(str(EXAMPLES / "pretrain_encoders.py"))
     summary = mod["run"](pool=None, out=str(tmp_path / "runs"), tiny=True)
-    for method in ("dino", "vpr", "supervised"):
-        make_encoder(method, "resnet18", weights=summary[method]["encoder"])
+    for key, method in (("dino", "dino"), ("vpr", "vpr"), ("supervised", "supervised_scene")):
+        make_encoder(method, "resnet18", weights=summary[key]["encoder"])
 
     # The runs table and the docs figures come from the run folders' own logs, never typed in.
     runs = [Path(summary[m]["out"]) for m in ("dino", "vpr", "supervised")]

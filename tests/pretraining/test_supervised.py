@@ -24,7 +24,7 @@ def test_pool_run_resumes_and_exports(tiny_pool, tmp_path):
     summary = train_supervised(config_from_preset("smoke", **kw), progress=False)
     assert summary["steps"] == 2 * ((len(tiny_pool) - 24) // 16)  # 1 of 6 drives held out
     assert 0.0 <= summary["held_out_acc"][-1][1] <= 1.0
-    make_encoder("supervised", "resnet18", weights=summary["encoder"])
+    make_encoder("supervised_scene", "resnet18", weights=summary["encoder"])  # a pool's scene classes: in-domain
 
 
 def test_image_folder_run(tmp_path, rng):
