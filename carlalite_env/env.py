@@ -219,6 +219,7 @@ class LeaderboardLiteEnv(gym.Env):
                 "light_ahead": 0 if hz["light_state"] < 0 else int(hz["light_state"]) + 1,
                 "vehicle_ahead_m": hz["vehicle_m"],
                 "walker_near": bool(hz["walker_m"] < 20.0),
+                "walker_ahead_m": hz["walker_m"],  # along the route, as vehicle_ahead_m (probe labels)
             },
             "npc_collisions": w.npc_collisions,
             "npc_km": w.traffic.distance_m / 1000.0 if w.traffic.n else 0.0,
