@@ -1,7 +1,8 @@
-"""The Roach-like coach: PPO on the privileged BEV + measurements (REFERENCE §3).
+"""The Roach-like coach: Roach's network and Beta policy on the privileged BEV + measurements (REFERENCE §3).
 
-``load_coach()`` gives a ``Coach`` with ``predict``, ``action_distribution`` and ``value``;
-``agents.coach.train`` trains one (``examples/train_coach.py``).
+``load_coach()`` gives a ``Coach`` with ``predict``, ``action_distribution`` and ``value``. The shipped one is
+cloned from the autopilot with DAgger rounds (``agents.coach.bc``); ``agents.coach.train`` trains or fine-tunes
+one with PPO (``examples/train_coach.py``).
 """
 from agents.coach.coach import DEFAULT_COACH_PATH, Coach, load_coach
 from agents.coach.distributions import BetaDistribution

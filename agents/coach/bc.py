@@ -1,9 +1,11 @@
-"""Behaviour-cloning warm start of the coach from the privileged autopilot (DART-style demonstrations).
+"""Behaviour cloning of the coach from the privileged autopilot (DART-style demonstrations), and DAgger rounds.
 
 A departure from Roach, which is RL-only (10M PPO steps, ~3.4 GPU-days): on a shared 2-core CPU, plain PPO
 from scratch runs at ~30-40 env steps/s, i.e. ~100-150k steps/hour, far too few to learn to drive. So the
-coach is first cloned from ``agents/autopilot.py`` (the rule-based privileged expert) and then fine-tuned
-with PPO (``agents/coach/train.py --init-from``).
+coach is cloned from ``agents/autopilot.py`` (the rule-based privileged expert) and improved by DAgger rounds
+in which the coach drives and the autopilot labels. The shipped ``agents/coach/checkpoints/coach.zip`` is such
+a clone and holds no PPO update: PPO fine-tunes of clones (``agents/coach/train.py --init-from``) lowered the
+driving score or brought back waiting (``docs/history/coach.md`` §2; the recipe: ``agents/coach/checkpoints/README.md``).
 
     python -m agents.coach.bc collect --out runs/coach_bc        # demos on the TRAIN split, 2 workers
     python -m agents.coach.bc fit --out runs/coach_bc            # -> runs/coach_bc/bc_coach.zip + bc_log.csv

@@ -11,9 +11,10 @@ from agents.coach.coach_file import load_coach_file, save_coach_file
 from agents.coach.policy import COACH_OBS_KEYS, CoachPolicy
 
 DEFAULT_COACH_PATH = Path(__file__).resolve().parent / "checkpoints" / "coach.zip"
+# The shipped coach is behaviour cloning + DAgger from the autopilot, no PPO (agents/coach/checkpoints/README.md).
 TRAIN_COMMAND = ("python -m agents.coach.bc collect --out runs/coach_bc && python -m agents.coach.bc fit --out runs/coach_bc && "
-                 "python examples/train_coach.py --init-from runs/coach_bc/bc_coach.zip --learning-rate 3e-5 "
-                 "--out runs/coach_ppo --export agents/coach/checkpoints/coach.zip (agents/coach/checkpoints/README.md)")
+                 "cp runs/coach_bc/bc_coach.zip agents/coach/checkpoints/coach.zip (a first clone of the autopilot; "
+                 "the shipped coach's DAgger rounds: agents/coach/checkpoints/README.md)")
 
 Obs = Dict[str, np.ndarray]
 
