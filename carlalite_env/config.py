@@ -36,7 +36,7 @@ DEFAULT_CONFIG = {
         "ego_from_bottom": 20,  # [px] (Roach: 40 of 192)
         "history_s": (0.0, 0.5, 1.0, 1.5),  # [s] ages of the history frames (Roach)
     },
-    "reward": {  # Roach's reward terms and their weights (REFERENCE.md s3)
+    "reward": {  # Roach's reward terms and their weights (docs/reference.md §3)
         "v_max": 6.0,  # [m/s] desired speed on a free road
         "w_speed": 1.0,
         "w_position": 1.0,

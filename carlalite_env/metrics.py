@@ -1,4 +1,4 @@
-"""CARLA Leaderboard 1.0 scoring (leaderboard-1.0: statistics_manager.py, route_scenario.py; REFERENCE.md s2).
+"""CARLA Leaderboard 1.0 scoring (leaderboard-1.0: statistics_manager.py, route_scenario.py; docs/reference.md §2).
 
 - Route completion RC: % of the route's distance completed (the paper calls its mean "distance completion").
 - Success: the route fully completed (RC = 100); the share of successes is the paper's "route completion".

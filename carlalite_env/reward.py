@@ -1,4 +1,4 @@
-"""Roach's reward (Zhang et al. 2021; REFERENCE.md s3) as named terms, reported in info["reward_terms"].
+"""Roach's reward (Zhang et al. 2021; docs/reference.md §3) as named terms, reported in info["reward_terms"].
 
 r = r_speed + r_position + r_rotation + r_action + r_terminal, each with a weight from config["reward"]:
 - r_speed = 1 - |v - v_desired| / v_max, where v_desired = v_max, lowered linearly to 0 over 5 m as the ego

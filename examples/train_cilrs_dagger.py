@@ -9,7 +9,7 @@ Presets (explicit flags override them):
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
-         Not run here; from REFERENCE §6's throughput (resnet18 96 px trains at ~94 images/s on 2 cores) one
+         Not run here; from docs/reference.md §6's throughput (resnet18 96 px trains at ~94 images/s on 2 cores) one
          epoch over 20k frames is ~4 min, so ~35 min of training in round 0, growing with the aggregated data.
   paper  the paper's settings: resnet50 at 128 px (shorter side), 20 epochs, lr 1e-4 x0.1 from epoch 15,
          batch 256, 5 DAgger rounds. The paper does not give its data sizes; 100k frames per round is our

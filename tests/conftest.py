@@ -1,6 +1,6 @@
 import os
 
-# highway-env/pygame: with SDL's "dummy" driver its image observations come back all zeros (REFERENCE.md s6)
+# highway-env/pygame: with SDL's "dummy" driver its image observations come back all zeros (docs/reference.md §6)
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np

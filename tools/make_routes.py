@@ -1,6 +1,6 @@
 """Writes carlalite_env/data/routes/routes.json: the offline-Leaderboard-lite route list (stable ids).
 
-Counts as the offline Leaderboard (REFERENCE.md section 2): train T01 10, T03 20, T04 10, T06 10; test T02 6,
+Counts as the offline Leaderboard (docs/reference.md §2): train T01 10, T03 20, T04 10, T06 10; test T02 6,
 T04 10 (routes distinct from Town04's train routes), T05 10. Run: python tools/make_routes.py
 """
 import json

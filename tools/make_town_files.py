@@ -182,7 +182,7 @@ towns["Town06"] = {
                 "building_height": [5, 16], "building_density": 0.5, "tree_spacing": 12},
 }
 
-# carla_busy: the offline Leaderboard's busy vehicle/walker counts on the CARLA map (REFERENCE.md s2) and an
+# carla_busy: the offline Leaderboard's busy vehicle/walker counts on the CARLA map (docs/reference.md §2) and an
 # estimate of that map's total driving-lane length [km] (from its extent and lane counts, not measured); busy
 # traffic here keeps CARLA's vehicles per lane-km.
 OUT.mkdir(parents=True, exist_ok=True)

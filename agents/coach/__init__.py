@@ -1,4 +1,4 @@
-"""The Roach-like coach: Roach's network and Beta policy on the privileged BEV + measurements (REFERENCE §3).
+"""The Roach-like coach: Roach's network and Beta policy on the privileged BEV + measurements (docs/reference.md §3).
 
 ``load_coach()`` gives a ``Coach`` with ``predict``, ``action_distribution`` and ``value``. The shipped one is
 cloned from the autopilot with DAgger rounds (``agents.coach.bc``); ``agents.coach.train`` trains or fine-tunes

@@ -1,4 +1,4 @@
-"""Roach's Beta action distribution as an SB3 ``Distribution`` (REFERENCE §3).
+"""Roach's Beta action distribution as an SB3 ``Distribution`` (docs/reference.md §3).
 
 Each action dimension is an independent Beta(alpha, beta) on x in (0, 1), mapped to the action box by
 a = 2x - 1 (acc, steer in [-1, 1]). The Beta has bounded support, so unlike a Gaussian no action mass

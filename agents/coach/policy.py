@@ -1,4 +1,4 @@
-"""The coach's network: Roach's XtMaCNN on the privileged BEV + measurements (REFERENCE §3).
+"""The coach's network: Roach's XtMaCNN on the privileged BEV + measurements (docs/reference.md §3).
 
 ``BevMeasurementsExtractor`` is an SB3 features extractor; ``CoachPolicy`` is SB3's ``ActorCriticPolicy``
 with Roach's heads (policy and value MLPs 256, 256, ReLU) and, by default, Roach's Beta action
@@ -32,7 +32,7 @@ BEV_KEY = "bev"
 MEASUREMENTS_KEY = "measurements"
 COACH_OBS_KEYS = (BEV_KEY, MEASUREMENTS_KEY)  # the only keys the coach reads
 
-# XtMaCNN conv stack (REFERENCE §3): (out_channels, kernel, stride).
+# XtMaCNN conv stack (docs/reference.md §3): (out_channels, kernel, stride).
 XTMA_CONVS = ((8, 5, 2), (16, 5, 2), (32, 5, 2), (64, 3, 2), (128, 3, 2), (256, 3, 1))
 PADDINGS = ("half", "none")
 DIST_TYPES = ("beta", "gaussian")

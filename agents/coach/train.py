@@ -1,4 +1,4 @@
-"""Train the coach: SB3 PPO + ``CoachPolicy`` on LeaderboardLite's TRAIN split (REFERENCE §3).
+"""Train the coach: SB3 PPO + ``CoachPolicy`` on LeaderboardLite's TRAIN split (docs/reference.md §3).
 
 Roach's PPO settings, and what changes on a 2-core CPU (measured here: one 256-sample XtMaCNN
 update step at 96 px takes ~0.27 s on idle cores and 0.5 s on one thread under load, so Roach's
@@ -47,7 +47,7 @@ from tqdm import tqdm
 from agents.coach.coach_file import check_state_dict, load_coach_file, save_coach_file
 from agents.coach.policy import DIST_TYPES, CoachPolicy
 
-# The coach only ever trains on the train towns/routes/weathers (REFERENCE §1); test conditions stay unseen.
+# The coach only ever trains on the train towns/routes/weathers (docs/reference.md §1); test conditions stay unseen.
 TRAIN_ENV_KWARGS = dict(split="train", traffic="busy", obs_keys=["bev", "measurements", "speed", "command"], mode="train")
 VEC_ENVS = ("subproc", "dummy")
 CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")

@@ -1,4 +1,4 @@
-"""Privileged bird's-eye view for the coach, Roach-style (REFERENCE.md s3; zhejz/carla-roach birdview).
+"""Privileged bird's-eye view for the coach, Roach-style (docs/reference.md §3; zhejz/carla-roach birdview).
 
 Ego-centred, heading up, ego `ego_from_bottom` px above the bottom edge; channel-first uint8 (15, S, S):
   0 road (drivable area) 255 | 1 route 255 | 2 lane markings: solid 255, broken 120

@@ -1,6 +1,6 @@
 """Routes: lane sequences through a town, the dense route polyline the ego follows, and its commands.
 
-Commands are CARLA's RoadOption as Roach remaps them (REFERENCE.md section 2): 0 LEFT, 1 RIGHT, 2 STRAIGHT,
+Commands are CARLA's RoadOption as Roach remaps them (docs/reference.md §2): 0 LEFT, 1 RIGHT, 2 STRAIGHT,
 3 LANEFOLLOW, 4 CHANGELANELEFT, 5 CHANGELANERIGHT. A junction command is given from APPROACH_M before the junction
 and through it; a lane-change command from LANE_CHANGE_LEAD_M before the change and during it.
 """
@@ -204,7 +204,7 @@ def test_only_movements(town_name: str) -> frozenset:
 
 
 def random_route(split: str, town_name: str, rng: np.random.Generator) -> RouteSpec:
-    """A random route in a train town, as Roach's coach trains on (REFERENCE.md s3), not a benchmark route.
+    """A random route in a train town, as Roach's coach trains on (docs/reference.md §3), not a benchmark route.
 
     Town04 holds both train and test routes (offline Leaderboard): a random route never takes a junction
     movement (connector lane) that only the town's test routes take, so training does not drive the test

@@ -1,4 +1,4 @@
-"""The CILRS agent: the paper's layer sizes (REFERENCE §1), branch selection, predict, agent files."""
+"""The CILRS agent: the paper's layer sizes (docs/reference.md §1), branch selection, predict, agent files."""
 import numpy as np
 import pytest
 import torch

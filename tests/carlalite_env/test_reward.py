@@ -1,4 +1,4 @@
-"""Roach's reward terms (carlalite_env/reward.py, REFERENCE.md s3) in hand-made situations, and in the env."""
+"""Roach's reward terms (carlalite_env/reward.py, docs/reference.md §3) in hand-made situations, and in the env."""
 import numpy as np
 import pytest
 
