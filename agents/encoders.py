@@ -1,4 +1,4 @@
-"""Vision encoders f_E and their SB3 feature extractors (REFERENCE §1, §4, §5).
+"""Vision encoders f_E and their SB3 feature extractors (docs/reference.md §1, §4, §5).
 
 Every pre-training method gives the *same* torchvision ResNet backbone (paper §4: "exactly the same number
 of parameters, only differ in the values"); only where its weights come from differs:
@@ -278,7 +278,7 @@ class CameraEncoderExtractor(BaseFeaturesExtractor):
 
     The camera is normalised as the encoder expects (ImageNet mean/std), optionally resized, and encoded by
     ``make_encoder(method, arch, weights)``. With ``use_measurements`` the speed and the one-hot command go
-    through CILRS's f_M (2 FC layers of 128, ReLU; REFERENCE §1) and are concatenated to the image feature.
+    through CILRS's f_M (2 FC layers of 128, ReLU; docs/reference.md §1) and are concatenated to the image feature.
 
     Pixel scale: SB3's ``preprocess_obs`` already divides a uint8 image Box by 255 when the policy's
     ``normalize_images`` is True (its default), so pass ``normalize_images`` equal to the policy's. A raw uint8
@@ -290,7 +290,7 @@ class CameraEncoderExtractor(BaseFeaturesExtractor):
         method, arch, weights: passed to ``make_encoder``.
         freeze: "none" | "all" | "bn" | k (stages frozen), see ``freeze_encoder``.
         image_size: None keeps the camera size; an int resizes the shorter side to it (aspect kept, like
-            torchvision's Resize); (h, w) resizes exactly. 96 or 128 keeps a CPU run affordable (REFERENCE §6).
+            torchvision's Resize); (h, w) resizes exactly. 96 or 128 keeps a CPU run affordable (docs/reference.md §6).
         use_measurements: concatenate f_M(speed, one-hot command).
         normalize_images: must equal the policy's ``normalize_images``.
         camera_key: observation key of the image.

@@ -1,4 +1,4 @@
-"""Encoder pre-training for LeaderboardLite (paper §3.1, REFERENCE §4-§5).
+"""Encoder pre-training for LeaderboardLite (paper §3.1, docs/reference.md §4-§5).
 
     pool.py        on-disk image pool (sharded, crash-safe, memory-mapped) + Dataset, ImageFolder reader
     collect.py     autopilot drives train towns/weathers only -> pool      python -m pretraining.collect

@@ -6,7 +6,7 @@ junction, and whether a vehicle is close ahead. 4 x 2 x 2 = 16 classes::
     class = light_ahead * 4 + in_junction * 2 + (vehicle_ahead_m < 20)
 
 light_ahead: 0 none, 1 green, 2 yellow, 3 red (env ``info["scene"]``). 20 m is about where a car fills a
-visible part of a 256x144 frame and where Roach starts slowing for a hazard vehicle (REFERENCE §3, 18 m).
+visible part of a 256x144 frame and where Roach starts slowing for a hazard vehicle (docs/reference.md §3, 18 m).
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ _SHARD_RE = re.compile(r"^shard_(\d{6})\.(npy|json)$")
 
 @dataclasses.dataclass(frozen=True)
 class FrameRecord:
-    """Metadata of one pooled frame (the env's ``info`` at that step, REFERENCE env contract)."""
+    """Metadata of one pooled frame (the env's ``info`` at that step, README.md, "The env")."""
 
     episode: int  # drive id, unique within the pool (VPR positives come from a *different* episode)
     frame: int  # step index within the episode

@@ -8,7 +8,7 @@ import math
 def cosine_schedule(step: int, max_steps: int, start_value: float, end_value: float) -> float:
     """Cosine from ``start_value`` at step 0 to ``end_value`` at step ``max_steps - 1`` (clamped after).
 
-    DINO's teacher momentum: cosine_schedule(step, total, 0.996, 1.0) (paper eq. 2, REFERENCE §4).
+    DINO's teacher momentum: cosine_schedule(step, total, 0.996, 1.0) (paper eq. 2, docs/reference.md §4).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")

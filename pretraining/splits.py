@@ -1,4 +1,4 @@
-"""Which towns and weathers pre-training may see (REFERENCE §1).
+"""Which towns and weathers pre-training may see (docs/reference.md §1).
 
 The paper's claim is generalisation to *new* towns and weathers, so no frame of a test town (Town02, Town05,
 Town04's test routes) or a test weather may reach a pre-training pool. The pool checks every frame it

@@ -1,4 +1,4 @@
-"""DINO projection head h (REFERENCE §4): MLP (GELU, no BN) -> L2 normalise -> weight-normalised K-way layer."""
+"""DINO projection head h (docs/reference.md §4): MLP (GELU; BatchNorm optional) -> L2 normalise -> weight-normalised K-way layer."""
 
 from __future__ import annotations
 
@@ -33,11 +33,15 @@ class DINOHead(nn.Module):
         hidden_dim: MLP width (2048). bottleneck_dim: size before the last layer (256).
         n_layers: MLP layers including the bottleneck projection (3).
         norm_last_layer: freeze the last layer's norm at 1.
+        use_bn: BatchNorm after each hidden layer (DINO's ``use_bn_in_head``; off by default there). With a
+            ResNet on a small pool it keeps the embeddings of a batch apart while the backbone is still near
+            its random init, where without it every image picks the same few prototypes
+            (pretraining/README.md, "DINO on CPU").
     """
 
     def __init__(
         self, *, in_dim: int, out_dim: int = 65536, hidden_dim: int = 2048, bottleneck_dim: int = 256,
-        n_layers: int = 3, norm_last_layer: bool = True,
+        n_layers: int = 3, norm_last_layer: bool = True, use_bn: bool = False,
     ) -> None:
         super().__init__()
         if n_layers < 1:
@@ -47,6 +51,8 @@ class DINOHead(nn.Module):
         for i in range(n_layers):
             layers.append(nn.Linear(dims[i], dims[i + 1]))
             if i < n_layers - 1:
+                if use_bn:
+                    layers.append(nn.BatchNorm1d(dims[i + 1]))
                 layers.append(nn.GELU())
         self.mlp = nn.Sequential(*layers)
         for m in self.mlp:

@@ -1,4 +1,4 @@
-"""DINO loss (paper §3.1 eqs. 1, 3-5; REFERENCE §4).
+"""DINO loss (paper §3.1 eqs. 1, 3-5; docs/reference.md §4).
 
     P_s(x') = softmax(g_s(x') / tau_s)                          eq. (1)
     P_t(x)  = softmax((g_t(x) - c) / tau_t)                     teacher, centred and sharpened

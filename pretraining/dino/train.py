@@ -1,4 +1,4 @@
-"""DINO self-distillation of a ResNet backbone on pooled driving frames (paper §3.1; REFERENCE §4).
+"""DINO self-distillation of a ResNet backbone on pooled driving frames (paper §3.1; docs/reference.md §4).
 
 student g_s = head(backbone), teacher g_t = same architecture, an EMA of the student (eq. 2), no gradient.
 Loss: pretraining/dino/loss.py (eq. 5). Monitor: weighted k-NN accuracy of the teacher backbone on held-out
@@ -54,7 +54,9 @@ class DINOConfig:
     hidden_dim: int = _opt(1024, "head MLP width (DINO 2048)")
     bottleneck_dim: int = _opt(256, "head bottleneck before the weight-normalised last layer (DINO 256)")
     norm_last_layer: bool = _opt(True, "freeze the last layer's weight norm at 1 (DINO default; more stable)")
-    global_size: int = _opt(96, "global crop size [px] (DINO 224; the agent sees small images on CPU, REFERENCE §6)")
+    use_bn_in_head: bool = _opt(False, "BatchNorm in the head's MLP (DINO's use_bn_in_head). On a small pool with a "
+                                       "ResNet it keeps DINO from settling on a few prototypes early")
+    global_size: int = _opt(96, "global crop size [px] (DINO 224; the agent sees small images on CPU, docs/reference.md §6)")
     local_size: int = _opt(48, "local crop size [px] (DINO 96)")
     n_local_crops: int = _opt(4, "number of local crops (DINO 8); 0 trains on the 2 global views only")
     global_scale: tuple[float, float] = _opt((0.4, 1.0), "global crop area range; ResNet-50 recipe (0.14, 1)")
@@ -103,19 +105,20 @@ PRESETS: dict[str, dict[str, Any]] = {
                 arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=72, local_size=32,
                 n_local_crops=2, epochs=1, batch_size=16, lr=2e-3, warmup_epochs=0.2, freeze_last_layer_epochs=0.25,
                 momentum_teacher=0.996, eval_size=72, knn_every_steps=60, ckpt_every_steps=20),
-    "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, batch 32, AdamW 1e-3, teacher EMA 0.99, 6 epochs: "
+    "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, BN head, batch 32, AdamW 3e-4, teacher EMA 0.99, 6 epochs: "
                       "the CPU recipe that learns (pretraining/README.md, 'DINO on CPU'); ~2 h on one core for a "
                       "16000-frame pool",
                  arch="resnet18", out_dim=1024, hidden_dim=1024, bottleneck_dim=128, global_size=64, local_size=32,
                  n_local_crops=4, global_scale=(0.25, 1.0), local_scale=(0.05, 0.25), epochs=6, batch_size=32,
-                 lr=8e-3, min_lr=1e-5, warmup_epochs=0.5, freeze_last_layer_epochs=0.5, momentum_teacher=0.99,
+                 use_bn_in_head=True, lr=2.4e-3, min_lr=1e-6, warmup_epochs=0.5, freeze_last_layer_epochs=0.5,
+                 momentum_teacher=0.99,
                  teacher_temp=0.04, warmup_teacher_temp=0.04, eval_size=72, knn_every_epochs=1, knn_every_steps=300,
                  knn_max_frames=2000,
                  ckpt_every_steps=50),
     "long": dict(_doc="resnet18, 96/48 px, 4 local crops, K 4096, 30 epochs: hours on 2 CPU cores (not measured)",
                  arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=96, local_size=48,
                  n_local_crops=4, epochs=30, batch_size=32),
-    "paper": dict(_doc="DINO's ResNet-50 recipe (REFERENCE §4): 224/96 px, 8 local crops, K 65536, SGD 0.03; needs GPUs",
+    "paper": dict(_doc="DINO's ResNet-50 recipe (docs/reference.md §4): 224/96 px, 8 local crops, K 65536, SGD 0.03; needs GPUs",
                   arch="resnet50", out_dim=65536, hidden_dim=2048, bottleneck_dim=256, global_size=224, local_size=96,
                   n_local_crops=8, global_scale=(0.14, 1.0), local_scale=(0.05, 0.14), epochs=100, batch_size=256,
                   optimizer="sgd", lr=0.03, weight_decay=1e-4, warmup_epochs=10, eval_size=224, num_workers=8),
@@ -205,7 +208,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
 
     backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
     head = DINOHead(in_dim=backbone.out_dim, out_dim=cfg.out_dim, hidden_dim=cfg.hidden_dim,
-                    bottleneck_dim=cfg.bottleneck_dim, norm_last_layer=cfg.norm_last_layer)
+                    bottleneck_dim=cfg.bottleneck_dim, norm_last_layer=cfg.norm_last_layer, use_bn=cfg.use_bn_in_head)
     student = DINOModel(backbone=backbone, head=head).to(device)
     teacher = copy.deepcopy(student)
     teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA

@@ -1,4 +1,4 @@
-"""Visual place recognition pre-training (VPRPre; REFERENCE §5): GeM, triplet loss, mining, Recall@K, trainer."""
+"""Visual place recognition pre-training (VPRPre; docs/reference.md §5): GeM, triplet loss, mining, Recall@K, trainer."""
 
 from pretraining.vpr.gem import GeM
 from pretraining.vpr.loss import TripletMarginLoss

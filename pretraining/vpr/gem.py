@@ -1,4 +1,4 @@
-"""Generalised-mean pooling (Radenović et al.; VPRPre/SegVPR use it with p = 3, REFERENCE §5).
+"""Generalised-mean pooling (Radenović et al.; VPRPre/SegVPR use it with p = 3, docs/reference.md §5).
 
     GeM(X)_c = ( 1/|X_c| * sum_{x in X_c} max(x, eps)^p )^(1/p)
 

@@ -1,4 +1,4 @@
-"""Triplet margin loss for place recognition (REFERENCE §5).
+"""Triplet margin loss for place recognition (docs/reference.md §5).
 
     L = mean_j max(0, ||q - p|| - ||q - n_j|| + m)
 

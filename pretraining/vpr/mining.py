@@ -1,4 +1,4 @@
-"""Positives, negatives and hard-negative mining from poses (REFERENCE §5; NetVLAD's weak supervision).
+"""Positives, negatives and hard-negative mining from poses (docs/reference.md §5; NetVLAD's weak supervision).
 
 A positive is the same place seen on a *different drive*: same town, within ``radius_m`` and a similar
 heading (a camera facing the other way sees another place). A negative is far away (> ``radius_m``, 25 m

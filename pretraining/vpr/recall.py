@@ -1,4 +1,4 @@
-"""Recall@K for place recognition (REFERENCE §5): the share of queries with a true positive among the K
+"""Recall@K for place recognition (docs/reference.md §5): the share of queries with a true positive among the K
 database frames nearest in descriptor space. Queries without any true positive in the database are left out,
 as in the standard VPR benchmarks."""
 

@@ -1,4 +1,4 @@
-"""Visual place recognition pre-training of a ResNet backbone on pooled frames (VPRPre; REFERENCE §5).
+"""Visual place recognition pre-training of a ResNet backbone on pooled frames (VPRPre; docs/reference.md §5).
 
 descriptor = L2-normalise(GeM(backbone layer4 map)); triplet margin loss with the nearest positive from
 another drive and the hardest negatives (pretraining/vpr/mining.py). Sampling: the anchors are the training
@@ -12,7 +12,7 @@ drives (the database, i.e. the map), positives within ``eval_radius_m``. Output 
     checkpoint.pth   training state incl. the epoch's mined triplets (resume: rerun the same command)
     log.csv loss.png recall.png
     encoder.pth      the backbone, agents.encoders checkpoint format, method "vpr" (the agent pools it by
-                     global average, as VPRPre, REFERENCE §5)
+                     global average, as VPRPre, docs/reference.md §5)
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                       "to its plateau on a 16000-frame pool (pretraining/README.md)", arch="resnet18", image_size=72,
                  n_negatives=5, bank_size=1000, queries_per_epoch=256, epochs=30, batch_size=8, lr=3e-4,
                  recall_every_epochs=3),
-    "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (REFERENCE §5); size/epochs our choice; GPU",
+    "paper": dict(_doc="resnet50 + GeM p=3, margin sqrt(0.1), positives 3 m (docs/reference.md §5); size/epochs our choice; GPU",
                   arch="resnet50", init="imagenet", image_size=224, n_negatives=10, bank_size=1000,
                   queries_per_epoch=5000, epochs=20, batch_size=16, lr=1e-5, num_workers=8),
 }
@@ -132,7 +132,7 @@ def anchor_positives(pool: ImagePool, indices: np.ndarray, *, cfg: VPRConfig, ch
     """{pool index: pool indices of its positives} for the ``indices`` frames that have at least one.
 
     Positives are frames of *another drive* among ``indices`` within ``pos_radius_m`` and ``pos_max_yaw_deg``
-    (REFERENCE §5). Only these frames can anchor a triplet, so an epoch's queries are drawn from them rather
+    (docs/reference.md §5). Only these frames can anchor a triplet, so an epoch's queries are drawn from them rather
     than from a random bank that may hold few same-place pairs. Computed once per run, in query chunks so a
     large pool never builds the full N x N mask.
     """
