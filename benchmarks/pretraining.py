@@ -1,6 +1,6 @@
-"""Pre-training benchmarks: DINO vs supervised training throughput, and a table of finished runs.
+"""Pre-training benchmarks: DINO, VPR and supervised training throughput, and a table of finished runs.
 
-    python -m benchmarks.pretraining throughput [--presets smoke cpu] [--steps 8]
+    python -m benchmarks.pretraining throughput [--presets lite] [--steps 8]
         -> benchmarks/results/pretraining_throughput.{json,md}
     python -m benchmarks.pretraining runs RUN_DIR [RUN_DIR ...] [--docs]
         -> benchmarks/results/pretraining_runs.{json,csv,md}; with --docs also docs/pretraining_*.png
@@ -36,20 +36,24 @@ def throughput(presets: list[str], *, steps: int, warmup: int) -> Path:
         p = PRESETS[name]
         r = measure_throughput(arch=p["arch"], image_size=p["global_size"], local_size=p["local_size"],
                                batch_size=p["batch_size"], n_local_crops=p["n_local_crops"], out_dim=p["out_dim"],
-                               hidden_dim=p["hidden_dim"], bottleneck_dim=p["bottleneck_dim"], steps=steps,
-                               warmup=warmup, device="auto")
+                               hidden_dim=p["hidden_dim"], bottleneck_dim=p["bottleneck_dim"],
+                               use_bn_in_head=p.get("use_bn_in_head", False), steps=steps, warmup=warmup, device="auto")
         rows.append({"preset": name, "torch_threads": torch.get_num_threads(), **r})
         print(rows[-1], flush=True)
-    md = ["DINO training step vs a supervised step of the same backbone at the global crop size, "
+    md = ["Training steps of the three methods on the same backbone at the DINO preset's global crop size, "
           f"medians of {steps} interleaved steps after {warmup} warm-up steps each; model compute only "
-          "(no data loading or augmentation).", "",
+          "(no data loading or augmentation). DINO: 2 global + the local views per image, teacher and EMA; "
+          "VPR: a tuple of query, positive and 5 negatives per query (batch 8 queries, its presets' size); "
+          "supervised: one view per image.", "",
           "| preset | arch | global/local px | local crops | batch | K | device | DINO img/s | DINO views/s | "
-          "supervised img/s | DINO / supervised |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "supervised img/s | DINO / supervised | VPR queries/s | VPR img/s | VPR img/s / supervised |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['preset']} | {r['arch']} | {r['image_size']}/{r['local_size']} | {r['n_local_crops']} | "
                   f"{r['batch_size']} | {r['out_dim']} | {r['device']} ({r['torch_threads']} thread) | "
                   f"{r['dino_images_per_s']:.1f} | {r['dino_views_per_s']:.1f} | {r['supervised_images_per_s']:.1f} | "
-                  f"{r['dino_vs_supervised']:.2f} |")
+                  f"{r['dino_vs_supervised']:.2f} | {r['vpr_queries_per_s']:.1f} | {r['vpr_images_per_s']:.1f} | "
+                  f"{r['vpr_images_per_s'] / r['supervised_images_per_s']:.2f} |")
     return write_results("pretraining_throughput", {"rows": rows}, "\n".join(md), rows=rows)
 
 
@@ -219,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("throughput", help="DINO vs supervised images/s of the same backbone, one run")
-    t.add_argument("--presets", nargs="+", default=["smoke", "cpu"], help="DINO presets whose sizes to time")
+    t.add_argument("--presets", nargs="+", default=["lite"], help="DINO presets whose sizes to time")
     t.add_argument("--steps", type=int, default=8, help="timed steps of each (medians)")
     t.add_argument("--warmup", type=int, default=2, help="untimed steps of each first")
     r = sub.add_parser("runs", help="table of finished pre-training runs (and --docs figures)")

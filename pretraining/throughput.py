@@ -1,8 +1,9 @@
-"""Training throughput of DINO next to plain supervised training of the same backbone, same resolution.
+"""Training throughput of DINO and VPR next to plain supervised training of the same backbone, same resolution.
 
-Model compute only (random tensors in place of decoded, augmented frames), so the figure isolates what
-DINO's extra views and teacher cost: a DINO image is 2 global views through teacher and student plus
-``n_local_crops`` local views through the student, one backward and an EMA update.
+Model compute only (random tensors in place of decoded, augmented frames), so the figure isolates what each
+method's step costs: a DINO image is 2 global views through teacher and student plus ``n_local_crops`` local
+views through the student, one backward and an EMA update; a VPR query is a triplet tuple of 2 + n_negatives
+images (query, positive, negatives) through backbone and GeM, one backward; a supervised image is one view.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from pretraining.dino.head import DINOHead
 from pretraining.dino.loss import DINOLoss
 from pretraining.dino.train import DINOModel
 from pretraining.supervised import Classifier
+from pretraining.vpr.loss import TripletMarginLoss
+from pretraining.vpr.train import VPRNet
 
 
 def _time_one(fn, *, device: torch.device) -> float:
@@ -48,7 +51,8 @@ def _time_interleaved(fns: dict, *, steps: int, warmup: int, device: torch.devic
 def measure_throughput(
     *, arch: str = "resnet18", image_size: int = 96, batch_size: int = 32, n_local_crops: int = 4,
     local_size: int | None = None, out_dim: int = 4096, hidden_dim: int = 1024, bottleneck_dim: int = 256,
-    n_classes: int = 16, steps: int = 3, warmup: int = 1, device: str = "auto", amp: bool = True, seed: int = 0,
+    n_classes: int = 16, use_bn_in_head: bool = False, vpr_batch_size: int = 8, n_negatives: int = 5,
+    steps: int = 3, warmup: int = 1, device: str = "auto", amp: bool = True, seed: int = 0,
 ) -> dict:
     """Images/s of a DINO training step and of a supervised step (source images per second), medians over
     ``steps`` interleaved steps after ``warmup`` steps of each.
@@ -66,7 +70,7 @@ def measure_throughput(
 
     backbone = make_encoder("random", arch, seed=seed)
     student = DINOModel(backbone=backbone, head=DINOHead(in_dim=backbone.out_dim, out_dim=out_dim, hidden_dim=hidden_dim,
-                                                          bottleneck_dim=bottleneck_dim)).to(dev)
+                                                          bottleneck_dim=bottleneck_dim, use_bn=use_bn_in_head)).to(dev)
     teacher = copy.deepcopy(student).requires_grad_(False)
     loss_fn = DINOLoss(out_dim=out_dim).to(dev)
     opt = torch.optim.AdamW(student.parameters(), lr=1e-4)
@@ -93,12 +97,28 @@ def measure_throughput(
         loss.backward()
         opt_c.step()
 
-    med = _time_interleaved({"dino": dino_step, "supervised": supervised_step}, steps=steps, warmup=warmup, device=dev)
-    t_dino, t_sup = med["dino"], med["supervised"]
+    vpr = VPRNet(backbone=make_encoder("random", arch, seed=seed)).to(dev)
+    opt_v = torch.optim.Adam(vpr.parameters(), lr=1e-4)
+    triplet = TripletMarginLoss()
+    tuples = torch.randn(vpr_batch_size * (2 + n_negatives), 3, image_size, image_size, generator=g).to(dev)
+
+    def vpr_step() -> None:
+        with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
+            d = vpr(tuples).float().view(vpr_batch_size, 2 + n_negatives, -1)
+            loss = triplet(query=d[:, 0], positive=d[:, 1], negatives=d[:, 2:])
+        opt_v.zero_grad(set_to_none=True)
+        loss.backward()
+        opt_v.step()
+
+    med = _time_interleaved({"dino": dino_step, "supervised": supervised_step, "vpr": vpr_step}, steps=steps,
+                            warmup=warmup, device=dev)
+    t_dino, t_sup, t_vpr = med["dino"], med["supervised"], med["vpr"]
     return {
         "arch": arch, "image_size": image_size, "local_size": local_size, "n_local_crops": n_local_crops,
         "batch_size": batch_size, "out_dim": out_dim, "device": str(dev), "steps": steps, "warmup": warmup,
         "dino_step_s_median": t_dino, "supervised_step_s_median": t_sup,
         "dino_images_per_s": batch_size / t_dino, "dino_views_per_s": batch_size * (2 + n_local_crops) / t_dino,
         "supervised_images_per_s": batch_size / t_sup, "dino_vs_supervised": t_sup / t_dino,
+        "vpr_batch_size": vpr_batch_size, "n_negatives": n_negatives, "vpr_step_s_median": t_vpr,
+        "vpr_queries_per_s": vpr_batch_size / t_vpr, "vpr_images_per_s": vpr_batch_size * (2 + n_negatives) / t_vpr,
     }
