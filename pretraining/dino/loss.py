@@ -20,12 +20,43 @@ optimisation from step 1. ``"zeros"`` is DINO's choice.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
+
+
+CENTERINGS = ("ema", "sinkhorn")
+
+
+@torch.no_grad()
+def sinkhorn_knopp(logits: torch.Tensor, *, temp: float, iters: int = 3) -> torch.Tensor:
+    """Teacher targets by Sinkhorn-Knopp (SwAV; DINOv2's teacher centering): exp(logits / temp) rescaled, row
+    and column in turn, until every prototype carries an equal share of the batch and every image sums to 1.
+    (B, K) logits -> (B, K) targets, rows summing to 1. Computed in log space (exp(logit / 0.04) overflows and
+    underflows); the prototype sums run over every process of a distributed batch."""
+    log_q = logits.float().T / temp  # (K, B)
+    k, b_local = log_q.shape
+    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    b = b_local * world
+    for _ in range(iters):
+        log_q -= _logsumexp_over_batch(log_q, world) + math.log(k)  # each prototype: 1/K of the mass
+        log_q -= torch.logsumexp(log_q, dim=0, keepdim=True) + math.log(b)  # each image: 1/B of the mass
+    return (log_q + math.log(b)).exp().T
+
+
+def _logsumexp_over_batch(log_q: torch.Tensor, world: int) -> torch.Tensor:
+    """log sum_b exp(log_q[:, b]) over the images of every process: (K, 1)."""
+    if world == 1:
+        return torch.logsumexp(log_q, dim=1, keepdim=True)
+    m = log_q.max(dim=1, keepdim=True).values
+    dist.all_reduce(m, op=dist.ReduceOp.MAX)
+    total = (log_q - m).exp().sum(dim=1, keepdim=True)
+    dist.all_reduce(total)
+    return total.log() + m
 
 
 class DINOLoss(nn.Module):
@@ -36,6 +67,9 @@ class DINOLoss(nn.Module):
         student_temp: tau_s (0.1).
         center_momentum: EMA momentum of the centre (0.9).
         center_init: "zeros" (DINO) or "first_batch" (c starts at the first teacher batch's mean; module doc).
+        centering: "ema" (DINO: subtract the centre c, then softmax at tau_t) or "sinkhorn" (DINOv2: the
+            targets of the batch's global views by Sinkhorn-Knopp at tau_t, equal mass per prototype, so no
+            prototype can take the whole batch; c is still tracked for the monitors).
     After each call ``last_teacher_entropy`` holds h(P_t) of that call's targets (nats, log K if uniform):
     the loss is h(P_t) + KL(P_t || P_s), and DINO's paper (§5.3, Fig. 7) tells collapse apart by the two terms
     (uniform: h -> log K; one prototype: h -> 0; the KL goes to 0 in both). ``last_mean_entropy`` holds
@@ -44,10 +78,13 @@ class DINOLoss(nn.Module):
     """
 
     def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9,
-                 center_init: str = "zeros") -> None:
+                 center_init: str = "zeros", centering: str = "ema", sinkhorn_iters: int = 3) -> None:
         super().__init__()
         if center_init not in ("zeros", "first_batch"):
             raise ValueError(f"center_init={center_init!r} is not valid; choose one of ['zeros', 'first_batch']")
+        if centering not in CENTERINGS:
+            raise ValueError(f"centering={centering!r} is not valid; choose one of {list(CENTERINGS)}")
+        self.centering, self.sinkhorn_iters = centering, sinkhorn_iters
         self.student_temp = student_temp
         self.center_momentum = center_momentum
         self.center_init = center_init
@@ -70,7 +107,12 @@ class DINOLoss(nn.Module):
         if not bool(self.center_initialized):
             self.center.copy_(self._batch_mean(torch.cat([t.detach().float() for t in teacher_output])))
             self.center_initialized.fill_(True)
-        teacher_probs = [F.softmax((t.float() - self.center) / teacher_temp, dim=-1).detach() for t in teacher_output]
+        if self.centering == "sinkhorn":
+            n = len(teacher_output)
+            teacher_probs = list(sinkhorn_knopp(torch.cat([t.detach().float() for t in teacher_output]),
+                                                temp=teacher_temp, iters=self.sinkhorn_iters).chunk(n))
+        else:
+            teacher_probs = [F.softmax((t.float() - self.center) / teacher_temp, dim=-1).detach() for t in teacher_output]
         student_logp = [F.log_softmax(s.float() / self.student_temp, dim=-1) for s in student_output]
         total, n_pairs = 0.0, 0
         for it, p_t in enumerate(teacher_probs):

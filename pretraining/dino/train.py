@@ -75,6 +75,8 @@ class DINOConfig:
     warmup_teacher_temp: float = _opt(0.04, "tau_t at step 0 (DINO warms 0.04 -> 0.07 on long runs)")
     warmup_teacher_temp_epochs: float = _opt(0.0, "teacher temperature warm-up length [epochs]")
     center_momentum: float = _opt(0.9, "momentum of the teacher-output centre (centering against collapse)")
+    centering: str = _opt("ema", "'ema' (DINO: subtract an EMA centre) or 'sinkhorn' (DINOv2: Sinkhorn-Knopp targets, "
+                                 "equal mass per prototype in each batch; robust against few-prototype collapse)")
     center_init: str = _opt("first_batch", "centre at step 0: 'first_batch' (mean of the first teacher batch) or "
                                            "'zeros' (DINO). With zeros the logged loss of a short run rises for ~20 "
                                            "steps while the centre catches up (pretraining/dino/loss.py)")
@@ -213,7 +215,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
     teacher = copy.deepcopy(student)
     teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA
     loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum,
-                        center_init=cfg.center_init).to(device)
+                        center_init=cfg.center_init, centering=cfg.centering).to(device)
     groups = _param_groups(student)
     if cfg.optimizer == "adamw":
         optimizer = torch.optim.AdamW(groups, lr=0.0, weight_decay=cfg.weight_decay)

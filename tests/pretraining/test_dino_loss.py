@@ -101,3 +101,25 @@ def test_teacher_entropy_plus_kl_is_the_loss(rng):
             if iv != it:
                 kl += (p_t * (p_t.log() - torch.log_softmax(s[iv] / 0.1, dim=-1))).sum(-1).mean() / 4
     assert loss.item() == pytest.approx(loss_fn.last_teacher_entropy + kl.item(), rel=1e-5)
+
+
+def test_sinkhorn_targets_give_every_prototype_an_equal_share_even_when_one_logit_dominates():
+    from pretraining.dino.loss import sinkhorn_knopp
+
+    logits = torch.randn(64, 32, generator=torch.Generator().manual_seed(0))
+    logits[:, 0] += 5.0  # a teacher whose every image prefers prototype 0 (the collapse EMA centring must undo)
+    q = sinkhorn_knopp(logits, temp=0.04, iters=10)
+    assert torch.allclose(q.sum(dim=1), torch.ones(64), atol=1e-5)  # one distribution per image
+    share = q.sum(dim=0) / 64
+    assert float(share[0]) < 1.5 / 32  # the preferred prototype gets about its 1/K share, not the batch
+    assert float(share.max()) < 3.0 / 32  # at tau_t 0.04, 10 iterations equalise to within a few times 1/K
+    assert int(q.argmax(dim=1).unique().numel()) > 16  # the images spread over the prototypes
+
+
+def test_sinkhorn_centering_in_the_loss_is_finite_and_names_bad_choices():
+    loss = DINOLoss(out_dim=16, centering="sinkhorn")
+    views = [torch.randn(8, 16) for _ in range(3)]
+    value = loss(student_output=views, teacher_output=views[:2], teacher_temp=0.04)
+    assert torch.isfinite(value) and 0.0 < loss.last_teacher_entropy < math.log(16)
+    with pytest.raises(ValueError, match="ema.*sinkhorn"):
+        DINOLoss(out_dim=16, centering="mean")
