@@ -44,7 +44,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Protocol, Seque
 import numpy as np
 import torch
 
-from agents.cilrs.data import (FrameDataset, FrameRecord, clean_partial, list_shards, mark_round_complete,
+from agents.cilrs.conditions import TrainConditionsGuard, check_training_conditions, check_training_shards
+from agents.cilrs.data import (FrameDataset, FrameRecord, FrameSubset, clean_partial, list_shards, mark_round_complete,
                                read_shard_meta, round_dir, round_summary, shard_dir, write_shard)
 from agents.cilrs.model import CILRS, OBS_KEYS as AGENT_OBS_KEYS, CILRSConfig, load_cilrs, resize_frames
 from agents.cilrs.train import AGENT_NAME, TrainOptions, train_cilrs
@@ -205,12 +206,23 @@ class DaggerTrainer:
     options: collection; expert: see module docstring; beta_schedule: round -> P(expert drives a step);
     env_fn: () -> env (default: LeaderboardLite-v0, train split); routes: route ids to draw from (default:
     every train route); log: where progress lines go.
+    demos: a data folder whose complete round_00 is this run's round 0 instead of collecting one (the study
+    shares one set of demonstrations between methods: a controlled comparison). frame_cap: at most this many
+    of a round r >= 1's kept frames enter training, a subsample drawn from default_rng([seed, r]) (Roach adds
+    about 20 % of the initial data per round); dagger_log.csv records frames_kept and frames_used.
+    check_conditions: refuse test routes/towns/weathers (agents/cilrs/conditions.py) at construction, at every
+    collection reset and before fitting.
     """
 
     def __init__(self, *, out_dir: str | os.PathLike, model_config: CILRSConfig, train_options: TrainOptions,
                  options: DaggerOptions, expert: Expert, beta_schedule: Callable[[int], float] = ConstantBeta(0.0),
                  env_fn: Optional[Callable[[], Any]] = None, routes: Optional[Sequence[str]] = None,
-                 log: Callable[[str], None] = print):
+                 demos: Optional[str | os.PathLike] = None, frame_cap: Optional[int] = None,
+                 check_conditions: bool = False, log: Callable[[str], None] = print):
+        if frame_cap is not None and frame_cap < 1:
+            raise ValueError(f"frame_cap must be >= 1 (or None: no cap), got {frame_cap}")
+        self.demos = Path(demos) if demos is not None else None
+        self.frame_cap = frame_cap
         self.out = Path(out_dir)
         self.model_config, self.train_options, self.options = model_config, train_options, options
         self.expert, self.beta_schedule, self.log = expert, beta_schedule, log
@@ -221,6 +233,9 @@ class DaggerTrainer:
 
             routes = carlalite_env.list_routes("train")
         self.routes = list(routes)
+        self.check_conditions = check_conditions
+        if check_conditions:  # agents/cilrs/conditions.py: refuse test towns/routes/weathers before driving
+            check_training_conditions(stage="DAgger collection", routes=self.routes)
         self._env = None
         self.data_dir = self.out / "data"
 
@@ -232,6 +247,8 @@ class DaggerTrainer:
     def env(self):
         if self._env is None:
             self._env = self.env_fn()
+            if self.check_conditions:
+                self._env = TrainConditionsGuard(self._env, stage="DAgger collection")
         return self._env
 
     # ---------------------------------------------------------------------------------------------- run
@@ -248,33 +265,68 @@ class DaggerTrainer:
                 self._env = None
         return paths
 
+    def round_data_dir(self, r: int) -> Path:
+        """The data folder holding round r (round 0 of shared demonstrations lives in ``demos``)."""
+        return self.demos if (r == 0 and self.demos is not None) else self.data_dir
+
+    def round_shards(self, r: int) -> List[Path]:
+        return list_shards(round_dir(self.round_data_dir(r), r))
+
+    def training_selection(self, r: int) -> Tuple[List[Path], np.ndarray, List[int]]:
+        """Shards of rounds 0..r, the frame indices (into FrameDataset(shards)) that train agent_r, and the
+        frames used per round (all of round 0; at most ``frame_cap`` of each later round)."""
+        shards, index, used, offset = [], [], [], 0
+        for k in range(r + 1):
+            ks = self.round_shards(k)
+            n = sum(int(read_shard_meta(s)["frames"]) for s in ks)
+            take = np.arange(n)
+            if k > 0 and self.frame_cap is not None and n > self.frame_cap:
+                take = np.sort(np.random.default_rng([self.options.seed, k]).choice(n, self.frame_cap, replace=False))
+            shards += ks
+            index.append(offset + take)
+            used.append(len(take))
+            offset += n
+        return shards, np.concatenate(index).astype(np.int64), used
+
+    def train_round(self, r: int, *, shards: List[Path], index: np.ndarray, agent_file: Path,
+                    meta: Dict[str, Any]) -> List[Dict[str, float]]:
+        """Fit agent_r on the selected frames (a subclass may fit otherwise: agents/cilrs/frozen.py)."""
+        if self.check_conditions:
+            check_training_shards(shards, stage="fit")
+        dataset = FrameSubset(FrameDataset(shards), index)
+        if self.options.retrain == "finetune" and r > 0:
+            model = load_cilrs(self.agent_path(r - 1))
+        else:
+            model = CILRS(self.model_config)
+        return train_cilrs(model=model, dataset=dataset, options=self.train_options, out_dir=agent_file.parent,
+                           log=self.log, keep_state=False, meta=meta)
+
     def run_round(self, r: int) -> Path:
         agent_file = self.agent_path(r)
-        summary = round_summary(self.data_dir, r)
+        summary = round_summary(self.round_data_dir(r), r)
         if agent_file.is_file() and summary is not None:
             self.log(f"round {r}: done already ({summary['frames_kept']} frames kept) -> {agent_file}")
             return agent_file
         beta = 1.0 if r == 0 else float(self.beta_schedule(r))
         t0 = time.time()
         if summary is None:
+            if r == 0 and self.demos is not None:
+                raise FileNotFoundError(f"the shared demonstrations {round_dir(self.demos, 0)} are not complete "
+                                        f"(no {round_dir(self.demos, 0) / 'COMPLETE.json'}); collect them first")
             summary = self.collect_round(r, beta=beta)
         collect_s = time.time() - t0
         t1 = time.time()
-        dataset = FrameDataset.from_rounds(self.data_dir, range(r + 1))
-        self.log(f"round {r}: training on {len(dataset)} frames (rounds 0..{r})")
+        shards, index, used = self.training_selection(r)
+        self.log(f"round {r}: training on {len(index)} frames (rounds 0..{r}: {used})")
         torch.manual_seed(self.train_options.seed + 1000 * r)
-        if self.options.retrain == "finetune" and r > 0:
-            model = load_cilrs(self.agent_path(r - 1))
-        else:
-            model = CILRS(self.model_config)
-        history = train_cilrs(model=model, dataset=dataset, options=self.train_options,
-                              out_dir=agent_file.parent, log=self.log, keep_state=False,
-                              meta={"round": r, "frames": len(dataset), "expert": self.expert.name,
-                                    "collection": summary})
+        history = self.train_round(r, shards=shards, index=index, agent_file=agent_file,
+                                   meta={"round": r, "frames": len(index), "frames_per_round": used,
+                                         "expert": self.expert.name, "collection": summary})
         last = history[-1]
         self._append_log({"round": r, "beta": beta, "episodes": summary["episodes"],
                           "visited_steps": summary["visited_steps"], "frames_kept": summary["frames_kept"],
-                          "expert_steps": summary["expert_steps"], "train_frames": len(dataset),
+                          "frames_used": used[-1],
+                          "expert_steps": summary["expert_steps"], "train_frames": len(index),
                           "loss": round(last["loss"], 5), "action_l1": round(last["action_l1"], 5),
                           "speed_l1": round(last["speed_l1"], 5), "collect_s": round(collect_s, 1),
                           "train_s": round(time.time() - t1, 1)})
@@ -326,7 +378,7 @@ class DaggerTrainer:
         obs, info = env.reset(seed=reset_seed, options={"route": route})
         distill = getattr(self.expert, "distill_targets", None)
         frames: List[Dict[str, Any]] = []
-        steps = expert_steps = 0
+        steps = expert_steps = noisy_steps = 0
         t0 = time.perf_counter()
         term = trunc = False
         while steps < max_steps:
@@ -349,6 +401,7 @@ class DaggerTrainer:
                     frame.update(distill(obs))
                 frames.append(frame)
             obs, _, term, trunc, info = env.step(drive)
+            noisy_steps += int(bool(info.get("recovery_noise", False)))  # agents/cilrs/recovery.py perturbed it
             steps += 1
             if term or trunc:
                 break
@@ -356,7 +409,7 @@ class DaggerTrainer:
         record = FrameRecord.from_frames(frames, camera_shape)
         m = info.get("metrics", {})
         meta = {"round": r, "episode": ep, "route": route, "weather": info.get("weather"), "reset_seed": reset_seed,
-                "visited_steps": steps, "expert_steps": expert_steps, "beta": beta,
+                "visited_steps": steps, "expert_steps": expert_steps, "noisy_steps": noisy_steps, "beta": beta,
                 "termination": info.get("termination") if (term or trunc) else "step_budget",
                 "route_completion": float(m.get("route_completion", float("nan"))),
                 "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9)}

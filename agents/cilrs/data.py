@@ -229,3 +229,22 @@ class FrameDataset(Dataset):
     def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
         s, r = self.shard_of[i], self.row_of[i]
         return {k: torch.as_tensor(np.array(self.arrays[s][k][r])) for k in self.keys}  # a copy: memmaps are read-only
+
+
+class FrameSubset:
+    """Some frames of a dataset (``index`` into it, in that order): what a capped DAgger round trains on.
+    Serves ``gather``/``__len__`` as FrameDataset, so ``train_cilrs`` takes it as it is."""
+
+    def __init__(self, base, index: Sequence[int]):
+        self.base = base
+        self.index = np.asarray(index, dtype=np.int64)
+        if len(self.index) and (self.index.min() < 0 or self.index.max() >= len(base)):
+            raise IndexError(f"subset indices must lie in 0..{len(base) - 1}")
+        self.keys = getattr(base, "keys", None)
+        self.camera_shape = getattr(base, "camera_shape", None)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def gather(self, idx: Sequence[int]) -> Dict[str, np.ndarray]:
+        return self.base.gather(self.index[np.asarray(idx, dtype=np.int64)])

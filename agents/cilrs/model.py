@@ -164,12 +164,20 @@ class CILRS(nn.Module):
         Returns {"action": (B, 2) the command's branch (unclipped), "branches": (B, 6, 2) all of them,
         "speed": (B,) predicted speed / speed_scale}.
         """
+        return self.head(self.encode(camera), speed, command)
+
+    def encode(self, camera: torch.Tensor) -> torch.Tensor:
+        """f_E(X): camera uint8 (B, H, W, 3) -> features (B, out_dim). With ``freeze="all"`` (eval-mode BN, no
+        gradient) this is a fixed function of the frame, so it can be computed once and cached
+        (agents/cilrs/frozen.py)."""
+        return self.encoder(self.normalize(resize_frames(camera, self.config.image_size)))
+
+    def head(self, feat: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Everything after f_E (f_M, f_J, the branches, the speed head) on features (B, out_dim); as ``forward``."""
         cfg = self.config
         command = command.long().reshape(-1)
         if command.numel() and (int(command.min()) < 0 or int(command.max()) >= cfg.n_commands):
             raise ValueError(f"command must lie in 0..{cfg.n_commands - 1}, got {command.tolist()}")
-        x = self.normalize(resize_frames(camera, cfg.image_size))
-        feat = self.encoder(x)
         one_hot = F.one_hot(command, cfg.n_commands).to(feat.dtype)  # c_i of eq. 4
         u = torch.cat([speed.reshape(-1, 1).to(feat.dtype) / cfg.speed_scale, one_hot], dim=1)
         j = self.join(torch.cat([feat, self.measurements(u)], dim=1))

@@ -53,10 +53,16 @@ class TrainOptions:
     weight_decay: float = 0.0  # Adam's L2 penalty (the paper names none)
     grad_clip: Optional[float] = None  # max gradient norm (None: no clipping, as the paper)
     seed: int = 0  # minibatch order of epoch e is drawn from default_rng([seed, e])
+    device: str = "cpu"  # cpu | cuda: where the model trains (the saved agent is on the CPU either way)
+    amp: bool = False  # CUDA mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16)
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError("epochs >= 1, batch_size >= 1 and lr > 0 are required")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if self.amp and self.device != "cuda":
+            raise ValueError("amp=True needs device='cuda' (CPU training stays in float32)")
 
 
 def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
@@ -73,9 +79,14 @@ def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_s
 
 
 def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float) -> Dict[str, torch.Tensor]:
+    """The loss of one batch of frames (``camera``) or of cached f_E features (``feature``: a frozen encoder)."""
     device = next(model.parameters()).device
     speed = torch.as_tensor(batch["speed"], device=device).float()
-    out = model(torch.as_tensor(batch["camera"], device=device), speed, torch.as_tensor(batch["command"], device=device))
+    command = torch.as_tensor(batch["command"], device=device)
+    if "feature" in batch:
+        out = model.head(torch.as_tensor(batch["feature"], device=device).float(), speed, command)
+    else:
+        out = model(torch.as_tensor(batch["camera"], device=device), speed, command)
     return cilrs_loss(pred_action=out["action"], target_action=torch.as_tensor(batch["action"], device=device),
                       pred_speed=out["speed"], target_speed=speed / model.config.speed_scale, lambda_speed=lambda_speed)
 
@@ -94,6 +105,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
     out.mkdir(parents=True, exist_ok=True)
     if len(dataset) == 0:
         raise ValueError("no frames to train on (did the collection keep any?)")
+    model.to(options.device)
     opt = torch.optim.Adam(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     history: List[Dict[str, float]] = []
     state_path = out / STATE_NAME
@@ -101,7 +113,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         state = torch.load(state_path, map_location="cpu", weights_only=True)
         if not (isinstance(state, dict) and state.get("format") == STATE_FORMAT):
             raise ValueError(f"{state_path} is not a CILRS training state ({STATE_FORMAT}); delete it to restart")
-        if json.loads(state["options"]) != asdict(options):
+        if {**asdict(TrainOptions()), **json.loads(state["options"])} != asdict(options):  # new fields: defaults
             raise ValueError(f"{state_path} was written with other options {state['options']}; "
                              f"delete {out} to retrain with {asdict(options)}")
         model.load_state_dict(state["model"])
@@ -121,7 +133,8 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         starts = range(0, n, options.batch_size)
         for start in _progress(starts, desc=f"epoch {epoch + 1}/{options.epochs}"):
             idx = perm[start:start + options.batch_size]
-            losses = batch_loss(model, dataset.gather(idx), options.lambda_speed)
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=options.amp):
+                losses = batch_loss(model, dataset.gather(idx), options.lambda_speed)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if options.grad_clip is not None:
@@ -138,7 +151,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         _write_log(out / LOG_NAME, history)
         log(f"  epoch {epoch + 1}/{options.epochs}: loss {row['loss']:.4f} (action L1 {row['action_l1']:.4f}, "
             f"speed L1 {row['speed_l1']:.4f}) lr {lr:.1e}, {n} frames, {row['seconds']:.1f} s")
-    model.eval()
+    model.eval().to("cpu")
     save_cilrs(model, out / AGENT_NAME, meta={**(meta or {}), "train_options": asdict(options),
                                              "final": history[-1] if history else None})
     if not keep_state:
