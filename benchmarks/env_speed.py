@@ -81,7 +81,7 @@ def reset_time(n=10):
         t0 = time.perf_counter()
         env.reset(seed=s)
         ts.append(1000 * (time.perf_counter() - t0))
-    from carlalite_env.world.town import Town, load_town
+    from carlalite_env.world.town import Town
     import json
     from importlib import resources
 

@@ -11,6 +11,9 @@ from .world.routes import COMMAND_NAMES, all_routes, routes_of_split
 from .world.town import TOWN_NAMES, load_town
 
 ENV_IDS = ("LeaderboardLite-v0",)
+__all__ = ["COMMAND_NAMES", "DEFAULT_CONFIG", "ENV_IDS", "MEASUREMENT_FIELDS", "OBS_KEYS", "SPLITS", "SPLIT_WEATHERS",
+           "TOWN_NAMES", "TRAFFIC", "WEATHERS", "all_routes", "list_routes", "list_towns", "list_weathers", "load_town",
+           "routes_of_split"]
 
 
 def list_routes(split: str = "train", town: str | None = None) -> list[str]:

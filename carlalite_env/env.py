@@ -18,12 +18,10 @@ from gymnasium import spaces
 
 from .config import MEASUREMENT_FIELDS, TRAFFIC, make_config
 from .reward import roach_reward
-from .sensors.weather import SPLIT_WEATHERS, WEATHERS
-from .world.geometry import DS
-from .world.lights import RED
+from .sensors.weather import SPLIT_WEATHERS
 from .world.routes import RANDOM_ROUTE, all_routes, build_route, random_route, routes_of_split
 from .world.town import load_town
-from .world.world import DT, EGO_LENGTH, EGO_WIDTH, MAX_STEER, World
+from .world.world import MAX_STEER, World
 
 SEVERE = {"collisions_vehicle", "collisions_pedestrian", "collisions_layout", "red_light"}
 N_BEV_CHANNELS = 15

@@ -10,7 +10,6 @@ import json
 import time
 
 import gymnasium as gym
-import numpy as np
 
 import carlalite_env
 from agents.autopilot import Autopilot

@@ -16,7 +16,7 @@ from ..metrics import (BLOCKED_S, BLOCKED_SPEED, ROUTE_DEVIATION_M, TIMEOUT_EXTR
                        LeaderboardStatistics)
 from .collision import box, ego_contacts, npc_junction_contacts, within
 from .geometry import wrap_angle
-from .lights import RED, YELLOW, TrafficLights
+from .lights import RED, TrafficLights
 from .routes import Route
 from .town import RASTER_RES, Town
 from .traffic import Traffic
@@ -116,7 +116,6 @@ class World:
     # ------------------------------------------------------------------- step
     def step(self, action: np.ndarray):
         """Advance the world by DT. action: (acc, steer) already validated and clipped to [-1, 1]."""
-        t = self.town
         acc, steer = float(action[0]), float(action[1])
         v = self.ego.speed
         a = ACC_THROTTLE * acc if acc >= 0 else ACC_BRAKE * acc

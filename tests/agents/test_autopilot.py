@@ -1,5 +1,4 @@
 """The autopilot completes every route of every split in empty traffic (RC 100), without infractions."""
-import numpy as np
 import pytest
 
 import carlalite_env

@@ -47,7 +47,7 @@ def test_walker_is_drawn_at_twice_its_size():
 
 
 def test_red_light_lights_the_light_channel_with_its_value():
-    import carlalite_env
+    import carlalite_env  # noqa: F401  (registers LeaderboardLite-v0)
 
     env = _bev_env("Town01-train-00")
     w = env.world

@@ -8,7 +8,6 @@ from carlalite_env.config import DEFAULT_CONFIG
 from carlalite_env.sensors.camera import CameraSensor
 from carlalite_env.world.routes import build_route, routes_of_split
 from carlalite_env.world.town import load_town
-from carlalite_env.world.traffic import VEHICLE_COLORS
 from carlalite_env.world.world import World
 
 CFG = DEFAULT_CONFIG["camera"]
