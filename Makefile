@@ -17,4 +17,5 @@ demo: $(STAMP)
 	SDL_VIDEODRIVER=offscreen $(VENV)/bin/python -m examples.drive_autopilot --route Town01-train-00 --traffic busy
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	SDL_VIDEODRIVER=offscreen $(VENV)/bin/python -m pytest -q

@@ -33,7 +33,6 @@ resumes at its first unfinished epoch; a round whose agent.pt exists is done.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import os
 import time
