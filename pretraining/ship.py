@@ -70,6 +70,20 @@ def ship(*, method: str, run: str | os.PathLike, card: dict[str, Any]) -> Path:
     return dst
 
 
+def probe_line(table: dict, name: str) -> str:
+    """A card's probe figures: the row ``name`` of a benchmarks.representation JSON, as its table prints them."""
+    rows = {r["encoder"]: r for r in table["rows"]}
+    if name not in rows:
+        raise ValueError(f"no row {name!r} in the representation table; rows: {sorted(rows)}")
+    r = rows[name]
+    parts = []
+    for dom in ("train", "test"):
+        probes = ", ".join(f"{k} {r[f'{k}_{dom}_mean']:.3f}" for k in ("light", "hazard", "junction"))
+        parts.append(f"{dom}: balanced acc {probes}; R^2 acc {r[f'acc_r2_{dom}_mean']:.3f}, steer "
+                     f"{r[f'steer_r2_{dom}_mean']:.3f}; R@1 {r[f'R@1_{dom}']:.3f}")
+    return "; ".join(parts) + f"; gate vs random: {r['gate']} ({table['command']})"
+
+
 def write_cards() -> Path:
     """README.md + cards.json of agents/encoder_weights/ from the shipped files' own meta."""
     cards = []
@@ -107,7 +121,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run", action="append", default=[],
                    help="METHOD=RUN_FOLDER, repeatable: the run whose encoder.pth becomes the shipped METHOD encoder")
     p.add_argument("--card", action="append", default=[],
-                   help="METHOD:KEY=TEXT, repeatable: a card line (what, data, steps, wall, probes, command)")
+                   help="METHOD:KEY=TEXT, repeatable: a card line (what, data, steps, wall, command)")
+    p.add_argument("--probes", default=None,
+                   help="benchmarks.representation JSON: each card's probe line from its row (named as the method)")
     a = p.parse_args(argv)
     cards: dict[str, dict[str, str]] = {}
     for item in a.card:
@@ -116,11 +132,15 @@ def main(argv: list[str] | None = None) -> None:
         if not (method and key and text):
             raise SystemExit(f"--card {item!r}: use METHOD:KEY=TEXT")
         cards.setdefault(method, {})[key] = text
+    table = json.loads(Path(a.probes).read_text()) if a.probes else None
     for item in a.run:
         method, _, run = item.partition("=")
         if not run:
             raise SystemExit(f"--run {item!r}: use METHOD=RUN_FOLDER")
-        print(ship(method=method, run=run, card=cards.get(method, {})))
+        card = dict(cards.get(method, {}))
+        if table is not None:
+            card["probes"] = probe_line(table, method)
+        print(ship(method=method, run=run, card=card))
     print(write_cards())
 
 

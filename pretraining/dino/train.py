@@ -107,16 +107,14 @@ PRESETS: dict[str, dict[str, Any]] = {
                 arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=72, local_size=32,
                 n_local_crops=2, epochs=1, batch_size=16, lr=2e-3, warmup_epochs=0.2, freeze_last_layer_epochs=0.25,
                 momentum_teacher=0.996, eval_size=72, knn_every_steps=60, ckpt_every_steps=20),
-    "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, BN head, batch 32, AdamW 3e-4, teacher EMA 0.99, 6 epochs: "
-                      "the CPU recipe that learns (pretraining/README.md, 'DINO on CPU'); ~2 h on one core for a "
-                      "16000-frame pool",
+    "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, BN head, Sinkhorn-Knopp centering, batch 32, AdamW "
+                      "3e-4, teacher EMA 0.99, 4 epochs: the shipped DINO encoder; 68 min on a 16000-frame pool "
+                      "with the 2 cores shared (pretraining/README.md, 'DINO on CPU')",
                  arch="resnet18", out_dim=1024, hidden_dim=1024, bottleneck_dim=128, global_size=64, local_size=32,
-                 n_local_crops=4, global_scale=(0.25, 1.0), local_scale=(0.05, 0.25), epochs=6, batch_size=32,
-                 use_bn_in_head=True, lr=2.4e-3, min_lr=1e-6, warmup_epochs=0.5, freeze_last_layer_epochs=0.5,
-                 momentum_teacher=0.99,
-                 teacher_temp=0.04, warmup_teacher_temp=0.04, eval_size=72, knn_every_epochs=1, knn_every_steps=300,
-                 knn_max_frames=2000,
-                 ckpt_every_steps=50),
+                 n_local_crops=4, global_scale=(0.25, 1.0), local_scale=(0.05, 0.25), epochs=4, batch_size=32,
+                 use_bn_in_head=True, centering="sinkhorn", lr=2.4e-3, min_lr=1e-6, warmup_epochs=0.5,
+                 freeze_last_layer_epochs=0.5, momentum_teacher=0.99, teacher_temp=0.04, warmup_teacher_temp=0.04,
+                 eval_size=72, knn_every_epochs=1, knn_every_steps=300, knn_max_frames=2000, ckpt_every_steps=50),
     "long": dict(_doc="resnet18, 96/48 px, 4 local crops, K 4096, 30 epochs: hours on 2 CPU cores (not measured)",
                  arch="resnet18", out_dim=4096, hidden_dim=1024, bottleneck_dim=256, global_size=96, local_size=48,
                  n_local_crops=4, epochs=30, batch_size=32),
