@@ -75,9 +75,16 @@ class CoachPolicy:
 
 
 class CILRSPolicy:
-    """The CILRS camera agent; ``act_batch`` runs one forward over all the worker's episodes."""
+    """The CILRS camera agent; ``act_batch`` runs one forward over all the worker's episodes.
 
-    def __init__(self, *, path: Optional[str] = None, model: Any = None, channels_last: bool = True):
+    ``script``: the encoder is frozen by TorchScript for inference (``torch.jit.freeze`` +
+    ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN), ~1.4x the eager
+    encoder's CPU time at batch 16 here (benchmarks/results/eval_speed.md); actions move by ~1e-6.
+    """
+
+    def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True):
+        import copy
+
         import torch
 
         from agents.cilrs import load_cilrs
@@ -85,9 +92,15 @@ class CILRSPolicy:
 
         if (path is None) == (model is None):
             raise ValueError("CILRSPolicy takes a path or a model (one of them)")
-        self.model = load_cilrs(path) if model is None else model.eval()
-        if channels_last:  # oneDNN's faster conv layout on CPU (benchmarks/results/eval_speed.md)
-            self.model.to(memory_format=torch.channels_last)
+        self.model = load_cilrs(path) if model is None else (copy.deepcopy(model) if script else model).eval()
+        if script:
+            import warnings
+
+            with torch.no_grad(), warnings.catch_warnings():
+                # torch deprecates this for torch.compile, which on CPU needs a C++ toolchain and minutes per shape
+                warnings.simplefilter("ignore", FutureWarning)
+                frozen = torch.jit.freeze(torch.jit.script(self.model.encoder.eval()))
+                self.model.encoder = torch.jit.optimize_for_inference(frozen)
         self.obs_keys = tuple(OBS_KEYS)
 
     def episode_actor(self, env):
@@ -205,19 +218,31 @@ def _worker(agent, jobs: "mp.Queue", out: "mp.Queue", episodes_per_worker: int, 
         policy = make_policy(agent)
         for row in drive(policy, jobs.get, episodes_per_worker=episodes_per_worker, batch=batch):
             out.put(("row", row))
-        out.put(("done", None))
     except BaseException:  # reported to the parent, which stops the run with it
         out.put(("error", traceback.format_exc()))
 
 
+BACKENDS = ("processes", "ray")
+
+
 def run_episodes(agent: Union[str, Callable[[], Any]], jobs: Sequence[EpisodeJob], *, workers: int = 1,
-                 episodes_per_worker: int = 8, batch: bool = True, torch_threads: Optional[int] = 1) -> Iterator[dict]:
+                 episodes_per_worker: int = 8, batch: bool = True, torch_threads: Optional[int] = 1,
+                 backend: str = "processes") -> Iterator[dict]:
     """Rows of ``jobs``' episodes in the order they finish. ``workers`` = 0 runs in this process (tests,
-    benchmarks); >= 1 spawns that many worker processes sharing one job queue."""
+    benchmarks); >= 1 spawns that many worker processes sharing one job queue (``backend="processes"``) or
+    that many Ray actors (``backend="ray"``, the optional ``ray`` extra)."""
     jobs = list(jobs)
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}; valid: {list(BACKENDS)}")
     if not jobs:
+        return
+    if workers > 0:  # a worker takes its slots' jobs at once: leave some for the others on a short job list
+        episodes_per_worker = max(1, min(episodes_per_worker, -(-len(jobs) // workers)))
+    if backend == "ray" and workers > 0:
+        yield from _run_ray(agent, jobs, workers=workers, episodes_per_worker=episodes_per_worker, batch=batch,
+                            torch_threads=torch_threads)
         return
     if workers == 0:
         _set_torch_threads(torch_threads)
@@ -259,3 +284,42 @@ def run_episodes(agent: Union[str, Callable[[], Any]], jobs: Sequence[EpisodeJob
             if p.is_alive():
                 p.terminate()
                 p.join(timeout=5)
+
+
+# ------------------------------------------------------------------------------------------------ Ray
+
+class _RayWorker:
+    """A Ray actor holding one loaded policy; each call drives a chunk of jobs in lockstep."""
+
+    def __init__(self, agent, episodes_per_worker: int, batch: bool, torch_threads: Optional[int]):
+        _set_torch_threads(torch_threads)
+        self.policy = make_policy(agent)
+        self.episodes_per_worker, self.batch = episodes_per_worker, batch
+
+    def run(self, chunk: list) -> list:
+        it = iter(chunk)
+        return list(drive(self.policy, lambda: next(it, None), episodes_per_worker=self.episodes_per_worker,
+                          batch=self.batch))
+
+
+def _run_ray(agent, jobs, *, workers, episodes_per_worker, batch, torch_threads) -> Iterator[dict]:
+    """Ray schedules chunks of 2 x episodes_per_worker jobs on ``workers`` actors (one CPU each), so a chunk's
+    batch refills once before it drains; rows come back a chunk at a time. Uses the Ray cluster that
+    ``ray.init`` finds (RAY_ADDRESS), else starts a local one."""
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError as e:
+        raise ImportError("backend='ray' needs Ray: pip install -e '.[ray]'") from e
+    if not ray.is_initialized():
+        ray.init(include_dashboard=False, log_to_driver=False)
+    actor = ray.remote(num_cpus=1)(_RayWorker)
+    actors = [actor.remote(agent, episodes_per_worker, batch, torch_threads) for _ in range(min(workers, len(jobs)))]
+    size = 2 * episodes_per_worker
+    chunks = [jobs[i:i + size] for i in range(0, len(jobs), size)]
+    try:
+        for rows in ActorPool(actors).map_unordered(lambda a, chunk: a.run.remote(chunk), chunks):
+            yield from rows
+    finally:
+        for a in actors:
+            ray.kill(a)

@@ -34,7 +34,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
-from benchmarks.evaluation import AGENT_CHOICES, INFRACTION_KEYS, EpisodeJob, run_episodes
+from benchmarks.evaluation import AGENT_CHOICES, BACKENDS, INFRACTION_KEYS, EpisodeJob, run_episodes
 from benchmarks.results_io import RESULTS, write_results
 
 __all__ = ["INFRACTION_KEYS", "LeaderboardOptions", "benchmark_weather", "run_leaderboard", "stratified_routes"]
@@ -45,7 +45,8 @@ SPLIT_WEATHER_NOTE = {"train": "train towns/routes, train weathers", "eval": "tr
                       "test": "test towns/routes, test weathers"}
 
 
-def _opt(default, help, **kw):
+def option(default, help, **kw):
+    """A dataclass field with its --flag's help (and argparse choices) in its metadata."""
     return field(default=default, metadata={"help": help, **kw})
 
 
@@ -53,20 +54,23 @@ def _opt(default, help, **kw):
 class LeaderboardOptions:
     """Options of python -m benchmarks.leaderboard (each field's help is its --flag's)."""
 
-    agent: str = _opt("autopilot", AGENT_CHOICES)
-    splits: tuple[str, ...] = _opt(("train", "test"), "splits to run", choices=SPLITS)
-    seeds: tuple[int, ...] = _opt((0, 1, 2), "env reset seeds (the paper uses 3)")
-    traffic: str = _opt("busy", "traffic density", choices=TRAFFIC_CHOICES)
-    routes: Optional[int] = _opt(None, "N routes of each split, spread over its towns in proportion (a quick look; "
+    agent: str = option("autopilot", AGENT_CHOICES)
+    splits: tuple[str, ...] = option(("train", "test"), "splits to run", choices=SPLITS)
+    seeds: tuple[int, ...] = option((0, 1, 2), "env reset seeds (the paper uses 3)")
+    traffic: str = option("busy", "traffic density", choices=TRAFFIC_CHOICES)
+    routes: Optional[int] = option(None, "N routes of each split, spread over its towns in proportion (a quick look; "
                                        "None: all)")
-    workers: int = _opt(os.cpu_count() or 1, "worker processes (0: this process)")
-    episodes_per_worker: int = _opt(8, "episodes a worker drives at once on one batched forward (agents with "
+    workers: int = option(os.cpu_count() or 1, "worker processes (0: this process)")
+    episodes_per_worker: int = option(8, "episodes a worker drives at once on one batched forward (agents with "
                                        "act_batch: CILRS); the others drive one at a time")
-    max_episode_steps: Optional[int] = _opt(None, "cap on an episode's env steps (a quick look; it changes the "
+    backend: str = option("processes", "who runs the workers: processes (multiprocessing, this machine) or ray "
+                                       "(Ray actors on the cluster ray.init finds, else a local one; the ray extra)",
+                          choices=BACKENDS)
+    max_episode_steps: Optional[int] = option(None, "cap on an episode's env steps (a quick look; it changes the "
                                                   "results; None: the Leaderboard's own ends only)")
-    max_episodes: Optional[int] = _opt(None, "run at most N new episodes now, then stop; rerunning resumes")
-    name: Optional[str] = _opt(None, "results file stem (None: leaderboard_<agent>)")
-    out: Optional[str] = _opt(None, "run folder (None: benchmarks/results for autopilot/coach, "
+    max_episodes: Optional[int] = option(None, "run at most N new episodes now, then stop; rerunning resumes")
+    name: Optional[str] = option(None, "results file stem (None: leaderboard_<agent>)")
+    out: Optional[str] = option(None, "run folder (None: benchmarks/results for autopilot/coach, "
                                     "runs/leaderboard/<name> otherwise)")
 
     def __post_init__(self):
@@ -75,6 +79,8 @@ class LeaderboardOptions:
         bad = [s for s in self.splits if s not in SPLITS]
         if bad or not self.splits:
             raise ValueError(f"splits {list(self.splits)}; valid: {list(SPLITS)}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend {self.backend!r}; valid: {list(BACKENDS)}")
         if self.traffic not in TRAFFIC_CHOICES:
             raise ValueError(f"traffic {self.traffic!r}; valid: {list(TRAFFIC_CHOICES)}")
         if not self.seeds:
@@ -276,7 +282,7 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     t0 = time.time()
     progress = _progress(len(todo))
     say = getattr(progress, "write", log)  # tqdm.write keeps its bar below the episode lines
-    for i, row in enumerate(run_episodes(opts.agent, todo, workers=opts.workers,
+    for i, row in enumerate(run_episodes(opts.agent, todo, workers=opts.workers, backend=opts.backend,
                                          episodes_per_worker=opts.episodes_per_worker)):
         episodes.append(row)
         progress.update(1)
@@ -323,21 +329,26 @@ class _NoProgress:
 
 # ------------------------------------------------------------------------------------------------ CLI
 
-def build_parser() -> argparse.ArgumentParser:
-    """argparse from LeaderboardOptions' fields (types, defaults, help, choices), as pretraining/cli.py does."""
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.leaderboard", description=__doc__,
+def options_parser(cls, *, prog: str, description: str) -> argparse.ArgumentParser:
+    """argparse from a frozen options dataclass: each field's type, default, help and choices (its metadata), as
+    pretraining/cli.py does; a ``tuple[X, ...]`` field takes one or more values."""
+    ap = argparse.ArgumentParser(prog=prog, description=description,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    hints = typing.get_type_hints(LeaderboardOptions)
-    for f in dataclasses.fields(LeaderboardOptions):
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
         kind, kw = hints[f.name], {"default": f.default, "help": f.metadata["help"] + f" (default {f.default})"}
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
         if typing.get_origin(kind) is tuple:
             kw.update(nargs="+", type=typing.get_args(kind)[0])
-        else:
-            kw["type"] = next(a for a in typing.get_args(kind) if a is not type(None)) if typing.get_args(kind) else kind
+        else:  # X or Optional[X]
+            kw["type"] = next((a for a in typing.get_args(kind) if a is not type(None)), kind)
         ap.add_argument("--" + f.name.replace("_", "-"), **kw)
     return ap
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return options_parser(LeaderboardOptions, prog="python -m benchmarks.leaderboard", description=__doc__)
 
 
 def main(argv=None):

@@ -69,7 +69,7 @@ def test_bad_agent_names_the_choices():
 
 
 def test_cilrs_act_batch_is_predict_row_by_row():
-    pytest.importorskip("torch")
+    torch = pytest.importorskip("torch")
     from agents.cilrs import CILRS, CILRSConfig
     from benchmarks.evaluation import CILRSPolicy
 
@@ -83,8 +83,9 @@ def test_cilrs_act_batch_is_predict_row_by_row():
     assert model.training  # act_batch puts the model back in the mode it found
     assert batch.shape == (3, 2) and batch.dtype == np.float32
     np.testing.assert_allclose(batch, one, atol=1e-5)
-    fast = CILRSPolicy(model=model, channels_last=True)  # the layout the engine uses
-    np.testing.assert_allclose(fast.act_batch(obs), one, atol=1e-5)
+    fast = CILRSPolicy(model=model)  # the engine's default: the encoder frozen by TorchScript
+    np.testing.assert_allclose(fast.act_batch(obs), one, atol=1e-4)
+    assert not isinstance(model.encoder, torch.jit.ScriptModule)  # the caller's model is left as it was
     assert model.act_batch([]).shape == (0, 2)
     with pytest.raises(KeyError, match="camera"):
         model.act_batch([{"speed": np.zeros(1), "command": 0}])
