@@ -14,6 +14,8 @@ Policies without ``act_batch`` (autopilot, coach) drive one episode at a time pe
 Agents: ``autopilot`` | ``coach[:path]`` (agents.load_coach) | ``cilrs:path`` (agents.cilrs.load_cilrs), or a
 zero-argument callable returning a policy (picklable, i.e. a module-level function, when workers > 0).
 A policy has ``obs_keys`` and ``episode_actor(env) -> act(obs)``; ``act_batch`` is optional.
+Workers: 0 = this process; else spawned processes on one job queue (``backend="processes"``), or Ray actors
+(``backend="ray"``, the optional extra ``pip install -e '.[ray]'``).
 """
 from __future__ import annotations
 
@@ -78,8 +80,8 @@ class CILRSPolicy:
     """The CILRS camera agent; ``act_batch`` runs one forward over all the worker's episodes.
 
     ``script``: the encoder is frozen by TorchScript for inference (``torch.jit.freeze`` +
-    ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN), ~1.4x the eager
-    encoder's CPU time at batch 16 here (benchmarks/results/eval_speed.md); actions move by ~1e-6.
+    ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN): 1.41x the eager
+    arm's env steps per CPU-second at batch 8 (benchmarks/results/eval_speed.md); actions move by ~1e-6.
     """
 
     def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True):
