@@ -15,6 +15,9 @@ Presets (explicit flags override them):
          batch 256, 5 DAgger rounds. The paper does not give its data sizes; 100k frames per round is our
          guess. A GPU job (10-25 h per round in the paper).
 
+--mode frozen keeps f_E fixed and trains only the rest on its cached features (minutes per round on a CPU);
+the study runs both modes for every pre-training method: python -m benchmarks.study --preset smoke|lite|full.
+
 Outputs in --out: options.json, data/round_RR/ (shards), agents/round_RR/agent.pt (agents 0..rounds),
 agents/round_RR/train_log.csv, dagger_log.csv. All options: --help.
 """
@@ -60,6 +63,8 @@ class Options:
     beta: float = 0.0  # probability the expert drives a step in rounds >= 1 (0: pure DAgger as the paper)
     beta_rampdown_rounds: int = 0  # > 0: beta_r = max(0, 1 - r / this) instead of the constant --beta
     retrain: str = "scratch"  # scratch: fresh agent each round (paper) | finetune: continue from the last agent
+    mode: str = "finetune"  # finetune: f_E trained (the paper) | frozen: f_E fixed, its features cached once per frame
+    frame_cap: int = 0  # at most this many kept frames of each round >= 1 train (0: all; Roach adds ~20 % of demo_frames)
     epochs: int = 20  # training epochs per round
     batch_size: int = 256  # training batch size
     lr: float = 1e-4  # Adam learning rate
@@ -78,7 +83,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
                 max_episode_steps=1000, epochs=10, batch_size=64, lr_step_epoch=8),
     "paper": {},
 }
-CHOICES = {"preset": tuple(PRESETS), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
+CHOICES = {"preset": tuple(PRESETS), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
            "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
 
 
@@ -110,8 +115,8 @@ def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
 def build_trainer(o: Options, **overrides) -> DaggerTrainer:
     """The library objects these options describe (``overrides`` go to DaggerTrainer, e.g. env_fn in tests)."""
     size = image_size_for(o.image_size)
-    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size, freeze=o.freeze,
-                        seed=o.seed if o.method == "random" else None)
+    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size,
+                        freeze="all" if o.mode == "frozen" else o.freeze, seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
                          lambda_speed=o.lambda_speed, seed=o.seed)
     dagger = DaggerOptions(rounds=o.rounds, demo_frames=o.demo_frames, dagger_steps=o.dagger_steps,
@@ -121,8 +126,11 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                            store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed)
     beta = LinearBeta(o.beta_rampdown_rounds) if o.beta_rampdown_rounds > 0 else ConstantBeta(o.beta)
     expert = overrides.pop("expert", None) or make_expert(o.expert, o.coach_path or None)
-    return DaggerTrainer(out_dir=o.out, model_config=model, train_options=train, options=dagger, expert=expert,
-                         beta_schedule=beta, **overrides)
+    cls = DaggerTrainer
+    if o.mode == "frozen":  # agents/cilrs/frozen.py: the head trains on cached features
+        from agents.cilrs.frozen import FrozenDaggerTrainer as cls
+    return cls(out_dir=o.out, model_config=model, train_options=train, options=dagger, expert=expert,
+               beta_schedule=beta, frame_cap=o.frame_cap or None, **overrides)
 
 
 def main(argv: Optional[Sequence[str]] = None):

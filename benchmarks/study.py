@@ -1,0 +1,885 @@
+"""The study end to end: encoders -> shared demonstrations -> DAgger per method and mode -> Leaderboard -> report.
+
+    python -m benchmarks.study --preset smoke                 # every stage at tiny sizes (minutes, 2 CPU cores)
+    python -m benchmarks.study --preset lite --dry-run        # each stage's estimated time from measured rates
+    python -m benchmarks.study --preset lite --measure-rates  # measure those rates here (a few minutes)
+    python -m benchmarks.study --preset lite                  # the same command after a kill resumes
+    python -m benchmarks.study --preset lite --weights dino=runs/dino_lite/encoder.pt,vpr=runs/vpr_lite/encoder.pt
+
+Stages (benchmarks/study_presets.py has their settings), each in the run folder ``--out`` (runs/study_<preset>):
+
+    encoders-H             which f_E each method gets: the shipped file (make_encoder(method, arch)), a
+                           ``--weights METHOD=PATH``, or the seeded random init; imagenet / supervised_scene rows
+                           join when their weights are on this machine
+    demos-H                round-0 coach demonstrations, collected ONCE and shared by every method (the same
+                           frames: a controlled comparison), on the train split only, with recovery noise on the
+                           executed action while the label stays the coach's (agents/cilrs/recovery.py)
+    dagger-METHOD-MODE-H   DAgger rounds 0..R with the coach correcting (agents/cilrs/dagger.py); a round's kept
+                           frames are capped at frame_cap_fraction x demo_frames (Roach: ~20 % per round).
+                           frozen: f_E fixed, features cached once per frame (agents/cilrs/frozen.py); finetune:
+                           f_E trained (the paper)
+    eval-METHOD-MODE-H     every round's agent on split eval (train towns, eval weathers: the paper's "train town
+                           & weather") and test ("new town & weather"), busy traffic, batched lockstep
+                           (benchmarks.leaderboard run folders); per-round curves on ``curve_routes`` routes,
+                           the last round and the best one (chosen on the eval split's curve DS, never on test)
+                           on ``final_routes`` (all 76 when None)
+    ceilings-H             the autopilot and the coach: the committed results files, or rerun at this scale
+    report                 benchmarks/results/study_<preset>/: Tables 3-4 in the paper's format, DS and
+                           infractions/km, Figs 1-2, the paper's numbers, a verdict (rewritten at every run)
+
+Caching: a stage's folder is named by a hash of its config (upstream stages' hashes included); a finished stage
+(DONE.json) with the same hash is skipped; a changed config runs again into a new folder. Stages write
+atomically and long ones resume from their own shards / epoch checkpoints / episode rows, so a killed run loses
+at most the episode or epoch in flight. Every training stage refuses test towns/routes/weathers
+(agents/cilrs/conditions.py).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+import numpy as np
+
+from benchmarks.study_presets import MODES, PAPER_ROW_OF, PAPER_TABLES, PRESETS, StudyPreset
+from pretraining.cli import option
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).resolve().parent / "results"
+EVAL_SPLITS = ("eval", "test")
+SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
+RATES_NAME = "study_rates_{preset}.json"
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def portable(d: Mapping[str, Any]) -> Dict[str, Any]:
+    """A config without machine paths (weights are named by their sha256), so a stage's hash is the same on
+    another machine or checkout."""
+    return {k: v for k, v in d.items() if k != "weights"}
+
+
+def parse_weights(text: str) -> Dict[str, str]:
+    """'dino=a.pt,vpr=b.pt' -> {"dino": "a.pt", "vpr": "b.pt"} (methods checked against ENCODER_METHODS)."""
+    from agents.encoders import ENCODER_METHODS
+
+    out: Dict[str, str] = {}
+    for part in filter(None, (p.strip() for p in (text or "").split(","))):
+        method, sep, path = part.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--weights takes METHOD=PATH[,METHOD=PATH...], got {part!r}")
+        if method not in ENCODER_METHODS or method == "random":
+            raise ValueError(f"--weights method {method!r}; valid: {[m for m in ENCODER_METHODS if m != 'random']}")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"--weights {method}={path}: no such file")
+        out[method] = path
+    return out
+
+
+def _tqdm(**kw):
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(**kw)
+
+
+# ------------------------------------------------------------------------------------------------ the study
+
+class Study:
+    """Runs (and resumes) the stages of one preset in ``out``; ``expert``/``env_fn`` override the coach and
+    the env (tests). ``command`` heads every report file."""
+
+    def __init__(self, *, preset: StudyPreset, out: str | os.PathLike, weights: Optional[Mapping[str, str]] = None,
+                 report_dir: Optional[str | os.PathLike] = None, expert: Any = None,
+                 env_fn: Optional[Callable[[], Any]] = None, command: Optional[str] = None,
+                 log: Callable[[str], None] = print):
+        self.preset = preset
+        self.out = Path(out)
+        self.weights = dict(weights or {})
+        self.report_dir = Path(report_dir) if report_dir else RESULTS / f"study_{preset.name}"
+        self._expert, self.env_fn, self.log = expert, env_fn, log
+        self.command = command or "python -m benchmarks.study " + " ".join(sys.argv[1:])
+        self.stage_log: List[Dict[str, Any]] = []
+
+    # -------------------------------------------------------------------------------------------- stages
+    def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any]) -> Dict[str, Any]:
+        """Run ``fn(folder)`` unless ``name-hash(config)/DONE.json`` exists; returns that stage's record."""
+        h = config_hash(config)
+        d = self.out / f"{name}-{h}"
+        done = d / "DONE.json"
+        if done.is_file():
+            rec = json.loads(done.read_text())
+            self.log(f"[study] {name}: done already ({d.name}, {rec['seconds']:.0f} s when run)")
+            self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": True})
+            return rec
+        d.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(d / "config.json", json.dumps(config, indent=1, sort_keys=True, default=str))
+        self.log(f"[study] {name}: running in {d}")
+        t0 = time.time()
+        result = fn(d)
+        rec = {"stage": name, "hash": h, "folder": d.name, "config": config, "result": result,
+               "seconds": round(time.time() - t0, 1)}
+        atomic_write_text(done, json.dumps(rec, indent=1, sort_keys=True, default=str))
+        self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False})
+        return rec
+
+    @property
+    def expert(self):
+        if self._expert is None:
+            from agents.cilrs.dagger import make_expert
+
+            self._expert = make_expert("coach")
+        return self._expert
+
+    def expert_id(self) -> Dict[str, Any]:
+        from agents.coach.coach import DEFAULT_COACH_PATH
+
+        if getattr(self.expert, "name", "") == "coach" and DEFAULT_COACH_PATH.is_file():
+            return {"name": "coach", "sha256": file_sha256(DEFAULT_COACH_PATH)}
+        return {"name": getattr(self.expert, "name", type(self.expert).__name__)}
+
+    def run(self) -> Dict[str, Any]:
+        """Every stage in order, then the report; returns the report's payload."""
+        p = self.preset
+        methods = self.methods()
+        n_stages = 3 + 2 * len(methods) * len(p.modes)
+        bar = _tqdm(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
+        step = (lambda name: (bar.set_postfix_str(name), bar.update(1))) if bar else (lambda name: None)
+        enc = self.stage_encoders(methods)
+        step("encoders")
+        demos = self.stage_demos()
+        step("demos")
+        runs: Dict[str, Dict[str, Any]] = {}
+        for m in methods:
+            for mode in p.modes:
+                dag = self.stage_dagger(m, mode, enc, demos)
+                step(f"dagger {m} {mode}")
+                ev = self.stage_eval(m, mode, dag)
+                step(f"eval {m} {mode}")
+                runs[f"{m}/{mode}"] = {"method": m, "mode": mode, "dagger": dag["result"], "eval": ev["result"],
+                                       "dagger_folder": dag["folder"], "eval_folder": ev["folder"]}
+        ceil = self.stage_ceilings()
+        step("ceilings")
+        report = write_report(preset=p, runs=runs, ceilings=ceil["result"], demos=demos["result"],
+                              stages=self.stage_log, out_dir=self.report_dir, command=self.command)
+        if bar:
+            bar.close()
+        return report
+
+    # ------------------------------------------------------------------------------------- a. encoders
+    def methods(self) -> List[str]:
+        """The preset's methods, plus its extra ones whose weights are on this machine (given or shipped)."""
+        from agents.encoders import imagenet_weights_path, shipped_weights_path
+
+        out = list(self.preset.methods)
+        for m in self.preset.extra_methods:
+            present = (m in self.weights or (m == "imagenet" and imagenet_weights_path(self.preset.arch).is_file())
+                       or (m != "imagenet" and shipped_weights_path(m, self.preset.arch).is_file()))
+            if present and m not in out:
+                out.append(m)
+        return out
+
+    def encoder_entry(self, method: str) -> Dict[str, Any]:
+        from agents.encoders import imagenet_weights_path, shipped_weights_path
+
+        if method == "random":
+            return {"source": "random init", "weights": None, "seed": self.preset.seed}
+        if method in self.weights:
+            path, source = Path(self.weights[method]), "given"
+        elif method == "imagenet":
+            path, source = imagenet_weights_path(self.preset.arch), "torchvision file"
+        else:
+            path, source = shipped_weights_path(method, self.preset.arch), "shipped"
+        if not path.is_file():
+            raise FileNotFoundError(f"no {method} encoder for {self.preset.arch}: {path} is absent ({source}); pass "
+                                    f"--weights {method}=PATH or drop {method!r} from the preset's methods")
+        return {"source": source, "weights": str(path.resolve()), "sha256": file_sha256(path)}
+
+    def stage_encoders(self, methods: Sequence[str]) -> Dict[str, Any]:
+        entries = {m: self.encoder_entry(m) for m in methods}
+        config = {"arch": self.preset.arch, "encoders": {m: portable(e) for m, e in entries.items()}}
+
+        def fn(d: Path):
+            from agents.encoders import make_encoder
+
+            out = {}
+            for m, e in entries.items():  # load each once: a bad file fails here, not hours later
+                enc = (make_encoder("random", self.preset.arch, seed=e["seed"]) if m == "random"
+                       else make_encoder(m, self.preset.arch, e["weights"]))
+                out[m] = {**e, "out_dim": int(enc.out_dim)}
+            return out
+
+        result = self.run_stage("encoders", config, fn)["result"]
+        return {m: {**result[m], "weights": entries[m]["weights"]} for m in entries}  # this machine's paths
+
+    # ------------------------------------------------------------------------------------- b. demos
+    def train_routes(self) -> List[str]:
+        import carlalite_env
+
+        return list(self.preset.train_routes) if self.preset.train_routes else carlalite_env.list_routes("train")
+
+    def noise(self):
+        from agents.cilrs.recovery import RecoveryNoise
+
+        p = self.preset
+        return RecoveryNoise(start_prob=p.noise_start_prob, burst_steps=p.noise_burst_steps,
+                             steer_peak=p.noise_steer_peak, seed=p.seed)
+
+    def dagger_options(self, *, rounds: int):
+        from agents.cilrs.dagger import DaggerOptions
+        from agents.cilrs.model import image_size_for
+
+        p = self.preset
+        return DaggerOptions(rounds=rounds, demo_frames=p.demo_frames, dagger_steps=p.dagger_steps,
+                             max_episode_steps=p.collect_max_episode_steps, traffic=p.traffic,
+                             store_size=image_size_for(p.image_size), seed=p.seed)
+
+    def make_env_fn(self, options, obs_keys, *, noise=None):
+        from agents.cilrs.dagger import default_env_fn
+        from agents.cilrs.recovery import RecoveryNoiseWrapper
+
+        base = self.env_fn or default_env_fn(options, obs_keys)
+        if noise is None:
+            return base
+        return lambda: RecoveryNoiseWrapper(base(), noise=noise)
+
+    def stage_demos(self) -> Dict[str, Any]:
+        from agents.cilrs.conditions import check_training_conditions
+
+        routes = self.train_routes()
+        check_training_conditions(stage="demonstrations", routes=routes)  # before anything is driven
+        p = self.preset
+        noise = self.noise()
+        config = {"expert": self.expert_id(), "routes": routes, "options": asdict(self.dagger_options(rounds=0)),
+                  "noise": asdict(noise)}
+
+        def fn(d: Path):
+            from agents.cilrs.dagger import DaggerTrainer
+            from agents.cilrs.data import read_shard_meta, round_summary
+            from agents.cilrs.model import OBS_KEYS, CILRSConfig
+            from agents.cilrs.train import TrainOptions
+
+            opts = self.dagger_options(rounds=0)
+            obs_keys = tuple(dict.fromkeys((*OBS_KEYS, *getattr(self.expert, "obs_keys", ()))))
+            trainer = DaggerTrainer(out_dir=d, model_config=CILRSConfig(method="random", arch=p.arch, seed=p.seed),
+                                    train_options=TrainOptions(), options=opts, expert=self.expert,
+                                    env_fn=self.make_env_fn(opts, obs_keys, noise=noise), routes=routes,
+                                    check_conditions=True, log=self.log)
+            trainer._check_options()
+            try:
+                summary = round_summary(trainer.data_dir, 0) or trainer.collect_round(0, beta=1.0)
+            finally:
+                if trainer._env is not None:
+                    trainer._env.close()
+            metas = [read_shard_meta(s) for s in trainer.round_shards(0)]
+            steps = sum(m["visited_steps"] for m in metas)
+            return {"data": str((d / "data").relative_to(self.out)), "frames": summary["frames_kept"],
+                    "episodes": summary["episodes"], "noisy_steps": sum(m.get("noisy_steps", 0) for m in metas),
+                    "visited_steps": steps, "seconds": summary["seconds"],
+                    "steps_per_s": round(float(np.mean([m["steps_per_s"] for m in metas])), 2) if metas else None}
+
+        return self.run_stage("demos", config, fn)
+
+    # ------------------------------------------------------------------------------------- c. DAgger
+    def model_config(self, method: str, mode: str, enc: Mapping[str, Any]):
+        from agents.cilrs.model import CILRSConfig, image_size_for
+
+        p = self.preset
+        e = enc[method]
+        return CILRSConfig(method=method, arch=p.arch, weights=e.get("weights"), image_size=image_size_for(p.image_size),
+                           freeze="all" if mode == "frozen" else p.finetune_freeze,
+                           seed=p.seed if method == "random" else None)
+
+    def train_options(self, mode: str):
+        from agents.cilrs.train import TrainOptions
+
+        p = self.preset
+        dev = {"device": p.device, "amp": p.device == "cuda"}  # the full preset's CUDA path: bf16 mixed precision
+        if mode == "frozen":
+            return TrainOptions(epochs=p.head_epochs, batch_size=p.head_batch_size, lr=p.head_lr,
+                                lr_step_epoch=p.head_lr_step_epoch, seed=p.seed, **dev)
+        return TrainOptions(epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, lr_step_epoch=p.lr_step_epoch,
+                            seed=p.seed, **dev)
+
+    def stage_dagger(self, method: str, mode: str, enc: Mapping[str, Any], demos: Mapping[str, Any]) -> Dict[str, Any]:
+        if mode not in MODES:
+            raise ValueError(f"mode={mode!r}; valid: {list(MODES)}")
+        p = self.preset
+        routes = self.train_routes()
+        from agents.cilrs.conditions import check_training_conditions
+
+        check_training_conditions(stage="DAgger collection", routes=routes)
+        model = self.model_config(method, mode, enc)
+        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": portable(asdict(model)),
+                  "train": asdict(self.train_options(mode)), "options": asdict(self.dagger_options(rounds=p.rounds)),
+                  "frame_cap": p.frame_cap, "routes": routes, "expert": self.expert_id(), "device": p.device}
+
+        def fn(d: Path):
+            from agents.cilrs.dagger import DaggerTrainer
+            from agents.cilrs.frozen import FrozenDaggerTrainer
+            from agents.cilrs.model import OBS_KEYS
+
+            opts = self.dagger_options(rounds=p.rounds)
+            obs_keys = tuple(dict.fromkeys((*OBS_KEYS, *getattr(self.expert, "obs_keys", ()))))
+            cls = FrozenDaggerTrainer if mode == "frozen" else DaggerTrainer
+            trainer = cls(out_dir=d, model_config=model, train_options=self.train_options(mode), options=opts,
+                          expert=self.expert, env_fn=self.make_env_fn(opts, obs_keys), routes=routes,
+                          demos=self.out / demos["result"]["data"], frame_cap=p.frame_cap, check_conditions=True,
+                          log=self.log)
+            agents = trainer.run()
+            import csv
+
+            with open(d / "dagger_log.csv", newline="") as f:
+                rows = list(csv.DictReader(f))
+            return {"agents": [str(Path(a).relative_to(self.out)) for a in agents], "log": rows}
+
+        return self.run_stage(f"dagger-{method}-{mode}", config, fn)
+
+    # ------------------------------------------------------------------------------------- d. evaluation
+    def route_ids(self, split: str, n: Optional[int]) -> List[str]:
+        """The preset's explicit ``eval_routes`` of ``split``, else ``n`` town-stratified routes (all when None)."""
+        import carlalite_env
+
+        from benchmarks.leaderboard import stratified_routes
+
+        if self.preset.eval_routes:
+            valid = set(carlalite_env.list_routes(split))
+            return [r for r in self.preset.eval_routes if r in valid]
+        return stratified_routes(split, n)
+
+    def leaderboard(self, *, agent: str, routes: Optional[int], name: str, out: Path,
+                    splits: Sequence[str] = EVAL_SPLITS, seeds: Optional[Sequence[int]] = None) -> Dict[str, Any]:
+        """benchmarks.leaderboard's run on explicit routes: its episode log (rows appended, resumed), engine
+        (batched lockstep), summary and files, in ``out``. Returns {"summary", "routes_note", "file"}."""
+        from benchmarks.evaluation import EpisodeJob, run_episodes
+        from benchmarks.leaderboard import (EpisodeLog, agent_fingerprint, benchmark_weather, markdown, subset_note,
+                                            summarise)
+        from benchmarks.results_io import write_results
+
+        p = self.preset
+        ids = {s: self.route_ids(s, routes) for s in splits}
+        jobs = [EpisodeJob(split=s, route=r, seed=seed, weather=benchmark_weather(s, r, seed), traffic=p.traffic,
+                           max_episode_steps=p.eval_max_episode_steps)
+                for s in splits for seed in (seeds or p.eval_seeds) for r in ids[s]]
+        header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
+                  "max_episode_steps": p.eval_max_episode_steps}
+        log = EpisodeLog(out / f"{name}.episodes.jsonl", header)
+        pending = [j for j in jobs if j.key not in log.rows]
+        bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
+                    smoothing=0.0)
+        t0 = time.time()
+        for row in run_episodes(agent, pending, workers=p.workers, episodes_per_worker=p.episodes_per_worker):
+            log.append(row)
+            if bar:
+                bar.update(1)
+        if bar:
+            bar.close()
+        keys = {j.key for j in jobs}
+        rows = sorted((r for k, r in log.rows.items() if k in keys), key=lambda r: (r["split"], r["route"], r["seed"]))
+        summ = {s: summarise(rows, s) for s in splits}
+        notes = {s: subset_note(s, ids[s]) for s in splits}
+        md = (markdown(agent, p.traffic, summ) + "\n\nRoutes:\n" + "\n".join(f"- {s}: {n}" for s, n in notes.items())
+              + (f"\n- episodes capped at {p.eval_max_episode_steps} env steps" if p.eval_max_episode_steps else "")
+              + f"\n\nWall time: {time.time() - t0:.0f} s for {len(pending)} episodes ({p.workers} workers).")
+        payload = {"agent": agent, "agent_sha256": header["agent_sha256"], "traffic": p.traffic,
+                   "max_episode_steps": p.eval_max_episode_steps, "routes": ids, "routes_note": notes, "summary": summ}
+        write_results(name, {"study_command": self.command, **payload}, md, rows, out_dir=out)
+        return {"summary": summ, "routes_note": notes, "file": f"{name}.json"}
+
+    def stage_eval(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
+        """Per-round curves (one stage), then the last and the best round on the final routes (one stage each,
+        so no stage holds more than one agent's full Leaderboard). Returns {"folder", "result"} as a stage."""
+        p = self.preset
+        every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
+        base = {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
+                "max_episode_steps": p.eval_max_episode_steps}
+        agents = dag["result"]["agents"]
+
+        def curves(d: Path):
+            return {r: self.leaderboard(agent=f"cilrs:{self.out / a}", routes=p.curve_routes, seeds=curve_seeds,
+                                        name=f"round_{r:02d}_curve", out=d) for r, a in enumerate(agents)}
+
+        curve_seeds = p.curve_seeds or p.eval_seeds
+        rec = self.run_stage(f"eval-{method}-{mode}", {**base, "routes": p.curve_routes, "seeds": curve_seeds}, curves)
+        curve = {int(r): v for r, v in rec["result"].items()}  # JSON keys are strings once read back
+        # best round: the eval split's (train towns) curve DS; the test split never selects
+        best = max(curve, key=lambda r: (curve[r]["summary"]["eval"]["driving_score"]["mean"], r))
+        last = len(agents) - 1
+        final = {}
+        for r in (sorted(curve) if every else sorted({best, last})):
+            if every:
+                final[r] = curve[r]
+                continue
+            fr = self.run_stage(f"final-{method}-{mode}-r{r:02d}", {**base, "routes": p.final_routes, "round": r},
+                                lambda d, r=r: self.leaderboard(agent=f"cilrs:{self.out / agents[r]}",
+                                                                routes=p.final_routes, name=f"round_{r:02d}_final", out=d))
+            final[r] = fr["result"]
+        return {"folder": rec["folder"], "result": {"curve": curve, "final": final, "best_round": best,
+                                                    "last_round": last, "every_round_final": every}}
+
+    def stage_ceilings(self) -> Dict[str, Any]:
+        p = self.preset
+        if p.ceilings == "none":
+            return {"result": {}}
+        if p.ceilings == "files":
+            out = {}
+            for name, file in (("autopilot", "leaderboard_autopilot.json"), ("coach", "coach_d4b_seed012.json")):
+                path = RESULTS / file
+                if path.is_file():
+                    d = json.loads(path.read_text())
+                    out[name] = {"summary": d["summary"], "file": f"benchmarks/results/{file}",
+                                 "command": d.get("command"), "note": "committed file (splits train/test)"}
+            return {"result": out}
+        config = {"seeds": p.eval_seeds, "traffic": p.traffic, "routes": p.final_routes, "eval_routes": p.eval_routes,
+                  "max_episode_steps": p.eval_max_episode_steps, "expert": self.expert_id()}
+
+        def fn(d: Path):
+            return {a: {**self.leaderboard(agent=a, routes=p.final_routes, name=a, out=d), "note": "rerun at this scale"}
+                    for a in ("autopilot", "coach")}
+
+        return self.run_stage("ceilings", config, fn)
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+def _ms(d: Optional[Mapping[str, Any]], key: str, p: int = 1) -> str:
+    if not d or key not in d:
+        return "-"
+    return f"{d[key]['mean']:.{p}f} +- {d[key]['std']:.{p}f}"
+
+
+def _mean(d, key) -> float:
+    return float(d[key]["mean"]) if d and key in d else float("nan")
+
+
+def _ceiling_split(summary: Mapping[str, Any], split: str) -> Optional[Mapping[str, Any]]:
+    """A ceiling's row for a split: its own, or (committed files have train/test) train for eval, noted."""
+    if split in summary:
+        return summary[split]
+    if split == "eval" and "train" in summary:
+        return summary["train"]
+    return None
+
+
+def best_over_rounds(res: Mapping[str, Any], split: str, key: str) -> Mapping[str, Any]:
+    """The paper's "highest of all DAgger iterations" when every round ran on the final routes; otherwise the
+    final-route score of the round chosen on the eval split's curve (results of stage_eval)."""
+    if res["every_round_final"]:
+        r = max(res["final"], key=lambda k: (_mean(res["final"][k]["summary"][split], key), k))
+        return {"round": r, **res["final"][r]["summary"][split][key]}
+    r = res["best_round"]
+    return {"round": r, **res["final"][r]["summary"][split][key]}
+
+
+def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapping[str, Any], demos: Mapping[str, Any],
+                 stages: Sequence[Mapping[str, Any]], out_dir: Path, command: str) -> Dict[str, Any]:
+    """Tables 3-4, DS and infractions, Figs 1-2 and the verdict under ``out_dir`` (each file names ``command``)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = f"study_{preset.name}"
+    head = f"<!-- made by: {command} -->\n\nCommand: `{command}`\n\n"
+    L: List[str] = [f"# The study ({preset.name}): pre-training methods x agent modes, CILRS by DAgger with the coach", ""]
+    any_run = next(iter(runs.values()), None)
+    notes = any_run["eval"]["final"][any_run["eval"]["last_round"]]["routes_note"] if any_run else {}
+    curve_notes = any_run["eval"]["curve"][0]["routes_note"] if any_run else {}
+    L += [f"Preset `{preset.name}`: {preset.arch} at {preset.image_size} px, {len(runs)} runs, rounds 0..{preset.rounds}, "
+          f"{demos.get('frames')} shared demonstration frames ({demos.get('episodes')} episodes, "
+          f"{demos.get('noisy_steps')} of {demos.get('visited_steps')} steps with recovery noise), round cap "
+          f"{preset.frame_cap} frames, eval seeds {list(preset.eval_seeds)}, {preset.traffic} traffic"
+          + (f", episodes capped at {preset.eval_max_episode_steps} steps" if preset.eval_max_episode_steps else "") + ".",
+          "", "Final/best rounds: " + "; ".join(f"{s}: {n}" for s, n in notes.items()) + ". Per-round curves: "
+          + "; ".join(f"{s}: {n}" for s, n in curve_notes.items()) + ".", "",
+          "\"Route completion\" (the paper's name) = success rate: routes fully completed; \"distance completion\" "
+          "= RC, the mean % of route distance. Mean +- std over eval seeds. \"best\" = "
+          + ("the highest over DAgger rounds (the paper's protocol: every round ran on the final routes)"
+             if any_run and any_run["eval"]["every_round_final"] else
+             "the round with the best eval-split DS on the per-round curve, scored on the final routes "
+             "(rounds are not chosen on the test split)") + "; \"last\" = round " + str(preset.rounds) + ".", ""]
+
+    paper_cols = lambda m, metric: PAPER_TABLES[metric].get(PAPER_ROW_OF.get(m, ""), None)  # noqa: E731
+    payload_rows = []
+    for title, metric in (("Table 3: route completion (success %)", "success_rate"),
+                          ("Table 4: distance completion (RC %)", "route_completion")):
+        pk = "success" if metric == "success_rate" else "route_completion"
+        L += [f"## {title}", "", "| method | mode | best: train town & weather | best: new town & weather | best round | "
+              "last: train town & weather | last: new town & weather | paper: train | paper: new |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for key, run in runs.items():
+            res = run["eval"]
+            b = {s: best_over_rounds(res, s, metric) for s in EVAL_SPLITS}
+            last = res["final"][res["last_round"]]["summary"]
+            pc = paper_cols(run["method"], pk)
+            paper = (f"{pc[0][0]} +- {pc[0][1]} ({PAPER_ROW_OF[run['method']]})", f"{pc[1][0]} +- {pc[1][1]}") if pc else ("-", "-")
+            L.append(f"| {run['method']} | {run['mode']} | {b['eval']['mean']:.1f} +- {b['eval']['std']:.1f} | "
+                     f"{b['test']['mean']:.1f} +- {b['test']['std']:.1f} | {b['eval']['round']}/{b['test']['round']} | "
+                     f"{_ms(last['eval'], metric)} | {_ms(last['test'], metric)} | {paper[0]} | {paper[1]} |")
+            payload_rows.append({"table": pk, "method": run["method"], "mode": run["mode"],
+                                 "best": {s: b[s] for s in EVAL_SPLITS},
+                                 "last": {s: last[s][metric] for s in EVAL_SPLITS}})
+        for cname, c in ceilings.items():
+            ev, te = _ceiling_split(c["summary"], "eval"), _ceiling_split(c["summary"], "test")
+            L.append(f"| {cname} (ceiling) | - | {_ms(ev, metric)} | {_ms(te, metric)} | - | {_ms(ev, metric)} | "
+                     f"{_ms(te, metric)} | - | - |")
+        L.append("")
+    if any(c.get("note", "").startswith("committed") for c in ceilings.values()):
+        L += ["Ceiling rows from committed files: " + "; ".join(f"{k}: `{c['file']}` (`{c.get('command')}`)"
+                                                               for k, c in ceilings.items())
+              + ". Those ran the train split (train weathers) where the study's rows run eval (eval weathers), "
+                "on all routes.", ""]
+
+    L += ["## Driving score and infractions per km (last round)", "",
+          "| method | mode | split | DS | penalty | coll. ped/km | coll. veh/km | coll. layout/km | red light/km | "
+          "stop/km | route dev/km | blocked eps |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows_ds = [(f"{r['method']}", r["mode"], r["eval"]["final"][r["eval"]["last_round"]]["summary"]) for r in runs.values()]
+    rows_ds += [(f"{k} (ceiling)", "-", {s: _ceiling_split(c["summary"], s) for s in EVAL_SPLITS}) for k, c in ceilings.items()]
+    for m, mode, summ in rows_ds:
+        for s in EVAL_SPLITS:
+            d = summ.get(s)
+            if not d:
+                continue
+            L.append(f"| {m} | {mode} | {SPLIT_TITLE[s]} | {_ms(d, 'driving_score')} | {_ms(d, 'infraction_penalty', 3)} | "
+                     f"{_ms(d, 'collisions_pedestrian_per_km', 3)} | {_ms(d, 'collisions_vehicle_per_km', 3)} | "
+                     f"{_ms(d, 'collisions_layout_per_km', 3)} | {_ms(d, 'red_light_per_km', 3)} | "
+                     f"{_ms(d, 'stop_infraction_per_km', 3)} | {_ms(d, 'route_dev_per_km', 3)} | "
+                     f"{_ms(d, 'blocked_episodes')} |")
+    L.append("")
+
+    L += ["## DAgger data per round", "", "| method | mode | round | visited steps | frames kept | frames used | train frames |",
+          "|---|---|---|---|---|---|---|"]
+    for run in runs.values():
+        for row in run["dagger"]["log"]:
+            L.append(f"| {run['method']} | {run['mode']} | {row['round']} | {row['visited_steps']} | {row['frames_kept']} | "
+                     f"{row.get('frames_used', '-')} | {row['train_frames']} |")
+    L.append("")
+
+    figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
+    L += ["## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    verdict = make_verdict(runs=runs, preset=preset)
+    L += ["## Verdict (generated from the numbers above)", ""] + [f"- {v}" for v in verdict] + [""]
+    L += ["## Stages", "", "| stage | folder | seconds | cached now |", "|---|---|---|---|"]
+    L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {s['cached']} |" for s in stages] + [""]
+    md = head + "\n".join(L)
+    atomic_write_text(out_dir / f"{name}.md", md)
+    payload = {"command": command, "preset": asdict(preset), "rows": payload_rows, "runs": runs, "ceilings": ceilings,
+               "demos": demos, "verdict": verdict, "stages": list(stages), "figures": figs}
+    atomic_write_text(out_dir / f"{name}.json", json.dumps(payload, indent=1, sort_keys=True, default=float) + "\n")
+    return payload
+
+
+def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path, command: str) -> List[str]:
+    """Fig 1 (success %) and Fig 2 (RC %) per DAgger round: train vs new conditions, one line per method/mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    for fig_no, metric, label in ((1, "success_rate", "route completion (success %)"),
+                                  (2, "route_completion", "distance completion (RC %)")):
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        for ax, split in zip(axes, EVAL_SPLITS):
+            for key, run in runs.items():
+                curve = run["eval"]["curve"]
+                rs = sorted(curve)
+                m = [curve[r]["summary"][split][metric]["mean"] for r in rs]
+                s = [curve[r]["summary"][split][metric]["std"] for r in rs]
+                ls = "-" if run["mode"] == "finetune" else "--"
+                ax.errorbar(rs, m, yerr=s, ls=ls, marker="o", capsize=3, label=f"{run['method']} ({run['mode']})")
+            ax.set_title(SPLIT_TITLE[split])
+            ax.set_xlabel("DAgger round")
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel(label)
+        axes[1].legend(fontsize=7)
+        fig.suptitle(f"Fig. {fig_no}: {label} per DAgger round ({preset.name})")
+        fig.text(0.01, 0.01, command, fontsize=6, color="grey")  # the command that made it, on the figure itself
+        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        fname = f"study_{preset.name}_fig{fig_no}_{metric}.png"
+        tmp = out_dir / f".{fname}.tmp{os.getpid()}.png"
+        fig.savefig(tmp, dpi=110, metadata={"Description": command})
+        plt.close(fig)
+        os.replace(tmp, out_dir / fname)
+        names.append(fname)
+    return names
+
+
+def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
+    """Sentences computed from the results: the paper's ordering, the seed spread, a success step's worth."""
+    out = []
+    for mode in preset.modes:
+        rs = {r["method"]: r for r in runs.values() if r["mode"] == mode}
+        if not rs:
+            continue
+        for split in EVAL_SPLITS:
+            score = {m: best_over_rounds(r["eval"], split, "success_rate") for m, r in rs.items()}
+            order = sorted(score, key=lambda m: -score[m]["mean"])
+            text = f"{order[0]} {score[order[0]]['mean']:.1f} +- {score[order[0]]['std']:.1f}"
+            for prev, m in zip(order, order[1:]):
+                sign = ">" if score[prev]["mean"] > score[m]["mean"] else "="
+                text += f" {sign} {m} {score[m]['mean']:.1f} +- {score[m]['std']:.1f}"
+            out.append(f"{mode}, {SPLIT_TITLE[split]}, best success %: {text}")
+        if "dino" in rs and any(b in rs for b in ("supervised", "imagenet")):
+            base = "imagenet" if "imagenet" in rs else "supervised"
+            d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
+            b = best_over_rounds(rs[base]["eval"], "test", "success_rate")
+            gap, spread = d["mean"] - b["mean"], max(d["std"], b["std"])
+            holds = gap > 0
+            pd, pb = PAPER_TABLES["success"]["DINO"][1][0], PAPER_TABLES["success"]["ImageNet baseline"][1][0]
+            out.append(f"{mode}: the paper's headline (DINO above the supervised baseline in new towns & weathers: "
+                       f"{pd} vs {pb}) {'holds' if holds else 'does not hold'} here: dino - {base} = {gap:+.1f} "
+                       f"points, against a seed spread (largest std) of {spread:.1f}"
+                       + (" (within the spread: not resolved)" if abs(gap) <= spread else ""))
+    r0 = next(iter(runs.values()), None)
+    if r0:
+        last = r0["eval"]["final"][r0["eval"]["last_round"]]["summary"]
+        for split in EVAL_SPLITS:
+            n_routes = int(last[split]["routes"]["mean"])
+            n_seeds = len(last[split]["seeds"])
+            out.append(f"{SPLIT_TITLE[split]}: {n_routes} routes x {n_seeds} seeds, so one route more completed in one "
+                       f"seed moves the mean success by {100.0 / n_routes / n_seeds:.2f} points and in every seed by "
+                       f"{100.0 / n_routes:.2f}")
+        stds = [best_over_rounds(r["eval"], s, "success_rate")["std"] for r in runs.values() for s in EVAL_SPLITS]
+        out.append(f"seed spread of the best success %: std {min(stds):.1f} to {max(stds):.1f} points over the rows")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ rates, dry run
+
+def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
+    """Short timed probes of each stage's unit of work at the preset's sizes, on this machine now."""
+    import torch
+
+    from agents.cilrs.dagger import make_expert
+    from agents.cilrs.model import CILRS, CILRSConfig, image_size_for
+    from agents.cilrs.train import batch_loss
+    from benchmarks.evaluation import EpisodeJob, drive, make_policy
+    from carlalite_env.env import LeaderboardLiteEnv
+
+    torch.set_num_threads(1)
+    size = image_size_for(preset.image_size)
+    rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch,
+                             "load_average": list(os.getloadavg()), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    expert = make_expert("coach")
+    env = LeaderboardLiteEnv(split="train", traffic=preset.traffic, obs_keys=["camera", "speed", "command", "bev", "measurements"])
+    t = time.perf_counter(); obs, _ = env.reset(seed=0, options={"route": "Town01-train-00"}); first_reset = time.perf_counter() - t
+    t = time.perf_counter(); obs, _ = env.reset(seed=1, options={"route": "Town01-train-01"}); rates["reset_s"] = time.perf_counter() - t
+    rates["first_reset_s"] = first_reset
+    t = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(expert.label(env, obs))
+    rates["demo_steps_per_s"] = steps / (time.perf_counter() - t)
+    log(f"demo collection: {rates['demo_steps_per_s']:.1f} steps/s")
+    model = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze="all"))
+    t = time.perf_counter()
+    for _ in range(steps):
+        a = model.predict({k: obs[k] for k in ("camera", "speed", "command")})[0]
+        expert.label(env, obs)
+        obs, *_ = env.step(a)
+    rates["dagger_steps_per_s"] = steps / (time.perf_counter() - t)
+    log(f"DAgger collection: {rates['dagger_steps_per_s']:.1f} steps/s")
+    env.close()
+    cam = torch.randint(0, 256, (images, *size, 3), dtype=torch.uint8)
+    with torch.inference_mode():
+        model.encode(cam[:8])
+        t = time.perf_counter()
+        feat = model.encode(cam)
+    rates["feature_img_per_s"] = images / (time.perf_counter() - t)
+    log(f"feature extraction: {rates['feature_img_per_s']:.1f} img/s")
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    fb = {"feature": feat.numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
+          "action": np.zeros((images, 2), np.float32)}
+    t = time.perf_counter()
+    for _ in range(20):
+        loss = batch_loss(model, fb, 0.05)["loss"]; opt.zero_grad(); loss.backward(); opt.step()
+    rates["head_frames_per_s"] = 20 * images / (time.perf_counter() - t)
+    log(f"head training: {rates['head_frames_per_s']:.0f} frames/s")
+    ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze=preset.finetune_freeze))
+    opt = torch.optim.Adam(ft.parameters(), lr=1e-4)
+    bs = min(preset.batch_size, images)
+    b = {"camera": cam[:bs].numpy(), "speed": np.ones(bs, np.float32), "command": np.full(bs, 3),
+         "action": np.zeros((bs, 2), np.float32)}
+    t = time.perf_counter()
+    for _ in range(3):
+        loss = batch_loss(ft, b, 0.05)["loss"]; opt.zero_grad(); loss.backward(); opt.step()
+    rates["finetune_frames_per_s"] = 3 * bs / (time.perf_counter() - t)
+    log(f"finetune training: {rates['finetune_frames_per_s']:.1f} frames/s")
+    from agents.cilrs import save_cilrs
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_cilrs(model, Path(tmp) / "agent.pt")
+        policy = make_policy(f"cilrs:{path}")
+        n = preset.episodes_per_worker
+        jobs = iter([EpisodeJob(split="train", route=f"Town01-train-0{i % 10}", seed=i, weather="ClearNoon",
+                                max_episode_steps=steps) for i in range(n)])
+        t = time.perf_counter()
+        total = sum(row["steps"] for row in drive(policy, lambda: next(jobs, None), episodes_per_worker=n))
+        rates["eval_steps_per_s_per_worker"] = total / (time.perf_counter() - t)
+        rates["eval_resets_included"] = n
+    log(f"batched evaluation ({preset.episodes_per_worker} episodes per worker): "
+        f"{rates['eval_steps_per_s_per_worker']:.1f} steps/s per worker (resets included)")
+    return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in rates.items()}
+
+
+def episode_steps_estimate() -> Dict[str, float]:
+    """Mean env steps of a Leaderboard episode per split, from the committed autopilot run's rows (sim_s at 10 Hz;
+    a driving agent: a weak one ends earlier by deviation or later by timeout)."""
+    import csv
+
+    path = RESULTS / "leaderboard_autopilot.csv"
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = lambda r: float(r["steps"]) if r.get("steps") else 10.0 * float(r["sim_s"])  # noqa: E731  (10 Hz)
+    out = {s: float(np.mean([steps(r) for r in rows if r["split"] == s])) for s in ("train", "test")}
+    out["eval"] = out["train"]
+    return out
+
+
+def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Optional[int] = None) -> List[Dict[str, Any]]:
+    """Each stage's expected hours from measured rates (benchmarks/results/study_rates_<preset>.json)."""
+
+    from benchmarks.leaderboard import stratified_routes
+
+    p = preset
+    n_methods = n_methods or len(p.methods)
+    ep_steps = episode_steps_estimate()
+    workers = max(1, p.workers)
+    eval_rate = rates["eval_steps_per_s_per_worker"] * workers  # one worker per core
+    reset = rates["reset_s"]
+    cap = p.collect_max_episode_steps or ep_steps["train"]
+    demo_s = p.demo_frames / rates["demo_steps_per_s"] + math.ceil(p.demo_frames / cap) * reset
+    rows = [{"stage": "encoders", "hours": 0.0, "how": "loads each file once"},
+            {"stage": "demos", "hours": demo_s / 3600,
+             "how": f"{p.demo_frames} frames at {rates['demo_steps_per_s']:.1f} steps/s + {math.ceil(p.demo_frames / cap)} resets"}]
+
+    def n_eval_steps(routes, seeds):
+        n = 0.0
+        for s in EVAL_SPLITS:
+            k = len(stratified_routes(s, routes))
+            n += k * len(seeds) * min(ep_steps[s], p.eval_max_episode_steps or 1e12)
+        return n
+
+    curve_steps = n_eval_steps(p.curve_routes, p.curve_seeds or p.eval_seeds) * (p.rounds + 1)
+    final_steps = n_eval_steps(p.final_routes, p.eval_seeds)
+    every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
+    # each Leaderboard call starts fresh workers, and a worker builds every town it meets once (6 towns)
+    build = 6 * rates.get("first_reset_s", reset)
+    for mode in p.modes:
+        frames = [p.demo_frames + r * p.frame_cap for r in range(p.rounds + 1)]
+        collect = p.rounds * (p.dagger_steps / rates["dagger_steps_per_s"] + math.ceil(p.dagger_steps / cap) * reset)
+        if mode == "frozen":
+            fit = p.demo_frames / rates["feature_img_per_s"] + sum(
+                p.head_epochs * f / rates["head_frames_per_s"] for f in frames)
+            fit += p.rounds * p.dagger_steps * 0.5 / rates["feature_img_per_s"]  # kept frames (<= all visited) encoded
+            how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; features at "
+                   f"{rates['feature_img_per_s']:.0f} img/s; head {p.head_epochs} epochs at {rates['head_frames_per_s']:.0f} frames/s")
+        else:
+            fit = sum(p.epochs * f / rates["finetune_frames_per_s"] for f in frames)
+            how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; {p.epochs} epochs "
+                   f"over {frames[0]}..{frames[-1]} frames at {rates['finetune_frames_per_s']:.1f} frames/s")
+        rows.append({"stage": f"dagger-<method>-{mode} (each of {n_methods})", "hours": (collect + fit) / 3600,
+                     "per_method": True, "how": how})
+        rows.append({"stage": f"eval-<method>-{mode} (each of {n_methods})",
+                     "hours": (curve_steps / eval_rate + (p.rounds + 1) * build) / 3600, "per_method": True,
+                     "how": f"curves: {curve_steps:.0f} env steps at {eval_rate:.1f} steps/s ({workers} workers) + "
+                            f"{p.rounds + 1} x {build:.0f} s of town builds; episode lengths from the autopilot's rows"})
+        if not every:
+            rows.append({"stage": f"final-<method>-{mode}-rRR (each of {n_methods}, x2: best and last)",
+                         "hours": (final_steps / eval_rate + build) / 3600, "per_method": True, "times": 2,
+                         "how": f"{final_steps:.0f} env steps (all routes x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
+    if p.ceilings == "rerun":
+        rows.append({"stage": "ceilings", "hours": 2 * final_steps / (rates["demo_steps_per_s"] * workers) / 3600,
+                     "how": "autopilot + coach at coach-step speed"})
+    total = sum(r["hours"] * (n_methods if r.get("per_method") else 1) * r.get("times", 1) for r in rows)
+    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods x {len(p.modes)} modes"})
+    return rows
+
+
+def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] = None, log=print) -> List[Dict[str, Any]]:
+    if not rates_path.is_file():
+        raise FileNotFoundError(f"no measured rates at {rates_path}; run python -m benchmarks.study --preset "
+                                f"{preset.name} --measure-rates first")
+    rates = json.loads(rates_path.read_text())
+    rows = estimate(preset, rates, n_methods=n_methods)
+    log(f"study {preset.name}: estimated from {rates_path} (measured {rates.get('date')}, load average "
+        f"{rates.get('load_average')})")
+    for r in rows:
+        flag = "  <-- over 2.5 h" if r["hours"] > 2.5 and r["stage"] != "total" else ""
+        log(f"  {r['stage']:<40} {r['hours']:7.2f} h   {r['how']}{flag}")
+    return rows
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+@dataclass(frozen=True)
+class StudyOptions:
+    """Options of python -m benchmarks.study."""
+
+    preset: str = option("smoke", f"study scale: {' | '.join(PRESETS)} (benchmarks/study_presets.py)")
+    out: str = option("", "run folder (empty: runs/study_<preset>); rerun the same command to resume")
+    weights: str = option("", "METHOD=PATH[,METHOD=PATH]: encoder checkpoints instead of the shipped "
+                              "agents/encoder_weights/<method>_<arch>.pth")
+    report_dir: str = option("", "where the report goes (empty: benchmarks/results/study_<preset>)")
+    dry_run: bool = option(False, "print each stage's estimated time from the measured rates and exit")
+    measure_rates: bool = option(False, "measure the rates --dry-run uses (short probes, minutes) and exit")
+    threads: int = option(1, "torch CPU threads (the machine is shared: keep 1)")
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r}; valid: {list(PRESETS)}")
+
+
+def main(argv: Optional[Sequence[str]] = None):
+    from pretraining.cli import build_parser
+
+    # pretraining/cli.py's parser from the options dataclass; --preset is a plain field here (it picks a
+    # StudyPreset, not a set of flag values), so the flags given are applied directly
+    args = vars(build_parser(StudyOptions, prog="python -m benchmarks.study", description=__doc__,
+                             presets=None).parse_args(argv))
+    o = StudyOptions(**{k: v for k, v in args.items() if v is not None})
+    preset = PRESETS[o.preset]
+    rates_path = RESULTS / RATES_NAME.format(preset=preset.name)
+    command = "python -m benchmarks.study " + " ".join(argv if argv is not None else sys.argv[1:])
+    if o.measure_rates:
+        rates = {"command": command, **measure_rates(preset)}
+        atomic_write_text(rates_path, json.dumps(rates, indent=1) + "\n")
+        print(json.dumps(rates, indent=1))
+        return rates
+    if o.dry_run:
+        return dry_run(preset, rates_path=rates_path)
+    import torch
+
+    torch.set_num_threads(o.threads)
+    study = Study(preset=preset, out=o.out or f"runs/study_{preset.name}", weights=parse_weights(o.weights),
+                  report_dir=o.report_dir or None, command=command)
+    report = study.run()
+    print("\n".join(report["verdict"]))
+    return report
+
+
+if __name__ == "__main__":
+    main()

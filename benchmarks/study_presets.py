@@ -1,0 +1,135 @@
+"""The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | full), and the paper's numbers.
+
+    smoke  every stage on its real code path at tiny sizes (a test runs it end to end on 2 CPU cores)
+    lite   a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods in frozen mode, 2 DAgger
+           rounds; final and best rounds on all 76 routes x 3 seeds, per-round curves on 4 town-stratified
+           routes of each split, seed 0; estimate with ``--dry-run``
+    full   the paper's scale for one GPU: resnet50 at 128 px (shorter side), 20 epochs (x0.1 from 15), batch
+           256, 5 DAgger rounds, every round on every route x 3 seeds; CUDA in mixed precision
+
+The paper (Juneja et al., Tables 3 and 4: best over DAgger rounds, mean +- std over 3 seeds) is quoted in
+``PAPER_TABLES`` for the report's side-by-side columns.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Optional, Tuple
+
+METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
+EXTRA_METHODS = ("imagenet", "supervised_scene")  # added when their weights are on this machine
+MODES = ("frozen", "finetune")
+
+# Paper Tables 3 ("route completion" = success %) and 4 ("distance completion" = RC %), train town & weather /
+# new town & weather; "Baseline" is ImageNet-supervised; VPRPre is the authors' earlier work, same protocol.
+PAPER_TABLES = {
+    "success": {"ImageNet baseline": ((77.33, 4), (53.20, 1)), "VPRPre": ((81.33, 4), (60.25, 2)),
+                "DINO": ((72.67, 3), (62.18, 7))},
+    "route_completion": {"ImageNet baseline": ((89.36, 2), (72.23, 6)), "VPRPre": ((91.97, 3), (86.01, 0)),
+                         "DINO": ((86.04, 1), (82.67, 6))},
+}
+PAPER_ROW_OF = {"imagenet": "ImageNet baseline", "supervised": "ImageNet baseline", "vpr": "VPRPre", "dino": "DINO"}
+
+
+@dataclass(frozen=True)
+class StudyPreset:
+    """Every knob of the study. Sizes in frames/steps at 10 Hz; image sizes are the camera's shorter side [px]."""
+
+    name: str = "custom"
+    # a. encoders
+    methods: Tuple[str, ...] = METHODS  # rows of the tables
+    extra_methods: Tuple[str, ...] = EXTRA_METHODS  # rows added when their weights exist (imagenet: torchvision's file)
+    arch: str = "resnet18"  # f_E (paper: resnet50)
+    image_size: int = 64  # [px] shorter side the camera is resized to (frames are stored at this size too)
+    # b. demonstrations (shared by every method)
+    demo_frames: int = 20_000  # coach-driven frames, all kept
+    train_routes: Optional[Tuple[str, ...]] = None  # route ids to drive (None: every train route)
+    collect_max_episode_steps: Optional[int] = 600  # cap per collection episode (spreads data over routes)
+    noise_start_prob: float = 0.02  # recovery noise: P(a burst starts) per step (agents/cilrs/recovery.py)
+    noise_burst_steps: int = 10  # [steps] burst length
+    noise_steer_peak: Tuple[float, float] = (0.1, 0.3)  # peak |steer offset| of a burst
+    # c. DAgger
+    modes: Tuple[str, ...] = MODES  # frozen (f_E fixed, features cached) | finetune (the paper)
+    rounds: int = 3  # DAgger rounds after round 0 (agents 0..rounds; paper: 5)
+    dagger_steps: int = 10_000  # agent-driven steps per round r >= 1
+    frame_cap_fraction: float = 0.2  # a round's kept frames that train: at most this x demo_frames (Roach ~20 %)
+    epochs: int = 10  # finetune: epochs per round
+    batch_size: int = 64
+    lr: float = 1e-4
+    lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
+    finetune_freeze: str = "bn"  # f_E in finetune mode: none (the paper) | bn (BatchNorm fixed: small CPU batches)
+    head_epochs: int = 30  # frozen: epochs of the head on cached features (cheap)
+    head_batch_size: int = 256
+    head_lr: float = 1e-3
+    head_lr_step_epoch: int = 24
+    # d. evaluation
+    eval_seeds: Tuple[int, ...] = (0, 1, 2)  # env seeds (the paper: 3)
+    curve_routes: Optional[int] = 4  # per-round curves on this many routes of each split (town-stratified; None: all)
+    curve_seeds: Optional[Tuple[int, ...]] = None  # seeds of the per-round curves (None: eval_seeds)
+    final_routes: Optional[int] = None  # last and best rounds on this many (None: all 50 + 26)
+    eval_routes: Optional[Tuple[str, ...]] = None  # explicit route ids instead (each evaluated in the splits that hold it)
+    eval_max_episode_steps: Optional[int] = None  # None: the Leaderboard's own ends
+    workers: int = 2  # evaluation worker processes (0: in this process)
+    episodes_per_worker: int = 8  # CILRS episodes per worker on one batched forward
+    ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
+    traffic: str = "busy"
+    seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
+    device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
+
+    def __post_init__(self):
+        from agents.encoders import ARCHS, ENCODER_METHODS
+
+        for k in ("methods", "extra_methods", "modes", "eval_seeds", "noise_steer_peak"):
+            object.__setattr__(self, k, tuple(getattr(self, k)))
+        for k in ("train_routes", "eval_routes", "curve_seeds"):
+            if getattr(self, k) is not None:
+                object.__setattr__(self, k, tuple(getattr(self, k)))
+        bad = [m for m in (*self.methods, *self.extra_methods) if m not in ENCODER_METHODS]
+        if bad:
+            raise ValueError(f"methods {bad}; valid: {list(ENCODER_METHODS)}")
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise ValueError(f"modes {list(self.modes)}; valid: {list(MODES)}")
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch={self.arch!r}; valid: {list(ARCHS)}")
+        if self.ceilings not in ("files", "rerun", "none"):
+            raise ValueError(f"ceilings={self.ceilings!r}; valid: ['files', 'rerun', 'none']")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if self.finetune_freeze not in ("none", "bn"):
+            raise ValueError(f"finetune_freeze={self.finetune_freeze!r}; valid: ['none', 'bn']")
+        if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1 or not self.eval_seeds:
+            raise ValueError("rounds >= 0, demo_frames >= 1, dagger_steps >= 1 and one eval seed at least are required")
+
+    @property
+    def frame_cap(self) -> int:
+        return max(1, int(round(self.frame_cap_fraction * self.demo_frames)))
+
+    def with_overrides(self, **kw) -> "StudyPreset":
+        valid = {f.name for f in fields(self)}
+        unknown = sorted(set(kw) - valid)
+        if unknown:
+            raise ValueError(f"unknown study settings {unknown}; valid: {sorted(valid)}")
+        return replace(self, **kw)
+
+
+PRESETS = {
+    # Tiny on purpose: two methods, one round, one short route per split, 24 px images, one process (the two
+    # smallest towns, Town01 and Town02, are built once); the agents cannot drive, the point is that every stage,
+    # cache and resume runs on the real code.
+    "smoke": StudyPreset(name="smoke", methods=("random", "dino"), extra_methods=(), image_size=24,
+                         demo_frames=40, train_routes=("Town01-train-00",), collect_max_episode_steps=20,
+                         noise_start_prob=0.1, noise_burst_steps=4, rounds=1, dagger_steps=20, epochs=1,
+                         batch_size=16, lr_step_epoch=1, head_epochs=2, head_batch_size=32, head_lr_step_epoch=2,
+                         eval_seeds=(0,), eval_routes=("Town01-train-00", "Town02-test-00"),
+                         eval_max_episode_steps=15, workers=0,
+                         episodes_per_worker=4, ceilings="rerun"),
+    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run):
+    # fine-tuning f_E on this CPU is out of reach (its row of the dry run), so lite probes the representations in
+    # frozen mode; the full preset runs both modes.
+    "lite": StudyPreset(name="lite", modes=("frozen",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
+                        curve_routes=4, curve_seeds=(0,)),
+    "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
+                        demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
+                        epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,
+                        curve_routes=None, final_routes=None, workers=4, episodes_per_worker=16, device="cuda"),
+}

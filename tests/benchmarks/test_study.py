@@ -1,0 +1,142 @@
+"""The study end to end at the smoke preset (real env, coach, DAgger, Leaderboard, report), its stage cache, a kill
+mid-stage resumed to identical results, the no-test-leakage guarantee at the study's stages, and the dry run."""
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+
+import agents.cilrs.dagger as dagger_mod
+from agents.cilrs.conditions import TestConditionError
+from agents.encoders import make_encoder, save_encoder_checkpoint
+from benchmarks import study as study_mod
+from benchmarks.evaluation import comparable
+from benchmarks.study import Study, config_hash, estimate, parse_weights
+from benchmarks.study_presets import PRESETS, StudyPreset
+
+
+@pytest.fixture(scope="module")
+def dino_weights(tmp_path_factory):
+    # the shipped encoders may not exist yet: a random-init file stands in for a pre-trained one
+    path = tmp_path_factory.mktemp("w") / "dino_random.pt"
+    save_encoder_checkpoint(path, encoder=make_encoder("random", "resnet18", seed=5), method="dino")
+    return str(path)
+
+
+def run_smoke(out, weights, **kw):
+    torch.set_num_threads(1)
+    s = Study(preset=PRESETS["smoke"], out=out / "run", weights={"dino": weights}, report_dir=out / "report",
+              command="python -m benchmarks.study --preset smoke (test)", log=lambda m: None, **kw)
+    return s, s.run()
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory, dino_weights):
+    out = tmp_path_factory.mktemp("smoke")
+    s, report = run_smoke(out, dino_weights)
+    return out, s, report
+
+
+def test_smoke_runs_every_stage_and_writes_the_report(smoke):
+    out, s, report = smoke
+    names = [st["stage"] for st in s.stage_log]
+    assert names[:2] == ["encoders", "demos"]
+    for m in ("random", "dino"):
+        for mode in ("frozen", "finetune"):
+            assert f"dagger-{m}-{mode}" in names and f"eval-{m}-{mode}" in names
+    md = (out / "report" / "study_smoke.md").read_text()
+    assert md.startswith("<!-- made by: python -m benchmarks.study --preset smoke")
+    for title in ("Table 3: route completion", "Table 4: distance completion", "Driving score and infractions",
+                  "autopilot (ceiling)", "coach (ceiling)", "Verdict", "72.67 +- 3"):
+        assert title in md
+    for f in report["figures"]:
+        assert (out / "report" / f).stat().st_size > 1000
+    # the shared demonstrations: one folder for every method, with recovery noise on some steps
+    demos = report["demos"]
+    assert demos["frames"] >= 40 and demos["noisy_steps"] > 0
+    for run in report["runs"].values():
+        log = run["dagger"]["log"]
+        assert int(log[0]["train_frames"]) == demos["frames"]
+        assert int(log[1]["frames_used"]) <= PRESETS["smoke"].frame_cap
+    # a rerun skips every stage (same hashes) and writes the same tables
+    s2, report2 = run_smoke(out, s.weights["dino"])
+    assert all(st["cached"] for st in s2.stage_log)
+    assert report2["rows"] == report["rows"]
+
+
+def test_a_changed_config_runs_into_a_new_folder():
+    a = PRESETS["smoke"]
+    assert config_hash({"x": 1, "p": list(a.eval_seeds)}) == config_hash({"p": [0], "x": 1})
+    assert config_hash({"x": 1}) != config_hash({"x": 2})
+
+
+def test_killed_mid_stage_resumes_to_identical_results(tmp_path, smoke, dino_weights, monkeypatch):
+    out0, _, report0 = smoke
+    calls = {"n": 0}
+    real = dagger_mod.write_shard
+
+    def dying(*a, **k):  # the process dies right after the first demonstration shard is written
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("simulated kill")
+        return real(*a, **k)
+
+    monkeypatch.setattr(dagger_mod, "write_shard", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run_smoke(tmp_path, dino_weights)
+    assert not list((tmp_path / "run").glob("demos-*/DONE.json"))
+    monkeypatch.setattr(dagger_mod, "write_shard", real)
+    s, report = run_smoke(tmp_path, dino_weights)
+    assert report["rows"] == report0["rows"]
+    for key, run in report["runs"].items():
+        ref = report0["runs"][key]
+        strip = lambda rows: [{k: v for k, v in r.items() if not k.endswith("_s")} for r in rows]  # noqa: E731
+        assert strip(run["dagger"]["log"]) == strip(ref["dagger"]["log"])
+        for f in (run["dagger"]["agents"][-1],):
+            a = torch.load(tmp_path / "run" / f, weights_only=True)["state_dict"]
+            b = torch.load(out0 / "run" / f, weights_only=True)["state_dict"]
+            assert all(torch.equal(a[k], b[k]) for k in a), key
+        for r in (0, 1):
+            name = f"round_{r:02d}_curve.episodes.jsonl"
+            rows = lambda p: [comparable(json.loads(x)) for x in p.read_text().splitlines()[1:]]  # noqa: E731
+            assert sorted(map(json.dumps, rows(tmp_path / "run" / run["eval_folder"] / name))) == \
+                   sorted(map(json.dumps, rows(out0 / "run" / ref["eval_folder"] / name)))
+
+
+def test_the_study_refuses_test_conditions_before_driving(tmp_path, dino_weights):
+    def no_env():
+        raise AssertionError("no env may be built")
+
+    for routes in (("Town02-test-00",), ("Town01-train-00", "Town04-test-02")):
+        preset = replace(PRESETS["smoke"], train_routes=routes)
+        s = Study(preset=preset, out=tmp_path, weights={"dino": dino_weights}, expert=object(), env_fn=no_env,
+                  log=lambda m: None)
+        with pytest.raises(TestConditionError, match="demonstrations"):
+            s.stage_demos()
+        enc = {"random": {"weights": None}}
+        with pytest.raises(TestConditionError, match="DAgger collection"):
+            s.stage_dagger("random", "frozen", enc, {"hash": "x", "result": {"data": "d"}})
+
+
+def test_options_and_bad_input(tmp_path, dino_weights):
+    assert parse_weights(f"dino={dino_weights}") == {"dino": dino_weights}
+    with pytest.raises(ValueError, match="valid"):
+        parse_weights(f"fancy={dino_weights}")
+    with pytest.raises(FileNotFoundError):
+        parse_weights("vpr=/nowhere.pt")
+    with pytest.raises(ValueError, match="valid"):
+        StudyPreset(modes=("frozen", "half"))
+    with pytest.raises(ValueError, match="unknown study settings"):
+        PRESETS["lite"].with_overrides(epochz=3)
+    with pytest.raises(ValueError, match="preset="):
+        study_mod.StudyOptions(preset="huge")
+
+
+def test_dry_run_estimates_every_stage_from_rates():
+    rates = {"reset_s": 1.0, "demo_steps_per_s": 40.0, "dagger_steps_per_s": 14.0, "feature_img_per_s": 200.0,
+             "head_frames_per_s": 5000.0, "finetune_frames_per_s": 12.0, "eval_steps_per_s_per_worker": 20.0}
+    rows = estimate(PRESETS["lite"], rates)
+    by = {r["stage"].split(" ")[0]: r for r in rows}
+    assert {"demos", "dagger-<method>-frozen", "dagger-<method>-finetune", "eval-<method>-frozen", "total"} <= set(by)
+    assert by["dagger-<method>-frozen"]["hours"] < by["dagger-<method>-finetune"]["hours"]
+    assert by["total"]["hours"] > by["demos"]["hours"]
