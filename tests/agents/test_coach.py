@@ -294,7 +294,7 @@ def test_corrupt_or_mismatched_coach_files_raise_clear_errors(trained_ppo, tmp_p
 
 
 def test_missing_coach_file_names_the_path_and_the_training_command(tmp_path):
-    with pytest.raises(FileNotFoundError, match="train_coach.py"):
+    with pytest.raises(FileNotFoundError, match="agents.coach.bc collect"):
         load_coach(tmp_path / "absent.zip")
     assert DEFAULT_COACH_PATH.parts[-3:] == ("coach", "checkpoints", "coach.zip")
 

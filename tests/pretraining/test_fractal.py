@@ -127,6 +127,6 @@ def test_supervised_fractal_preset_trains_on_the_folder(tmp_path):
     fractal.write_fractal_folder(tmp_path / "fdb", n_classes=3, images_per_class=10, seed=0, progress=False, **TINY)
     cfg = config_from_preset("fractal", image_folder=str(tmp_path / "fdb"), out=str(tmp_path / "sup"), image_size=16,
                              batch_size=8, max_steps=2, device="cpu")
-    assert cfg.arch == "resnet18" and cfg.epochs == 6 and cfg.batch_size == 8
+    assert cfg.arch == "resnet18" and cfg.epochs == 4 and cfg.batch_size == 8
     summary = train_supervised(cfg, progress=False)
     assert summary["steps"] == 2 and (tmp_path / "sup" / "encoder.pth").exists()
