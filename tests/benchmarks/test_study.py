@@ -135,7 +135,7 @@ def test_options_and_bad_input(tmp_path, dino_weights):
 def test_dry_run_estimates_every_stage_from_rates():
     rates = {"reset_s": 1.0, "demo_steps_per_s": 40.0, "dagger_steps_per_s": 14.0, "feature_img_per_s": 200.0,
              "head_frames_per_s": 5000.0, "finetune_frames_per_s": 12.0, "eval_steps_per_s_per_worker": 20.0}
-    rows = estimate(PRESETS["lite"], rates)
+    rows = estimate(replace(PRESETS["lite"], modes=("frozen", "finetune")), rates)
     by = {r["stage"].split(" ")[0]: r for r in rows}
     assert {"demos", "dagger-<method>-frozen", "dagger-<method>-finetune", "eval-<method>-frozen", "total"} <= set(by)
     assert by["dagger-<method>-frozen"]["hours"] < by["dagger-<method>-finetune"]["hours"]
