@@ -108,7 +108,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 n_local_crops=2, epochs=1, batch_size=16, lr=2e-3, warmup_epochs=0.2, freeze_last_layer_epochs=0.25,
                 momentum_teacher=0.996, eval_size=72, knn_every_steps=60, ckpt_every_steps=20),
     "lite": dict(_doc="resnet18, 64/32 px, 4 local crops, K 1024, BN head, Sinkhorn-Knopp centering, batch 32, AdamW "
-                      "3e-4, teacher EMA 0.99, 4 epochs: the shipped DINO encoder; 68 min on a 16000-frame pool "
+                      "3e-4, teacher EMA 0.99, 4 epochs: the shipped DINO encoder; 71 min on a 16000-frame pool "
                       "with the 2 cores shared (pretraining/README.md, 'DINO on CPU')",
                  arch="resnet18", out_dim=1024, hidden_dim=1024, bottleneck_dim=128, global_size=64, local_size=32,
                  n_local_crops=4, global_scale=(0.25, 1.0), local_scale=(0.05, 0.25), epochs=4, batch_size=32,

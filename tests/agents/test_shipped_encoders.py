@@ -1,0 +1,38 @@
+"""The shipped encoders (agents/encoder_weights/): each loads with weights_only and gives its recorded features."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from agents.encoders import ENCODER_METHODS, SHIPPED_DIR, make_encoder, shipped_weights_path
+from pretraining.ship import reference_features, sha256
+
+CARDS = json.loads((SHIPPED_DIR / "cards.json").read_text())
+
+
+def test_every_pre_trained_method_ships_a_resnet18_and_the_set_stays_small():
+    shipped = {c["method"] for c in CARDS}
+    assert shipped == {"supervised", "supervised_scene", "dino", "vpr"}
+    assert shipped <= set(ENCODER_METHODS)
+    assert sum(c["bytes"] for c in CARDS) < 100 * 2**20  # the issue's budget for all shipped weights
+
+
+@pytest.mark.parametrize("card", CARDS, ids=lambda c: c["file"])
+def test_shipped_file_loads_without_code_and_reproduces_its_features(card):
+    path = SHIPPED_DIR / card["file"]
+    assert path == shipped_weights_path(card["method"], card["arch"]) and sha256(path) == card["sha256"]
+    obj = torch.load(path, map_location="cpu", weights_only=True)  # plain tensors and containers only
+    assert obj["method"] == card["method"] and obj["meta"]["dtype"] == "float16"
+    encoder = make_encoder(card["method"], card["arch"])  # no weights: the shipped file
+    assert next(encoder.parameters()).dtype == torch.float32
+    got = torch.tensor(reference_features(encoder))
+    want = torch.tensor(obj["meta"]["fixed_frame_features"])
+    assert torch.allclose(got, want, atol=1e-4, rtol=1e-3)
+
+
+def test_a_method_without_a_shipped_file_names_what_is_shipped():
+    with pytest.raises(ValueError, match="no shipped dino_resnet50.pth"):
+        make_encoder("dino", "resnet50")
