@@ -1,4 +1,4 @@
-"""The paper's CILRS camera agent and its DAgger training (REFERENCE §1, §3).
+"""The paper's CILRS camera agent and its DAgger training (docs/reference.md §1, §3).
 
     model.py   CILRS network (f_E, f_M, f_J, 6 branches f_A, speed head), predict, save_cilrs / load_cilrs
     data.py    on-disk DAgger data: FrameRecord, append-only round/episode shards, FrameDataset

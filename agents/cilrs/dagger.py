@@ -1,4 +1,4 @@
-"""DAgger for the CILRS agent, as the paper runs it (REFERENCE §1, §3; paper §3.2):
+"""DAgger for the CILRS agent, as the paper runs it (docs/reference.md §1, §3; paper §3.2):
 
     round 0      the expert drives the TRAIN split (train towns/routes, train weathers); every frame is kept
                  -> D_0; train agent_0 on D_0

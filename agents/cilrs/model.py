@@ -1,4 +1,4 @@
-"""The paper's CILRS agent (REFERENCE §1; paper §3.2 eqs. 3-4, §4.1):
+"""The paper's CILRS agent (docs/reference.md §1; paper §3.2 eqs. 3-4, §4.1):
 
     a_hat(X, u) = sum_i c_i * b_i( f_J( f_E(X), f_M(u) ) ),      u = (speed, one-hot command)
 
@@ -53,7 +53,7 @@ OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 
 @dataclass(frozen=True)
 class CILRSConfig:
-    """Architecture of a CILRS agent. Layer widths default to the paper's (REFERENCE §1)."""
+    """Architecture of a CILRS agent. Layer widths default to the paper's (docs/reference.md §1)."""
 
     method: str = "imagenet"  # where f_E's weights come from (agents.encoders.ENCODER_METHODS)
     arch: str = "resnet50"  # f_E's torchvision ResNet (paper: resnet50; resnet18/34 for CPU runs)

@@ -42,7 +42,7 @@ LOG_NAME = "train_log.csv"
 
 @dataclass(frozen=True)
 class TrainOptions:
-    """Supervised training of one DAgger round (defaults: the paper's, REFERENCE §1)."""
+    """Supervised training of one DAgger round (defaults: the paper's, docs/reference.md §1)."""
 
     epochs: int = 20  # passes over the aggregated data
     batch_size: int = 256  # frames per Adam step
