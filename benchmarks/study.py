@@ -669,13 +669,25 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
 
 # ------------------------------------------------------------------------------------------------ rates, dry run
 
+
+def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int) -> float:
+    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch."""
+    from agents.cilrs.train import batch_loss
+
+    t = time.perf_counter()
+    for _ in range(steps):
+        loss = batch_loss(model, batch, 0.05)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return steps * frames / (time.perf_counter() - t)
+
 def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
     """Short timed probes of each stage's unit of work at the preset's sizes, on this machine now."""
     import torch
 
     from agents.cilrs.dagger import make_expert
     from agents.cilrs.model import CILRS, CILRSConfig, image_size_for
-    from agents.cilrs.train import batch_loss
     from benchmarks.evaluation import EpisodeJob, drive, make_policy
     from carlalite_env.env import LeaderboardLiteEnv
 
@@ -712,20 +724,14 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     fb = {"feature": feat.numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
           "action": np.zeros((images, 2), np.float32)}
-    t = time.perf_counter()
-    for _ in range(20):
-        loss = batch_loss(model, fb, 0.05)["loss"]; opt.zero_grad(); loss.backward(); opt.step()
-    rates["head_frames_per_s"] = 20 * images / (time.perf_counter() - t)
+    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images)
     log(f"head training: {rates['head_frames_per_s']:.0f} frames/s")
     ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze=preset.finetune_freeze))
     opt = torch.optim.Adam(ft.parameters(), lr=1e-4)
     bs = min(preset.batch_size, images)
     b = {"camera": cam[:bs].numpy(), "speed": np.ones(bs, np.float32), "command": np.full(bs, 3),
          "action": np.zeros((bs, 2), np.float32)}
-    t = time.perf_counter()
-    for _ in range(3):
-        loss = batch_loss(ft, b, 0.05)["loss"]; opt.zero_grad(); loss.backward(); opt.step()
-    rates["finetune_frames_per_s"] = 3 * bs / (time.perf_counter() - t)
+    rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs)
     log(f"finetune training: {rates['finetune_frames_per_s']:.1f} frames/s")
     from agents.cilrs import save_cilrs
     import tempfile

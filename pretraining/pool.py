@@ -99,22 +99,8 @@ class ImagePool:
     def __init__(self, root: str | os.PathLike, *, image_shape: Sequence[int] | None = None, shard_size: int = 256):
         self.root = Path(root)
         self.shard_size = int(shard_size)
-        manifest = self.root / "pool.json"
-        if manifest.is_file():
-            meta = json.loads(manifest.read_text())
-            if meta.get("format") != POOL_FORMAT:
-                raise ValueError(f"{manifest}: not a {POOL_FORMAT} pool")
-            self.image_shape = tuple(meta["image_shape"])
-            if image_shape is not None and tuple(image_shape) != self.image_shape:
-                raise ValueError(f"pool {root} holds images of shape {self.image_shape}, not {tuple(image_shape)}")
-        elif image_shape is not None:
-            self.image_shape = tuple(int(v) for v in image_shape)
-            if len(self.image_shape) != 3 or self.image_shape[2] != 3:
-                raise ValueError(f"image_shape must be (H, W, 3), got {image_shape!r}")
-            self.root.mkdir(parents=True, exist_ok=True)
-            _atomic_write_text(manifest, json.dumps({"format": POOL_FORMAT, "image_shape": list(self.image_shape)}))
-        else:
-            raise FileNotFoundError(f"no pool at {root} (pass image_shape=(H, W, 3) to create one)")
+        self.image_shape = open_manifest(self.root / "pool.json", fmt=POOL_FORMAT, image_shape=image_shape,
+                                         missing=f"no pool at {root} (pass image_shape=(H, W, 3) to create one)")
         self._buf_images: list[np.ndarray] = []
         self._buf_records: list[FrameRecord] = []
         self._cleaned = False
@@ -292,6 +278,29 @@ def split_by_episode(pool: ImagePool, *, held_out_fraction: float, rng: np.rando
     held = rng.choice(uniq, size=n_held, replace=False)
     mask = np.isin(episodes, held)
     return np.flatnonzero(~mask), np.flatnonzero(mask)
+
+
+def open_manifest(manifest: Path, *, fmt: str, image_shape: Sequence[int] | None, missing: str) -> tuple[int, ...]:
+    """The (H, W, 3) image shape of an image store from its manifest file, creating the store when
+    ``image_shape`` is given and there is none yet; an existing store of another format or shape raises, and a
+    missing one with no ``image_shape`` raises FileNotFoundError(``missing``). Shared by the pool and the probe
+    store (pretraining/probes.py)."""
+    if manifest.is_file():
+        meta = json.loads(manifest.read_text())
+        if meta.get("format") != fmt:
+            raise ValueError(f"{manifest}: not a {fmt} folder")
+        shape = tuple(meta["image_shape"])
+        if image_shape is not None and tuple(image_shape) != shape:
+            raise ValueError(f"{manifest.parent} holds images of shape {shape}, not {tuple(image_shape)}")
+        return shape
+    if image_shape is None:
+        raise FileNotFoundError(missing)
+    shape = tuple(int(v) for v in image_shape)
+    if len(shape) != 3 or shape[2] != 3:
+        raise ValueError(f"image_shape must be (H, W, 3), got {image_shape!r}")
+    manifest.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write_text(manifest, json.dumps({"format": fmt, "image_shape": list(shape)}))
+    return shape
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

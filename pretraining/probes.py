@@ -44,7 +44,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pretraining.pool import _atomic_write_text
+from pretraining.pool import _atomic_write_text, open_manifest
 from pretraining.splits import TEST_WEATHERS, TRAIN_WEATHERS, HeldOutConditionError, check_train_condition
 
 PROBE_FORMAT = "leaderboardlite.probes/1"
@@ -173,22 +173,9 @@ class ProbeStore:
 
     def __init__(self, root: str | os.PathLike, *, image_shape: Sequence[int] | None = None) -> None:
         self.root = Path(root)
-        manifest = self.root / "probes.json"
-        if manifest.is_file():
-            meta = json.loads(manifest.read_text())
-            if meta.get("format") != PROBE_FORMAT:
-                raise ValueError(f"{manifest}: not a {PROBE_FORMAT} folder")
-            self.image_shape = tuple(meta["image_shape"])
-            if image_shape is not None and tuple(image_shape) != self.image_shape:
-                raise ValueError(f"{root} holds images of shape {self.image_shape}, not {tuple(image_shape)}")
-        elif image_shape is not None:
-            self.image_shape = tuple(int(v) for v in image_shape)
-            if len(self.image_shape) != 3 or self.image_shape[2] != 3:
-                raise ValueError(f"image_shape must be (H, W, 3), got {image_shape!r}")
-            self.root.mkdir(parents=True, exist_ok=True)
-            _atomic_write_text(manifest, json.dumps({"format": PROBE_FORMAT, "image_shape": list(self.image_shape)}))
-        else:
-            raise FileNotFoundError(f"no probe data at {root} (collect it: python -m benchmarks.representation collect)")
+        self.image_shape = open_manifest(
+            self.root / "probes.json", fmt=PROBE_FORMAT, image_shape=image_shape,
+            missing=f"no probe data at {root} (collect it: python -m benchmarks.representation collect)")
 
     def _dir(self, domain: str) -> Path:
         if domain not in DOMAINS:
