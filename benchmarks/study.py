@@ -174,15 +174,21 @@ class Study:
         step("encoders")
         demos = self.stage_demos()
         step("demos")
-        runs: Dict[str, Dict[str, Any]] = {}
+        # Every method's DAgger and per-round curves come first, so the curves of all methods are there (and can
+        # be looked at) before the long final evaluations start.
+        curves: Dict[str, Any] = {}
         for m in methods:
             for mode in p.modes:
                 dag = self.stage_dagger(m, mode, enc, demos)
                 step(f"dagger {m} {mode}")
-                ev = self.stage_eval(m, mode, dag)
-                step(f"eval {m} {mode}")
-                runs[f"{m}/{mode}"] = {"method": m, "mode": mode, "dagger": dag["result"], "eval": ev["result"],
-                                       "dagger_folder": dag["folder"], "eval_folder": ev["folder"]}
+                curves[f"{m}/{mode}"] = (dag, self.stage_curves(m, mode, dag))
+        runs: Dict[str, Dict[str, Any]] = {}
+        for key, (dag, cur) in curves.items():
+            m, mode = key.split("/")
+            ev = self.stage_finals(m, mode, dag, cur)
+            step(f"eval {m} {mode}")
+            runs[key] = {"method": m, "mode": mode, "dagger": dag["result"], "eval": ev["result"],
+                         "dagger_folder": dag["folder"], "eval_folder": ev["folder"]}
         ceil = self.stage_ceilings()
         step("ceilings")
         report = write_report(preset=p, runs=runs, ceilings=ceil["result"], demos=demos["result"],
@@ -411,21 +417,32 @@ class Study:
         write_results(name, {"study_command": self.command, **payload}, md, rows, out_dir=out)
         return {"summary": summ, "routes_note": notes, "file": f"{name}.json"}
 
-    def stage_eval(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
-        """Per-round curves (one stage), then the last and the best round on the final routes (one stage each,
-        so no stage holds more than one agent's full Leaderboard). Returns {"folder", "result"} as a stage."""
+    def _eval_base(self, dag: Mapping[str, Any]) -> Dict[str, Any]:
         p = self.preset
-        every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
-        base = {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
+        return {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
                 "max_episode_steps": p.eval_max_episode_steps}
+
+    def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
+        """Every round's agent on ``curve_routes`` routes x ``curve_seeds`` (one stage): Figs 1-2 and the choice
+        of the best round."""
+        p = self.preset
         agents = dag["result"]["agents"]
+        curve_seeds = p.curve_seeds or p.eval_seeds
 
         def curves(d: Path):
             return {r: self.leaderboard(agent=f"cilrs:{self.out / a}", routes=p.curve_routes, seeds=curve_seeds,
                                         name=f"round_{r:02d}_curve", out=d) for r, a in enumerate(agents)}
 
-        curve_seeds = p.curve_seeds or p.eval_seeds
-        rec = self.run_stage(f"eval-{method}-{mode}", {**base, "routes": p.curve_routes, "seeds": curve_seeds}, curves)
+        return self.run_stage(f"eval-{method}-{mode}", {**self._eval_base(dag), "routes": p.curve_routes,
+                                                        "seeds": curve_seeds}, curves)
+
+    def stage_finals(self, method: str, mode: str, dag: Mapping[str, Any], rec: Mapping[str, Any]) -> Dict[str, Any]:
+        """The last and the best round on the final routes (one stage each, so no stage holds more than one
+        agent's full Leaderboard), after ``stage_curves``' record ``rec``. Returns {"folder", "result"}."""
+        p = self.preset
+        every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
+        base = self._eval_base(dag)
+        agents = dag["result"]["agents"]
         curve = {int(r): v for r, v in rec["result"].items()}  # JSON keys are strings once read back
         # best round: the eval split's (train towns) curve DS; the test split never selects
         best = max(curve, key=lambda r: (curve[r]["summary"]["eval"]["driving_score"]["mean"], r))

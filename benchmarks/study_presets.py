@@ -126,7 +126,9 @@ PRESETS = {
     # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run):
     # fine-tuning f_E on this CPU is out of reach (its row of the dry run), so lite probes the representations in
     # frozen mode; the full preset runs both modes.
-    "lite": StudyPreset(name="lite", modes=("frozen",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
+    # supervised_scene (in-domain labels) is left out of lite's rows to keep it inside 8 h; add it with a custom
+    # preset or --weights.
+    "lite": StudyPreset(name="lite", modes=("frozen",), extra_methods=("imagenet",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
                         curve_routes=4, curve_seeds=(0,)),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
