@@ -76,15 +76,40 @@ class CoachPolicy:
         return lambda obs: self.coach.predict(obs, deterministic=True)[0]
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
+def bf16_encoder(encoder):
+    """f_E with bfloat16 weights in channels-last layout, fed and returning float32: oneDNN runs it on the CPU's
+    AMX/AVX512-BF16 units (about 2x the TorchScript fp32 encoder at batch 8 on this machine,
+    benchmarks/results/eval_speed.md). Features move by under 1 % of their range, so actions move slightly."""
+    import torch
+    from torch import nn
+
+    class Bf16Encoder(nn.Module):  # local: torch is imported only by the camera agents' workers
+        def __init__(self):
+            super().__init__()
+            self.inner = encoder.to(torch.bfloat16).to(memory_format=torch.channels_last).eval()
+            self.out_dim = getattr(encoder, "out_dim", None)
+
+        def forward(self, x):
+            return self.inner(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
+
+    return Bf16Encoder()
+
+
 class CILRSPolicy:
     """The CILRS camera agent; ``act_batch`` runs one forward over all the worker's episodes.
 
-    ``script``: the encoder is frozen by TorchScript for inference (``torch.jit.freeze`` +
-    ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN): 1.41x the eager
-    arm's env steps per CPU-second at batch 8 (benchmarks/results/eval_speed.md); actions move by ~1e-6.
+    ``precision`` is f_E's inference arithmetic (the head stays float32):
+    - ``fp32`` with ``script``: the encoder frozen by TorchScript (``torch.jit.freeze`` +
+      ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN): 1.41x the eager
+      arm's env steps per CPU-second at batch 8 (benchmarks/results/eval_speed.md); actions move by ~1e-6.
+    - ``bf16``: bfloat16 weights, channels-last (``bf16_encoder``); fast only on CPUs with bf16 units
+      (AMX / AVX512-BF16) or on CUDA.
     """
 
-    def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True):
+    def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True, precision: str = "fp32"):
         import copy
 
         import torch
@@ -94,8 +119,14 @@ class CILRSPolicy:
 
         if (path is None) == (model is None):
             raise ValueError("CILRSPolicy takes a path or a model (one of them)")
-        self.model = load_cilrs(path) if model is None else (copy.deepcopy(model) if script else model).eval()
-        if script:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision={precision!r}; valid: {list(PRECISIONS)}")
+        changes = script or precision != "fp32"
+        self.model = load_cilrs(path) if model is None else (copy.deepcopy(model) if changes else model).eval()
+        self.precision = precision
+        if precision == "bf16":
+            self.model.encoder = bf16_encoder(self.model.encoder)
+        elif script:
             import warnings
 
             with torch.no_grad(), warnings.catch_warnings():

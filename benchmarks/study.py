@@ -394,12 +394,20 @@ class Study:
                 for s in splits for seed in (seeds or p.eval_seeds) for r in ids[s]]
         header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
                   "max_episode_steps": p.eval_max_episode_steps}
+        policy: Any = agent
+        if agent.startswith("cilrs:") and p.eval_precision != "fp32":
+            import functools
+
+            from benchmarks.evaluation import CILRSPolicy
+
+            header["precision"] = p.eval_precision
+            policy = functools.partial(CILRSPolicy, path=agent.split(":", 1)[1], precision=p.eval_precision)
         log = EpisodeLog(out / f"{name}.episodes.jsonl", header)
         pending = [j for j in jobs if j.key not in log.rows]
         bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
                     smoothing=0.0)
         t0 = time.time()
-        for row in run_episodes(agent, pending, workers=p.workers, episodes_per_worker=p.episodes_per_worker):
+        for row in run_episodes(policy, pending, workers=p.workers, episodes_per_worker=p.episodes_per_worker):
             log.append(row)
             if bar:
                 bar.update(1)
@@ -412,7 +420,7 @@ class Study:
         md = (markdown(agent, p.traffic, summ) + "\n\nRoutes:\n" + "\n".join(f"- {s}: {n}" for s, n in notes.items())
               + (f"\n- episodes capped at {p.eval_max_episode_steps} env steps" if p.eval_max_episode_steps else "")
               + f"\n\nWall time: {time.time() - t0:.0f} s for {len(pending)} episodes ({p.workers} workers).")
-        payload = {"agent": agent, "agent_sha256": header["agent_sha256"], "traffic": p.traffic,
+        payload = {"agent": agent, "agent_sha256": header["agent_sha256"], "precision": p.eval_precision, "traffic": p.traffic,
                    "max_episode_steps": p.eval_max_episode_steps, "routes": ids, "routes_note": notes, "summary": summ}
         write_results(name, {"study_command": self.command, **payload}, md, rows, out_dir=out)
         return {"summary": summ, "routes_note": notes, "file": f"{name}.json"}
@@ -420,7 +428,7 @@ class Study:
     def _eval_base(self, dag: Mapping[str, Any]) -> Dict[str, Any]:
         p = self.preset
         return {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
-                "max_episode_steps": p.eval_max_episode_steps}
+                "max_episode_steps": p.eval_max_episode_steps, "precision": p.eval_precision}
 
     def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
         """Every round's agent on ``curve_routes`` routes x ``curve_seeds`` (one stage): Figs 1-2 and the choice

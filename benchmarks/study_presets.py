@@ -70,6 +70,7 @@ class StudyPreset:
     eval_max_episode_steps: Optional[int] = None  # None: the Leaderboard's own ends
     workers: int = 2  # evaluation worker processes (0: in this process)
     episodes_per_worker: int = 8  # CILRS episodes per worker on one batched forward
+    eval_precision: str = "fp32"  # f_E's arithmetic when evaluating: fp32 | bf16 (benchmarks.evaluation.CILRSPolicy)
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
     traffic: str = "busy"
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
@@ -95,6 +96,8 @@ class StudyPreset:
             raise ValueError(f"ceilings={self.ceilings!r}; valid: ['files', 'rerun', 'none']")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if self.eval_precision not in ("fp32", "bf16"):
+            raise ValueError(f"eval_precision={self.eval_precision!r}; valid: ['fp32', 'bf16']")
         if self.finetune_freeze not in ("none", "bn"):
             raise ValueError(f"finetune_freeze={self.finetune_freeze!r}; valid: ['none', 'bn']")
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1 or not self.eval_seeds:
@@ -122,14 +125,14 @@ PRESETS = {
                          batch_size=16, lr_step_epoch=1, head_epochs=2, head_batch_size=32, head_lr_step_epoch=2,
                          eval_seeds=(0,), eval_routes=("Town01-train-00", "Town02-test-00"),
                          eval_max_episode_steps=15, workers=0,
-                         episodes_per_worker=4, ceilings="rerun"),
+                         episodes_per_worker=4, ceilings="rerun", eval_precision="bf16"),
     # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run):
     # fine-tuning f_E on this CPU is out of reach (its row of the dry run), so lite probes the representations in
     # frozen mode; the full preset runs both modes.
     # supervised_scene (in-domain labels) is left out of lite's rows to keep it inside 8 h; add it with a custom
     # preset or --weights.
     "lite": StudyPreset(name="lite", modes=("frozen",), extra_methods=("imagenet",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
-                        curve_routes=4, curve_seeds=(0,)),
+                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16"),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,

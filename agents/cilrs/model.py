@@ -231,14 +231,16 @@ class CILRS(nn.Module):
         speed = np.array([np.asarray(o["speed"], np.float32).reshape(()) for o in obs_list], np.float32)
         command = np.array([int(np.asarray(o["command"]).reshape(())) for o in obs_list], np.int64)
         was_training = self.training
-        self.eval()
+        if was_training:  # (walking the modules costs ~2 ms a call: the evaluation engine keeps it in eval mode)
+            self.eval()
         try:
             with torch.inference_mode():
                 device = next(self.parameters()).device
                 out = self(torch.as_tensor(camera, device=device), torch.as_tensor(speed, device=device),
                            torch.as_tensor(command, device=device))
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train(True)
         return np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
 
 

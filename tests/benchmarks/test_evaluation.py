@@ -86,6 +86,11 @@ def test_cilrs_act_batch_is_predict_row_by_row():
     fast = CILRSPolicy(model=model)  # the engine's default: the encoder frozen by TorchScript
     np.testing.assert_allclose(fast.act_batch(obs), one, atol=1e-4)
     assert not isinstance(model.encoder, torch.jit.ScriptModule)  # the caller's model is left as it was
+    half = CILRSPolicy(model=model, precision="bf16")  # bfloat16 f_E: close to float32, not equal
+    np.testing.assert_allclose(half.act_batch(obs), one, atol=0.02, rtol=0.05)
+    assert next(model.encoder.parameters()).dtype == torch.float32
+    with pytest.raises(ValueError, match="fp32"):
+        CILRSPolicy(model=model, precision="fp16")
     assert model.act_batch([]).shape == (0, 2)
     with pytest.raises(KeyError, match="camera"):
         model.act_batch([{"speed": np.zeros(1), "command": 0}])
