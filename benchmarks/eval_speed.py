@@ -102,20 +102,22 @@ def main(argv: Optional[list] = None):
     routes = (routes * opts.episodes)[:opts.episodes]  # more episodes than routes: repeat them
     jobs = [EpisodeJob(split="train", route=r, seed=i // 50, weather=benchmark_weather("train", r, i // 50),
                        max_episode_steps=opts.max_episode_steps) for i, r in enumerate(routes)]
-    arms = [("one at a time: predict at batch 1 (the path before the engine)", False, 1, False)]
-    arms += [(f"lockstep batch of {k}, eager encoder", True, k, False) for k in opts.batch]
-    arms += [(f"lockstep batch of {k}, encoder frozen by TorchScript (the engine's default)", True, k, True)
+    arms = [("one at a time: predict at batch 1 (the path before the engine)", False, 1, "eager")]
+    arms += [(f"lockstep batch of {k}, eager encoder", True, k, "eager") for k in opts.batch]
+    arms += [(f"lockstep batch of {k}, encoder frozen by TorchScript (the engine's fp32 default)", True, k, "script")
              for k in opts.batch]
+    arms += [(f"lockstep batch of {k}, bfloat16 encoder (precision='bf16')", True, k, "bf16") for k in opts.batch]
     # warm-up, not timed: build every town, load numba's cached kernels, first forwards at each batch size
     warm = [EpisodeJob(split=j.split, route=j.route, seed=j.seed, weather=j.weather, max_episode_steps=3) for j in jobs]
-    policies = {script: CILRSPolicy(model=model, script=script) for script in (False, True)}  # scripted once
-    for _, batch, k, script in arms:
-        run_arm(policies[script], warm, batch=batch, episodes_per_worker=k)
+    policies = {"eager": CILRSPolicy(model=model, script=False), "script": CILRSPolicy(model=model),  # built once
+                "bf16": CILRSPolicy(model=model, precision="bf16")}
+    for _, batch, k, kind in arms:
+        run_arm(policies[kind], warm, batch=batch, episodes_per_worker=k)
     load0 = os.getloadavg()[0]
     runs = {label: [] for label, *_ in arms}
     for rnd in range(opts.rounds):  # interleaved, so that a change in the machine's load hits every arm
-        for label, batch, k, script in arms:
-            r = run_arm(policies[script], jobs, batch=batch, episodes_per_worker=k)
+        for label, batch, k, kind in arms:
+            r = run_arm(policies[kind], jobs, batch=batch, episodes_per_worker=k)
             runs[label].append(r)
             print(f"round {rnd}: {label}: {r['steps_per_s']} steps/s, {r['steps_per_cpu_s']} steps/CPU-s, policy "
                   f"{r['policy_ms_per_step']} ms + env {r['env_ms_per_step']} ms per step", flush=True)
@@ -144,8 +146,8 @@ def main(argv: Optional[list] = None):
               "Policy ms/step is the time in predict / act_batch divided by env steps (a batch of N serves N steps); "
               "env ms/step is the rest (world, camera, weather, env construction and reset, engine bookkeeping).",
               "Rows compared without their timing field; batched and one-at-a-time forwards differ by ~1e-8 "
-              "(other conv kernels), the TorchScript-frozen encoder by ~1e-6 (BatchNorm folded), which can move a "
-              "trajectory."]
+              "(other conv kernels), the TorchScript-frozen encoder by ~1e-6 (BatchNorm folded), the bfloat16 one by "
+              "~1e-2 of the features' range; any of them can move a trajectory."]
     payload = {"options": {k: getattr(opts, k) for k in opts.__dataclass_fields__},
                "load_average": [load0, load1],
                "rounds": {k: [{kk: vv for kk, vv in r.items() if kk != "rows"} for r in rs] for k, rs in runs.items()},

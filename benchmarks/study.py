@@ -39,6 +39,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -57,6 +58,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 EVAL_SPLITS = ("eval", "test")
 SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 RATES_NAME = "study_rates_{preset}.json"
+ARCHIVE_SUFFIXES = (".json", ".jsonl", ".csv", ".md")  # a stage folder's small files (records, logs, rows)
+ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive this often
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -125,6 +128,7 @@ class Study:
         self._expert, self.env_fn, self.log = expert, env_fn, log
         self.command = command or "python -m benchmarks.study " + " ".join(sys.argv[1:])
         self.stage_log: List[Dict[str, Any]] = []
+        self.archive_dir = self.report_dir / "stages"
 
     # -------------------------------------------------------------------------------------------- stages
     def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any]) -> Dict[str, Any]:
@@ -145,6 +149,8 @@ class Study:
         rec = {"stage": name, "hash": h, "folder": d.name, "config": config, "result": result,
                "seconds": round(time.time() - t0, 1)}
         atomic_write_text(done, json.dumps(rec, indent=1, sort_keys=True, default=str))
+        if self.preset.archive:
+            self.archive()
         self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False})
         return rec
 
@@ -163,9 +169,56 @@ class Study:
             return {"name": "coach", "sha256": file_sha256(DEFAULT_COACH_PATH)}
         return {"name": getattr(self.expert, "name", type(self.expert).__name__)}
 
+    # -------------------------------------------------------------------------------------------- archive
+    def archive_files(self, stage: Path) -> List[Path]:
+        """The small files of a stage folder that the archive keeps: its records, logs, episode rows and
+        frozen-mode head files (not demos, features, full agent files or training states)."""
+        out = [f for f in stage.iterdir() if f.is_file() and f.suffix in ARCHIVE_SUFFIXES]
+        return sorted(out + list(stage.glob("agents/round_*/head.pt")))
+
+    def archive(self) -> int:
+        """Copy every stage folder's small files to ``report_dir/stages`` (what a later session on a fresh
+        machine restores from). Returns the number of files written."""
+        n = 0
+        for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir()):
+            for f in self.archive_files(stage):
+                dst = self.archive_dir / f.relative_to(self.out)
+                if dst.is_file() and dst.stat().st_size == f.stat().st_size and dst.read_bytes() == f.read_bytes():
+                    continue
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                tmp = dst.with_name(dst.name + ".tmp")
+                shutil.copyfile(f, tmp)
+                os.replace(tmp, dst)
+                n += 1
+        return n
+
+    def restore(self) -> int:
+        """Copy archived files that this run folder lacks (or holds fewer episode rows of) into it, so that
+        finished stages are skipped and a half-done evaluation goes on. Returns the number copied."""
+        n = 0
+        if not self.archive_dir.is_dir():
+            return 0
+        for f in sorted(self.archive_dir.rglob("*")):
+            if not f.is_file() or f.name.endswith(".tmp"):
+                continue
+            dst = self.out / f.relative_to(self.archive_dir)
+            fewer = (dst.is_file() and f.name.endswith(".episodes.jsonl")
+                     and dst.read_text().count("\n") < f.read_text().count("\n"))
+            if dst.is_file() and not fewer:
+                continue
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, dst.with_name(dst.name + ".tmp"))
+            os.replace(dst.with_name(dst.name + ".tmp"), dst)
+            n += 1
+        if n:
+            self.log(f"[study] restored {n} files from {self.archive_dir}")
+        return n
+
     def run(self) -> Dict[str, Any]:
         """Every stage in order, then the report; returns the report's payload."""
         p = self.preset
+        if p.archive:
+            self.restore()
         methods = self.methods()
         n_stages = 3 + 2 * len(methods) * len(p.modes)
         bar = _tqdm(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
@@ -358,6 +411,10 @@ class Study:
                           demos=self.out / demos["result"]["data"], frame_cap=p.frame_cap, check_conditions=True,
                           log=self.log)
             agents = trainer.run()
+            if mode == "frozen":  # the agents evaluated (and archived) are head files: f_E is the shipped one
+                from agents.cilrs.model import load_cilrs, save_cilrs_head
+
+                agents = [save_cilrs_head(load_cilrs(a), Path(a).with_name("head.pt")) for a in agents]
             import csv
 
             with open(d / "dagger_log.csv", newline="") as f:
@@ -407,8 +464,11 @@ class Study:
         bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
                     smoothing=0.0)
         t0 = time.time()
-        for row in run_episodes(policy, pending, workers=p.workers, episodes_per_worker=p.episodes_per_worker):
+        for i, row in enumerate(run_episodes(policy, pending, workers=p.workers,
+                                             episodes_per_worker=p.episodes_per_worker), start=1):
             log.append(row)
+            if p.archive and i % ARCHIVE_EVERY == 0:
+                self.archive()
             if bar:
                 bar.update(1)
         if bar:

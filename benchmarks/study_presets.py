@@ -74,6 +74,7 @@ class StudyPreset:
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
     traffic: str = "busy"
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
+    archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to <report>/stages
     device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
 
     def __post_init__(self):
@@ -132,7 +133,7 @@ PRESETS = {
     # supervised_scene (in-domain labels) is left out of lite's rows to keep it inside 8 h; add it with a custom
     # preset or --weights.
     "lite": StudyPreset(name="lite", modes=("frozen",), extra_methods=("imagenet",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
-                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16"),
+                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16", archive=True),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,

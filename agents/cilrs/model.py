@@ -29,10 +29,21 @@ Agent file (``save_cilrs`` / ``load_cilrs``): one ``torch.save``'d dict, read wi
 
 written atomically (temporary file + os.replace). The encoder's pre-training weights live in the state
 dict, so the file is self-contained; ``config.weights`` only records where they came from.
+
+Head file (``save_cilrs_head``), for an agent whose f_E is frozen (``freeze="all"``): everything but f_E, in
+half precision (3.5 MB for resnet18 instead of 52 MB), plus a digest of f_E's tensors::
+
+    {"format": "leaderboardlite.cilrs-head/1", "config": ..., "state_dict": {non-f_E tensors}, "meta": ...,
+     "encoder_sha256": "<hex>"}
+
+``load_cilrs`` reads both. For a head file it rebuilds f_E from the config (its weights file, else the method's
+shipped file, or the seeded random init) and refuses one whose digest differs. This is how the study commits
+its frozen-mode agents (benchmarks/study.py's stage archive).
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -47,6 +58,8 @@ from torch import nn
 from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, freeze_encoder, make_encoder
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
+HEAD_FORMAT = "leaderboardlite.cilrs-head/1"
+HEAD_PREFIXES = ("measurements.", "join.", "branches.", "speed_head.")  # the trained parts of a frozen agent
 N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOption)
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 
@@ -257,8 +270,34 @@ def save_cilrs(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Ma
     return atomic_torch_save(payload, path)
 
 
+def encoder_digest(encoder: nn.Module) -> str:
+    """sha256 of f_E's tensors (names, shapes and float32 values, sorted by name): the same number for the same
+    weights however they were loaded."""
+    h = hashlib.sha256()
+    for k, v in sorted(encoder.state_dict().items()):
+        v = v.detach().cpu()
+        v = v.float() if v.is_floating_point() else v
+        h.update(f"{k}:{tuple(v.shape)}:{v.dtype}".encode())
+        h.update(v.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_cilrs_head(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write a frozen-f_E agent as a head file (module docstring): f_E left out, the head in float16."""
+    if model.config.freeze != "all":
+        raise ValueError(f"a head file needs a frozen f_E (freeze='all'), this agent has freeze={model.config.freeze!r}: "
+                         "use save_cilrs")
+    state = {k: (v.detach().cpu().half() if k.startswith(HEAD_PREFIXES) and v.is_floating_point() else v.detach().cpu())
+             for k, v in model.state_dict().items() if not k.startswith("encoder.")}
+    payload = {"format": HEAD_FORMAT, "config": model.config.to_json(), "state_dict": state,
+               "encoder_sha256": encoder_digest(model.encoder),
+               "meta": json.dumps(dict(meta or getattr(model, "meta", {}) or {}), default=str, sort_keys=True)}
+    return atomic_torch_save(payload, path)
+
+
 def read_cilrs_file(path: Union[str, os.PathLike]) -> Dict[str, Any]:
-    """The agent file's contents {"config": CILRSConfig, "state_dict", "meta": dict}; clear errors otherwise."""
+    """The agent file's contents {"config": CILRSConfig, "state_dict", "meta": dict, "encoder_sha256": str or
+    None (head files only)}; clear errors otherwise."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no CILRS agent file at {path} (train one with examples/train_cilrs_dagger.py)")
@@ -266,29 +305,59 @@ def read_cilrs_file(path: Union[str, os.PathLike]) -> Dict[str, Any]:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, corrupt, or a pickle that would need code to load
         raise ValueError(f"{path} is not a readable CILRS agent file (torch.load(weights_only=True) failed: {e})") from e
-    if not (isinstance(obj, dict) and obj.get("format") == AGENT_FORMAT):
-        raise ValueError(f"{path} is not a CILRS agent file: expected a dict with format={AGENT_FORMAT!r} "
-                         f"(written by agents.cilrs.save_cilrs)")
+    if not (isinstance(obj, dict) and obj.get("format") in (AGENT_FORMAT, HEAD_FORMAT)):
+        raise ValueError(f"{path} is not a CILRS agent file: expected a dict with format {AGENT_FORMAT!r} or "
+                         f"{HEAD_FORMAT!r} (written by agents.cilrs.save_cilrs / save_cilrs_head)")
     try:
         config = CILRSConfig.from_json(obj["config"])
         meta = json.loads(obj.get("meta") or "{}")
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: bad CILRS config in the agent file: {e}") from e
-    return {"config": config, "state_dict": obj["state_dict"], "meta": meta}
+    return {"config": config, "state_dict": obj["state_dict"], "meta": meta,
+            "encoder_sha256": obj.get("encoder_sha256") if obj["format"] == HEAD_FORMAT else None}
+
+
+def _rebuild_frozen_encoder(config: CILRSConfig, digest: str, path: Path) -> nn.Module:
+    """f_E of a head file: from its recorded weights file if it is here, else the method's default (shipped file,
+    seeded random init); it must match the recorded digest."""
+    tried = []
+    for weights in dict.fromkeys([config.weights, None]):
+        if weights is not None and not Path(weights).is_file():
+            tried.append(f"{weights} (absent)")
+            continue
+        kw = {"seed": config.seed} if (config.method == "random" and config.seed is not None) else {}
+        try:
+            enc = make_encoder(config.method, config.arch, None if config.method == "random" else weights, **kw)
+        except (FileNotFoundError, ValueError) as e:
+            tried.append(f"{weights or 'default'} ({e})")
+            continue
+        if encoder_digest(enc) == digest:
+            return enc
+        tried.append(f"{weights or 'the ' + config.method + ' default'} (other weights: digest differs)")
+    raise ValueError(f"{path}: head file of a frozen {config.method}/{config.arch} agent, but no encoder here matches "
+                     f"its f_E (sha256 {digest[:12]}...); tried {tried}")
 
 
 def load_cilrs(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu") -> CILRS:
-    """Load an agent file into a ``CILRS`` in eval mode. Raises FileNotFoundError / ValueError (corrupt file,
-    other format, or weights that do not match the config, naming the offending keys)."""
+    """Load an agent file or a head file into a ``CILRS`` in eval mode. Raises FileNotFoundError / ValueError
+    (corrupt file, other format, weights that do not match the config naming the offending keys, or a head
+    file whose f_E cannot be rebuilt here)."""
+    path = Path(path)
     content = read_cilrs_file(path)
-    model = CILRS(content["config"], load_encoder_weights=False)
-    state = content["state_dict"]
+    config, state = content["config"], dict(content["state_dict"])
+    if content["encoder_sha256"] is not None:
+        encoder = _rebuild_frozen_encoder(config, content["encoder_sha256"], path)
+        model = CILRS(config, encoder=encoder)
+        state.update({f"encoder.{k}": v for k, v in encoder.state_dict().items()})
+        state = {k: (v.float() if k.startswith(HEAD_PREFIXES) and v.is_floating_point() else v) for k, v in state.items()}
+    else:
+        model = CILRS(config, load_encoder_weights=False)
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     wrong = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
     if missing or unexpected or wrong:
-        raise ValueError(f"{path}: weights do not match its config {content['config']}: missing {missing[:6]}, "
+        raise ValueError(f"{path}: weights do not match its config {config}: missing {missing[:6]}, "
                          f"unexpected {unexpected[:6]}, wrong shapes {wrong[:6]}")
     model.load_state_dict(state, strict=True)
     model.meta = content["meta"]

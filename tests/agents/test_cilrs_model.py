@@ -103,6 +103,30 @@ def test_save_load_round_trip_gives_identical_predictions(tmp_path, rng):
     np.testing.assert_array_equal(back.predict(obs)[0], m.predict(obs)[0])
 
 
+def test_a_head_file_rebuilds_its_frozen_encoder_and_refuses_another(tmp_path, rng):
+    from agents.cilrs.model import save_cilrs_head
+
+    m = tiny(freeze="all")
+    obs = obs_batch(rng)
+    full = save_cilrs(m, tmp_path / "agent.pt")
+    head = save_cilrs_head(m, tmp_path / "head.pt", meta={"round": 1})
+    assert head.stat().st_size < full.stat().st_size / 8  # f_E left out, the head in float16
+    back = load_cilrs(head)
+    assert back.config == m.config and back.meta == {"round": 1}
+    for a, b in zip(back.encoder.state_dict().values(), m.encoder.state_dict().values()):
+        assert torch.equal(a, b)  # the seeded random f_E, rebuilt exactly
+    np.testing.assert_allclose(back.predict(obs)[0], m.predict(obs)[0], atol=5e-3)
+    other = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(32, 48), seed=1, freeze="all"))
+    wrong = save_cilrs_head(other, tmp_path / "wrong.pt")
+    obj = torch.load(wrong, weights_only=True)
+    obj["config"] = m.config.to_json()  # claims seed 0, holds seed 1's digest
+    torch.save(obj, wrong)
+    with pytest.raises(ValueError, match="no encoder here matches"):
+        load_cilrs(wrong)
+    with pytest.raises(ValueError, match="freeze='all'"):
+        save_cilrs_head(tiny(), tmp_path / "x.pt")
+
+
 def test_bad_agent_files_give_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no CILRS agent file"):
         load_cilrs(tmp_path / "missing.pt")

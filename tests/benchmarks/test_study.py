@@ -64,6 +64,23 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
     assert report2["rows"] == report["rows"]
 
 
+def test_the_archive_lets_a_fresh_run_folder_skip_every_stage(tmp_path, dino_weights):
+    # a later session on a fresh machine: an empty run folder, the committed archive under the report folder
+    torch.set_num_threads(1)
+    preset = PRESETS["smoke"].with_overrides(archive=True)
+    kw = dict(preset=preset, weights={"dino": dino_weights}, report_dir=tmp_path / "report", log=lambda m: None,
+              command="python -m benchmarks.study --preset smoke (test)")
+    a = Study(out=tmp_path / "a", **kw)
+    report = a.run()
+    stored = sorted(p.relative_to(a.archive_dir) for p in a.archive_dir.rglob("*") if p.is_file())
+    assert any(p.name == "head.pt" for p in stored) and any(p.name.endswith(".episodes.jsonl") for p in stored)
+    assert not any(p.name == "agent.pt" or p.suffix == ".npz" for p in stored)  # no full agents, no frames
+    b = Study(out=tmp_path / "b", **kw)
+    report_b = b.run()
+    assert all(st["cached"] for st in b.stage_log)
+    assert report_b["rows"] == report["rows"]
+
+
 def test_a_changed_config_runs_into_a_new_folder():
     a = PRESETS["smoke"]
     assert config_hash({"x": 1, "p": list(a.eval_seeds)}) == config_hash({"p": [0], "x": 1})
