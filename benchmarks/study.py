@@ -773,7 +773,7 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
 
     from agents.cilrs.dagger import make_expert
     from agents.cilrs.model import CILRS, CILRSConfig, image_size_for
-    from benchmarks.evaluation import EpisodeJob, drive, make_policy
+    from benchmarks.evaluation import CILRSPolicy, EpisodeJob, drive
     from carlalite_env.env import LeaderboardLiteEnv
 
     torch.set_num_threads(1)
@@ -823,7 +823,8 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
 
     with tempfile.TemporaryDirectory() as tmp:
         path = save_cilrs(model, Path(tmp) / "agent.pt")
-        policy = make_policy(f"cilrs:{path}")
+        policy = CILRSPolicy(path=str(path), precision=preset.eval_precision)
+        rates["eval_precision"] = preset.eval_precision
         n = preset.episodes_per_worker
         jobs = iter([EpisodeJob(split="train", route=f"Town01-train-0{i % 10}", seed=i, weather="ClearNoon",
                                 max_episode_steps=steps) for i in range(n)])
