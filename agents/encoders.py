@@ -45,6 +45,8 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from carlalite_env.atomic import atomic_path
+
 ENCODER_METHODS = ("imagenet", "supervised", "supervised_scene", "dino", "vpr", "random")
 SHIPPED_DIR = Path(__file__).resolve().parent / "encoder_weights"
 ARCHS = ("resnet18", "resnet34", "resnet50")
@@ -130,12 +132,9 @@ def save_encoder_checkpoint(
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     """torch.save to a temporary name in the same folder, then os.replace: a kill never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-    return path
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return Path(path)
 
 
 def load_encoder_checkpoint(path: str | os.PathLike) -> dict:
