@@ -80,19 +80,19 @@ def test_batches_cover_each_frame_once_in_a_seeded_order_and_skip_resumes_it(rng
     assert [b.tolist() for b in run(3, skip=5)] == [b.tolist() for b in full[5:]]
 
 
-@pytest.mark.parametrize("shift,mirror,mix", [(0, 0.0, 0.0), (3, 0.5, 0.5)])
-def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, shift, mirror, mix):
-    import agents.coach.bc as bc
+@pytest.mark.parametrize("mirror,mix", [(0.0, 0.0), (0.5, 0.5)])
+def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_path, monkeypatch, mirror, mix):
+    from agents.coach.bc import fitting
 
     demos = synthetic_demos(rng, n_episodes=3, length=48)
     for run in ("whole", "killed"):
         for i, demo in enumerate(demos):
             write_shard(demo, tmp_path / run / "data" / f"ep{i}")
-    # with the layout augmentations on too: their shifts and mirrors replay after a resume
-    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9, layout_shift_px=shift,
+    # with the layout augmentations on too: their overlays replay after a resume
+    opts = dict(epochs=2, batch_size=16, val_fraction=0.0, threads=1, checkpoint_minutes=1e-9,
                 layout_mirror=mirror, layout_mix=mix)
     whole = fit(FitOptions(out=str(tmp_path / "whole"), **opts), log_every=10**9)
-    real, calls = bc.bc_losses, []
+    real, calls = fitting.bc_losses, []
 
     def dies_at_the_fifth_update(policy, batch, **kw):
         if policy.training:
@@ -101,10 +101,10 @@ def test_a_killed_fit_resumes_to_the_weights_of_an_uninterrupted_one(rng, tmp_pa
                 raise KeyboardInterrupt
         return real(policy, batch, **kw)
 
-    monkeypatch.setattr(bc, "bc_losses", dies_at_the_fifth_update)
+    monkeypatch.setattr(fitting, "bc_losses", dies_at_the_fifth_update)
     with pytest.raises(KeyboardInterrupt):
         fit(FitOptions(out=str(tmp_path / "killed"), **opts), log_every=10**9)
-    monkeypatch.setattr(bc, "bc_losses", real)
+    monkeypatch.setattr(fitting, "bc_losses", real)
     resumed = fit(FitOptions(out=str(tmp_path / "killed"), **opts), log_every=10**9)
     for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
         assert th.equal(a, b), name
@@ -267,19 +267,21 @@ def test_fit_continues_from_a_coach_file(rng, tmp_path):
     assert float(dict(zip(header, first))["nll"]) == pytest.approx(np.mean(sums), abs=1e-4)  # starts where the file is
 
 
-def test_brake_and_start_weights_count_those_frames_more_and_keep_the_reported_terms(rng):
+def test_brake_weight_counts_moving_brake_frames_more_and_keeps_the_reported_terms(rng):
     demo = synthetic_demos(rng, n_episodes=1, length=40, size=96)[0]
     batch = {"bev": demo.bev, "measurements": demo.measurements.copy(), "actions": demo.actions.copy(), "returns": demo.returns}
     batch["actions"][:10, 0] = -0.8  # a quarter of the frames brake, moving
     batch["measurements"][:10, 0] = 5.0
-    batch["actions"][10:14, 0], batch["measurements"][10:14, 0] = 0.6, 0.0  # four drive off from standing
-    batch["actions"][14:20, 0], batch["measurements"][14:20, 0] = -0.8, 0.0  # six wait (weight 1)
+    batch["actions"][10:14, 0], batch["measurements"][10:14, 0] = 0.6, 0.0  # four drive off from standing (weight 1)
+    batch["actions"][14:20, 0], batch["measurements"][14:20, 0] = -0.8, 0.0  # six wait: braking, but standing (weight 1)
     batch["measurements"][20:, 0], batch["actions"][20:, 0] = 3.0, 0.05
-    (plain, t1), (heavy, t3), per = _plain_weighted_and_per_frame(batch, brake_weight=3.0, start_weight=5.0)
-    w = np.r_[np.full(10, 3.0), np.full(4, 5.0), np.ones(26)]
+    (plain, t1), (heavy, t3), per = _plain_weighted_and_per_frame(batch, brake_weight=3.0)
+    w = np.r_[np.full(10, 3.0), np.ones(30)]
     assert t1["nll"] == pytest.approx(t3["nll"]) and t1["mode_mse"] == pytest.approx(t3["mode_mse"])
     assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
     assert heavy.item() == pytest.approx(float(np.sum(w / w.mean() * per) / len(w)), rel=1e-5)
+    with pytest.raises(ValueError, match="brake_weight must be > 0"):
+        FitOptions(brake_weight=0.0)
 
 
 def _plain_weighted_and_per_frame(batch, **weights):
@@ -318,21 +320,6 @@ def test_hazard_frames_are_moving_frames_with_an_actor_on_the_route_close_ahead(
     speed = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 0.0])
     assert HAZARD_AHEAD_M == 15.0
     np.testing.assert_array_equal(hazard_frames(bev, speed), [True, True, False, False, False, False])
-    np.testing.assert_array_equal(hazard_frames(bev, speed, actors="walkers"), [True, False, False, False, False, False])
-    with pytest.raises(ValueError, match="one or more of"):
-        hazard_frames(bev, speed, actors="cyclists")
-
-    batch = {"bev": bev, "measurements": np.zeros((6, 8), np.float32), "returns": np.zeros(6, np.float32),
-             "actions": np.array([[-0.8, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [0.3, 0.0], [-0.8, 0.0]], np.float32)}
-    batch["measurements"][:, 0] = speed
-    (plain, _), (heavy, _), per = _plain_weighted_and_per_frame(batch, brake_weight=2.0, hazard_weight=4.0)
-    w = np.array([2.0 * 4.0, 4.0, 1.0, 1.0, 1.0, 1.0])  # frame 0 brakes and is a hazard: both factors
-    assert heavy.item() == pytest.approx(float(np.mean(w / w.mean() * per)), rel=1e-5)
-    assert plain.item() == pytest.approx(float(per.mean()), rel=1e-5)
-    with pytest.raises(ValueError, match="hazard_weight must be > 0"):
-        FitOptions(hazard_weight=0.0)
-    with pytest.raises(ValueError, match="vehicles"):
-        FitOptions(hazard_actors="bikes")
 
 
 def test_provenance_chains_an_earlier_record_and_reads_what_each_fit_saw(rng, tmp_path):
@@ -373,22 +360,6 @@ def test_learning_curve_without_a_ppo_log_draws_one_panel_from_the_bc_log_and_st
     assert not list(tmp_path.glob("*.tmp.png"))  # written under a temp name, then renamed
     w1, w2 = Image.open(one).size[0], Image.open(two).size[0]
     assert w1 < 0.7 * w2  # the PPO panel is left out when there is no PPO log
-
-
-def test_shift_layout_moves_only_road_and_markings_by_at_most_the_bound():
-    S = 24
-    bev = np.zeros((64, 15, S, S), np.uint8)
-    bev[:, 0, 10, :] = 255  # a road edge across the view at row 10
-    bev[:, 2, 12, :] = 120  # a broken marking at row 12
-    bev[:, 1, :, 11:13] = 255  # the route straight ahead
-    bev[:, 3:15, 5, 5] = 200  # agents and stop lines
-    out = bc.shift_layout(bev, 4, np.random.default_rng(0))
-    np.testing.assert_array_equal(out[:, [1] + list(range(3, 15))], bev[:, [1] + list(range(3, 15))])
-    moved = np.array([np.flatnonzero(out[i, 0, :, 0] == 255) - 10 for i in range(64)]).ravel()
-    assert set(moved.tolist()) == set(range(-4, 5))  # every shift in [-4, 4] drawn, none beyond
-    for i in range(64):  # the markings move with the road
-        assert np.flatnonzero(out[i, 2, :, 0] == 120).tolist() == [12 + moved[i]]
-    assert bev[:, 0, 10].all()  # the input is left alone
 
 
 def test_mirror_layout_adds_the_missing_arm_of_a_t_junction_and_nothing_else():
@@ -467,6 +438,12 @@ def test_cli_help_lists_every_fit_option(capsys):
     text = capsys.readouterr().out
     for field in dataclasses.fields(FitOptions):
         assert "--" + field.name.replace("_", "-") in text
+    # the package runs as a module, as the recorded commands call it
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "agents.coach.bc", "collect", "--help"], capture_output=True, text=True)
+    assert run.returncode == 0 and "--expert-share" in run.stdout
 
 
 def test_fit_reports_what_the_standing_frames_it_trains_on_say(rng, tmp_path, capsys):

@@ -1,0 +1,3 @@
+from agents.coach.bc.cli import main
+
+main()
