@@ -7,9 +7,9 @@ All figures are medians over chunks of steps. The process pins itself to one cor
 """
 from __future__ import annotations
 
-import argparse
 import os
 import time
+from dataclasses import dataclass
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 for _k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -21,6 +21,7 @@ import numpy as np
 import carlalite_env  # noqa: F401  (registers the ids)
 from agents.autopilot import Autopilot
 from benchmarks.results_io import write_results
+from carlalite_env.cli import option, parse_config
 
 TOWNS = ("Town01", "Town03", "Town05")  # small, large, grid
 
@@ -113,11 +114,16 @@ def highway_env_intersection(steps, chunk):
     return {"steps_per_s": rate, "steps_per_cpu_s": cpu_rate, "vehicles_mean": float(np.mean(n_veh))}
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=6000, help="env steps per LeaderboardLite measurement")
-    ap.add_argument("--quick", action="store_true", help="1500 steps per measurement, for a look")
-    args = ap.parse_args()
+@dataclass(frozen=True, kw_only=True)
+class SpeedOptions:
+    """Options of python -m benchmarks.env_speed."""
+
+    steps: int = option(6000, "env steps per LeaderboardLite measurement")
+    quick: bool = option(False, "1500 steps per measurement, for a look")
+
+
+def main(argv=None):
+    args = parse_config(SpeedOptions, prog="python -m benchmarks.env_speed", description=__doc__, argv=argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     steps = 1500 if args.quick else args.steps

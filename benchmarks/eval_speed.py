@@ -23,8 +23,9 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import numpy as np
 
 from benchmarks.evaluation import CILRSPolicy, EpisodeJob, comparable, run_episodes
-from benchmarks.leaderboard import benchmark_weather, option, options_parser, stratified_routes
+from benchmarks.leaderboard import benchmark_weather, stratified_routes
 from benchmarks.results_io import RESULTS, write_results
+from carlalite_env.cli import option, parse_config
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,7 @@ def median_arm(runs: list) -> dict:
 
 
 def main(argv: Optional[list] = None):
-    opts = SpeedOptions(**vars(options_parser(SpeedOptions, prog="python -m benchmarks.eval_speed",
-                                              description=__doc__).parse_args(argv)))
+    opts = parse_config(SpeedOptions, prog="python -m benchmarks.eval_speed", description=__doc__, argv=argv)
     import torch
 
     from agents.cilrs import CILRS, CILRSConfig

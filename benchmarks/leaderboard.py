@@ -20,13 +20,11 @@ forward per step. --routes N takes N routes of each split spread over its towns 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import os
 import time
-import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -36,18 +34,17 @@ import numpy as np
 
 from benchmarks.evaluation import AGENT_CHOICES, BACKENDS, INFRACTION_KEYS, EpisodeJob, run_episodes
 from benchmarks.results_io import RESULTS, write_results
+from carlalite_env import cli
+from carlalite_env.atomic import atomic_path
+from carlalite_env.cli import option
 
 __all__ = ["INFRACTION_KEYS", "LeaderboardOptions", "benchmark_weather", "run_leaderboard", "stratified_routes"]
 
+PROG = "python -m benchmarks.leaderboard"
 SPLITS = ("train", "eval", "test")
 TRAFFIC_CHOICES = ("empty", "regular", "dense", "busy")
 SPLIT_WEATHER_NOTE = {"train": "train towns/routes, train weathers", "eval": "train routes, eval weathers",
                       "test": "test towns/routes, test weathers"}
-
-
-def option(default, help, **kw):
-    """A dataclass field with its --flag's help (and argparse choices) in its metadata."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass(frozen=True)
@@ -202,12 +199,10 @@ class EpisodeLog:
             self._rewrite(header)
 
     def _rewrite(self, header: dict):
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as f:
+        with atomic_path(self.path) as tmp, open(tmp, "w") as f:
             f.write(json.dumps({"header": header}) + "\n")
             for row in self.rows.values():
                 f.write(json.dumps(row) + "\n")
-        os.replace(tmp, self.path)
 
     def append(self, row: dict):
         with open(self.path, "a") as f:
@@ -329,30 +324,16 @@ class _NoProgress:
 
 # ------------------------------------------------------------------------------------------------ CLI
 
-def options_parser(cls, *, prog: str, description: str) -> argparse.ArgumentParser:
-    """argparse from a frozen options dataclass: each field's type, default, help and choices (its metadata), as
-    pretraining/cli.py does; a ``tuple[X, ...]`` field takes one or more values."""
-    ap = argparse.ArgumentParser(prog=prog, description=description,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        kind, kw = hints[f.name], {"default": f.default, "help": f.metadata["help"] + f" (default {f.default})"}
-        if "choices" in f.metadata:
-            kw["choices"] = f.metadata["choices"]
-        if typing.get_origin(kind) is tuple:
-            kw.update(nargs="+", type=typing.get_args(kind)[0])
-        else:  # X or Optional[X]
-            kw["type"] = next((a for a in typing.get_args(kind) if a is not type(None)), kind)
-        ap.add_argument("--" + f.name.replace("_", "-"), **kw)
-    return ap
-
-
 def build_parser() -> argparse.ArgumentParser:
-    return options_parser(LeaderboardOptions, prog="python -m benchmarks.leaderboard", description=__doc__)
+    return cli.build_parser(LeaderboardOptions, prog=PROG, description=__doc__)
+
+
+def parse_options(argv=None) -> LeaderboardOptions:
+    return cli.parse_config(LeaderboardOptions, prog=PROG, description=__doc__, argv=argv)
 
 
 def main(argv=None):
-    run_leaderboard(LeaderboardOptions(**vars(build_parser().parse_args(argv))))
+    run_leaderboard(parse_options(argv))
 
 
 if __name__ == "__main__":

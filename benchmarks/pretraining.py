@@ -14,14 +14,15 @@ encoder is loaded with agents.make_encoder to show it plugs into an agent.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from benchmarks.results_io import RESULTS, write_results
+from carlalite_env.cli import REQUIRED, option, parse_command
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -218,22 +219,28 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_supervised_accuracy.png", dpi=100); plt.close(fig)
 
 
+@dataclass(frozen=True, kw_only=True)
+class ThroughputOptions:
+    presets: tuple[str, ...] = option(("lite",), "DINO presets whose sizes to time")
+    steps: int = option(8, "timed steps of each (medians)")
+    warmup: int = option(2, "untimed steps of each first")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunsOptions:
+    runs: tuple[str, ...] = option(REQUIRED, "run folders (each with log.csv and encoder.pth)", positional=True)
+    docs: bool = option(False, "also write docs/pretraining_*.png from the first run of each method")
+
+
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.pretraining", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("throughput", help="DINO vs supervised images/s of the same backbone, one run")
-    t.add_argument("--presets", nargs="+", default=["lite"], help="DINO presets whose sizes to time")
-    t.add_argument("--steps", type=int, default=8, help="timed steps of each (medians)")
-    t.add_argument("--warmup", type=int, default=2, help="untimed steps of each first")
-    r = sub.add_parser("runs", help="table of finished pre-training runs (and --docs figures)")
-    r.add_argument("runs", nargs="+", type=Path, help="run folders (each with log.csv and encoder.pth)")
-    r.add_argument("--docs", action="store_true", help="also write docs/pretraining_*.png from the first run of each method")
-    a = p.parse_args(argv)
-    if a.cmd == "throughput":
-        print(throughput(a.presets, steps=a.steps, warmup=a.warmup))
+    command, a = parse_command(
+        {"throughput": (ThroughputOptions, "DINO vs supervised images/s of the same backbone, one run"),
+         "runs": (RunsOptions, "table of finished pre-training runs (and --docs figures)")},
+        prog="python -m benchmarks.pretraining", description=__doc__, argv=argv)
+    if command == "throughput":
+        print(throughput(list(a.presets), steps=a.steps, warmup=a.warmup))
     else:
-        print(runs_table(a.runs, docs=a.docs))
+        print(runs_table([Path(r) for r in a.runs], docs=a.docs))
 
 
 if __name__ == "__main__":

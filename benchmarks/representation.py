@@ -20,7 +20,6 @@ and the coach's acc and steer (R^2).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import math
@@ -32,7 +31,7 @@ from typing import Any, Sequence
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
-from pretraining.cli import build_parser, option  # noqa: E402
+from carlalite_env.cli import REQUIRED, option, parse_command  # noqa: E402
 
 PROG = "python -m benchmarks.representation"
 CLASSIFIERS = ("light", "hazard", "junction")
@@ -257,12 +256,17 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
     return "\n".join(lines)
 
 
-def _collect(argv: Sequence[str]) -> dict:
-    from pretraining.cli import parse_config
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TableCommand(TableOptions):
+    """``table``'s command line: its options and the rows."""
+
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | METHOD=PATH | NAME=METHOD:PATH | NAME=random",
+                                      repeat=True)
+
+
+def _collect(o: CollectOptions) -> dict:
     from pretraining.probes import collect_probe_data, describe
 
-    o = parse_config(CollectOptions, prog=f"{PROG} collect", argv=argv,
-                     description="Drive the autopilot in both probe domains and store labelled 72x128 frames.")
     import torch
 
     torch.set_num_threads(1)
@@ -277,28 +281,20 @@ def _collect(argv: Sequence[str]) -> dict:
     return describe(store)
 
 
-def _table_parser() -> argparse.ArgumentParser:
-    parser = build_parser(TableOptions, prog=f"{PROG} table", presets=None,
-                          description="Fit linear probes on frozen features of each encoder; write the table.")
-    parser.add_argument("--encoder", action="append", dest="encoders", required=True,
-                        help="a row, repeatable: random | METHOD=PATH | NAME=METHOD:PATH | NAME=random")
-    return parser
-
-
 def main(argv: Sequence[str] | None = None) -> Any:
     import json
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = ("collect", "table")
-    if not argv or argv[0] not in commands:
-        raise SystemExit(f"usage: {PROG} {{{','.join(commands)}}} [options]; --help after one for its options")
-    if argv[0] == "collect":
-        summary = _collect(argv[1:])
+    command, o = parse_command(
+        {"collect": (CollectOptions, "Drive the autopilot in both probe domains and store labelled 72x128 frames."),
+         "table": (TableCommand, "Fit linear probes on frozen features of each encoder; write the table.")},
+        prog=PROG, description=__doc__, argv=argv)
+    if command == "collect":
+        summary = _collect(o)
         print(json.dumps(summary, indent=1))
         return summary
-    args = vars(_table_parser().parse_args(argv[1:]))
-    encoders = [parse_encoder_spec(e) for e in args.pop("encoders")]
-    opts = TableOptions(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in args.items() if v is not None})
+    encoders = [parse_encoder_spec(e) for e in o.encoder]
+    opts = TableOptions(**{f.name: getattr(o, f.name) for f in dataclasses.fields(TableOptions)})
     path = table(opts, encoders, command=f"{PROG} {shlex.join(argv)}")
     print(path.with_suffix(".md").read_text())
     return path

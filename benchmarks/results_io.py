@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from carlalite_env.atomic import atomic_path, write_text
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -30,24 +32,15 @@ def machine() -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
-def _atomic_write(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_results(name: str, payload: dict, markdown: str, rows: list[dict] | None = None, out_dir: Path = RESULTS):
     """payload -> name.json; markdown -> name.md (with the command heading it); rows -> name.csv."""
     payload = {"command": command_line(), "machine": machine(), **payload}
-    _atomic_write(out_dir / f"{name}.json", json.dumps(payload, indent=1, default=float) + "\n")
+    write_text(out_dir / f"{name}.json", json.dumps(payload, indent=1, default=float) + "\n")
     md = f"<!-- made by: {payload['command']} -->\n\nCommand: `{payload['command']}`\n\n{markdown}\n"
-    _atomic_write(out_dir / f"{name}.md", md)
+    write_text(out_dir / f"{name}.md", md)
     if rows:
-        tmp = out_dir / f"{name}.csv.tmp"
-        with open(tmp, "w", newline="") as f:
+        with atomic_path(out_dir / f"{name}.csv") as tmp, open(tmp, "w", newline="") as f:
             wr = csv.DictWriter(f, fieldnames=list(rows[0]))
             wr.writeheader()
             wr.writerows(rows)
-        os.replace(tmp, out_dir / f"{name}.csv")
     return out_dir / f"{name}.json"

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from benchmarks.evaluation import comparable
-from benchmarks.leaderboard import LeaderboardOptions, build_parser, run_leaderboard, stratified_routes
+from benchmarks.leaderboard import LeaderboardOptions, parse_options, run_leaderboard, stratified_routes
 from carlalite_env.world.routes import all_routes
 
 
@@ -65,9 +65,8 @@ def test_route_subsets_spread_over_the_towns_in_proportion():
 
 
 def test_cli_options_and_bad_input():
-    opts = LeaderboardOptions(**vars(build_parser().parse_args(
-        ["--agent", "cilrs:x.pt", "--splits", "eval", "test", "--seeds", "3", "4", "--routes", "6",
-         "--episodes-per-worker", "4"])))
+    opts = parse_options(["--agent", "cilrs:x.pt", "--splits", "eval", "test", "--seeds", "3", "4", "--routes", "6",
+                          "--episodes-per-worker", "4"])
     assert opts.splits == ("eval", "test") and opts.seeds == (3, 4) and opts.routes == 6
     assert opts.episodes_per_worker == 4 and str(opts.out_dir) == "runs/leaderboard/leaderboard_cilrs"
     assert LeaderboardOptions(agent="coach").out_dir.name == "results"  # the documented commands' folder
