@@ -446,6 +446,21 @@ def test_cli_help_lists_every_fit_option(capsys):
     assert run.returncode == 0 and "--expert-share" in run.stdout
 
 
+def test_every_fit_of_the_shipped_coach_is_a_fit_options_of_today():
+    """FitOptions keeps the knobs the shipped coach was fitted with; the removed ones were neutral in every fit."""
+    from agents.coach.coach import DEFAULT_COACH_PATH as path
+
+    fits = json.loads((path.parent / "coach_provenance.json").read_text())["behaviour_cloning"]
+    kept = {f.name for f in dataclasses.fields(FitOptions)}
+    removed_at = {"start_weight": 1.0, "hazard_weight": 1.0, "hazard_actors": "vehicles,walkers", "layout_shift_px": 0}
+    assert len(fits) == 9
+    for recorded in (f["options"] for f in fits):
+        assert {k: v for k, v in recorded.items() if k not in kept}.items() <= removed_at.items()
+        options = FitOptions(**{k: v for k, v in recorded.items() if k in kept})
+        assert {k: getattr(options, k) for k in recorded if k in kept} == {k: v for k, v in recorded.items() if k in kept}
+    assert fits[-1]["options"]["brake_weight"] == 1.5 and fits[-1]["options"]["layout_mix"] == 0.25
+
+
 def test_fit_reports_what_the_standing_frames_it_trains_on_say(rng, tmp_path, capsys):
     demo = synthetic_demos(rng, n_episodes=1, length=32, size=96)[0]
     demo.measurements[:, 0] = np.r_[np.zeros(12), np.full(20, 5.0)]  # 12 standing frames, then moving

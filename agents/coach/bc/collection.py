@@ -19,6 +19,7 @@ import torch as th
 
 from agents.coach.demos import Demonstration, write_shard
 from carlalite_env.atomic import write_json
+from carlalite_env.cli import option
 
 DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 
@@ -37,18 +38,18 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 class CollectOptions:
     """Options of ``collect`` (``python -m agents.coach.bc collect --help``)."""
 
-    out: str = "runs/coach_bc"  # run folder; shards go to OUT/data/
-    episodes_per_route: int = 1  # demo episodes per train route (50 routes, ~1600 frames each at busy traffic)
-    max_frames: int = 90_000  # stop scheduling episodes once this many frames are expected (~138 KB each)
-    noise_std: float = 0.1  # DART: std of the Gaussian noise added to the executed (acc, steer); labels stay clean
-    noise_corr: float = 0.0  # AR(1) coefficient of that noise per 0.1 s step (0: i.i.d.; 0.9: ~1 s drifts that need recovering)
-    gamma: float = 0.99  # discount of the stored returns (PPO's)
-    seed: int = 0  # episode i of route r is reset with seed + 1000 * i + route index
-    workers: int = 2  # parallel episode processes (one per core)
-    driver: str = ""  # DAgger: a coach file that drives (labels still come from the autopilot); "": the autopilot drives
-    expert_share: float = 0.5  # DAgger's beta: with a driver, share of steps where the autopilot's action is executed instead
-    shuffle_routes: int = 0  # 1: draw the routes in a seeded random order before max_frames cuts the list (0: split order)
-    random_routes: int = 0  # N > 0: drive N fresh random train-town routes (the env's route "random") instead of the 50 benchmark routes
+    out: str = option("runs/coach_bc", "run folder; shards go to OUT/data/")
+    episodes_per_route: int = option(1, "demo episodes per train route (50 routes, ~1600 frames each at busy traffic)")
+    max_frames: int = option(90_000, "stop scheduling episodes once this many frames are expected (~138 KB each)")
+    noise_std: float = option(0.1, "DART: std of the Gaussian noise added to the executed (acc, steer); labels stay clean")
+    noise_corr: float = option(0.0, "AR(1) coefficient of that noise per 0.1 s step (0: i.i.d.; 0.9: ~1 s drifts that need recovering)")
+    gamma: float = option(0.99, "discount of the stored returns (PPO's)")
+    seed: int = option(0, "episode i of route r is reset with seed + 1000 * i + route index")
+    workers: int = option(2, "parallel episode processes (one per core)")
+    driver: str = option("", "DAgger: a coach file that drives (labels still come from the autopilot); empty: the autopilot drives")
+    expert_share: float = option(0.5, "DAgger's beta: with a driver, share of steps where the autopilot's action is executed instead")
+    shuffle_routes: int = option(0, "1: draw the routes in a seeded random order before max_frames cuts the list (0: split order)")
+    random_routes: int = option(0, "N > 0: drive N fresh random train-town routes (the env's route 'random') instead of the 50 benchmark routes")
 
 
 def _collect_episode(job) -> Dict:

@@ -26,6 +26,7 @@ from agents.coach.demos import BRAKE_LABEL, START_LABEL, STOPPED_MPS, DemoDatase
 from agents.coach.policy import CoachPolicy
 from agents.encoders import atomic_torch_save
 from carlalite_env.atomic import write_json
+from carlalite_env.cli import option
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -33,26 +34,26 @@ class FitOptions:
     """Options of ``fit`` (``python -m agents.coach.bc fit --help``): those the shipped coach's nine fits were
     run with (``coach_provenance.json``)."""
 
-    out: str = "runs/coach_bc"  # run folder with data/; writes bc_coach.zip (safe coach file) and bc_log.csv
-    epochs: int = 4  # passes over the demonstrations
-    batch_size: int = 256  # minibatch
-    learning_rate: float = 3e-4  # Adam
-    mode_coef: float = 1.0  # weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with
-    brake_weight: float = 1.0  # actor loss weight of moving frames whose label brakes (acc < -0.3; ~5 % of the demos, a cloned coach brakes too softly), 1 for the rest
-    standing_keep: int = 0  # keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all
-    standing_go_keep: int = 0  # with standing_keep: also keep up to N (evenly spaced) of a run's middle frames whose label drives off (a stuck learner in DAgger data)
-    value_coef: float = 0.5  # weight of the value regression on discounted returns (detached features; 0: skip)
-    val_fraction: float = 0.05  # share of shards held out for the validation loss
-    max_grad_norm: float = 0.5  # gradient clipping
-    seed: int = 0  # torch init, shard split and batch order
-    threads: int = 2  # torch threads (2 on idle cores; 1 when other jobs share the machine)
-    ignored_measurements: str = "3,4"  # measurement fields hidden from the coach, comma-separated (3,4 = last_acc, last_steer: against copycat); "" for none
-    max_minutes: float = 0.0  # stop after this many minutes (0: no limit); the last finished epoch is kept
-    init_from: str = ""  # continue from this coach file (its architecture; e.g. after a DAgger round); "": fresh weights
-    checkpoint_minutes: float = 5.0  # write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it
-    resume: int = 1  # 1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over
-    layout_mirror: float = 0.0  # augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off
-    layout_mix: float = 0.0  # augmentation: share of training frames that gain, where they have no road, the road and lane markings of another frame of the batch (flipped left-right half of the time): junction kinds and links the train towns lack (Town05's X1); 0: off
+    out: str = option("runs/coach_bc", "run folder with data/; writes bc_coach.zip (safe coach file) and bc_log.csv")
+    epochs: int = option(4, "passes over the demonstrations")
+    batch_size: int = option(256, "minibatch")
+    learning_rate: float = option(3e-4, "Adam")
+    mode_coef: float = option(1.0, "weight of MSE(Beta mode, label) next to the Beta NLL; the mode is what the coach drives with")
+    brake_weight: float = option(1.0, "actor loss weight of moving frames whose label brakes (acc < -0.3; ~5 % of the demos, a cloned coach brakes too softly), 1 for the rest")
+    standing_keep: int = option(0, "keep only the first and last N frames of each run of standing frames (speed < 0.5 m/s) for training; 0: keep all")
+    standing_go_keep: int = option(0, "with standing_keep: also keep up to N (evenly spaced) of a run's middle frames whose label drives off (a stuck learner in DAgger data)")
+    value_coef: float = option(0.5, "weight of the value regression on discounted returns (detached features; 0: skip)")
+    val_fraction: float = option(0.05, "share of shards held out for the validation loss")
+    max_grad_norm: float = option(0.5, "gradient clipping")
+    seed: int = option(0, "torch init, shard split and batch order")
+    threads: int = option(2, "torch threads (2 on idle cores; 1 when other jobs share the machine)")
+    ignored_measurements: str = option("3,4", "measurement fields hidden from the coach, comma-separated (3,4 = last_acc, last_steer: against copycat); empty for none")
+    max_minutes: float = option(0.0, "stop after this many minutes (0: no limit); the last finished epoch is kept")
+    init_from: str = option("", "continue from this coach file (its architecture; e.g. after a DAgger round); empty: fresh weights")
+    checkpoint_minutes: float = option(5.0, "write OUT/bc_state.pt (weights, Adam, position in the epoch) this often; a rerun resumes from it")
+    resume: int = option(1, "1: continue from OUT/bc_state.pt when it exists and its options match; 0: start over")
+    layout_mirror: float = option(0.0, "augmentation: share of training frames whose road and lane markings gain their mirror image about the road's centre line (a T-junction's missing arm, a 4-way crossing; route, agents, stop lines stay), so that a junction kind the train towns lack does not hold the coach; 0: off")
+    layout_mix: float = option(0.0, "augmentation: share of training frames that gain, where they have no road, the road and lane markings of another frame of the batch (flipped left-right half of the time): junction kinds and links the train towns lack (Town05's X1); 0: off")
 
     def __post_init__(self):
         if self.brake_weight <= 0:
