@@ -493,7 +493,7 @@ def test_ppo_with_bc_steps_clones_the_demonstrations_between_updates_and_resumes
     # without demonstrations the same run clones nothing
     plain = train(TrainOptions(**dict(opts, out=str(tmp_path / "plain"), total_steps=128, bc_data="")))
     assert plain.bc_data is None
-    # the cloned frames can carry bc.py fit's layout mirror: its overlay reaches the batches
+    # the cloned frames can carry bc fit's layout mirror: its overlay reaches the batches
     mirrored = train(TrainOptions(**dict(opts, out=str(tmp_path / "mirror"), total_steps=64, bc_layout_mirror=1.0)))
     layout = mirrored._bc_batch()["bev"][:, [0, 2], :, :87]  # columns 0..86 mirror onto 86..0 (S 96, lane 8.75 px)
     np.testing.assert_array_equal(layout, layout[..., ::-1])  # overlaid with its mirror: symmetric
