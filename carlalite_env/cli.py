@@ -48,7 +48,7 @@ def add_options(parser: argparse.ArgumentParser, cls: type) -> argparse.Argument
             default = REQUIRED
         help_ = f.metadata.get("help", "").replace("%", "%%")  # argparse %-formats help strings
         positional = f.metadata.get("positional", False)
-        shown = "" if positional else " (required)" if default is REQUIRED else f" (default {default})"
+        shown = "" if positional else " (required)" if default is REQUIRED else f" (default {default or repr(default)})"
         kw: dict[str, Any] = {"help": help_ + shown}
         if f.metadata.get("choices") is not None:
             kw["choices"] = f.metadata["choices"]

@@ -14,4 +14,4 @@ All options: python examples/train_coach.py --help (agents/coach/train.py TrainO
 from agents.coach.train import main
 
 if __name__ == "__main__":
-    main()
+    main(prog="python examples/train_coach.py")

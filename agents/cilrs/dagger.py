@@ -48,6 +48,7 @@ from agents.cilrs.data import (FrameDataset, FrameRecord, FrameSubset, clean_par
                                read_shard_meta, round_dir, round_summary, shard_dir, write_shard)
 from agents.cilrs.model import CILRS, OBS_KEYS as AGENT_OBS_KEYS, CILRSConfig, load_cilrs, resize_frames
 from agents.cilrs.train import AGENT_NAME, TrainOptions, train_cilrs
+from carlalite_env.atomic import atomic_path, write_json
 
 EXPERT_CHOICES = ("auto", "coach", "autopilot")
 RETRAIN_CHOICES = ("scratch", "finetune")
@@ -440,12 +441,9 @@ class DaggerTrainer:
                 raise ValueError(f"{self.out} was started with other options ({diff}); resume with the same "
                                  f"options or use another out folder")
             if saved["dagger"]["rounds"] != current["dagger"]["rounds"]:
-                path.write_text(json.dumps(current, indent=1))
+                write_json(path, current)
         else:
-            self.out.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(".options.json.tmp")
-            tmp.write_text(json.dumps(current, indent=1))
-            os.replace(tmp, path)
+            write_json(path, current)
 
     def _append_log(self, row: Dict[str, Any]) -> None:
         path = self.out / "dagger_log.csv"
@@ -454,12 +452,10 @@ class DaggerTrainer:
             with open(path, newline="") as f:
                 rows = [x for x in csv.DictReader(f) if int(x["round"]) != row["round"]]
         rows.append(row)
-        tmp = path.with_name(".dagger_log.csv.tmp")
-        with open(tmp, "w", newline="") as f:
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(row))
             w.writeheader()
             w.writerows(rows)
-        os.replace(tmp, path)
 
 
 def _diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> str:

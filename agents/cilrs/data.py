@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
@@ -27,6 +26,8 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from carlalite_env.atomic import atomic_path, is_temporary, write_json
 
 REQUIRED = ("camera", "speed", "command", "action", "agent_action")
 OPTIONAL = ("coach_alpha", "coach_beta", "coach_value")  # present only when the expert is the coach
@@ -119,8 +120,8 @@ def write_shard(record: FrameRecord, path: PathLike, *, meta: Optional[Mapping[s
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         raise FileExistsError(f"shard {path} exists; rounds are append-only")
-    tmp = Path(tempfile.mkdtemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent))
-    try:
+    with atomic_path(path) as tmp:
+        tmp.mkdir()
         for f in fields(record):
             arr = getattr(record, f.name)
             if arr is None:
@@ -130,10 +131,6 @@ def write_shard(record: FrameRecord, path: PathLike, *, meta: Optional[Mapping[s
             mm.flush()
             del mm
         (tmp / "meta.json").write_text(json.dumps({"frames": len(record), **dict(meta or {})}, indent=1, default=str))
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 
@@ -146,15 +143,12 @@ def list_shards(round_path: PathLike) -> List[Path]:
     p = Path(round_path)
     if not p.is_dir():
         return []
-    return sorted(s for s in p.iterdir() if s.is_dir() and s.name.startswith("ep_") and not s.name.endswith(".tmp"))
+    return sorted(s for s in p.iterdir() if s.is_dir() and s.name.startswith("ep_") and not is_temporary(s))
 
 
 def mark_round_complete(data_dir: PathLike, round_index: int, summary: Mapping[str, Any]) -> Path:
     path = round_dir(data_dir, round_index) / COMPLETE_NAME
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(dict(summary), indent=1, default=str))
-    os.replace(tmp, path)
-    return path
+    return write_json(path, dict(summary), default=str)
 
 
 def round_summary(data_dir: PathLike, round_index: int) -> Optional[Dict[str, Any]]:
@@ -168,7 +162,7 @@ def clean_partial(round_path: PathLike) -> None:
     p = Path(round_path)
     if p.is_dir():
         for s in p.iterdir():
-            if s.is_dir() and s.name.endswith(".tmp"):
+            if s.is_dir() and is_temporary(s):
                 shutil.rmtree(s, ignore_errors=True)
 
 

@@ -29,6 +29,7 @@ from agents.cilrs.dagger import DaggerTrainer
 from agents.cilrs.data import FrameSubset
 from agents.cilrs.model import CILRS
 from agents.cilrs.train import train_cilrs
+from carlalite_env.atomic import atomic_path
 
 FEATURE_KEYS = ("speed", "command", "action")
 
@@ -65,10 +66,8 @@ class FeatureCache:
                 out[i:i + len(x)] = self.model.encode(x).float().cpu().numpy()
         self.seconds += time.perf_counter() - t0
         self.images += len(camera)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.npy")
-        np.save(tmp, out)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            np.save(tmp, out)
         return out
 
     def fill(self, shards: Sequence[Path]) -> int:

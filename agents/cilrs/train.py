@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from agents.cilrs.data import FrameDataset
 from agents.cilrs.model import CILRS, save_cilrs
 from agents.encoders import atomic_torch_save
+from carlalite_env.atomic import atomic_path
 
 STATE_FORMAT = "leaderboardlite.cilrs-train/1"
 STATE_NAME = "train_state.pt"
@@ -160,12 +161,10 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
 
 
 def _write_log(path: Path, history: List[Dict[str, float]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(history[0]))
         w.writeheader()
         w.writerows(history)
-    tmp.replace(path)
 
 
 def _progress(it, desc: str):

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Dict, Union
@@ -24,6 +22,7 @@ from gymnasium import spaces
 from torch import nn
 
 from agents.coach.policy import BevMeasurementsExtractor, CoachPolicy, coach_observation_space
+from carlalite_env.atomic import atomic_path
 
 FORMAT_NAME = "leaderboardlite-coach"
 FORMAT_VERSION = 1
@@ -134,19 +133,12 @@ def build_policy(config: Dict[str, Any], *, device: Union[str, th.device] = "cpu
 def save_coach_file(policy: CoachPolicy, path: Union[str, Path]) -> Path:
     """Write ``policy`` in the safe coach format, atomically (tmp file + os.replace)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     config = json.dumps(policy_config(policy), indent=2, allow_nan=False)
     weights = io.BytesIO()
     th.save({k: v.detach().cpu() for k, v in policy.state_dict().items()}, weights)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f, zipfile.ZipFile(f, "w") as archive:
-            archive.writestr(CONFIG_NAME, config)
-            archive.writestr(WEIGHTS_NAME, weights.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as archive:
+        archive.writestr(CONFIG_NAME, config)
+        archive.writestr(WEIGHTS_NAME, weights.getvalue())
     return path
 
 

@@ -5,9 +5,6 @@ returns), written to a temporary folder and renamed, so a killed collection leav
 """
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Iterator, Sequence
@@ -16,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from agents.coach.policy import BEV_KEY, MEASUREMENTS_KEY
+from carlalite_env.atomic import atomic_path, is_temporary
 
 SHARD_ARRAYS = ("bev", "measurements", "actions", "returns")
 BRAKE_LABEL = -0.3  # a label acc below this brakes
@@ -51,19 +49,14 @@ class Demonstration:
 
 def write_shard(demo: Demonstration, shard: Path) -> Path:
     """Write ``demo`` as .npy files in the folder ``shard``, atomically (temporary folder + rename)."""
-    shard.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=shard.name + ".", suffix=".tmp", dir=shard.parent))
-    try:
+    with atomic_path(shard) as tmp:
+        tmp.mkdir()
         for name in SHARD_ARRAYS:
             arr = getattr(demo, name)
             mm = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=arr.dtype, shape=arr.shape)
             mm[:] = arr
             mm.flush()
             del mm
-        os.replace(tmp, shard)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return shard
 
 
@@ -83,7 +76,7 @@ class DemoDataset:
 
     @classmethod
     def from_folder(cls, folder: Path) -> "DemoDataset":
-        return cls(sorted(p for p in Path(folder).iterdir() if p.is_dir() and not p.name.endswith(".tmp")))
+        return cls(sorted(p for p in Path(folder).iterdir() if p.is_dir() and not is_temporary(p)))
 
     def __len__(self) -> int:
         return len(self.shard_of)

@@ -12,14 +12,16 @@ of the archive ``tools/archive_results.py`` moved the per-experiment runs into.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
+
+from carlalite_env.atomic import atomic_path, is_temporary
+from carlalite_env.cli import REQUIRED, option, parse_command
 
 # (summary key, column title, decimals)
 TABLE_METRICS = (("success_rate", "success rate %", 1), ("route_completion", "RC %", 1), ("driving_score", "DS", 1),
@@ -171,11 +173,9 @@ def _save_figure(fig, out: Path, title: str) -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(out) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out)  # atomic: a reader never sees half a PNG
     return out
 
 
@@ -210,7 +210,7 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
               for o in sorted(bc_run.glob("collect_options*.json"))]
     data = bc_run / "data"
     frames = sum(int(np.load(s / "actions.npy", mmap_mode="r").shape[0]) for s in data.iterdir()
-                 if s.is_dir() and not s.name.endswith(".tmp")) if data.is_dir() else None
+                 if s.is_dir() and not is_temporary(s)) if data.is_dir() else None
     fits = [fit_summary(f) for f in [*earlier_fits, bc_run]]
     for fit, out in zip(fits, fit_stdouts):
         m = re.search(r"BC on (\d+) train frames, (\d+) val frames \((\d+) shards\)", out.read_text()) if out else None
@@ -240,35 +240,48 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
     return info
 
 
+@dataclass(frozen=True, kw_only=True)
+class TableOptions:
+    coach: str = option(REQUIRED, "the coach's results JSON (benchmarks/results/<name>.json)")
+    autopilot: str = option(REQUIRED, "the autopilot's results JSON")
+    extra: tuple[str, ...] = option((), "more rows as NAME=PATH (a JSON, or ARCHIVE.tar.gz/MEMBER.json; e.g. "
+                                        "coach_bc_only=...json)")
+    extra_from: Optional[str] = option(None, "an earlier table (Markdown) whose rows stay, after --extra's and without "
+                                             "its coach/autopilot")
+    out: Optional[str] = option(None, "also write the table here (Markdown)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CurveOptions:
+    bc_log: tuple[str, ...] = option(REQUIRED, "bc_log.csv of each agents.coach.bc fit, in order")
+    ppo_tensorboard: Optional[str] = option(None, "the PPO run's tensorboard/ folder (optional)")
+    out: str = option("docs/coach_learning_curve.png", "the PNG to write")
+    title: str = option("", "the figure's title")
+    bc_stdout: tuple[str, ...] = option((), "each fit's printed log (same order), for running losses")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProvenanceOptions:
+    coach_file: str = option("agents/coach/checkpoints/coach.zip", "the coach file described")
+    bc_run: str = option("runs/coach_bc", "the last BC fit's run folder")
+    ppo_run: Optional[str] = option(None, "the PPO run folder, if PPO fine-tuned it")
+    shipped: str = option(REQUIRED, "which policy the coach file holds and why (one line)")
+    commands: tuple[str, ...] = option(REQUIRED, "the commands that made it, in order")
+    out: str = option("agents/coach/checkpoints/coach_provenance.json", "the JSON to write")
+    earlier_fits: tuple[str, ...] = option((), "folders with the bc_log.csv / fit_options.json of earlier rounds")
+    fit_stdouts: tuple[str, ...] = option((), "each fit's printed log (earlier fits, then --bc-run), for the data it "
+                                              "read")
+    previous: Optional[str] = option(None, "an earlier provenance JSON whose fits came first")
+
+
+COMMANDS = {"table": (TableOptions, "coach vs autopilot Markdown table from benchmarks.leaderboard JSONs"),
+            "curve": (CurveOptions, "learning-curve PNG from the BC CSV log and PPO TensorBoard events"),
+            "provenance": (ProvenanceOptions, "JSON of what made the shipped coach (commands, options, steps, wall times)")}
+
+
 def main(argv: Optional[Sequence[str]] = None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("table", help="coach vs autopilot Markdown table from benchmarks.leaderboard JSONs")
-    t.add_argument("--coach", required=True, help="the coach's results JSON (benchmarks/results/<name>.json)")
-    t.add_argument("--autopilot", required=True, help="the autopilot's results JSON")
-    t.add_argument("--extra", nargs="*", default=[],
-                   help="more rows as NAME=PATH (a JSON, or ARCHIVE.tar.gz/MEMBER.json; e.g. coach_bc_only=...json)")
-    t.add_argument("--extra-from", default=None,
-                   help="an earlier table (Markdown) whose rows stay, after --extra's and without its coach/autopilot")
-    t.add_argument("--out", default=None, help="also write the table here (Markdown)")
-    c = sub.add_parser("curve", help="learning-curve PNG from the BC CSV log and PPO TensorBoard events")
-    c.add_argument("--bc-log", nargs="+", required=True, help="bc_log.csv of each agents.coach.bc fit, in order")
-    c.add_argument("--ppo-tensorboard", default=None, help="the PPO run's tensorboard/ folder (optional)")
-    c.add_argument("--out", default="docs/coach_learning_curve.png")
-    c.add_argument("--title", default="")
-    c.add_argument("--bc-stdout", nargs="*", default=[], help="each fit's printed log (same order), for running losses")
-    p = sub.add_parser("provenance", help="JSON of what made the shipped coach (commands, options, steps, wall times)")
-    p.add_argument("--coach-file", default="agents/coach/checkpoints/coach.zip")
-    p.add_argument("--bc-run", default="runs/coach_bc")
-    p.add_argument("--ppo-run", default=None)
-    p.add_argument("--shipped", required=True, help="which policy the coach file holds and why (one line)")
-    p.add_argument("--commands", nargs="+", required=True, help="the commands that made it, in order")
-    p.add_argument("--out", default="agents/coach/checkpoints/coach_provenance.json")
-    p.add_argument("--earlier-fits", nargs="*", default=[], help="folders with the bc_log.csv / fit_options.json of earlier rounds")
-    p.add_argument("--fit-stdouts", nargs="*", default=[], help="each fit's printed log (earlier fits, then --bc-run), for the data it read")
-    p.add_argument("--previous", default=None, help="an earlier provenance JSON whose fits came first")
-    args = parser.parse_args(argv)
-    if args.command == "provenance":
+    command, args = parse_command(COMMANDS, prog="python -m agents.coach.report", description=__doc__, argv=argv)
+    if command == "provenance":
         info = provenance(coach_file=Path(args.coach_file), bc_run=Path(args.bc_run),
                           ppo_run=args.ppo_run and Path(args.ppo_run), commands=args.commands, shipped=args.shipped,
                           earlier_fits=[Path(f) for f in args.earlier_fits],
@@ -276,7 +289,7 @@ def main(argv: Optional[Sequence[str]] = None):
         Path(args.out).write_text(json.dumps(info, indent=1) + "\n")
         print(json.dumps(info, indent=1))
         return
-    if args.command == "table":
+    if command == "table":
         extras = dict(e.split("=", 1) for e in args.extra)
         if args.extra_from:  # the earlier rows, except those now given again (by name or by file)
             given = {args.coach, args.autopilot, *extras.values()}

@@ -10,8 +10,8 @@ to check (the provenance lists it).
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -19,6 +19,7 @@ import torch as th
 
 from agents.coach.coach_file import load_coach_file, policy_config, save_coach_file
 from agents.coach.policy import CoachPolicy
+from carlalite_env.cli import REQUIRED, option, parse_config
 
 
 def average_coach_files(paths: Sequence[Union[str, Path]]) -> CoachPolicy:
@@ -46,11 +47,15 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+@dataclass(frozen=True, kw_only=True)
+class SoupOptions:
+    coaches: tuple[str, ...] = option(REQUIRED, "coach files fine-tuned from one parent (>= 2)", positional=True)
+    out: str = option(REQUIRED, "the averaged coach file to write")
+
+
 def main(argv: Optional[Sequence[str]] = None):
-    parser = argparse.ArgumentParser(prog="python -m agents.coach.soup", description=__doc__.split("\n\n")[0])
-    parser.add_argument("coaches", nargs="+", help="coach files fine-tuned from one parent (>= 2)")
-    parser.add_argument("--out", required=True, help="the averaged coach file to write")
-    args = parser.parse_args(argv)
+    args = parse_config(SoupOptions, prog="python -m agents.coach.soup", description=__doc__.split("\n\n")[0],
+                        argv=argv)
     out = save_coach_file(average_coach_files(args.coaches), args.out)
     for path in args.coaches:
         print(f"in  {path} sha256 {sha256(Path(path))[:12]}")

@@ -22,13 +22,10 @@ the newest with ``reset_num_timesteps=False``, so step counts and TensorBoard cu
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import importlib
 import json
-import os
 import re
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
@@ -46,6 +43,8 @@ from tqdm import tqdm
 
 from agents.coach.coach_file import check_state_dict, load_coach_file, save_coach_file
 from agents.coach.policy import DIST_TYPES, CoachPolicy
+from carlalite_env.atomic import atomic_path, write_json
+from carlalite_env.cli import option, parse_config
 
 # The coach only ever trains on the train towns/routes/weathers (docs/reference.md §1); test conditions stay unseen.
 TRAIN_ENV_KWARGS = dict(split="train", traffic="busy", obs_keys=["bev", "measurements", "speed", "command"], mode="train")
@@ -57,37 +56,45 @@ CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")
 class TrainOptions:
     """Options of ``train``; every field is also a ``--flag`` of examples/train_coach.py."""
 
-    total_steps: int = 1_000_000  # env steps in all, counted across envs (Roach: 10M); resume keeps counting
-    n_envs: int = 2  # parallel envs; one per core is the sweet spot, more only helps if the env waits
-    out: str = "runs/coach"  # run directory: checkpoints/, tensorboard/, options.json
-    resume: bool = False  # continue from the newest checkpoint in OUT (start fresh if there is none)
-    seed: int = 0  # seeds PPO and the envs (env i gets seed + i)
-    n_steps: int = 1024  # env steps per env per update (rollout = n_envs x n_steps; Roach 12288 total)
-    batch_size: int = 256  # PPO minibatch (Roach 256)
-    n_epochs: int = 10  # passes over each rollout (Roach 20; halved for CPU)
-    learning_rate: float = 1e-4  # Adam (Roach 1e-5; raised for ~10x fewer steps, see the module doc)
-    gamma: float = 0.99  # discount (Roach)
-    gae_lambda: float = 0.9  # GAE lambda (Roach)
-    clip_range: float = 0.2  # PPO ratio clip (Roach)
-    ent_coef: float = 0.01  # entropy bonus (Roach); raise if the Beta collapses early
-    vf_coef: float = 0.5  # value loss weight (Roach)
-    max_grad_norm: float = 0.5  # gradient clipping (Roach)
-    target_kl: float = 0.01  # stop an update's epochs once approx_kl > 1.5 x this (Roach)
-    dist_type: str = "beta"  # "beta" (Roach) or "gaussian" (SB3 diagonal Gaussian, for comparison)
-    checkpoint_every: int = 10_000  # env steps between checkpoints (taken at the next update boundary)
-    keep_checkpoints: int = 3  # newest checkpoints kept on disk (~26 MB each)
-    vec_env: str = "subproc"  # "subproc" (one process per env) or "dummy" (in-process, for debugging)
-    env_id: str = "LeaderboardLite-v0"  # gymnasium id, made with the train-split kwargs above
-    device: str = "cpu"  # torch device for PPO ("cpu", "cuda", "auto")
-    export: str = ""  # if set, write the safe coach file here when training ends
-    progress: bool = True  # tqdm progress bar
-    train_threads: int = 1  # torch threads for the PPO update (collection always uses 1); 2 helps only on idle cores
-    init_from: str = ""  # fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc.py's, or a state-dict .pth)
-    bc_data: str = ""  # demonstrations folder (agents/coach/bc.py's OUT/data): after each PPO update, clone them for bc_steps steps
-    bc_steps: int = 8  # with bc_data: behaviour-cloning steps (minibatches of batch_size) after each PPO update
-    bc_standing: str = "10,200"  # with bc_data: bc.py fit's --standing-keep, --standing-go-keep for the frames cloned
-    bc_layout_mirror: float = 0.0  # with bc_data: bc.py fit's --layout-mirror for the frames cloned (share of frames whose road gains its mirror image)
-    bc_layout_mix: float = 0.0  # with bc_data: bc.py fit's --layout-mix for the frames cloned (share of frames that gain another frame's road off their own)
+    total_steps: int = option(1_000_000, "env steps in all, counted across envs (Roach: 10M); resume keeps counting")
+    n_envs: int = option(2, "parallel envs; one per core is the sweet spot, more only helps if the env waits")
+    out: str = option("runs/coach", "run directory: checkpoints/, tensorboard/, options.json")
+    resume: bool = option(False, "continue from the newest checkpoint in OUT (start fresh if there is none)")
+    seed: int = option(0, "seeds PPO and the envs (env i gets seed + i)")
+    n_steps: int = option(1024, "env steps per env per update (rollout = n_envs x n_steps; Roach 12288 total)")
+    batch_size: int = option(256, "PPO minibatch (Roach 256)")
+    n_epochs: int = option(10, "passes over each rollout (Roach 20; halved for CPU)")
+    learning_rate: float = option(1e-4, "Adam (Roach 1e-5; raised for ~10x fewer steps, see the module doc)")
+    gamma: float = option(0.99, "discount (Roach)")
+    gae_lambda: float = option(0.9, "GAE lambda (Roach)")
+    clip_range: float = option(0.2, "PPO ratio clip (Roach)")
+    ent_coef: float = option(0.01, "entropy bonus (Roach); raise if the Beta collapses early")
+    vf_coef: float = option(0.5, "value loss weight (Roach)")
+    max_grad_norm: float = option(0.5, "gradient clipping (Roach)")
+    target_kl: float = option(0.01, "stop an update's epochs once approx_kl > 1.5 x this (Roach)")
+    dist_type: str = option("beta", '"beta" (Roach) or "gaussian" (SB3 diagonal Gaussian, for '
+                                    'comparison)', choices=DIST_TYPES)
+    checkpoint_every: int = option(10_000, "env steps between checkpoints (taken at the next update boundary)")
+    keep_checkpoints: int = option(3, "newest checkpoints kept on disk (~26 MB each)")
+    vec_env: str = option("subproc", '"subproc" (one process per env) or "dummy" (in-process, for '
+                                     'debugging)', choices=VEC_ENVS)
+    env_id: str = option("LeaderboardLite-v0", "gymnasium id, made with the train-split kwargs above")
+    device: str = option("cpu", 'torch device for PPO ("cpu", "cuda", "auto")')
+    export: str = option("", "if set, write the safe coach file here when training ends")
+    progress: bool = option(True, "tqdm progress bar")
+    train_threads: int = option(1, "torch threads for the PPO update (collection always uses 1); 2 helps only on idle "
+                                   "cores")
+    init_from: str = option("", "fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc.py's, "
+                                "or a state-dict .pth)")
+    bc_data: str = option("", "demonstrations folder (agents/coach/bc.py's OUT/data): after each PPO update, clone "
+                              "them for bc_steps steps")
+    bc_steps: int = option(8, "with bc_data: behaviour-cloning steps (minibatches of batch_size) after each PPO update")
+    bc_standing: str = option("10,200", "with bc_data: bc.py fit's --standing-keep, --standing-go-keep for the frames "
+                                        "cloned")
+    bc_layout_mirror: float = option(0.0, "with bc_data: bc.py fit's --layout-mirror for the frames cloned (share of "
+                                          "frames whose road gains its mirror image)")
+    bc_layout_mix: float = option(0.0, "with bc_data: bc.py fit's --layout-mix for the frames cloned (share of frames "
+                                       "that gain another frame's road off their own)")
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
@@ -120,15 +127,8 @@ def make_train_venv(options: TrainOptions) -> VecEnv:
 
 
 def atomic_save(model: PPO, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            model.save(f)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        model.save(f)
 
 
 def list_checkpoints(out: Path) -> List[Path]:
@@ -331,7 +331,7 @@ def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
             if options.init_from:
                 load_policy_weights(model.policy, options.init_from)
                 print(f"policy initialised from {options.init_from}")
-            _write_json(out / "options.json", dataclasses.asdict(options))
+            write_json(out / "options.json", dataclasses.asdict(options), indent=2)
         if options.bc_data:
             model.attach_demonstrations(options.bc_data, steps=options.bc_steps, standing=options.bc_standing,
                                         seed=options.seed + model.num_timesteps, layout_mirror=options.bc_layout_mirror,
@@ -393,45 +393,8 @@ def export_checkpoint(checkpoint: str, path: str) -> Path:
     return save_coach_file(PPO.load(checkpoint, device="cpu").policy, path)
 
 
-def _write_json(path: Path, data: Dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """``--kebab-case`` flags from the TrainOptions fields, help from their one-line docs."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    docs = _field_docs()
-    for field in dataclasses.fields(TrainOptions):
-        flag = "--" + field.name.replace("_", "-")
-        help_text = f"{docs.get(field.name, '')} (default: {field.default})"
-        if field.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default, help=help_text)
-        else:
-            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else field.type.__name__]
-            choices = {"dist_type": DIST_TYPES, "vec_env": VEC_ENVS}.get(field.name)
-            parser.add_argument(flag, type=kind, default=field.default, choices=choices, help=help_text)
-    return parser
-
-
-def _field_docs() -> Dict[str, str]:
-    # The trailing comment of each field is its one-line doc (read from this file, never executed).
-    import inspect
-
-    docs = {}
-    for line in inspect.getsource(TrainOptions).splitlines():
-        m = re.match(r"\s+(\w+): \w+ = .*?  # (.*)$", line)
-        if m:
-            docs[m.group(1)] = m.group(2)
-    return docs
-
-
-def main(argv: Optional[Sequence[str]] = None) -> PPO:
-    args = build_parser().parse_args(argv)
-    return train(TrainOptions(**vars(args)))
+def main(argv: Optional[Sequence[str]] = None, *, prog: str = "python -m agents.coach.train") -> PPO:
+    return train(parse_config(TrainOptions, prog=prog, description=__doc__, argv=argv))
 
 
 if __name__ == "__main__":
