@@ -205,7 +205,7 @@ def test_env_returns_camera_frames():
 
 def test_reused_static_cull_draws_what_a_fresh_cull_draws(world, monkeypatch):
     """The static set is culled with a margin and kept while the camera moves little: frames must not change."""
-    from carlalite_env.sensors import camera as camera_module
+    from carlalite_env.sensors.camera import sensor as camera_module  # the module that reads CULL_REUSE_*
 
     set_vehicles(world, [], [])
     start, heading = world.ego.position.copy(), float(world.ego.heading)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -87,10 +86,9 @@ def camera_hashes() -> dict:
 
 
 def write_fixture(path: Path, hashes: dict):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(hashes, indent=1) + "\n")
-    os.replace(tmp, path)
+    from carlalite_env.atomic import write_json
+
+    write_json(path, hashes)
 
 
 def check_against(path: Path, got: dict):
