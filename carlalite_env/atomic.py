@@ -26,19 +26,25 @@ def is_temporary(path: str | os.PathLike) -> bool:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, *, fsync: bool = False) -> Iterator[Path]:
     """Yield a fresh temporary path in ``path``'s folder (created with its parents); write a file or a folder
     there. On success it is ``os.replace``d onto ``path``; on an error (or a KeyboardInterrupt) it is removed and
-    ``path`` keeps what it held.
+    ``path`` keeps what it held. ``fsync=True`` forces a file's bytes to disk before the rename, so that even a
+    power cut leaves the old file or the whole new one (stores whose index commits the data ask for it).
 
     The temporary name is hidden, unique per call and keeps ``path``'s suffix, so writers that pick the format
-    by the suffix (``np.save`` adds ``.npy``, ``savefig`` reads ``.png``) write the same bytes.
+    by the suffix (``np.save`` adds ``.npy``, ``savefig`` reads ``.png``) write the same bytes. A killed process
+    (SIGKILL, power cut) can leave one behind, which a glob on the suffix (``*.png``) or torchvision's ImageFolder
+    would list: readers of such folders skip ``is_temporary`` names, or a resumed writer deletes them first.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_MARK}{path.suffix}")
     try:
         yield tmp
+        if fsync and tmp.is_file():
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if tmp.is_dir() and not tmp.is_symlink():
@@ -48,18 +54,18 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    with atomic_path(path) as tmp:
+def write_bytes(path: str | os.PathLike, data: bytes, *, fsync: bool = False) -> Path:
+    with atomic_path(path, fsync=fsync) as tmp:
         tmp.write_bytes(data)
     return Path(path)
 
 
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    with atomic_path(path) as tmp:
+def write_text(path: str | os.PathLike, text: str, *, fsync: bool = False) -> Path:
+    with atomic_path(path, fsync=fsync) as tmp:
         tmp.write_text(text)
     return Path(path)
 
 
-def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 1, **dumps_kw) -> Path:
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 1, fsync: bool = False, **dumps_kw) -> Path:
     """``json.dumps(obj, indent=indent, **dumps_kw)`` and a final newline, atomically."""
-    return write_text(path, json.dumps(obj, indent=indent, **dumps_kw) + "\n")
+    return write_text(path, json.dumps(obj, indent=indent, **dumps_kw) + "\n", fsync=fsync)

@@ -16,6 +16,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from carlalite_env.cli import option
 from pretraining.pool import FrameRecord, ImagePool
 from pretraining.splits import TRAIN_TOWNS, TRAIN_WEATHERS, check_train_condition
 
@@ -121,24 +122,22 @@ def _resize(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
 class CollectConfig:
     """Options of a collection run."""
 
-    out: str = dataclasses.field(default="runs/pool", metadata={"help": "pool folder (created or topped up)"})
-    frames: int = dataclasses.field(default=10000, metadata={"help": "frames the pool should hold at the end"})
-    towns: str = dataclasses.field(default=",".join(TRAIN_TOWNS),
-                                   metadata={"help": "comma-separated train towns; test towns are refused"})
-    weathers: str = dataclasses.field(default=",".join(TRAIN_WEATHERS),
-                                      metadata={"help": "comma-separated train weathers; test weathers are refused"})
-    traffic: str = dataclasses.field(default="busy", metadata={"help": "empty | regular | dense | busy (the benchmark's)"})
-    frame_skip: int = dataclasses.field(default=2, metadata={"help": "keep every k-th 10 Hz frame; higher = more diverse pool"})
-    max_episode_steps: int = dataclasses.field(default=1000, metadata={"help": "steps per drive at most"})
-    shard_size: int = dataclasses.field(default=256, metadata={"help": "frames per shard file"})
-    seed: int = dataclasses.field(default=0, metadata={"help": "seed of town/weather choice and env resets"})
-    image_size: tuple[int, int] | None = dataclasses.field(
-        default=None, metadata={"help": "H W to downsize frames to before pooling (e.g. 72 128, half the 144x256 "
-                                        "camera: 4x less disk, faster training); default: camera resolution"})
+    out: str = option("runs/pool", "pool folder (created or topped up)")
+    frames: int = option(10000, "frames the pool should hold at the end")
+    towns: str = option(",".join(TRAIN_TOWNS), "comma-separated train towns; test towns are refused")
+    weathers: str = option(",".join(TRAIN_WEATHERS), "comma-separated train weathers; test weathers are refused")
+    traffic: str = option("busy", "empty | regular | dense | busy (the benchmark's)")
+    frame_skip: int = option(2, "keep every k-th 10 Hz frame; higher = more diverse pool")
+    max_episode_steps: int = option(1000, "steps per drive at most")
+    shard_size: int = option(256, "frames per shard file")
+    seed: int = option(0, "seed of town/weather choice and env resets")
+    image_size: tuple[int, int] | None = option(None, "H W to downsize frames to before pooling (e.g. 72 128, half the "
+                                                      "144x256 camera: 4x less disk, faster training); default: camera "
+                                                      "resolution")
 
 
 def main(argv: list[str] | None = None) -> ImagePool:
-    from pretraining.cli import parse_config
+    from carlalite_env.cli import parse_config
 
     cfg = parse_config(CollectConfig, prog="python -m pretraining.collect", argv=argv,
                        description="Drive the autopilot in train towns/weathers and append camera frames to a pool.")

@@ -48,7 +48,8 @@ import numpy as np
 from numba import njit
 from tqdm import tqdm
 
-from pretraining.cli import option
+from carlalite_env.atomic import is_temporary, write_bytes, write_text
+from carlalite_env.cli import option
 
 META_FORMAT = "leaderboardlite.fractaldb/1"
 MARKER = ".complete"  # not an image extension: ImageFolder ignores it
@@ -332,18 +333,11 @@ def image_rng(seed: int, class_index: int, image_index: int) -> np.random.Genera
 # ---------------------------------------------------------------------------------------------------- folder
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"PNG encoding failed for {path}")
-    _write_bytes(path, buf.tobytes())
+    write_bytes(path, buf.tobytes())
 
 
 def class_name(index: int) -> str:
@@ -367,6 +361,9 @@ def write_fractal_folder(out: str | os.PathLike, *, n_classes: int, images_per_c
     n_val = min(images_per_class - 1, max(1, round(val_fraction * images_per_class)))
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    for p in root.rglob("*"):  # a killed writer's half PNG keeps its suffix: ImageFolder would read it
+        if p.is_file() and is_temporary(p):
+            p.unlink()
     config = {"images_per_class": images_per_class, "seed": seed, "val_fraction": val_fraction, "n_val": n_val,
               "min_fill": min_fill, "max_iou": max_iou, "settings": dataclasses.asdict(settings)}
     meta_path = root / "meta.json"
@@ -385,9 +382,7 @@ def write_fractal_folder(out: str | os.PathLike, *, n_classes: int, images_per_c
     def write_meta(complete: bool, **extra) -> None:
         meta = {"format": META_FORMAT, "n_classes": n_classes, "config": config, "complete": complete,
                 "classes": [c.to_json() for c in classes], **extra}
-        tmp = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, meta_path)
+        write_text(meta_path, json.dumps(meta, indent=1))
 
     write_meta(False)
     todo = [c for c in classes if not (root / "train" / class_name(c.index) / MARKER).exists()]
@@ -404,7 +399,7 @@ def write_fractal_folder(out: str | os.PathLike, *, n_classes: int, images_per_c
             _write_png(dirs["val" if i >= images_per_class - n_val else "train"] / f"{i:05d}.png", image)
             render_s, write_s, n_images = render_s + t2 - t, write_s + time.perf_counter() - t2, n_images + 1
             bar.update(1)
-        _write_bytes(dirs["train"] / MARKER, b"")
+        write_bytes(dirs["train"] / MARKER, b"")
         bar.set_postfix(render_img_s=f"{n_images / max(render_s, 1e-9):.0f}")
     bar.close()
     summary = {"out": str(root), "n_classes": n_classes, "images_per_class": images_per_class,
@@ -421,7 +416,7 @@ def write_contact_sheet(root: str | os.PathLike, path: str | os.PathLike, *, n_c
     (one row per class), each tile enlarged ``scale`` x (nearest), for docs."""
     rows = []
     for k in range(n_classes):
-        files = sorted((Path(root) / "train" / class_name(k)).glob("*.png"))[:per_class]
+        files = sorted(f for f in (Path(root) / "train" / class_name(k)).glob("*.png") if not is_temporary(f))[:per_class]
         if len(files) < per_class:
             raise ValueError(f"class {class_name(k)} of {root} has {len(files)} training images, fewer than {per_class}")
         tiles = [cv2.imread(str(f)) for f in files]
@@ -432,7 +427,7 @@ def write_contact_sheet(root: str | os.PathLike, path: str | os.PathLike, *, n_c
     ok, buf = cv2.imencode(".png", np.concatenate(rows[:-1], axis=0))
     if not ok:
         raise RuntimeError(f"PNG encoding failed for {path}")
-    _write_bytes(Path(path), buf.tobytes())
+    write_bytes(Path(path), buf.tobytes())
     return Path(path)
 
 
@@ -456,7 +451,7 @@ class FractalConfig:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from pretraining.cli import parse_config
+    from carlalite_env.cli import parse_config
 
     cfg = parse_config(FractalConfig, prog="python -m pretraining.fractal", argv=argv,
                        description="Render a FractalDB-style ImageFolder (IFS classes) for "

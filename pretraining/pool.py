@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from carlalite_env.atomic import atomic_path, is_temporary, write_text
 from pretraining.splits import check_train_condition
 
 POOL_FORMAT = "leaderboardlite.pool/1"
@@ -179,14 +180,10 @@ class ImagePool:
         self._clean_partial()
         sid = max(self._shard_ids, default=-1) + 1
         npy = self._npy_path(sid)
-        tmp = npy.with_name(npy.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as f:
+        with atomic_path(npy, fsync=True) as tmp, open(tmp, "wb") as f:
             np.save(f, np.stack(self._buf_images))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, npy)
         index = {"n": len(self._buf_records), "records": [r.to_json() for r in self._buf_records]}
-        _atomic_write_text(self._json_path(sid), json.dumps(index))
+        write_text(self._json_path(sid), json.dumps(index), fsync=True)
         self._buf_images, self._buf_records = [], []
         self.refresh()
 
@@ -206,7 +203,7 @@ class ImagePool:
         committed = set(self._shard_ids)
         for p in self.root.iterdir():
             m = _SHARD_RE.match(p.name)
-            if ".tmp" in p.name or (m and m.group(2) == "npy" and int(m.group(1)) not in committed):
+            if is_temporary(p) or (m and m.group(2) == "npy" and int(m.group(1)) not in committed):
                 p.unlink(missing_ok=True)
         self._cleaned = True
 
@@ -298,15 +295,5 @@ def open_manifest(manifest: Path, *, fmt: str, image_shape: Sequence[int] | None
     shape = tuple(int(v) for v in image_shape)
     if len(shape) != 3 or shape[2] != 3:
         raise ValueError(f"image_shape must be (H, W, 3), got {image_shape!r}")
-    manifest.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(manifest, json.dumps({"format": fmt, "image_shape": list(shape)}))
+    write_text(manifest, json.dumps({"format": fmt, "image_shape": list(shape)}), fsync=True)
     return shape
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)

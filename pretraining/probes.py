@@ -44,7 +44,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pretraining.pool import _atomic_write_text, open_manifest
+from carlalite_env.atomic import atomic_path, is_temporary, write_text
+from pretraining.pool import open_manifest
 from pretraining.splits import TEST_WEATHERS, TRAIN_WEATHERS, HeldOutConditionError, check_train_condition
 
 PROBE_FORMAT = "leaderboardlite.probes/1"
@@ -235,18 +236,14 @@ class ProbeStore:
         committed = set(self.drives(domain))
         for p in d.iterdir():  # what a killed writer left: temp files, images whose index never landed
             m = re.match(r"^drive_(\d{6})\.npy$", p.name)
-            if ".tmp" in p.name or (m and int(m.group(1)) not in committed):
+            if is_temporary(p) or (m and int(m.group(1)) not in committed):
                 p.unlink(missing_ok=True)
         drive = self.next_drive(domain)
         npy = d / f"drive_{drive:06d}.npy"
-        tmp = npy.with_name(npy.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as f:
+        with atomic_path(npy, fsync=True) as tmp, open(tmp, "wb") as f:
             np.save(f, images)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, npy)
-        _atomic_write_text(d / f"drive_{drive:06d}.json",
-                           json.dumps({"n": len(frames), "frames": [f.to_json() for f in frames]}))
+        write_text(d / f"drive_{drive:06d}.json", json.dumps({"n": len(frames), "frames": [f.to_json() for f in frames]}),
+                   fsync=True)
         return drive
 
 

@@ -13,6 +13,7 @@ method, data, steps, wall time, probe figures, sha256) and cards.json from every
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -25,6 +26,8 @@ import torch
 
 from agents.encoders import (IMAGENET_MEAN, IMAGENET_STD, SHIPPED_DIR, atomic_torch_save, load_encoder_checkpoint,
                              make_encoder, shipped_weights_path)
+from carlalite_env.atomic import is_temporary, write_json, write_text
+from carlalite_env.cli import option, parse_config
 
 FIXED_FRAME = SHIPPED_DIR / "fixed_frame.png"
 
@@ -87,13 +90,11 @@ def probe_line(table: dict, name: str) -> str:
 def write_cards() -> Path:
     """README.md + cards.json of agents/encoder_weights/ from the shipped files' own meta."""
     cards = []
-    for path in sorted(SHIPPED_DIR.glob("*.pth")):
+    for path in sorted(p for p in SHIPPED_DIR.glob("*.pth") if not is_temporary(p)):
         meta = torch.load(path, map_location="cpu", weights_only=True)["meta"]
         card = {k: v for k, v in meta.items() if k not in ("run_meta", "fixed_frame_features")}
         cards.append({"file": path.name, "bytes": path.stat().st_size, "sha256": sha256(path), **card})
-    tmp = SHIPPED_DIR / ".cards.json.tmp"
-    tmp.write_text(json.dumps(cards, indent=1) + "\n")
-    os.replace(tmp, SHIPPED_DIR / "cards.json")
+    write_json(SHIPPED_DIR / "cards.json", cards)
     total = sum(c["bytes"] for c in cards)
     md = ["# Shipped encoders", "",
           "`agents.make_encoder(method, arch)` loads these when no `weights` is given (half precision on disk, float32 "
@@ -107,24 +108,23 @@ def write_cards() -> Path:
                 md.append(f"- **{key}**: {c[key]}")
         md += [f"- **sha256**: `{c['sha256']}` ({c['bytes'] / 2**20:.1f} MiB, {c['dtype']})",
                f"- **trained from**: `{c['source']}` (sha256 `{c['source_sha256'][:16]}...`, float32)", ""]
-    tmp = SHIPPED_DIR / ".README.md.tmp"
-    tmp.write_text("\n".join(md))
-    os.replace(tmp, SHIPPED_DIR / "README.md")
-    return SHIPPED_DIR / "README.md"
+    return write_text(SHIPPED_DIR / "README.md", "\n".join(md))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ShipOptions:
+    """Options of python -m pretraining.ship."""
+
+    run: tuple[str, ...] = option((), "METHOD=RUN_FOLDER, repeatable: the run whose encoder.pth becomes the shipped "
+                                      "METHOD encoder", repeat=True)
+    card: tuple[str, ...] = option((), "METHOD:KEY=TEXT, repeatable: a card line (what, data, steps, wall, command)",
+                                   repeat=True)
+    probes: str | None = option(None, "benchmarks.representation JSON: each card's probe line from its row (named as "
+                                      "the method)")
 
 
 def main(argv: list[str] | None = None) -> None:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m pretraining.ship", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", action="append", default=[],
-                   help="METHOD=RUN_FOLDER, repeatable: the run whose encoder.pth becomes the shipped METHOD encoder")
-    p.add_argument("--card", action="append", default=[],
-                   help="METHOD:KEY=TEXT, repeatable: a card line (what, data, steps, wall, command)")
-    p.add_argument("--probes", default=None,
-                   help="benchmarks.representation JSON: each card's probe line from its row (named as the method)")
-    a = p.parse_args(argv)
+    a = parse_config(ShipOptions, prog="python -m pretraining.ship", description=__doc__, argv=argv)
     cards: dict[str, dict[str, str]] = {}
     for item in a.card:
         head, _, text = item.partition("=")

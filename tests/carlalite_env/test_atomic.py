@@ -13,7 +13,7 @@ def test_success_replaces_the_file_and_leaves_no_temporary(tmp_path):
     assert atomic.write_json(path, {"x": 1}) == path
     assert json.loads(path.read_text()) == {"x": 1} and path.read_text().endswith("\n")
     atomic.write_text(tmp_path / "b.md", "hi")
-    atomic.write_bytes(tmp_path / "c.bin", b"\x00\x01")
+    atomic.write_bytes(tmp_path / "c.bin", b"\x00\x01", fsync=True)
     assert (tmp_path / "b.md").read_text() == "hi" and (tmp_path / "c.bin").read_bytes() == b"\x00\x01"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.md", "c.bin"]
 
@@ -55,7 +55,7 @@ def test_nested_folders_are_created_and_a_folder_can_be_written(tmp_path):
 def test_the_temporary_keeps_the_suffix_so_writers_that_read_it_write_the_same_file(tmp_path):
     path = tmp_path / "f.npy"
     with atomic.atomic_path(path) as tmp:
-        assert tmp.suffix == ".npy" and tmp.name.startswith(".f.")
+        assert tmp.suffix == ".npy" and tmp.name.startswith(".f.") and atomic.is_temporary(tmp)
         np.save(tmp, np.arange(3))  # np.save appends .npy to any other name
     np.testing.assert_array_equal(np.load(path), np.arange(3))
     assert [p.name for p in tmp_path.iterdir()] == ["f.npy"]
