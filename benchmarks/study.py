@@ -235,6 +235,8 @@ class Study:
                 dag = self.stage_dagger(m, mode, enc, demos)
                 step(f"dagger {m} {mode}")
                 curves[f"{m}/{mode}"] = (dag, self.stage_curves(m, mode, dag))
+        write_curves_report(preset=p, curves={k: (d["result"], c["result"]) for k, (d, c) in curves.items()},
+                            out_dir=self.report_dir, command=self.command)
         runs: Dict[str, Dict[str, Any]] = {}
         for key, (dag, cur) in curves.items():
             m, mode = key.split("/")
@@ -674,6 +676,40 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
                "demos": demos, "verdict": verdict, "stages": list(stages), "figures": figs}
     atomic_write_text(out_dir / f"{name}.json", json.dumps(payload, indent=1, sort_keys=True, default=float) + "\n")
     return payload
+
+
+def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_dir: Path, command: str) -> Path:
+    """The interim report, once every method's per-round curves are in (before the long final evaluations):
+    ``study_<preset>_curves.md`` with each round's success, RC and DS per split, and Figs 1-2."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for key, (dag, cur) in curves.items():
+        m, mode = key.split("/")
+        runs[key] = {"method": m, "mode": mode, "dagger": dag, "eval": {"curve": {int(r): v for r, v in cur.items()}}}
+    L = [f"<!-- made by: {command} -->", "", f"Command: `{command}`", "",
+         f"# The study ({preset.name}), interim: every round on the curve routes", ""]
+    first = next(iter(runs.values()))["eval"]["curve"]
+    notes = first[min(first)]["routes_note"]
+    L += ["Routes: " + "; ".join(f"{s}: {n}" for s, n in notes.items())
+          + f". Seeds {list(preset.curve_seeds or preset.eval_seeds)}. The final tables (all routes x "
+          f"{len(preset.eval_seeds)} seeds, best and last rounds) come in study_{preset.name}.md when the final "
+          "evaluations are done.", "",
+          "| method | mode | round | train frames | split | success % | RC % | DS | routes x seeds |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for run in runs.values():
+        frames = {int(r["round"]): r["train_frames"] for r in run["dagger"]["log"]}
+        for r, res in sorted(run["eval"]["curve"].items()):
+            for split in EVAL_SPLITS:
+                d = res["summary"][split]
+                L.append(f"| {run['method']} | {run['mode']} | {r} | {frames.get(r, '-')} | {SPLIT_TITLE[split]} | "
+                         f"{_ms(d, 'success_rate')} | {_ms(d, 'route_completion')} | {_ms(d, 'driving_score')} | "
+                         f"{d['routes']['mean']:.0f} x {len(d['seeds'])} |")
+    figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
+    L += ["", "## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    path = out_dir / f"study_{preset.name}_curves.md"
+    atomic_write_text(path, "\n".join(L))
+    return path
 
 
 def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path, command: str) -> List[str]:

@@ -51,6 +51,8 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
         assert title in md
     for f in report["figures"]:
         assert (out / "report" / f).stat().st_size > 1000
+    interim = (out / "report" / "study_smoke_curves.md").read_text()  # written before the final evaluations
+    assert "interim" in interim and "| random | frozen | 1 |" in interim
     # the shared demonstrations: one folder for every method, with recovery noise on some steps
     demos = report["demos"]
     assert demos["frames"] >= 40 and demos["noisy_steps"] > 0
