@@ -5,24 +5,28 @@ Leaderboard metrics.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import gymnasium as gym
 
 import carlalite_env
 from agents.autopilot import Autopilot
+from carlalite_env.cli import option, parse_config
+
+
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    split: str = option("train", "the benchmark split", choices=carlalite_env.SPLITS)
+    route: str | None = option(None, "a route id (carlalite_env.list_routes); none: drawn by the seed")
+    traffic: str = option("busy", "traffic density", choices=list(carlalite_env.TRAFFIC))
+    seed: int = option(0, "the reset seed")
+    max_steps: int | None = option(None, "stop early (a quick look)")
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", default="train", choices=carlalite_env.SPLITS)
-    ap.add_argument("--route", default=None, help="a route id (carlalite_env.list_routes); default: by seed")
-    ap.add_argument("--traffic", default="busy", choices=list(carlalite_env.TRAFFIC))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-steps", type=int, default=None, help="stop early (a quick look)")
-    args = ap.parse_args(argv)
+    args = parse_config(Options, prog="python -m examples.drive_autopilot", description=__doc__, argv=argv)
     env = gym.make("LeaderboardLite-v0", split=args.split, traffic=args.traffic, obs_keys=["speed", "command"])
     obs, info = env.reset(seed=args.seed, options={"route": args.route} if args.route else None)
     driver = Autopilot(env)

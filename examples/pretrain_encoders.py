@@ -9,12 +9,13 @@ python -m pretraining.collect --out POOL --frames 2000.
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from carlalite_env.cli import option, parse_config
 from pretraining.dino.train import config_from_preset as dino_preset
 from pretraining.dino.train import train_dino
 from pretraining.supervised import config_from_preset as sup_preset
@@ -46,12 +47,15 @@ def run(*, pool: str | None, out: str, tiny: bool) -> dict:
     return summary
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--pool", default=None, help="pool folder; default: write a synthetic pool under --out")
-    p.add_argument("--out", default="runs/pretrain_example", help="output folder")
-    p.add_argument("--tiny", action="store_true", help="a few steps per method (seconds), as the test runs it")
-    a = p.parse_args()
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    pool: str | None = option(None, "pool folder; none: write a synthetic pool under --out")
+    out: str = option("runs/pretrain_example", "output folder")
+    tiny: bool = option(False, "a few steps per method (seconds), as the test runs it")
+
+
+def main(argv=None) -> None:
+    a = parse_config(Options, prog="python examples/pretrain_encoders.py", description=__doc__, argv=argv)
     run(pool=a.pool, out=a.out, tiny=a.tiny)
 
 

@@ -23,12 +23,9 @@ agents/round_RR/train_log.csv, dagger_log.csv. All options: --help.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import re
 import time
-from dataclasses import dataclass, fields, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Dict, Optional, Sequence
 
 import torch
@@ -38,43 +35,7 @@ from agents.cilrs.dagger import (EXPERT_CHOICES, RETRAIN_CHOICES, ConstantBeta, 
 from agents.cilrs.model import CILRSConfig, image_size_for
 from agents.cilrs.train import TrainOptions
 from agents.encoders import ARCHS, ENCODER_METHODS
-
-
-@dataclass(frozen=True)
-class Options:
-    """Options of examples/train_cilrs_dagger.py (defaults: the paper preset)."""
-
-    preset: str = "paper"  # smoke | cpu | paper: base values, overridden by any flag given
-    out: str = "runs/cilrs_dagger"  # run folder (re-run the same command to resume)
-    method: str = "imagenet"  # encoder pre-training: imagenet | supervised | dino | vpr | random
-    arch: str = "resnet50"  # encoder: resnet18 | resnet34 | resnet50 (the paper: resnet50)
-    weights: str = ""  # encoder checkpoint (empty: the method's default; imagenet reads torchvision's cache file)
-    freeze: str = "none"  # encoder: none (all trained, as the paper) | bn (BatchNorm fixed: small batches) | all
-    image_size: int = 128  # [px] shorter side of the resized camera (the camera is 144x256); smaller is faster
-    store_size: int = 0  # [px] shorter side frames are stored at (0: full camera size); = image_size saves disk
-    expert: str = "auto"  # auto (coach if its file exists, else autopilot) | coach | autopilot
-    coach_path: str = ""  # coach file (empty: agents/coach/checkpoints/coach.zip)
-    rounds: int = 5  # DAgger rounds after the demonstrations (agents 0..rounds)
-    demo_frames: int = 100_000  # round 0: expert-driven frames, all kept
-    dagger_steps: int = 100_000  # each later round: agent-driven steps (only disagreement frames are kept)
-    max_episode_steps: int = 0  # cap per episode [steps at 10 Hz] (0: none); spreads a round over more routes
-    acc_threshold: float = 0.2  # keep a frame if |acc_agent - acc_expert| > this (Roach: 0.2)
-    steer_threshold: float = 0.1  # ... or |steer_agent - steer_expert| > this (negative: acc only, as Roach)
-    beta: float = 0.0  # probability the expert drives a step in rounds >= 1 (0: pure DAgger as the paper)
-    beta_rampdown_rounds: int = 0  # > 0: beta_r = max(0, 1 - r / this) instead of the constant --beta
-    retrain: str = "scratch"  # scratch: fresh agent each round (paper) | finetune: continue from the last agent
-    mode: str = "finetune"  # finetune: f_E trained (the paper) | frozen: f_E fixed, its features cached once per frame
-    frame_cap: int = 0  # at most this many kept frames of each round >= 1 train (0: all; Roach adds ~20 % of demo_frames)
-    epochs: int = 20  # training epochs per round
-    batch_size: int = 256  # training batch size
-    lr: float = 1e-4  # Adam learning rate
-    lr_step_epoch: int = 15  # lr x0.1 from this (1-based) epoch on
-    lambda_speed: float = 0.05  # weight of the L1 speed-prediction loss (Roach: 0.05)
-    traffic: str = "busy"  # collection traffic: empty | regular | dense | busy
-    env_mode: str = "eval"  # eval: Leaderboard terminations | train: Roach's (end at collision/red light)
-    seed: int = 0  # seeds episodes, minibatch order and initialisation
-    threads: int = 1  # torch CPU threads (the machine is shared: keep 1)
-
+from carlalite_env.cli import build_parser, given_values, option
 
 PRESETS: Dict[str, Dict[str, object]] = {
     "smoke": dict(method="random", arch="resnet18", image_size=64, store_size=64, rounds=2, demo_frames=300,
@@ -87,29 +48,59 @@ CHOICES = {"preset": tuple(PRESETS), "mode": ("finetune", "frozen"), "method": E
            "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """--kebab-case flags from Options' fields; help from their trailing comments."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                argument_default=argparse.SUPPRESS)
-    docs = _field_docs()
-    for f in fields(Options):
-        kind = {"int": int, "float": float, "str": str}[f.type]
-        p.add_argument("--" + f.name.replace("_", "-"), type=kind, choices=CHOICES.get(f.name),
-                       help=f"{docs.get(f.name, '')} (paper preset: {f.default})")
-    return p
+@dataclass(frozen=True)
+class Options:
+    """Options of examples/train_cilrs_dagger.py (defaults: the paper preset)."""
 
-
-def _field_docs() -> Dict[str, str]:
-    # Each field's trailing comment is its one-line doc; read from this file's text (never executed), which
-    # also works under runpy, where inspect.getsource cannot find the class.
-    text = Path(__file__).read_text().split("class Options", 1)[1].split("\n\n\n", 1)[0]
-    return {m.group(1): m.group(2) for m in re.finditer(r"^\s+(\w+): \w+ = .*?  # (.*)$", text, re.M)}
+    preset: str = option("paper", "smoke | cpu | paper: base values, overridden by any flag given",
+                         choices=CHOICES["preset"])
+    out: str = option("runs/cilrs_dagger", "run folder (re-run the same command to resume)")
+    method: str = option("imagenet", "encoder pre-training: imagenet | supervised | dino | vpr | random",
+                         choices=CHOICES["method"])
+    arch: str = option("resnet50", "encoder: resnet18 | resnet34 | resnet50 (the paper: resnet50)",
+                       choices=CHOICES["arch"])
+    weights: str = option("", "encoder checkpoint (empty: the method's default; imagenet reads torchvision's cache "
+                              "file)")
+    freeze: str = option("none", "encoder: none (all trained, as the paper) | bn (BatchNorm fixed: small batches) | "
+                                 "all",
+                         choices=CHOICES["freeze"])
+    image_size: int = option(128, "[px] shorter side of the resized camera (the camera is 144x256); smaller is faster")
+    store_size: int = option(0, "[px] shorter side frames are stored at (0: full camera size); = image_size saves disk")
+    expert: str = option("auto", "auto (coach if its file exists, else autopilot) | coach | autopilot",
+                         choices=CHOICES["expert"])
+    coach_path: str = option("", "coach file (empty: agents/coach/checkpoints/coach.zip)")
+    rounds: int = option(5, "DAgger rounds after the demonstrations (agents 0..rounds)")
+    demo_frames: int = option(100_000, "round 0: expert-driven frames, all kept")
+    dagger_steps: int = option(100_000, "each later round: agent-driven steps (only disagreement frames are kept)")
+    max_episode_steps: int = option(0, "cap per episode [steps at 10 Hz] (0: none); spreads a round over more routes")
+    acc_threshold: float = option(0.2, "keep a frame if |acc_agent - acc_expert| > this (Roach: 0.2)")
+    steer_threshold: float = option(0.1, "... or |steer_agent - steer_expert| > this (negative: acc only, as Roach)")
+    beta: float = option(0.0, "probability the expert drives a step in rounds >= 1 (0: pure DAgger as the paper)")
+    beta_rampdown_rounds: int = option(0, "> 0: beta_r = max(0, 1 - r / this) instead of the constant --beta")
+    retrain: str = option("scratch", "scratch: fresh agent each round (paper) | finetune: continue from the last agent",
+                          choices=CHOICES["retrain"])
+    mode: str = option("finetune", "finetune: f_E trained (the paper) | frozen: f_E fixed, its features cached once "
+                                   "per frame",
+                       choices=CHOICES["mode"])
+    frame_cap: int = option(0, "at most this many kept frames of each round >= 1 train (0: all; Roach adds ~20 % of "
+                               "demo_frames)")
+    epochs: int = option(20, "training epochs per round")
+    batch_size: int = option(256, "training batch size")
+    lr: float = option(1e-4, "Adam learning rate")
+    lr_step_epoch: int = option(15, "lr x0.1 from this (1-based) epoch on")
+    lambda_speed: float = option(0.05, "weight of the L1 speed-prediction loss (Roach: 0.05)")
+    traffic: str = option("busy", "collection traffic: empty | regular | dense | busy", choices=CHOICES["traffic"])
+    env_mode: str = option("eval", "eval: Leaderboard terminations | train: Roach's (end at collision/red light)",
+                           choices=CHOICES["env_mode"])
+    seed: int = option(0, "seeds episodes, minibatch order and initialisation")
+    threads: int = option(1, "torch CPU threads (the machine is shared: keep 1)")
 
 
 def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
-    given = vars(build_parser().parse_args(argv))
-    preset = given.get("preset", Options.preset)
-    return replace(Options(), **{**PRESETS[preset], **given})
+    """Options() < the preset's values < the flags given (--preset is a field: it is recorded with the rest)."""
+    given = given_values(build_parser(Options, prog="python examples/train_cilrs_dagger.py", description=__doc__)
+                         .parse_args(argv))
+    return replace(Options(), **{**PRESETS[given.get("preset", Options.preset)], **given})
 
 
 def build_trainer(o: Options, **overrides) -> DaggerTrainer:

@@ -28,7 +28,8 @@ from typing import Dict, List, Optional, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere
-from pretraining.cli import option, parse_config  # noqa: E402
+from carlalite_env.atomic import atomic_path, write_text  # noqa: E402
+from carlalite_env.cli import option, parse_config  # noqa: E402
 
 KEEP = ("env_speed.*", "leaderboard_autopilot.*", "coach_vs_autopilot.*", "coach_d4b_seed012.*",
         "coach_d4b_test_seed345.*", "pretraining_runs.*", "pretraining_throughput.*")
@@ -77,15 +78,13 @@ def read_members(archive: Path) -> Dict[str, bytes]:
 
 def write_archive(members: Dict[str, bytes], archive: Path) -> None:
     """A reproducible .tar.gz: sorted members, zero times and owners, no gzip timestamp; written atomically."""
-    archive.parent.mkdir(parents=True, exist_ok=True)
-    tmp = archive.with_name(archive.name + ".tmp")
-    with open(tmp, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz, \
+    with atomic_path(archive) as tmp, open(tmp, "wb") as raw, \
+            gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz, \
             tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar:
         for name in sorted(members):
             info = tarfile.TarInfo(name)
             info.size, info.mode, info.mtime = len(members[name]), 0o644, 0
             tar.addfile(info, io.BytesIO(members[name]))
-    os.replace(tmp, archive)
 
 
 def command_of(md: Optional[bytes], payload: dict) -> str:
@@ -174,9 +173,7 @@ def archive_results(options: Options) -> List[Run]:
                          f"and {archive} does not exist")
     write_archive(members, archive)
     runs = runs_of(members)
-    tmp = summary.with_name(summary.name + ".tmp")
-    tmp.write_text(summary_markdown(runs, table_rows(ROOT / options.table), options))
-    os.replace(tmp, summary)
+    write_text(summary, summary_markdown(runs, table_rows(ROOT / options.table), options))
     if options.remove:
         for p in moving:
             p.unlink()

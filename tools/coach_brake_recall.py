@@ -10,7 +10,7 @@ the coach brakes anyway, "false brakes"); all moving frames that brake; standing
 """
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ import torch as th
 from agents.coach.bc import hazard_frames
 from agents.coach.coach_file import load_coach_file
 from agents.coach.demos import BRAKE_LABEL, START_LABEL, STOPPED_MPS, DemoDataset
+from carlalite_env.cli import REQUIRED, option, parse_config
 
 
 def frames(data: DemoDataset, which: str, seed: int, val_fraction: float, n_sample: int) -> np.ndarray:
@@ -31,15 +32,18 @@ def frames(data: DemoDataset, which: str, seed: int, val_fraction: float, n_samp
     return np.flatnonzero(np.isin(data.shard_of, shards))
 
 
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    data: str = option(REQUIRED, "a demonstration folder (shards)")
+    coaches: tuple[str, ...] = option(REQUIRED, "coach files to score")
+    which: str = option("val", "the fit's held-out shards, or a sample", choices=("val", "sample"))
+    seed: int = option(0, "the fit's seed (its shard split)")
+    val_fraction: float = option(0.05, "the fit's share of held-out shards")
+    shards: int = option(20, "with --which sample: how many shards")
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="a demonstration folder (shards)")
-    ap.add_argument("--coaches", nargs="+", required=True)
-    ap.add_argument("--which", default="val", choices=["val", "sample"], help="the fit's held-out shards, or a sample")
-    ap.add_argument("--seed", type=int, default=0, help="the fit's seed (its shard split)")
-    ap.add_argument("--val-fraction", type=float, default=0.05)
-    ap.add_argument("--shards", type=int, default=20, help="with --which sample: how many shards")
-    a = ap.parse_args(argv)
+    a = parse_config(Options, prog="python tools/coach_brake_recall.py", description=__doc__.split("\n")[0], argv=argv)
     th.set_num_threads(1)
     data = DemoDataset.from_folder(Path(a.data))
     idx = frames(data, a.which, a.seed, a.val_fraction, a.shards)

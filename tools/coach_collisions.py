@@ -10,9 +10,9 @@ Kinds: "rear-end" (ego runs into an actor ahead, same way), "hit from behind", "
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import os
+from dataclasses import dataclass
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import numpy as np
@@ -21,6 +21,7 @@ import torch
 from agents import load_coach
 from agents.autopilot import Autopilot
 from benchmarks.leaderboard import benchmark_weather
+from carlalite_env.cli import REQUIRED, option, parse_config
 from carlalite_env.env import LeaderboardLiteEnv
 from coach_stops import counterfactuals  # tools/ is this script's folder, first on sys.path
 
@@ -82,14 +83,17 @@ def probe(coach, split, route, seed, traffic):
     return found, info["metrics"]["driving_score"]
 
 
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    coach: str | None = option(None, "coach file; none: the shipped coach")
+    split: str = option("test", "the benchmark split", choices=("train", "test"))
+    routes: tuple[str, ...] = option(REQUIRED, "route ids")
+    seeds: tuple[int, ...] = option((0,), "reset seeds")
+    traffic: str = option("busy", "traffic density", choices=("empty", "regular", "dense", "busy"))
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--coach", default=None, help="coach file (default: the shipped coach)")
-    ap.add_argument("--split", default="test", choices=["train", "test"])
-    ap.add_argument("--routes", nargs="+", required=True)
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--traffic", default="busy", choices=["empty", "regular", "dense", "busy"])
-    a = ap.parse_args(argv)
+    a = parse_config(Options, prog="python tools/coach_collisions.py", description=__doc__.split("\n")[0], argv=argv)
     torch.set_num_threads(1)
     coach = load_coach(a.coach)
     kinds = collections.Counter()

@@ -9,8 +9,8 @@ stop, the distance to the nearest stop line ahead, and what the coach does with 
 """
 from __future__ import annotations
 
-import argparse
 import os
+from dataclasses import dataclass
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import cv2
@@ -19,6 +19,8 @@ import torch
 
 from agents import load_coach
 from agents.autopilot import Autopilot
+from carlalite_env.atomic import atomic_path
+from carlalite_env.cli import REQUIRED, option, parse_config
 from carlalite_env.env import LeaderboardLiteEnv
 from carlalite_env.render import bev_composite
 from carlalite_env.sensors import bev
@@ -44,16 +46,19 @@ def counterfactuals(coach, obs) -> dict:
     return out
 
 
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    coach: str | None = option(None, "coach file; none: the shipped coach")
+    split: str = option("test", "the benchmark split", choices=("train", "eval", "test"))
+    route: str = option(REQUIRED, "the route id")
+    seed: int = option(0, "the reset seed")
+    traffic: str = option("empty", "traffic density", choices=("empty", "regular", "dense", "busy"))
+    min_steps: int = option(600, "standing steps (10 Hz) that count as a stop")
+    out: str | None = option(None, "PNG of the stop (camera + BEV)")
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--coach", default=None, help="coach file (default: the shipped coach)")
-    ap.add_argument("--split", default="test", choices=["train", "eval", "test"])
-    ap.add_argument("--route", required=True)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--traffic", default="empty", choices=["empty", "regular", "dense", "busy"])
-    ap.add_argument("--min-steps", type=int, default=600, help="standing steps (10 Hz) that count as a stop")
-    ap.add_argument("--out", default=None, help="PNG of the stop (camera + BEV)")
-    a = ap.parse_args(argv)
+    a = parse_config(Options, prog="python tools/coach_stops.py", description=__doc__.split("\n")[0], argv=argv)
     torch.set_num_threads(1)
     coach = load_coach(a.coach)
     env = LeaderboardLiteEnv(split=a.split, traffic=a.traffic,
@@ -95,9 +100,8 @@ def main(argv=None):
         img = np.concatenate([cam, bev], 1)
         cv2.putText(img, f"{a.route} ({a.traffic}): coach acc {act[0]:+.2f}, autopilot {ref[0]:+.2f}", (6, 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
-        tmp = a.out + ".tmp.png"
-        cv2.imwrite(tmp, img[:, :, ::-1])
-        os.replace(tmp, a.out)
+        with atomic_path(a.out) as tmp:  # cv2 picks the format by the suffix, which the temporary name keeps
+            cv2.imwrite(str(tmp), img[:, :, ::-1])
         print(f"  wrote {a.out}")
 
 

@@ -7,14 +7,16 @@ Each LOG.csv is a pretraining.dino run's log.csv (docs/history/dino_lite_variant
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
+from dataclasses import dataclass
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+from carlalite_env.cli import REQUIRED, option, parse_config  # noqa: E402
 
 
 def read(path: str) -> list[dict]:
@@ -22,12 +24,15 @@ def read(path: str) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@dataclass(frozen=True, kw_only=True)
+class Options:
+    runs: tuple[str, ...] = option(REQUIRED, "NAME=LOG.csv", positional=True)
+    out: str = option(REQUIRED, "the PNG to write")
+    out_dim: int = option(1024, "K, for the ln K line")
+
+
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="NAME=LOG.csv")
-    p.add_argument("--out", required=True)
-    p.add_argument("--out-dim", type=int, default=1024, help="K, for the ln K line")
-    a = p.parse_args(argv)
+    a = parse_config(Options, prog="python tools/dino_variants.py", description=__doc__, argv=argv)
     fig, axes = plt.subplots(1, 4, figsize=(19, 3.8))
     for item in a.runs:
         name, _, path = item.partition("=")

@@ -4,14 +4,13 @@
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from carlalite_env.cli import option, parse_config
 from carlalite_env.config import DEFAULT_CONFIG, TRAFFIC
 from carlalite_env.sensors.camera import CameraSensor
 from carlalite_env.sensors.weather import SPLIT_WEATHERS, WeatherAugmentation
@@ -20,15 +19,15 @@ from carlalite_env.world.town import TOWN_NAMES, load_town
 from carlalite_env.world.world import World
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class Options:
-    out_dir: str = "docs"  # where the PNGs go
-    frames_per_town: int = 2  # sample frames per town in camera_towns.png
-    warmup_steps: int = 150  # world steps before the first frame (traffic spreads out, lights cycle)
-    traffic: str = "busy"  # traffic level (carlalite_env.config.TRAFFIC)
-    scale: int = 2  # pixel upscaling of the 256x144 frames in the pictures (nearest neighbour)
-    weather_town: str = "Town01"  # town of the weather picture
-    seed: int = 0
+    out_dir: str = option("docs", "where the PNGs go")
+    frames_per_town: int = option(2, "sample frames per town in camera_towns.png")
+    warmup_steps: int = option(150, "world steps before the first frame (traffic spreads out, lights cycle)")
+    traffic: str = option("busy", "traffic level", choices=tuple(TRAFFIC))
+    scale: int = option(2, "pixel upscaling of the 256x144 frames in the pictures (nearest neighbour)")
+    weather_town: str = option("Town01", "town of the weather picture", choices=TOWN_NAMES)
+    seed: int = option(0, "seed of the worlds' traffic and the weathers")
 
 
 def busy_world(town_name: str, traffic: str, seed: int) -> World:
@@ -127,7 +126,4 @@ def main(o: Options):
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Options):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    main(Options(**vars(p.parse_args())))
+    main(parse_config(Options, prog="python tools/make_camera_pictures.py", description=__doc__))
