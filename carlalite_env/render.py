@@ -6,9 +6,10 @@ import functools
 import cv2
 import numpy as np
 
-from .world.geometry import offset
+from .world.markings import BROKEN, CENTRE, DASHES, EDGE, road_markings
 from .world.town import Town, box_corners
 
+# the map's colours (RGB); the camera has its own (sensors/camera/scene.py), the BEV its channel values
 COL_GRASS = (96, 128, 86)
 COL_ROAD = (70, 70, 74)
 COL_WALK = (160, 156, 148)
@@ -58,30 +59,14 @@ def town_base_image(town: Town, ppm: float = 2.0) -> np.ndarray:
 
 
 def draw_lane_markings(img, town: Town, to_px, ppm, solid=COL_MARK, broken=COL_MARK, centre=COL_YELLOW):
-    """Road edges solid, lanes of one direction broken, the centre line of two-way roads solid yellow."""
+    """The town's markings (world.markings, as the BEV draws them): road edges solid, lanes of one direction
+    broken (3 m dashes, 3 m gaps), the centre line of two-way roads solid yellow. to_px: world -> pixel map."""
     sh = 2
-
-    def line(pts, col, dashed):
-        p = (to_px(pts) * (1 << sh)).round().astype(np.int32)
-        if not dashed:
-            cv2.polylines(img, [p], False, col, 1, cv2.LINE_AA, sh)
-            return
-        period = max(int(6.0 / 0.5), 2)  # 3 m dash, 3 m gap (DS = 0.5 m)
-        for k in range(0, len(p) - 1, period):
-            cv2.polylines(img, [p[k:k + period // 2 + 1]], False, col, 1, cv2.LINE_AA, sh)
-
-    for ri, r in enumerate(town.roads):
-        c = town.road_center[ri]
-        nf, nb = r["lanes"]
-        w = town.lane_width
-        if nb == 0:
-            lats = [(-nf * w / 2, "edge")] + [((k - nf / 2) * w, "broken") for k in range(1, nf)] + [(nf * w / 2, "edge")]
-        else:
-            lats = [(0.0, "centre"), (nf * w, "edge"), (-nb * w, "edge")]
-            lats += [(k * w, "broken") for k in range(1, nf)] + [(-k * w, "broken") for k in range(1, nb)]
-        for lat, kind in lats:
-            pts = offset(c, lat)
-            line(pts, centre if kind == "centre" else (solid if kind == "edge" else broken), kind == "broken")
+    colour = {CENTRE: centre, EDGE: solid, BROKEN: broken}
+    for m in road_markings(town):
+        for piece in m.pieces(DASHES):
+            p = (to_px(piece) * (1 << sh)).round().astype(np.int32)
+            cv2.polylines(img, [p], False, colour[m.kind], 1, cv2.LINE_AA, sh)
 
 
 def render_map(town: Town, *, ppm=2.0, route_xy=None, vehicles=None, walkers=None, ego=None, lights=None,

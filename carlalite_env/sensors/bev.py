@@ -16,10 +16,11 @@ import math
 import cv2
 import numpy as np
 
-from ..world.geometry import offset
+from ..world.markings import BROKEN, DASHES, road_markings
 from ..world.town import Town
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
+MARK_SOLID, MARK_BROKEN = 255, 120  # channel 2: centre and edge lines, broken lane lines
 N_CHANNELS = 15
 # The channel layout of the docstring, for code that reads the BEV (probes, loss weights, augmentations)
 ROAD, ROUTE, MARKINGS = 0, 1, 2
@@ -29,7 +30,8 @@ HISTORY_STEPS_PER_S = 10  # the env runs at 10 Hz
 
 @functools.lru_cache(maxsize=12)
 def static_layers(town: Town, ppm: float):
-    """Road and lane-marking rasters of a whole town at ppm, with their world origin (x0, y1)."""
+    """Road and lane-marking rasters of a whole town at ppm, with their world origin (x0, y1); the markings are
+    world.markings.road_markings with its defaults."""
     pts = np.concatenate(town.lane_pts)
     x0, y1 = pts[:, 0].min() - 50, pts[:, 1].max() + 50
     w = int((pts[:, 0].max() + 50 - x0) * ppm) + 1
@@ -43,22 +45,10 @@ def static_layers(town: Town, ppm: float):
     for p in town.lane_pts:
         cv2.polylines(road, [px(p)], False, 255, max(int(round(town.lane_width * ppm)) + 1, 1), cv2.LINE_8, sh)
     marks = np.zeros((h, w), np.uint8)
-    for ri, r in enumerate(town.roads):
-        c = town.road_center[ri]
-        nf, nb = r["lanes"]
-        lw = town.lane_width
-        if nb == 0:
-            solid = [-nf * lw / 2, nf * lw / 2]
-            broken = [(k - nf / 2) * lw for k in range(1, nf)]
-        else:
-            solid = [0.0, nf * lw, -nb * lw]
-            broken = [k * lw for k in range(1, nf)] + [-k * lw for k in range(1, nb)]
-        for lat in solid:
-            cv2.polylines(marks, [px(offset(c, lat))], False, 255, 1, cv2.LINE_8, sh)
-        for lat in broken:
-            q = px(offset(c, lat))
-            for k in range(0, len(q) - 1, 12):  # 3 m dash, 3 m gap at 0.5 m spacing
-                cv2.polylines(marks, [q[k:k + 7]], False, 120, 1, cv2.LINE_8, sh)
+    for m in road_markings(town):  # one centre line at 0, edges on the edges, 3 m dashes with 3 m gaps
+        val = MARK_BROKEN if m.kind == BROKEN else MARK_SOLID
+        for piece in m.pieces(DASHES):
+            cv2.polylines(marks, [px(piece)], False, val, 1, cv2.LINE_8, sh)
     return road, marks, (x0, y1)
 
 

@@ -103,3 +103,69 @@ def test_bev_is_unaffected_by_weather():
     a = make_env("Town01-train-00", obs_keys=["bev"], weather="ClearNoon")
     b = make_env("Town01-train-00", obs_keys=["bev"], weather="HardRainNoon")
     assert np.array_equal(a._observe()["bev"], b._observe()["bev"])
+
+
+def test_road_markings_kinds_and_the_renderers_parameters():
+    """One source of markings (world.markings): per road one centre line at 0 (two-way), nf - 1 broken lines
+    between the lanes of one direction, two edges; the camera's double centre line and inset edges are
+    parameters of it, not another copy."""
+    import pytest
+
+    from carlalite_env.world.markings import BROKEN, CENTRE, EDGE, road_edges, road_markings
+    from carlalite_env.world.town import load_town
+
+    t = load_town("Town04")  # two-way (1, 1), one-way (3, 0) and (1, 0) roads
+    plain = road_markings(t)
+    cam = road_markings(t, centre_offset_m=0.15, edge_inset_m=0.3)
+    assert {r["lanes"][1] == 0 for r in t.roads} == {True, False}
+    for ri, r in enumerate(t.roads):
+        nf, nb = r["lanes"]
+        mine = [m for m in plain if m.road == ri]
+        kinds = [m.kind for m in mine]
+        assert kinds.count(CENTRE) == (nb > 0) and kinds.count(BROKEN) == max(nf - 1, 0) + max(nb - 1, 0)
+        assert kinds.count(EDGE) == 2
+        assert [m.lat for m in mine if m.kind == EDGE] == list(road_edges(t, ri))
+        assert all(np.allclose(np.linalg.norm(m.xy - t.road_center[ri], axis=1), abs(m.lat)) for m in mine)
+        theirs = [m for m in cam if m.road == ri]
+        assert sorted(m.lat for m in theirs if m.kind == CENTRE) == ([-0.15, 0.15] if nb else [])
+        left, right = road_edges(t, ri)
+        assert [m.lat for m in theirs if m.kind == EDGE] == pytest.approx([left + 0.3, right - 0.3])
+    with pytest.raises(ValueError, match="edge_inset_m"):
+        road_markings(t, edge_inset_m=-1.0)
+
+
+def test_dash_pattern_paints_dash_m_every_dash_plus_gap():
+    import pytest
+
+    from carlalite_env.world.geometry import DS
+    from carlalite_env.world.markings import CAMERA_DASHES, DASHES, DashPattern
+
+    xy = np.column_stack([np.arange(0, 30.0 + DS / 2, DS), np.zeros(61)])  # 30 m straight
+    for pat, starts in ((DASHES, [0, 6, 12, 18, 24]), (CAMERA_DASHES, [0, 7, 14, 21, 28])):
+        pieces = pat.pieces(xy)
+        assert [p[0, 0] for p in pieces] == starts
+        assert all(p[-1, 0] - p[0, 0] == 3.0 for p in pieces if p[-1, 0] < 30.0)  # full dashes: 3 m of paint
+    with pytest.raises(ValueError, match="dash_m"):
+        DashPattern(dash_m=0.1, gap_m=3.0)
+
+
+def test_bev_marking_channel_draws_the_town_markings():
+    """The BEV's marking raster has its solid value on the centre and edge lines and its broken value on the
+    dashes of the broken lines (a few points lie under another road's marking at junctions)."""
+    from carlalite_env.config import DEFAULT_CONFIG
+    from carlalite_env.sensors.bev import MARK_BROKEN, MARK_SOLID, static_layers
+    from carlalite_env.world.markings import BROKEN, DASHES, road_markings
+    from carlalite_env.world.town import load_town
+
+    t = load_town("Town03")
+    ppm = DEFAULT_CONFIG["bev"]["pixels_per_m"]
+    _, marks, (x0, y1) = static_layers(t, ppm)
+    hits = {MARK_SOLID: [], MARK_BROKEN: []}
+    for m in road_markings(t):
+        val = MARK_BROKEN if m.kind == BROKEN else MARK_SOLID
+        for piece in m.pieces(DASHES):
+            p = piece[len(piece) // 2]
+            u, v = int(round((p[0] - x0) * ppm)), int(round((y1 - p[1]) * ppm))
+            hits[val].append((marks[v - 1:v + 2, u - 1:u + 2] == val).any())
+    assert len(hits[MARK_BROKEN]) > 50 and np.mean(hits[MARK_BROKEN]) > 0.95
+    assert len(hits[MARK_SOLID]) > 20 and np.mean(hits[MARK_SOLID]) > 0.95

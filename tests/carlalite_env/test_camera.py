@@ -267,3 +267,23 @@ def test_weather_light_folded_into_the_render_matches_grading_the_frame(world, w
         assert np.array_equal(cam.observe(env), lit)
     finally:
         set_vehicles(world, [], [])
+
+
+def test_ground_texture_paints_the_town_markings_with_the_cameras_parameters(world):
+    """The camera paints world.markings with its named parameters: a yellow double centre line at
+    -+CENTRE_OFFSET_M and white edge lines EDGE_INSET_M inside the road's edges."""
+    from carlalite_env.sensors.camera import ground_texture
+    from carlalite_env.sensors.camera.scene import CENTRE_OFFSET_M, EDGE_INSET_M
+    from carlalite_env.world.markings import CENTRE, EDGE, road_markings
+
+    tex, _, cv = ground_texture(world.town)
+    yellow, white = [], []
+    for m in road_markings(world.town, centre_offset_m=CENTRE_OFFSET_M, edge_inset_m=EDGE_INSET_M):
+        u, v = np.round(cv.px(m.xy[len(m.xy) // 2])).astype(int)
+        r, g, b = np.moveaxis(tex[v - 1:v + 2, u - 1:u + 2, :3].astype(int), -1, 0)
+        if m.kind == CENTRE:
+            yellow.append(((r > b + 80) & (g > b + 50)).any())
+        elif m.kind == EDGE:
+            white.append(((r > 190) & (g > 190) & (b > 190)).any())
+    assert len(yellow) > 10 and np.mean(yellow) > 0.9
+    assert len(white) > 10 and np.mean(white) > 0.9

@@ -2,7 +2,8 @@
 static boxes (buildings, trees, poles, traffic lights, stop signs) as records the painter gathers in one call,
 their lamps and tree crowns, building windows, and the colours the camera draws in.
 
-The ground texture: roads, kerbs, sidewalks, lane markings, zebras, stop lines, puddles and grass, at GROUND_PPM,
+The ground texture: roads, kerbs, sidewalks, lane markings (world.markings, painted with the camera's
+CENTRE_OFFSET_M, EDGE_INSET_M and CAMERA_DASHES), zebras, stop lines, puddles and grass, at GROUND_PPM,
 with a fourth channel of surface codes (how wet a surface gets and how much it reflects: grass low, road high,
 puddles highest; carlalite_env/sensors/weather.py reads it), and a MIP_FACTOR times coarser copy for far rows.
 """
@@ -15,7 +16,8 @@ import cv2
 import numpy as np
 
 from ...render import MapCanvas
-from ...world.geometry import DS, offset
+from ...world.geometry import offset
+from ...world.markings import CAMERA_DASHES, CENTRE, road_edges, road_markings
 from ...world.town import CROSSWALK_DEPTH, Town
 from ...world.traffic import VEHICLE_COLORS
 from ..weather import SKY_NOON, rgba_grade
@@ -24,6 +26,10 @@ from .kernels import (CORNER_X, CORNER_Y, CORNER_Z, K_BUILDING, K_LIGHT_HEAD, K_
 
 GROUND_PPM = 6.0  # [px/m] ground texture (a 3.5 m lane is 21 texels; markings 1 texel)
 MIP_FACTOR = 4  # the far band samples a texture this many times coarser
+# how the camera paints the town's markings (world.markings): a double yellow centre line, edge lines inside the
+# kerbs (and CAMERA_DASHES: 3 m dashes, 4 m gaps)
+CENTRE_OFFSET_M = 0.15  # [m] each centre line from the road's centre
+EDGE_INSET_M = 0.3  # [m] edge lines inside the road's edges
 
 # fourth-channel codes
 LABEL_OBJECT, LABEL_SKY = 0, 255
@@ -82,21 +88,10 @@ def ground_texture(town: Town, ppm: float = GROUND_PPM):
             cv2.fillConvexPoly(cls, hull, 2, cv2.LINE_8, sh)
     kerb_px = max(int(round(0.25 * ppm)), 1)
     w = town.lane_width
-    edges = []  # (polyline, kind): lane markings, drawn after the kerbs
-    for ri, r in enumerate(town.roads):
-        c = town.road_center[ri]
-        nf, nb = r["lanes"]
-        if nb == 0:
-            left, right = -nf * w / 2, nf * w / 2
-            lats = [((k - nf / 2) * w, "broken") for k in range(1, nf)]
-        else:
-            left, right = -nb * w, nf * w
-            lats = [(-0.15, "centre"), (0.15, "centre")]
-            lats += [(k * w, "broken") for k in range(1, nf)] + [(-k * w, "broken") for k in range(1, nb)]
+    for ri in range(len(town.roads)):  # kerbs just outside the road's edges
+        left, right = road_edges(town, ri)
         for lat in (left - 0.15, right + 0.15):
-            cv2.polylines(cls, [P(offset(c, lat))], False, 3, kerb_px, cv2.LINE_8, sh)
-        lats += [(left + 0.3, "edge"), (right - 0.3, "edge")]
-        edges += [(offset(c, lat), kind) for lat, kind in lats]
+            cv2.polylines(cls, [P(offset(town.road_center[ri], lat))], False, 3, kerb_px, cv2.LINE_8, sh)
     lut = np.array([COL_GRASS, COL_WALK, COL_ROAD, COL_KERB], np.float32)
     img = lut[cls]
     # texture: large blotches (mown grass, asphalt patches) and fine grain
@@ -123,15 +118,10 @@ def ground_texture(town: Town, ppm: float = GROUND_PPM):
     tex = np.dstack([img, resp])
     # paint: lane markings, zebras, stop lines (paint reflects a little less than asphalt)
     line_px = max(int(round(0.15 * ppm)), 1)
-    for pts, kind in edges:
-        col = (*COL_YELLOW, RESP_MARK) if kind == "centre" else (*COL_MARK, RESP_MARK)
-        p = P(pts)
-        if kind == "broken":
-            period = int(7.0 / DS)  # 3 m dash, 4 m gap
-            for k in range(0, len(p) - 1, period):
-                cv2.polylines(tex, [p[k:k + int(3.0 / DS) + 1]], False, col, line_px, cv2.LINE_AA, sh)
-        else:
-            cv2.polylines(tex, [p], False, col, line_px, cv2.LINE_AA, sh)
+    for m in road_markings(town, centre_offset_m=CENTRE_OFFSET_M, edge_inset_m=EDGE_INSET_M):
+        col = (*COL_YELLOW, RESP_MARK) if m.kind == CENTRE else (*COL_MARK, RESP_MARK)
+        for piece in m.pieces(CAMERA_DASHES):
+            cv2.polylines(tex, [P(piece)], False, col, line_px, cv2.LINE_AA, sh)
     for cr in town.crossings:
         if not cr.marked:
             continue
