@@ -1,10 +1,10 @@
-"""Pieces the pre-training trainers share: device, resumable sampling, checkpoints, CSV logs, plots, k-NN."""
+"""Pieces the pre-training trainers share: device, initial backbone, resumable sampling, checkpoints, CSV logs,
+plots, k-NN (the run scaffolding around them: pretraining/run.py)."""
 
 from __future__ import annotations
 
 import csv
 import dataclasses
-import os
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
@@ -13,7 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agents.encoders import atomic_torch_save
+from agents.encoders import ResNetBackbone, atomic_torch_save, make_encoder
+from carlalite_env.atomic import atomic_path
+
+INITS = ("random", "imagenet")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -21,6 +24,13 @@ def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
+
+
+def initial_backbone(arch: str, init: str) -> ResNetBackbone:
+    """The backbone a run starts from: random, or torchvision's ImageNet weights (the local file, agents/encoders.py)."""
+    if init not in INITS:
+        raise ValueError(f"init={init!r} is not valid; choose one of {list(INITS)}")
+    return make_encoder(init, arch)
 
 
 class EpochSampler:
@@ -71,7 +81,7 @@ class CSVLog:
         if resume_step is not None and path.is_file():
             with open(path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-        with open(path, "w", newline="") as f:
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:  # a kill here keeps the old log
             w = csv.DictWriter(f, fieldnames=self.fields)
             w.writeheader()
             w.writerows(rows)
@@ -105,10 +115,9 @@ def plot_curves(rows: list[dict], *, x: str, ys: Sequence[str], path: Path, titl
     if drawn:
         ax.legend()
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 @torch.no_grad()

@@ -11,7 +11,9 @@ task-agnostic): an ImageFolder of FractalDB-style IFS classes written by pretrai
 (`python -m pretraining.fractal --out runs/fractaldb`, then `--image-folder runs/fractaldb --preset fractal`).
 
 Output folder: checkpoint.pth (resume: rerun the same command), log.csv, loss.png, accuracy.png and
-encoder.pth (agents.encoders checkpoint format, method "supervised").
+encoder.pth (agents.encoders checkpoint format, method "supervised"; "supervised_scene" from a pool). As DINO's
+main_dino.py: setup_supervised builds the run, train_one_epoch trains one epoch and returns its stats; the run
+scaffolding (resume, checkpoints, export) is pretraining/run.py.
 
 CLI: python -m pretraining.supervised --pool POOL --preset smoke|cpu|paper --out DIR
      python -m pretraining.supervised --image-folder runs/fractaldb --preset fractal --out DIR
@@ -33,10 +35,11 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
-from agents.encoders import ARCHS, make_encoder, save_encoder_checkpoint
+from agents.encoders import ARCHS
 from pretraining import common
 from pretraining.labels import SCENE_CLASSES, scene_class
 from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
+from pretraining.run import TrainingRun, last_step, mean_stats, preset_config
 from pretraining.transforms import EvalTransform, TrainTransform
 
 
@@ -85,9 +88,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def config_from_preset(name: str, **overrides: Any) -> SupervisedConfig:
-    if name not in PRESETS:
-        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
-    return SupervisedConfig(**{**{k: v for k, v in PRESETS[name].items() if not k.startswith("_")}, **overrides})
+    return preset_config(SupervisedConfig, PRESETS, name, **overrides)
 
 
 class Classifier(nn.Module):
@@ -139,102 +140,126 @@ def evaluate(model: nn.Module, dataset: Dataset, *, n_classes: int, device: torc
     return float((p == y).float().mean()), float(np.mean(recalls))
 
 
-def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
-    """Run (or resume) supervised pre-training; return a summary (losses, accuracies, paths)."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    device = common.resolve_device(cfg.device)
-    use_amp = cfg.amp and device.type == "cuda"
-    torch.manual_seed(cfg.seed)
+LOG_FIELDS = ["step", "epoch", "loss", "lr", "images_per_s", "held_out_acc", "held_out_balanced_acc"]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SupervisedTraining:
+    """What setup_supervised builds and train_one_epoch trains. Frozen as a bundle; ``run.step`` counts the steps."""
+
+    cfg: SupervisedConfig
+    run: TrainingRun
+    train_set: Dataset
+    held_set: Dataset
+    classes: list[str]
+    weight: torch.Tensor | None  # cross-entropy class weights (balanced_loss), or None
+    model: Classifier
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    n_steps_epoch: int
+    total_steps: int  # the cosine lr spans all epochs ...
+    last_step: int  # ... a run may stop earlier (max_steps)
+
+    def save(self) -> None:
+        self.run.save(classes=self.classes)
+
+
+def setup_supervised(cfg: SupervisedConfig) -> SupervisedTraining:
+    """Data, class weights, classifier and optimiser; resumed from OUT/checkpoint.pth when there is one."""
+    run = TrainingRun(cfg)
     train_set, held_set, classes, train_labels = build_datasets(cfg, rng=np.random.default_rng(cfg.seed))
     n_classes = len(classes)
     counts = np.bincount(train_labels, minlength=n_classes).astype(np.float64)
     weight = torch.tensor(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / (counts > 0).sum(), 0.0),
-                          dtype=torch.float32, device=device) if cfg.balanced_loss else None
+                          dtype=torch.float32, device=run.device) if cfg.balanced_loss else None
     n_steps_epoch = common.steps_per_epoch(len(train_set), cfg.batch_size)
-    total = cfg.epochs * n_steps_epoch
-    last_step = min(total, cfg.max_steps) if cfg.max_steps is not None else total
+    total_steps = cfg.epochs * n_steps_epoch
 
-    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
-    model = Classifier(backbone=backbone, n_classes=n_classes).to(device)
+    model = Classifier(backbone=common.initial_backbone(cfg.arch, cfg.init), n_classes=n_classes).to(run.device)
     if cfg.optimizer == "adam":
         optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     elif cfg.optimizer == "sgd":
         optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     else:
         raise ValueError(f"optimizer={cfg.optimizer!r} is not valid; choose one of ['adam', 'sgd']")
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    ckpt_path = out / "checkpoint.pth"
-    ckpt = common.load_checkpoint(ckpt_path)
-    step = 0
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        step = int(ckpt["step"])
-        torch.set_rng_state(ckpt["torch_rng"])
-    log = common.CSVLog(out / "log.csv", fields=["step", "epoch", "loss", "lr", "images_per_s", "held_out_acc",
-                                                 "held_out_balanced_acc"], resume_step=step if ckpt is not None else None)
+    scaler = torch.amp.GradScaler("cuda", enabled=run.use_amp)
+    run.resume(log_fields=LOG_FIELDS, model=model, optimizer=optimizer, scaler=scaler)
+    return SupervisedTraining(cfg=cfg, run=run, train_set=train_set, held_set=held_set, classes=classes, weight=weight,
+                              model=model, optimizer=optimizer, scaler=scaler, n_steps_epoch=n_steps_epoch,
+                              total_steps=total_steps,
+                              last_step=last_step(total_steps=total_steps, max_steps=cfg.max_steps))
 
-    def save() -> None:
-        common.save_checkpoint({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                                "scaler": scaler.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
-                                "config": common.config_dict(cfg), "classes": classes}, ckpt_path)
 
-    def held_out() -> None:
-        acc, bacc = evaluate(model, held_set, n_classes=n_classes, device=device)
-        log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", held_out_acc=f"{acc:.4f}",
-                  held_out_balanced_acc=f"{bacc:.4f}")
+def log_held_out(t: SupervisedTraining) -> None:
+    """Held-out accuracy and balanced accuracy now, written to the log."""
+    acc, bacc = evaluate(t.model, t.held_set, n_classes=len(t.classes), device=t.run.device)
+    t.run.log.write(step=t.run.step, epoch=f"{t.run.step / t.n_steps_epoch:.3f}", held_out_acc=f"{acc:.4f}",
+                    held_out_balanced_acc=f"{bacc:.4f}")
 
-    if step == 0:
-        held_out()
-    bar = tqdm(total=last_step, initial=step, desc="supervised", disable=not progress, dynamic_ncols=True)
+
+def train_one_epoch(t: SupervisedTraining, *, bar: tqdm) -> dict[str, float]:
+    """Train from ``t.run.step`` to the end of its epoch (or the run's last step), as main_dino's
+    train_one_epoch: one log row per step, the held-out accuracy at the epoch's end, checkpoint.pth when due.
+    Returns the mean of the per-step figures it logged (steps, loss)."""
+    cfg, run, model, optimizer = t.cfg, t.run, t.model, t.optimizer
+    device = run.device
+    epoch, start_batch = divmod(run.step, t.n_steps_epoch)
+    sampler = common.EpochSampler(range(len(t.train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
+                                  start_batch=start_batch)
     model.train()
-    while step < last_step:
-        epoch, start_batch = divmod(step, n_steps_epoch)
-        sampler = common.EpochSampler(range(len(train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
-                                      start_batch=start_batch)
-        t0 = time.perf_counter()
-        for x, y in DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                               drop_last=True, pin_memory=device.type == "cuda"):
-            lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total))
-            for g in optimizer.param_groups:
-                g["lr"] = lr
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                loss = F.cross_entropy(model(x.to(device)).float(), torch.as_tensor(y).to(device), weight=weight)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            step += 1
-            dt, t0 = time.perf_counter() - t0, time.perf_counter()
-            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}", lr=f"{lr:.3e}",
+    stats: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    for x, y in DataLoader(t.train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                           drop_last=True, pin_memory=device.type == "cuda"):
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * run.step / t.total_steps))
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=run.use_amp):
+            loss = F.cross_entropy(model(x.to(device)).float(), torch.as_tensor(y).to(device), weight=t.weight)
+        optimizer.zero_grad(set_to_none=True)
+        t.scaler.scale(loss).backward()
+        t.scaler.step(optimizer)
+        t.scaler.update()
+        run.step += 1
+        step = run.step
+        dt, t0 = time.perf_counter() - t0, time.perf_counter()
+        run.log.write(step=step, epoch=f"{step / t.n_steps_epoch:.3f}", loss=f"{loss.item():.5f}", lr=f"{lr:.3e}",
                       images_per_s=f"{len(x) / dt:.1f}")
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}")
-            end_of_epoch = step % n_steps_epoch == 0
-            if end_of_epoch or step == last_step:
-                held_out()
-            if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == last_step:
-                save()
-            if step >= last_step:
-                break
+        stats.append({"loss": loss.item()})
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        end_of_epoch = step % t.n_steps_epoch == 0
+        if end_of_epoch or step == t.last_step:
+            log_held_out(t)
+        if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == t.last_step:
+            t.save()
+        if step >= t.last_step:
+            break
+    return mean_stats(stats)
+
+
+def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) supervised pre-training; return a summary (losses, accuracies, paths)."""
+    t = setup_supervised(cfg)
+    run = t.run
+    if run.step == 0:
+        log_held_out(t)
+    bar = run.progress_bar(total=t.last_step, desc="supervised", enabled=progress)
+    while run.step < t.last_step:
+        train_one_epoch(t, bar=bar)
     bar.close()
-    rows = log.read()
-    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="supervised cross-entropy")
-    common.plot_curves(rows, x="step", ys=["held_out_acc", "held_out_balanced_acc"], path=out / "accuracy.png",
+
+    rows = run.log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=run.out / "loss.png", title="supervised cross-entropy")
+    common.plot_curves(rows, x="step", ys=["held_out_acc", "held_out_balanced_acc"], path=run.out / "accuracy.png",
                        title="held-out accuracy")
-    losses = [float(r["loss"]) for r in rows if r["loss"]]
     accs = [(int(r["step"]), float(r["held_out_acc"]), float(r["held_out_balanced_acc"])) for r in rows if r["held_out_acc"]]
     # An ImageFolder is the out-of-domain corpus (ImageNet, or the fractals standing in for it); a pool's
     # scene classes are in-domain supervision, a method of their own (agents/encoders.py).
     method = "supervised" if cfg.image_folder is not None else "supervised_scene"
-    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method=method,
-                                           meta={"config": common.config_dict(cfg), "step": step, "classes": classes,
-                                                 "held_out_acc": accs[-1][1] if accs else None})
-    model.to(device)
-    return {"steps": step, "first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None,
-            "held_out_acc": accs, "encoder": str(encoder_path), "out": str(out)}
+    return run.finish(rows, encoder=t.model.backbone, method=method,
+                      meta={"classes": t.classes, "held_out_acc": accs[-1][1] if accs else None},
+                      summary={"held_out_acc": accs})
 
 
 def main(argv: list[str] | None = None) -> dict:

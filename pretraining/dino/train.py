@@ -8,6 +8,9 @@ drives (scene classes, pretraining/labels.py). Output folder::
     log.csv          one row per step (loss, lr, momentum, teacher temp, collapse stats) + k-NN rows
     loss.png knn.png curves
     encoder.pth      the teacher backbone, agents.encoders checkpoint format, method "dino"
+
+As DINO's main_dino.py: setup_dino builds the run, train_one_epoch trains one epoch and returns its stats;
+the run scaffolding (resume, checkpoints, export) is pretraining/run.py.
 """
 
 from __future__ import annotations
@@ -16,7 +19,6 @@ import copy
 import dataclasses
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,13 +27,14 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
-from agents.encoders import ARCHS, ResNetBackbone, make_encoder, save_encoder_checkpoint
+from agents.encoders import ARCHS, ResNetBackbone
 from pretraining import common
 from pretraining.dino.head import DINOHead
 from pretraining.dino.loss import DINOLoss
 from pretraining.dino.transform import DINOCrops, DINOPhotometric
 from pretraining.labels import scene_class
 from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
+from pretraining.run import TrainingRun, last_step, mean_stats, preset_config
 from pretraining.schedules import cosine_schedule, teacher_temp_schedule, warmup_cosine_schedule
 from pretraining.transforms import EvalTransform
 
@@ -126,10 +129,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def config_from_preset(name: str, **overrides: Any) -> DINOConfig:
-    if name not in PRESETS:
-        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
-    values = {k: v for k, v in PRESETS[name].items() if not k.startswith("_")}
-    return DINOConfig(**{**values, **overrides})
+    return preset_config(DINOConfig, PRESETS, name, **overrides)
 
 
 class DINOModel(nn.Module):
@@ -193,27 +193,54 @@ def _param_groups(model: nn.Module) -> list[dict]:
     return [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
-    """Run (or resume) DINO; return a summary (first/last loss, k-NN accuracies, paths)."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    device = common.resolve_device(cfg.device)
-    use_amp = cfg.amp and device.type == "cuda"
-    torch.manual_seed(cfg.seed)
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DINOTraining:
+    """What setup_dino builds and train_one_epoch trains: the data, student, teacher, loss and optimiser.
+
+    Frozen as a bundle; the modules inside train, and ``run.step`` counts the steps."""
+
+    cfg: DINOConfig
+    run: TrainingRun
+    train_set: Dataset
+    bank_set: Dataset
+    query_set: Dataset
+    student: DINOModel
+    teacher: DINOModel
+    loss_fn: DINOLoss
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    photometric: DINOPhotometric
+    n_steps_epoch: int
+    total_steps: int  # the schedules span all epochs ...
+    last_step: int  # ... a run may stop earlier (max_steps)
+
+    def teacher_temp(self, step: int) -> float:
+        cfg = self.cfg
+        return teacher_temp_schedule(step, warmup_steps=int(cfg.warmup_teacher_temp_epochs * self.n_steps_epoch),
+                                     warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
+
+
+LOG_FIELDS = ["step", "epoch", "loss", "teacher_entropy", "mean_entropy", "kl", "lr", "momentum", "teacher_temp",
+              "teacher_std", "teacher_prototypes", "images_per_s", "knn_acc",
+              "heldout_entropy", "heldout_mean_entropy", "heldout_prototypes"]
+
+
+def setup_dino(cfg: DINOConfig) -> DINOTraining:
+    """Data, student and EMA teacher, loss, optimiser; resumed from OUT/checkpoint.pth when there is one."""
+    run = TrainingRun(cfg)
     rng = np.random.default_rng(cfg.seed)
     train_set, bank_set, query_set = build_datasets(cfg, rng=rng)
     n_steps_epoch = common.steps_per_epoch(len(train_set), cfg.batch_size)
     total_steps = cfg.epochs * n_steps_epoch
-    last_step = min(total_steps, cfg.max_steps) if cfg.max_steps is not None else total_steps
 
-    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
+    backbone = common.initial_backbone(cfg.arch, cfg.init)
     head = DINOHead(in_dim=backbone.out_dim, out_dim=cfg.out_dim, hidden_dim=cfg.hidden_dim,
                     bottleneck_dim=cfg.bottleneck_dim, norm_last_layer=cfg.norm_last_layer, use_bn=cfg.use_bn_in_head)
-    student = DINOModel(backbone=backbone, head=head).to(device)
+    student = DINOModel(backbone=backbone, head=head).to(run.device)
     teacher = copy.deepcopy(student)
     teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA
     loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum,
-                        center_init=cfg.center_init, centering=cfg.centering).to(device)
+                       center_init=cfg.center_init, centering=cfg.centering).to(run.device)
     groups = _param_groups(student)
     if cfg.optimizer == "adamw":
         optimizer = torch.optim.AdamW(groups, lr=0.0, weight_decay=cfg.weight_decay)
@@ -221,139 +248,126 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
         optimizer = torch.optim.SGD(groups, lr=0.0, momentum=0.9, weight_decay=cfg.weight_decay)
     else:
         raise ValueError(f"optimizer={cfg.optimizer!r} is not valid; choose one of ['adamw', 'sgd']")
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    scaler = torch.amp.GradScaler("cuda", enabled=run.use_amp)
+    run.resume(log_fields=LOG_FIELDS, student=student, teacher=teacher, loss=loss_fn, optimizer=optimizer,
+               scaler=scaler)
+    return DINOTraining(cfg=cfg, run=run, train_set=train_set, bank_set=bank_set, query_set=query_set, student=student,
+                        teacher=teacher, loss_fn=loss_fn, optimizer=optimizer, scaler=scaler,
+                        photometric=DINOPhotometric(), n_steps_epoch=n_steps_epoch, total_steps=total_steps,
+                        last_step=last_step(total_steps=total_steps, max_steps=cfg.max_steps))
 
-    ckpt_path = out / "checkpoint.pth"
-    ckpt = common.load_checkpoint(ckpt_path)
-    step = 0
-    if ckpt is not None:
-        student.load_state_dict(ckpt["student"])
-        teacher.load_state_dict(ckpt["teacher"])
-        loss_fn.load_state_dict(ckpt["loss"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        step = int(ckpt["step"])
-        torch.set_rng_state(ckpt["torch_rng"])
-    fields = ["step", "epoch", "loss", "teacher_entropy", "mean_entropy", "kl", "lr", "momentum", "teacher_temp", "teacher_std",
-              "teacher_prototypes", "images_per_s", "knn_acc",
-              "heldout_entropy", "heldout_mean_entropy", "heldout_prototypes"]
-    log = common.CSVLog(out / "log.csv", fields=fields, resume_step=step if ckpt is not None else None)
 
-    def save() -> None:
-        common.save_checkpoint({
-            "student": student.state_dict(), "teacher": teacher.state_dict(), "loss": loss_fn.state_dict(),
-            "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(), "step": step,
-            "torch_rng": torch.get_rng_state(), "config": common.config_dict(cfg),
-        }, ckpt_path)
+def knn_monitor(t: DINOTraining) -> dict[str, str]:
+    """k-NN accuracy of the teacher backbone on held-out drives, and the teacher's targets P_t on them, as log fields.
 
-    def knn() -> dict[str, str]:
-        """k-NN accuracy of the teacher backbone on held-out drives, and the teacher's targets P_t on them.
+    The held-out set is large enough that h(mean P_t) can reach log K (a training batch of B images caps
+    it near log 2B), so the collapse check reads these two entropies, not the per-step batch figures."""
+    cfg, device, teacher = t.cfg, t.run.device, t.teacher
+    kw = dict(batch_size=64, num_workers=cfg.num_workers)
+    bank_f, bank_y = common.extract_features(teacher.backbone, DataLoader(t.bank_set, **kw), device=device)
+    q_f, q_y = common.extract_features(teacher.backbone, DataLoader(t.query_set, **kw), device=device)
+    acc = common.knn_accuracy(bank_f, bank_y, q_f, q_y, k=cfg.knn_k, temperature=cfg.knn_temp)
+    with torch.no_grad():
+        head = teacher.head.eval()
+        logits = torch.cat([head(f.to(device)).float() for f in q_f.split(256)])
+        head.train()
+        p = torch.softmax((logits - t.loss_fn.center) / t.teacher_temp(t.run.step), dim=-1)
+        h_img = float(-(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1).mean())
+        p_mean = p.mean(dim=0)
+        h_mean = float(-(p_mean * torch.log(p_mean.clamp_min(1e-12))).sum())
+        n_protos = int(torch.unique(p.argmax(dim=1)).numel())
+    return {"knn_acc": f"{acc:.4f}", "heldout_entropy": f"{h_img:.4f}", "heldout_mean_entropy": f"{h_mean:.4f}",
+            "heldout_prototypes": str(n_protos)}
 
-        The held-out set is large enough that h(mean P_t) can reach log K (a training batch of B images caps
-        it near log 2B), so the collapse check reads these two entropies, not the per-step batch figures."""
-        kw = dict(batch_size=64, num_workers=cfg.num_workers)
-        bank_f, bank_y = common.extract_features(teacher.backbone, DataLoader(bank_set, **kw), device=device)
-        q_f, q_y = common.extract_features(teacher.backbone, DataLoader(query_set, **kw), device=device)
-        acc = common.knn_accuracy(bank_f, bank_y, q_f, q_y, k=cfg.knn_k, temperature=cfg.knn_temp)
-        with torch.no_grad():
-            t_temp = teacher_temp_schedule(step, warmup_steps=int(cfg.warmup_teacher_temp_epochs * n_steps_epoch),
-                                           warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
-            head = teacher.head.eval()
-            logits = torch.cat([head(f.to(device)).float() for f in q_f.split(256)])
-            head.train()
-            p = torch.softmax((logits - loss_fn.center) / t_temp, dim=-1)
-            h_img = float(-(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1).mean())
-            p_mean = p.mean(dim=0)
-            h_mean = float(-(p_mean * torch.log(p_mean.clamp_min(1e-12))).sum())
-            n_protos = int(torch.unique(p.argmax(dim=1)).numel())
-        return {"knn_acc": f"{acc:.4f}", "heldout_entropy": f"{h_img:.4f}", "heldout_mean_entropy": f"{h_mean:.4f}",
-                "heldout_prototypes": str(n_protos)}
 
-    knn_hist: list[tuple[int, float]] = []
-    if step == 0:
-        mon = knn()
-        knn_hist.append((0, float(mon["knn_acc"])))
-        log.write(step=0, epoch=0, **mon)
-        save()  # the initial state: a reference for the run, and resuming from it is the same run
-    photometric = DINOPhotometric()
-    losses: list[float] = []
-    bar = tqdm(total=last_step, initial=step, desc="dino", disable=not progress, dynamic_ncols=True)
+def train_one_epoch(t: DINOTraining, *, bar: tqdm) -> dict[str, float]:
+    """Train from ``t.run.step`` to the end of its epoch (or the run's last step), as main_dino's
+    train_one_epoch: one log row per step, the k-NN monitor and checkpoint.pth when due. Returns the mean of
+    the per-step figures it logged (steps, loss, teacher entropy, KL, teacher std, teacher prototypes)."""
+    cfg, run, student, teacher, loss_fn, optimizer = t.cfg, t.run, t.student, t.teacher, t.loss_fn, t.optimizer
+    device, n_steps_epoch = run.device, t.n_steps_epoch
+    epoch, start_batch = divmod(run.step, n_steps_epoch)
+    sampler = common.EpochSampler(range(len(t.train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
+                                  start_batch=start_batch)
+    loader = DataLoader(t.train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                        drop_last=True, pin_memory=device.type == "cuda", persistent_workers=False)
     student.train()
     teacher.train()  # as DINO: the teacher's BN uses batch statistics of the global views
-    while step < last_step:
-        epoch, start_batch = divmod(step, n_steps_epoch)
-        sampler = common.EpochSampler(range(len(train_set)), seed=cfg.seed, epoch=epoch, batch_size=cfg.batch_size,
-                                      start_batch=start_batch)
-        loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                            drop_last=True, pin_memory=device.type == "cuda", persistent_workers=False)
+    stats: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    for views, _ in loader:
+        step = run.step
+        lr = warmup_cosine_schedule(step, total_steps=t.total_steps, warmup_steps=int(cfg.warmup_epochs * n_steps_epoch),
+                                    base_value=cfg.lr * cfg.batch_size / 256, final_value=cfg.min_lr)
+        momentum = cosine_schedule(step, t.total_steps, cfg.momentum_teacher, 1.0)
+        t_temp = t.teacher_temp(step)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        views = t.photometric([v.to(device, non_blocking=True) for v in views])  # batched colour work
+        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=run.use_amp):
+            with torch.no_grad():
+                teacher_out = teacher(views[:2])  # only the global views go through the teacher
+            student_out = student(views)
+            loss = loss_fn(student_output=student_out, teacher_output=teacher_out, teacher_temp=t_temp)
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"DINO loss is {loss.item()} at step {step}; lower lr or teacher_temp")
+        optimizer.zero_grad(set_to_none=True)
+        t.scaler.scale(loss).backward()
+        t.scaler.unscale_(optimizer)
+        if cfg.clip_grad > 0:
+            for p in student.parameters():
+                if p.grad is not None:
+                    torch.nn.utils.clip_grad_norm_(p, cfg.clip_grad)
+        if step < cfg.freeze_last_layer_epochs * n_steps_epoch:  # DINO: last layer fixed at first
+            for p in student.head.last_layer.parameters():
+                p.grad = None
+        t.scaler.step(optimizer)
+        t.scaler.update()
+        with torch.no_grad():  # eq. 2: theta_t <- lambda theta_t + (1 - lambda) theta_s
+            for p_s, p_t in zip(student.parameters(), teacher.parameters()):
+                p_t.mul_(momentum).add_(p_s.detach(), alpha=1 - momentum)
+            t_all = torch.cat(teacher_out).float()
+            teacher_std = float(t_all.std(dim=0).mean())  # ~0 for a collapsed (constant) teacher
+            n_protos = int(torch.unique(t_all.argmax(dim=1)).numel())  # 1 if every image picks one prototype
+        t_entropy = loss_fn.last_teacher_entropy  # loss = h(P_t) + KL(P_t || P_s) (DINO paper §5.3)
+        run.step = step = step + 1
+        dt = time.perf_counter() - t0
         t0 = time.perf_counter()
-        for views, _ in loader:
-            lr = warmup_cosine_schedule(step, total_steps=total_steps, warmup_steps=int(cfg.warmup_epochs * n_steps_epoch),
-                                        base_value=cfg.lr * cfg.batch_size / 256, final_value=cfg.min_lr)
-            momentum = cosine_schedule(step, total_steps, cfg.momentum_teacher, 1.0)
-            t_temp = teacher_temp_schedule(step, warmup_steps=int(cfg.warmup_teacher_temp_epochs * n_steps_epoch),
-                                           warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
-            for g in optimizer.param_groups:
-                g["lr"] = lr
-            views = photometric([v.to(device, non_blocking=True) for v in views])  # batched colour work
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                with torch.no_grad():
-                    teacher_out = teacher(views[:2])  # only the global views go through the teacher
-                student_out = student(views)
-                loss = loss_fn(student_output=student_out, teacher_output=teacher_out, teacher_temp=t_temp)
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"DINO loss is {loss.item()} at step {step}; lower lr or teacher_temp")
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-            if cfg.clip_grad > 0:
-                for p in student.parameters():
-                    if p.grad is not None:
-                        torch.nn.utils.clip_grad_norm_(p, cfg.clip_grad)
-            if step < cfg.freeze_last_layer_epochs * n_steps_epoch:  # DINO: last layer fixed at first
-                for p in student.head.last_layer.parameters():
-                    p.grad = None
-            scaler.step(optimizer)
-            scaler.update()
-            with torch.no_grad():  # eq. 2: theta_t <- lambda theta_t + (1 - lambda) theta_s
-                for p_s, p_t in zip(student.parameters(), teacher.parameters()):
-                    p_t.mul_(momentum).add_(p_s.detach(), alpha=1 - momentum)
-                t_all = torch.cat(teacher_out).float()
-                teacher_std = float(t_all.std(dim=0).mean())  # ~0 for a collapsed (constant) teacher
-                n_protos = int(torch.unique(t_all.argmax(dim=1)).numel())  # 1 if every image picks one prototype
-            t_entropy = loss_fn.last_teacher_entropy  # loss = h(P_t) + KL(P_t || P_s) (DINO paper §5.3)
-            step += 1
-            dt = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            losses.append(loss.item())
-            log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}",
-                      teacher_entropy=f"{t_entropy:.5f}", mean_entropy=f"{loss_fn.last_mean_entropy:.5f}", kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}",
-                      momentum=f"{momentum:.6f}", teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}",
-                      teacher_prototypes=n_protos, images_per_s=f"{cfg.batch_size / dt:.1f}")
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}", protos=n_protos)
-            end_of_epoch = step % n_steps_epoch == 0
-            if ((end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == last_step
-                    or (cfg.knn_every_steps > 0 and step % cfg.knn_every_steps == 0)):
-                mon = knn()
-                knn_hist.append((step, float(mon["knn_acc"])))
-                log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", **mon)
-            if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == last_step:
-                save()
-            if step >= last_step:
-                break
+        run.log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}",
+                      teacher_entropy=f"{t_entropy:.5f}", mean_entropy=f"{loss_fn.last_mean_entropy:.5f}",
+                      kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}", momentum=f"{momentum:.6f}",
+                      teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}", teacher_prototypes=n_protos,
+                      images_per_s=f"{cfg.batch_size / dt:.1f}")
+        stats.append({"loss": loss.item(), "teacher_entropy": t_entropy, "kl": loss.item() - t_entropy,
+                      "teacher_std": teacher_std, "teacher_prototypes": n_protos})
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}", protos=n_protos)
+        end_of_epoch = step % n_steps_epoch == 0
+        if ((end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == t.last_step
+                or (cfg.knn_every_steps > 0 and step % cfg.knn_every_steps == 0)):
+            run.log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", **knn_monitor(t))
+        if step % cfg.ckpt_every_steps == 0 or end_of_epoch or step == t.last_step:
+            run.save()
+        if step >= t.last_step:
+            break
+    return mean_stats(stats)
+
+
+def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) DINO; return a summary (first/last loss, k-NN accuracies, paths)."""
+    t = setup_dino(cfg)
+    run = t.run
+    if run.step == 0:
+        run.log.write(step=0, epoch=0, **knn_monitor(t))
+        run.save()  # the initial state: a reference for the run, and resuming from it is the same run
+    bar = run.progress_bar(total=t.last_step, desc="dino", enabled=progress)
+    while run.step < t.last_step:
+        train_one_epoch(t, bar=bar)
     bar.close()
 
-    rows = log.read()
-    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="DINO loss (eq. 5)")
-    common.plot_curves(rows, x="step", ys=["knn_acc"], path=out / "knn.png", title="k-NN accuracy, held-out drives")
+    rows = run.log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=run.out / "loss.png", title="DINO loss (eq. 5)")
+    common.plot_curves(rows, x="step", ys=["knn_acc"], path=run.out / "knn.png", title="k-NN accuracy, held-out drives")
     knn_rows = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
-    loss_rows = [float(r["loss"]) for r in rows if r["loss"]]
-    encoder_path = save_encoder_checkpoint(
-        out / "encoder.pth", encoder=teacher.backbone.cpu(), method="dino",
-        meta={"config": common.config_dict(cfg), "step": step, "knn_acc": knn_rows[-1][1] if knn_rows else None},
-    )
-    teacher.to(device)
-    return {"steps": step, "first_loss": loss_rows[0] if loss_rows else None,
-            "last_loss": loss_rows[-1] if loss_rows else None, "knn": knn_rows, "encoder": str(encoder_path),
-            "out": str(out)}
+    return run.finish(rows, encoder=t.teacher.backbone, method="dino",
+                      meta={"knn_acc": knn_rows[-1][1] if knn_rows else None}, summary={"knn": knn_rows})

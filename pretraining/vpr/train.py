@@ -13,6 +13,9 @@ drives (the database, i.e. the map), positives within ``eval_radius_m``. Output 
     log.csv loss.png recall.png
     encoder.pth      the backbone, agents.encoders checkpoint format, method "vpr" (the agent pools it by
                      global average, as VPRPre, docs/reference.md §5)
+
+As DINO's main_dino.py: setup_vpr builds the run, train_one_epoch mines and trains one epoch and returns its
+stats; the run scaffolding (resume, checkpoints, export) is pretraining/run.py.
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,9 +32,10 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from agents.encoders import ARCHS, ResNetBackbone, make_encoder, save_encoder_checkpoint
+from agents.encoders import ARCHS, ResNetBackbone
 from pretraining import common
 from pretraining.pool import ImagePool, PoolDataset, split_by_episode
+from pretraining.run import TrainingRun, last_step, mean_stats, preset_config
 from pretraining.transforms import EvalTransform, TrainTransform
 from pretraining.vpr.gem import GeM
 from pretraining.vpr.loss import TripletMarginLoss
@@ -98,9 +101,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def config_from_preset(name: str, **overrides: Any) -> VPRConfig:
-    if name not in PRESETS:
-        raise ValueError(f"preset {name!r} is not valid; choose one of {sorted(PRESETS)}")
-    return VPRConfig(**{**{k: v for k, v in PRESETS[name].items() if not k.startswith("_")}, **overrides})
+    return preset_config(VPRConfig, PRESETS, name, **overrides)
 
 
 class VPRNet(nn.Module):
@@ -212,113 +213,142 @@ def evaluate_recall(model: nn.Module, pool: ImagePool, *, db_idx: np.ndarray, qu
     return recall_at_k(qd, db, positives[keep], ks=(1, 5, 10))
 
 
-def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
-    """Run (or resume) VPR pre-training; return a summary (losses, recalls, paths)."""
+LOG_FIELDS = ["step", "epoch", "loss", "active_triplets", "gem_p", "images_per_s", "recall@1", "recall@5", "recall@10"]
+
+
+@dataclasses.dataclass(kw_only=True)
+class VPRTraining:
+    """What setup_vpr builds and train_one_epoch trains.
+
+    Not frozen: ``epoch``, ``step_in_epoch`` and the epoch's mined ``triplets`` (None: mine them at the epoch's
+    start) move as it trains, and every checkpoint holds them, so a resumed epoch trains on the same triplets."""
+
+    cfg: VPRConfig
+    run: TrainingRun
+    pool: ImagePool
+    train_idx: np.ndarray  # the database drives (the map) ...
+    held_idx: np.ndarray  # ... and the held-out query drives of the Recall@K monitor
+    model: VPRNet
+    loss_fn: TripletMarginLoss
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    anchors: dict[int, np.ndarray]
+    train_transform: TrainTransform
+    last_step: int
+    epoch: int = 0
+    step_in_epoch: int = 0
+    triplets: np.ndarray | None = None
+
+    def save(self) -> None:
+        self.run.save(epoch=self.epoch, step_in_epoch=self.step_in_epoch,
+                      triplets=torch.from_numpy(self.triplets) if self.triplets is not None else None)
+
+
+def setup_vpr(cfg: VPRConfig) -> VPRTraining:
+    """Pool split, model, loss, optimiser and the anchors with positives; resumed from OUT/checkpoint.pth."""
     if cfg.pool is None:
         raise ValueError("VPR needs pool= (poses come from the pool's records)")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    device = common.resolve_device(cfg.device)
-    use_amp = cfg.amp and device.type == "cuda"
-    torch.manual_seed(cfg.seed)
+    run = TrainingRun(cfg)
     pool = ImagePool(cfg.pool)
     train_idx, held_idx = split_by_episode(pool, held_out_fraction=cfg.held_out_fraction,
                                            rng=np.random.default_rng(cfg.seed))
-    backbone = make_encoder("imagenet", cfg.arch) if cfg.init == "imagenet" else make_encoder("random", cfg.arch)
-    model = VPRNet(backbone=backbone, gem_p=cfg.gem_p).to(device)
-    loss_fn = TripletMarginLoss(margin=cfg.margin)
+    model = VPRNet(backbone=common.initial_backbone(cfg.arch, cfg.init), gem_p=cfg.gem_p).to(run.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    scaler = torch.amp.GradScaler("cuda", enabled=run.use_amp)
     anchors = anchor_positives(pool, train_idx, cfg=cfg)
     steps_epoch = max(1, min(cfg.queries_per_epoch, len(anchors)) // cfg.batch_size)
-
-    ckpt_path = out / "checkpoint.pth"
-    ckpt = common.load_checkpoint(ckpt_path)
-    step, epoch, triplets, step_in_epoch = 0, 0, None, 0
+    t = VPRTraining(cfg=cfg, run=run, pool=pool, train_idx=train_idx, held_idx=held_idx, model=model,
+                    loss_fn=TripletMarginLoss(margin=cfg.margin), optimizer=optimizer, scaler=scaler, anchors=anchors,
+                    train_transform=TrainTransform(size=cfg.image_size),
+                    last_step=last_step(total_steps=cfg.epochs * steps_epoch, max_steps=cfg.max_steps))
+    ckpt = run.resume(log_fields=LOG_FIELDS, model=model, optimizer=optimizer, scaler=scaler)
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        step, epoch, step_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["step_in_epoch"])
-        triplets = ckpt["triplets"].numpy() if ckpt["triplets"] is not None else None
-        torch.set_rng_state(ckpt["torch_rng"])
-    log = common.CSVLog(out / "log.csv", fields=["step", "epoch", "loss", "active_triplets", "gem_p", "images_per_s",
-                                                 "recall@1", "recall@5", "recall@10"],
-                        resume_step=step if ckpt is not None else None)
+        t.epoch, t.step_in_epoch = int(ckpt["epoch"]), int(ckpt["step_in_epoch"])
+        t.triplets = ckpt["triplets"].numpy() if ckpt["triplets"] is not None else None
+    return t
 
-    def save() -> None:
-        common.save_checkpoint({
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
-            "step": step, "epoch": epoch, "step_in_epoch": step_in_epoch,
-            "triplets": torch.from_numpy(triplets) if triplets is not None else None,
-            "torch_rng": torch.get_rng_state(), "config": common.config_dict(cfg),
-        }, ckpt_path)
 
-    def recall() -> dict[int, float]:
-        r = evaluate_recall(model, pool, db_idx=train_idx, query_idx=held_idx, cfg=cfg, device=device)
-        log.write(step=step, epoch=epoch, **{f"recall@{k}": f"{v:.4f}" for k, v in r.items()})
-        return r
+def log_recall(t: VPRTraining) -> dict[int, float]:
+    """Recall@1/5/10 of the held-out drives now, written to the log."""
+    r = evaluate_recall(t.model, t.pool, db_idx=t.train_idx, query_idx=t.held_idx, cfg=t.cfg, device=t.run.device)
+    t.run.log.write(step=t.run.step, epoch=t.epoch, **{f"recall@{k}": f"{v:.4f}" for k, v in r.items()})
+    return r
 
-    recalls: list[tuple[int, dict[int, float]]] = []
-    if step == 0:
-        recalls.append((0, recall()))
-    max_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * steps_epoch
-    train_t = TrainTransform(size=cfg.image_size)
-    bar = tqdm(total=min(max_steps, cfg.epochs * steps_epoch), initial=step, desc="vpr", disable=not progress,
-               dynamic_ncols=True)
-    while epoch < cfg.epochs and step < max_steps:
-        if triplets is None:  # refresh the descriptor bank with the current model and mine (NetVLAD practice)
-            queries, bank = epoch_frames(anchors=anchors, train_idx=train_idx, cfg=cfg,
-                                         rng=np.random.default_rng([cfg.seed, epoch]))
-            desc = _descriptors(model, pool, bank, size=cfg.image_size, device=device)
-            triplets = mine_triplets(pool=pool, queries=queries, bank=bank, descriptors=desc, anchors=anchors, cfg=cfg)
-            step_in_epoch = 0
-        n_batches = len(triplets) // cfg.batch_size
-        ds = TripletDataset(pool, triplets[step_in_epoch * cfg.batch_size:n_batches * cfg.batch_size], transform=train_t)
-        model.train()
-        t0 = time.perf_counter()
-        for x, _ in DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers, drop_last=True):
-            b, m = x.shape[:2]
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                d = model(x.to(device).flatten(0, 1)).float().view(b, m, -1)
-                loss = loss_fn(query=d[:, 0], positive=d[:, 1], negatives=d[:, 2:])
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            with torch.no_grad():
-                d_pos = (d[:, 0] - d[:, 1]).norm(dim=-1, keepdim=True)
-                active = float(((d_pos - (d[:, :1] - d[:, 2:]).norm(dim=-1) + cfg.margin) > 0).float().mean())
-            step += 1
-            step_in_epoch += 1
-            dt, t0 = time.perf_counter() - t0, time.perf_counter()
-            log.write(step=step, epoch=epoch, loss=f"{loss.item():.5f}", active_triplets=f"{active:.3f}",
+
+def train_one_epoch(t: VPRTraining, *, bar: tqdm) -> dict[str, float]:
+    """Train the rest of epoch ``t.epoch`` (or up to the run's last step), as main_dino's train_one_epoch.
+
+    At the epoch's start, refresh the descriptor bank with the current model and mine the triplets (NetVLAD
+    practice); one log row per step; checkpoint.pth when due and at the end; Recall@K when the epoch is done
+    and one is due. Returns the mean of the per-step figures it logged (steps, loss, active triplets) and the
+    recall@k it logged, if any."""
+    cfg, run, model, optimizer = t.cfg, t.run, t.model, t.optimizer
+    if t.triplets is None:
+        queries, bank = epoch_frames(anchors=t.anchors, train_idx=t.train_idx, cfg=cfg,
+                                     rng=np.random.default_rng([cfg.seed, t.epoch]))
+        desc = _descriptors(model, t.pool, bank, size=cfg.image_size, device=run.device)
+        t.triplets = mine_triplets(pool=t.pool, queries=queries, bank=bank, descriptors=desc, anchors=t.anchors, cfg=cfg)
+        t.step_in_epoch = 0
+    n_batches = len(t.triplets) // cfg.batch_size
+    ds = TripletDataset(t.pool, t.triplets[t.step_in_epoch * cfg.batch_size:n_batches * cfg.batch_size],
+                        transform=t.train_transform)
+    model.train()
+    stats: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    for x, _ in DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers, drop_last=True):
+        b, m = x.shape[:2]
+        with torch.autocast(device_type=run.device.type, dtype=torch.float16, enabled=run.use_amp):
+            d = model(x.to(run.device).flatten(0, 1)).float().view(b, m, -1)
+            loss = t.loss_fn(query=d[:, 0], positive=d[:, 1], negatives=d[:, 2:])
+        optimizer.zero_grad(set_to_none=True)
+        t.scaler.scale(loss).backward()
+        t.scaler.step(optimizer)
+        t.scaler.update()
+        with torch.no_grad():
+            d_pos = (d[:, 0] - d[:, 1]).norm(dim=-1, keepdim=True)
+            active = float(((d_pos - (d[:, :1] - d[:, 2:]).norm(dim=-1) + cfg.margin) > 0).float().mean())
+        run.step += 1
+        t.step_in_epoch += 1
+        dt, t0 = time.perf_counter() - t0, time.perf_counter()
+        run.log.write(step=run.step, epoch=t.epoch, loss=f"{loss.item():.5f}", active_triplets=f"{active:.3f}",
                       gem_p=f"{model.pool.p.item():.3f}", images_per_s=f"{b * m / dt:.1f}")
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}", active=f"{active:.2f}")
-            if step % cfg.ckpt_every_steps == 0:
-                save()
-            if step >= max_steps:
-                break
-        if step_in_epoch >= n_batches:  # epoch done: next one re-mines
-            epoch, triplets, step_in_epoch = epoch + 1, None, 0
-            if epoch % cfg.recall_every_epochs == 0 or epoch == cfg.epochs:
-                recalls.append((step, recall()))
-        save()
-    bar.close()
-    if not recalls or recalls[-1][0] != step:
-        recalls.append((step, recall()))
-        save()
+        stats.append({"loss": loss.item(), "active_triplets": active})
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}", active=f"{active:.2f}")
+        if run.step % cfg.ckpt_every_steps == 0:
+            t.save()
+        if run.step >= t.last_step:
+            break
+    recall: dict[int, float] = {}
+    if t.step_in_epoch >= n_batches:  # epoch done: the next one re-mines
+        t.epoch, t.triplets, t.step_in_epoch = t.epoch + 1, None, 0
+        if t.epoch % cfg.recall_every_epochs == 0 or t.epoch == cfg.epochs:
+            recall = log_recall(t)
+    t.save()
+    return {**mean_stats(stats), **{f"recall@{k}": v for k, v in recall.items()}}
 
-    rows = log.read()
-    common.plot_curves(rows, x="step", ys=["loss"], path=out / "loss.png", title="VPR triplet loss")
-    common.plot_curves(rows, x="step", ys=["recall@1", "recall@5", "recall@10"], path=out / "recall.png",
+
+def train_vpr(cfg: VPRConfig, *, progress: bool = True) -> dict:
+    """Run (or resume) VPR pre-training; return a summary (losses, recalls, paths)."""
+    t = setup_vpr(cfg)
+    run = t.run
+    recall_step = None  # the step of this process's last Recall@K
+    if run.step == 0:
+        log_recall(t)
+        recall_step = 0
+    bar = run.progress_bar(total=t.last_step, desc="vpr", enabled=progress)
+    while t.epoch < cfg.epochs and run.step < t.last_step:
+        if "recall@1" in train_one_epoch(t, bar=bar):
+            recall_step = run.step
+    bar.close()
+    if recall_step != run.step:  # the run ends with a Recall@K of its final model
+        log_recall(t)
+        t.save()
+
+    rows = run.log.read()
+    common.plot_curves(rows, x="step", ys=["loss"], path=run.out / "loss.png", title="VPR triplet loss")
+    common.plot_curves(rows, x="step", ys=["recall@1", "recall@5", "recall@10"], path=run.out / "recall.png",
                        title="Recall@K, held-out drives vs training drives")
-    losses = [float(r["loss"]) for r in rows if r["loss"]]
     rec_rows = [(int(r["step"]), {k: float(r[f"recall@{k}"]) for k in (1, 5, 10)}) for r in rows if r["recall@1"]]
-    encoder_path = save_encoder_checkpoint(out / "encoder.pth", encoder=model.backbone.cpu(), method="vpr",
-                                           meta={"config": common.config_dict(cfg), "step": step,
-                                                 "gem_p": model.pool.p.item(), "recall": rec_rows[-1][1]})
-    model.to(device)
-    return {"steps": step, "first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None,
-            "recall": rec_rows, "encoder": str(encoder_path), "out": str(out)}
+    return run.finish(rows, encoder=t.model.backbone, method="vpr",
+                      meta={"gem_p": t.model.pool.p.item(), "recall": rec_rows[-1][1]}, summary={"recall": rec_rows})
