@@ -51,7 +51,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import numpy as np
 
 from benchmarks.study_presets import MODES, PAPER_ROW_OF, PAPER_TABLES, PRESETS, StudyPreset
-from pretraining.cli import option
+from carlalite_env.atomic import atomic_path, is_temporary, write_text
+from carlalite_env.cli import option
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -70,14 +71,6 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 def file_sha256(path: str | os.PathLike) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
 
 
 def portable(d: Mapping[str, Any]) -> Dict[str, Any]:
@@ -142,13 +135,13 @@ class Study:
             self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": True})
             return rec
         d.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(d / "config.json", json.dumps(config, indent=1, sort_keys=True, default=str))
+        write_text(d / "config.json", json.dumps(config, indent=1, sort_keys=True, default=str))
         self.log(f"[study] {name}: running in {d}")
         t0 = time.time()
         result = fn(d)
         rec = {"stage": name, "hash": h, "folder": d.name, "config": config, "result": result,
                "seconds": round(time.time() - t0, 1)}
-        atomic_write_text(done, json.dumps(rec, indent=1, sort_keys=True, default=str))
+        write_text(done, json.dumps(rec, indent=1, sort_keys=True, default=str))
         if self.preset.archive:
             self.archive()
         self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False})
@@ -173,7 +166,7 @@ class Study:
     def archive_files(self, stage: Path) -> List[Path]:
         """The small files of a stage folder that the archive keeps: its records, logs, episode rows and
         frozen-mode head files (not demos, features, full agent files or training states)."""
-        out = [f for f in stage.iterdir() if f.is_file() and f.suffix in ARCHIVE_SUFFIXES]
+        out = [f for f in stage.iterdir() if f.is_file() and f.suffix in ARCHIVE_SUFFIXES and not is_temporary(f)]
         return sorted(out + list(stage.glob("agents/round_*/head.pt")))
 
     def archive(self) -> int:
@@ -186,9 +179,8 @@ class Study:
                 if dst.is_file() and dst.stat().st_size == f.stat().st_size and dst.read_bytes() == f.read_bytes():
                     continue
                 dst.parent.mkdir(parents=True, exist_ok=True)
-                tmp = dst.with_name(dst.name + ".tmp")
-                shutil.copyfile(f, tmp)
-                os.replace(tmp, dst)
+                with atomic_path(dst) as tmp:
+                    shutil.copyfile(f, tmp)
                 n += 1
         return n
 
@@ -199,7 +191,7 @@ class Study:
         if not self.archive_dir.is_dir():
             return 0
         for f in sorted(self.archive_dir.rglob("*")):
-            if not f.is_file() or f.name.endswith(".tmp"):
+            if not f.is_file() or is_temporary(f):
                 continue
             dst = self.out / f.relative_to(self.archive_dir)
             fewer = (dst.is_file() and f.name.endswith(".episodes.jsonl")
@@ -207,8 +199,8 @@ class Study:
             if dst.is_file() and not fewer:
                 continue
             dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(f, dst.with_name(dst.name + ".tmp"))
-            os.replace(dst.with_name(dst.name + ".tmp"), dst)
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(f, tmp)
             n += 1
         if n:
             self.log(f"[study] restored {n} files from {self.archive_dir}")
@@ -671,10 +663,10 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     L += ["## Stages", "", "| stage | folder | seconds | cached now |", "|---|---|---|---|"]
     L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {s['cached']} |" for s in stages] + [""]
     md = head + "\n".join(L)
-    atomic_write_text(out_dir / f"{name}.md", md)
+    write_text(out_dir / f"{name}.md", md)
     payload = {"command": command, "preset": asdict(preset), "rows": payload_rows, "runs": runs, "ceilings": ceilings,
                "demos": demos, "verdict": verdict, "stages": list(stages), "figures": figs}
-    atomic_write_text(out_dir / f"{name}.json", json.dumps(payload, indent=1, sort_keys=True, default=float) + "\n")
+    write_text(out_dir / f"{name}.json", json.dumps(payload, indent=1, sort_keys=True, default=float) + "\n")
     return payload
 
 
@@ -708,7 +700,7 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
     figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
     L += ["", "## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
     path = out_dir / f"study_{preset.name}_curves.md"
-    atomic_write_text(path, "\n".join(L))
+    write_text(path, "\n".join(L))
     return path
 
 
@@ -740,10 +732,9 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
         fig.text(0.01, 0.01, command, fontsize=6, color="grey")  # the command that made it, on the figure itself
         fig.tight_layout(rect=(0, 0.03, 1, 1))
         fname = f"study_{preset.name}_fig{fig_no}_{metric}.png"
-        tmp = out_dir / f".{fname}.tmp{os.getpid()}.png"
-        fig.savefig(tmp, dpi=110, metadata={"Description": command})
+        with atomic_path(out_dir / fname) as tmp:
+            fig.savefig(tmp, dpi=110, metadata={"Description": command})
         plt.close(fig)
-        os.replace(tmp, out_dir / fname)
         names.append(fname)
     return names
 
@@ -982,9 +973,9 @@ class StudyOptions:
 
 
 def main(argv: Optional[Sequence[str]] = None):
-    from pretraining.cli import build_parser
+    from carlalite_env.cli import build_parser
 
-    # pretraining/cli.py's parser from the options dataclass; --preset is a plain field here (it picks a
+    # carlalite_env/cli.py's parser from the options dataclass; --preset is a plain field here (it picks a
     # StudyPreset, not a set of flag values), so the flags given are applied directly
     args = vars(build_parser(StudyOptions, prog="python -m benchmarks.study", description=__doc__,
                              presets=None).parse_args(argv))
@@ -994,7 +985,7 @@ def main(argv: Optional[Sequence[str]] = None):
     command = "python -m benchmarks.study " + " ".join(argv if argv is not None else sys.argv[1:])
     if o.measure_rates:
         rates = {"command": command, **measure_rates(preset)}
-        atomic_write_text(rates_path, json.dumps(rates, indent=1) + "\n")
+        write_text(rates_path, json.dumps(rates, indent=1) + "\n")
         print(json.dumps(rates, indent=1))
         return rates
     if o.dry_run:
