@@ -1,7 +1,7 @@
 """Ship pre-trained encoders with the package: half-precision copies under agents/encoder_weights/ with a card each.
 
     python -m pretraining.ship --run dino=runs/dino_lite --run vpr=runs/vpr_lite ... \
-        [--probes benchmarks/results/representation.json] [--wall dino=SECONDS ...]
+        [--probes benchmarks/results/representation.json] [--card dino:wall=TEXT ...]
 
 For each run folder's ``encoder.pth`` (agents.encoders checkpoint format) this writes
 ``agents/encoder_weights/<method>_<arch>.pth``: the same format with float tensors in float16 (half the bytes;
