@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 FIXTURE = Path(__file__).parent / "data" / "camera_frames.json"
 STEPS = 40
@@ -85,14 +86,34 @@ def camera_hashes() -> dict:
     return res
 
 
+def machine() -> dict:
+    """What pixel hashes depend on besides the code: the CPU (numba compiles for it, OpenCV dispatches SIMD paths
+    by it) and the builds of numba, OpenCV and numpy."""
+    import platform
+
+    import cv2
+    import numba
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "numba": numba.__version__, "cv2": cv2.__version__, "numpy": np.__version__}
+
+
 def write_fixture(path: Path, hashes: dict):
     from carlalite_env.atomic import write_json
 
-    write_json(path, hashes)
+    write_json(path, {"_machine": machine(), **hashes})
 
 
 def check_against(path: Path, got: dict):
     want = json.loads(path.read_text())
+    written_on = want.pop("_machine", None)
+    if written_on != machine():  # another CPU or build may round differently: the hashes only compare on the same
+        pytest.skip(f"{path.name} was written on {written_on}; this machine is {machine()} (rewrite it with --write "
+                    "at a trusted commit to compare here)")
     assert sorted(got) == sorted(want)
     for ep, frames in want.items():
         assert len(got[ep]) == len(frames), ep
