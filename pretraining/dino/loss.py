@@ -70,6 +70,9 @@ class DINOLoss(nn.Module):
         centering: "ema" (DINO: subtract the centre c, then softmax at tau_t) or "sinkhorn" (DINOv2: the
             targets of the batch's global views by Sinkhorn-Knopp at tau_t, equal mass per prototype, so no
             prototype can take the whole batch; c is still tracked for the monitors).
+        sinkhorn_queue: with "sinkhorn", also balance over this many past teacher rows (SwAV's queue for
+            small batches: a batch of 64 global views cannot spread over K = 1024 prototypes, a window of
+            past batches can). The current rows' targets are used; the queue is a buffer, so it resumes.
     After each call ``last_teacher_entropy`` holds h(P_t) of that call's targets (nats, log K if uniform):
     the loss is h(P_t) + KL(P_t || P_s), and DINO's paper (§5.3, Fig. 7) tells collapse apart by the two terms
     (uniform: h -> log K; one prototype: h -> 0; the KL goes to 0 in both). ``last_mean_entropy`` holds
@@ -78,7 +81,8 @@ class DINOLoss(nn.Module):
     """
 
     def __init__(self, *, out_dim: int, student_temp: float = 0.1, center_momentum: float = 0.9,
-                 center_init: str = "zeros", centering: str = "ema", sinkhorn_iters: int = 3) -> None:
+                 center_init: str = "zeros", centering: str = "ema", sinkhorn_iters: int = 3,
+                 sinkhorn_queue: int = 0) -> None:
         super().__init__()
         if center_init not in ("zeros", "first_batch"):
             raise ValueError(f"center_init={center_init!r} is not valid; choose one of ['zeros', 'first_batch']")
@@ -90,6 +94,10 @@ class DINOLoss(nn.Module):
         self.center_init = center_init
         self.register_buffer("center", torch.zeros(1, out_dim))
         self.register_buffer("center_initialized", torch.tensor(center_init == "zeros"))
+        if sinkhorn_queue < 0 or (sinkhorn_queue and centering != "sinkhorn"):
+            raise ValueError(f"sinkhorn_queue={sinkhorn_queue} needs centering='sinkhorn' and must be >= 0")
+        self.register_buffer("queue", torch.zeros(sinkhorn_queue, out_dim))
+        self.register_buffer("queue_filled", torch.tensor(0))
         self.last_teacher_entropy: float = float("nan")
         self.last_mean_entropy: float = float("nan")
 
@@ -109,8 +117,14 @@ class DINOLoss(nn.Module):
             self.center_initialized.fill_(True)
         if self.centering == "sinkhorn":
             n = len(teacher_output)
-            teacher_probs = list(sinkhorn_knopp(torch.cat([t.detach().float() for t in teacher_output]),
-                                                temp=teacher_temp, iters=self.sinkhorn_iters).chunk(n))
+            cur = torch.cat([t.detach().float() for t in teacher_output])
+            filled = int(self.queue_filled)
+            rows = torch.cat([self.queue[:filled], cur]) if filled else cur
+            teacher_probs = list(sinkhorn_knopp(rows, temp=teacher_temp, iters=self.sinkhorn_iters)[-len(cur):].chunk(n))
+            if len(self.queue):  # newest first; the oldest rows drop out
+                q = len(self.queue)
+                self.queue.copy_(torch.cat([cur, self.queue])[:q])
+                self.queue_filled.fill_(min(filled + len(cur), q))
         else:
             teacher_probs = [F.softmax((t.float() - self.center) / teacher_temp, dim=-1).detach() for t in teacher_output]
         student_logp = [F.log_softmax(s.float() / self.student_temp, dim=-1) for s in student_output]

@@ -80,6 +80,8 @@ class DINOConfig:
     center_momentum: float = _opt(0.9, "momentum of the teacher-output centre (centering against collapse)")
     centering: str = _opt("ema", "'ema' (DINO: subtract an EMA centre) or 'sinkhorn' (DINOv2: Sinkhorn-Knopp targets, "
                                  "equal mass per prototype in each batch; robust against few-prototype collapse)")
+    sinkhorn_queue: int = _opt(0, "with --centering sinkhorn: also balance the targets over this many past teacher "
+                                  "rows (SwAV's queue; a small batch cannot spread over K prototypes); 0: the batch only")
     center_init: str = _opt("first_batch", "centre at step 0: 'first_batch' (mean of the first teacher batch) or "
                                            "'zeros' (DINO). With zeros the logged loss of a short run rises for ~20 "
                                            "steps while the centre catches up (pretraining/dino/loss.py)")
@@ -240,7 +242,8 @@ def setup_dino(cfg: DINOConfig) -> DINOTraining:
     teacher = copy.deepcopy(student)
     teacher.requires_grad_(False)  # eq. 2: the teacher only moves by EMA
     loss_fn = DINOLoss(out_dim=cfg.out_dim, student_temp=cfg.student_temp, center_momentum=cfg.center_momentum,
-                       center_init=cfg.center_init, centering=cfg.centering).to(run.device)
+                       center_init=cfg.center_init, centering=cfg.centering,
+                       sinkhorn_queue=cfg.sinkhorn_queue).to(run.device)
     groups = _param_groups(student)
     if cfg.optimizer == "adamw":
         optimizer = torch.optim.AdamW(groups, lr=0.0, weight_decay=cfg.weight_decay)

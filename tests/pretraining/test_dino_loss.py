@@ -123,3 +123,24 @@ def test_sinkhorn_centering_in_the_loss_is_finite_and_names_bad_choices():
     assert torch.isfinite(value) and 0.0 < loss.last_teacher_entropy < math.log(16)
     with pytest.raises(ValueError, match="ema.*sinkhorn"):
         DINOLoss(out_dim=16, centering="mean")
+
+
+def test_sinkhorn_queue_balances_over_past_batches_and_resumes():
+    g = torch.Generator().manual_seed(0)
+    loss = DINOLoss(out_dim=64, centering="sinkhorn", sinkhorn_queue=48)
+    batches = [[torch.randn(8, 64, generator=g) for _ in range(3)] for _ in range(4)]
+    for views in batches[:3]:
+        loss(student_output=views, teacher_output=views[:2], teacher_temp=0.04)
+    assert int(loss.queue_filled) == 48  # 3 batches x 2 global views x 8 rows, capped at 48
+    newest = torch.cat([t.float() for t in batches[2][:2]])
+    assert torch.equal(loss.queue[:16], newest)  # newest first
+    back = DINOLoss(out_dim=64, centering="sinkhorn", sinkhorn_queue=48)
+    back.load_state_dict(loss.state_dict())  # a resumed run has the same window
+    a = loss(student_output=batches[3], teacher_output=batches[3][:2], teacher_temp=0.04)
+    b = back(student_output=batches[3], teacher_output=batches[3][:2], teacher_temp=0.04)
+    assert torch.equal(a, b)
+    plain = DINOLoss(out_dim=64, centering="sinkhorn")
+    c = plain(student_output=batches[3], teacher_output=batches[3][:2], teacher_temp=0.04)
+    assert not torch.allclose(a, c)  # the window changes the targets
+    with pytest.raises(ValueError, match="sinkhorn"):
+        DINOLoss(out_dim=16, centering="ema", sinkhorn_queue=8)
