@@ -54,7 +54,7 @@ def leaderboard_lite(obs_keys, town, steps, chunk, seed=0):
     step_times, cpu_times, sensor_ms = [], [], {k: [] for k in ("camera", "bev") if k in obs_keys}
     n_veh, n_walk = env.world.traffic.n, env.world.walkers.n
     for key in sensor_ms:  # time each sensor inside the steps it serves (its caches see real motion)
-        sensor = env._sensors[key]
+        sensor = env.sensors[key]
         sensor.observe = _timed(sensor.observe, sensor_ms[key])
     done = 0
     while done < steps:

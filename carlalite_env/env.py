@@ -12,6 +12,8 @@ towns each reset, as Roach trains its coach (train/eval split only; never a test
 """
 from __future__ import annotations
 
+from types import MappingProxyType
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -117,10 +119,10 @@ class LeaderboardLiteEnv(gym.Env):
         self.route_id, self.weather, self.town_name = route_id, weather, spec.town
         self._last_steer = None
         self._steps = 0
-        self._episode_seed = int(rng.integers(2**31))
-        for s in self._sensors.values():
-            s.reset(self)
+        sensor_seed = int(rng.integers(2**31))  # the sensors' own randomness this episode (the camera's rain)
         self._ensure_sensors()
+        for s in self._sensors.values():
+            s.reset(self.world, seed=sensor_seed, weather=weather)
         obs = self._observe()
         return obs, self._info({}, None)
 
@@ -130,7 +132,12 @@ class LeaderboardLiteEnv(gym.Env):
         for key, sensor in make_sensors(self).items():
             if key not in self._sensors:
                 self._sensors[key] = sensor
-                sensor.reset(self)
+
+    @property
+    def sensors(self) -> MappingProxyType:
+        """The env's sensors by observation key ("camera", "bev"; those obs_keys asks for, made at the first
+        reset), read-only: renderers and benchmarks use them (carlalite_env/sensors/__init__.py has their API)."""
+        return MappingProxyType(self._sensors)
 
     # ------------------------------------------------------------------ step
     def step(self, action):
@@ -146,7 +153,7 @@ class LeaderboardLiteEnv(gym.Env):
         events = w.step(a)
         self._steps += 1
         for s in self._sensors.values():
-            s.after_step(self)
+            s.after_step(w)
         terminated, truncated, reason = False, False, w.done_reason
         severe = False
         if w.done:
@@ -188,7 +195,7 @@ class LeaderboardLiteEnv(gym.Env):
         if "measurements" in keys:
             obs["measurements"] = self.measurements()
         for key, sensor in self._sensors.items():
-            obs[key] = sensor.observe(self)
+            obs[key] = sensor.observe(w)
         return obs
 
     def measurements(self) -> np.ndarray:
@@ -214,10 +221,10 @@ class LeaderboardLiteEnv(gym.Env):
             "reward_terms": reward_terms,
             "scene": {
                 "in_junction": w.in_junction,
-                "light_ahead": 0 if hz["light_state"] < 0 else int(hz["light_state"]) + 1,
-                "vehicle_ahead_m": hz["vehicle_m"],
-                "walker_near": bool(hz["walker_m"] < 20.0),
-                "walker_ahead_m": hz["walker_m"],  # along the route, as vehicle_ahead_m (probe labels)
+                "light_ahead": 0 if hz.light_state < 0 else hz.light_state + 1,
+                "vehicle_ahead_m": hz.vehicle_m,
+                "walker_near": bool(hz.walker_m < 20.0),
+                "walker_ahead_m": hz.walker_m,  # along the route, as vehicle_ahead_m (probe labels)
             },
             "npc_collisions": w.npc_collisions,
             "npc_km": w.traffic.distance_m / 1000.0 if w.traffic.n else 0.0,

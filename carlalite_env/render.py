@@ -121,10 +121,10 @@ def render_frame(env, map_half_m: float = 40.0, ppm: float = 4.0) -> np.ndarray:
     """render_mode frame: the camera (when the env has one) beside a local top-down map, same height."""
     w = env.world
     local = render_map(w.town, ppm=ppm, crop=(w.ego.position[0], w.ego.position[1], map_half_m), **world_layers(w))
-    cam = env._sensors.get("camera")
+    cam = env.sensors.get("camera")
     if cam is None:
         return local
-    frame = cam.observe(env)
+    frame = cam.observe(w)
     h = local.shape[0]
     scale = h / frame.shape[0]
     frame = cv2.resize(frame, (int(frame.shape[1] * scale), h), interpolation=cv2.INTER_LINEAR)

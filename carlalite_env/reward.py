@@ -12,24 +12,30 @@ from __future__ import annotations
 import numpy as np
 
 from .world.lights import RED, YELLOW
+from .world.world import Hazards
 
-STOP_SHORT_M = {"vehicle_m": 8.0, "walker_m": 6.0, "light_m": 5.0, "stop_m": 5.0}  # Roach's margins [m]
+STOP_SHORT_M = {"vehicle": 8.0, "walker": 6.0, "light": 5.0, "stop_sign": 5.0}  # Roach's margins [m]
 RAMP_M = 5.0  # [m] over which v_desired goes from 0 to v_max
 
 
-def desired_speed(hazards: dict, v_max: float) -> float:
+def stop_distances(hazards: Hazards) -> dict:
+    """Distance [m] to each thing Roach's reward slows for (keys of STOP_SHORT_M; inf: none): the vehicle and the
+    walker ahead, the light ahead while red or yellow, the next stop sign not served yet."""
+    return {"vehicle": hazards.vehicle_m, "walker": hazards.walker_m,
+            "light": hazards.light_m if hazards.light_state in (RED, YELLOW) else np.inf,
+            "stop_sign": hazards.stop_sign_m}
+
+
+def desired_speed(hazards: Hazards, v_max: float) -> float:
     v = v_max
-    for key, short in STOP_SHORT_M.items():
-        d = hazards[key]
-        if key == "light_m" and hazards["light_state"] not in (RED, YELLOW):
-            continue
+    for key, d in stop_distances(hazards).items():
         if np.isfinite(d):
-            v = min(v, v_max * float(np.clip(max(d - short, 0.0), 0.0, RAMP_M)) / RAMP_M)
+            v = min(v, v_max * float(np.clip(max(d - STOP_SHORT_M[key], 0.0), 0.0, RAMP_M)) / RAMP_M)
     return v
 
 
 def roach_reward(*, speed: float, lateral_offset: float, heading_error: float, steer: float,
-                 last_steer: float | None, hazards: dict, terminal: bool, severe: bool, weights: dict):
+                 last_steer: float | None, hazards: Hazards, terminal: bool, severe: bool, weights: dict):
     """Returns (total, terms). severe: the terminal event was a collision or a red light."""
     v_max = weights["v_max"]
     v_des = desired_speed(hazards, v_max)

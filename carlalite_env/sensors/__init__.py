@@ -1,5 +1,8 @@
-"""Sensors: each turns the world into one observation key. A sensor has reset(env), after_step(env) (for
-history it keeps) and observe(env)."""
+"""Sensors: each turns the world into one observation key. The env calls, per sensor:
+- reset(world, *, seed, weather) at each episode's start: seed (int) draws the sensor's own randomness for the
+  episode (the camera's rain), weather is the episode's weather name (carlalite_env.sensors.weather);
+- after_step(world) after each world step (for the history a sensor keeps);
+- observe(world) -> the observation."""
 
 
 def make_sensors(env) -> dict:

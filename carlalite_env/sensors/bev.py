@@ -5,7 +5,7 @@ Ego-centred, heading up, ego `ego_from_bottom` px above the bottom edge; channel
   3-6 vehicles at t, -0.5, -1.0, -1.5 s | 7-10 walkers at the same ages (drawn at 2x size, as Roach)
   11-14 traffic-light stop lines at the same ages: green 80, yellow 170, red 255; the stop sign that affects the
   ego is drawn as 255 (red) too, until a stop serves it: as Roach, only the Leaderboard's target sign (on the
-  ego's route, its centre less than 20 m before the line: hazards' stop_sign), every lane of its approach.
+  ego's route, its centre less than 20 m before the line: target_stop_sign), every lane of its approach.
 Static layers are warped out of per-town rasters (one cv2.warpAffine each); agents are drawn as polygons.
 """
 from __future__ import annotations
@@ -18,6 +18,7 @@ import numpy as np
 
 from ..world.markings import BROKEN, DASHES, road_markings
 from ..world.town import Town
+from ..world.world import EGO_LENGTH, STOP_LOOKAHEAD_M, Hazards
 
 LIGHT_VALUE = {0: 80, 1: 170, 2: 255}
 MARK_SOLID, MARK_BROKEN = 255, 120  # channel 2: centre and edge lines, broken lane lines
@@ -52,6 +53,14 @@ def static_layers(town: Town, ppm: float):
     return road, marks, (x0, y1)
 
 
+def target_stop_sign(hazards: Hazards) -> int:
+    """The stop sign the Leaderboard's RunningStopTest targets (-1: none): the ego's next unserved one on its
+    route, once the ego's centre is less than STOP_LOOKAHEAD_M before its line (it affects the ego)."""
+    if hazards.stop_sign >= 0 and hazards.stop_sign_m + 0.5 * EGO_LENGTH < STOP_LOOKAHEAD_M:
+        return hazards.stop_sign
+    return -1
+
+
 @functools.lru_cache(maxsize=12)
 def stopline_segments(town: Town) -> np.ndarray:
     """(N, 2, 2) world end points of every stop line, a lane wide across its lane."""
@@ -73,7 +82,7 @@ _SY = np.array([0.5, 0.5, -0.5, -0.5])
 
 
 class BevSensor:
-    """observe(env) -> (15, S, S) uint8 (see the module doc). Each step records what moves as world-frame points
+    """observe(world) -> (15, S, S) uint8 (see the module doc). Each step records what moves as world-frame points
     (box corners, stop-line ends); observe maps the points of all history slots and the route to pixels in one
     call, and reuses the static layers (road, route, markings) while the ego has not moved."""
 
@@ -88,14 +97,16 @@ class BevSensor:
         self.reach = np.hypot(self.size, self.size) / self.ppm  # [m] beyond this nothing is drawn
         self._static_key, self._static = None, None
 
-    def reset(self, env):
+    def reset(self, world, *, seed: int | None = None, weather: str | None = None):
+        """A new episode in world. seed and weather are the sensors' common reset arguments; the privileged BEV
+        uses neither (no randomness, no weather)."""
         # per step: world points (P, 2) and what they are [(channel offset 0 vehicles 1 walkers 2 lines, value,
         # first point, end point, points per shape)]
         self.history = []
-        self._record(env.world)
+        self._record(world)
 
-    def after_step(self, env):
-        self._record(env.world)
+    def after_step(self, world):
+        self._record(world)
 
     def _record(self, w):
         p = w.ego.position
@@ -118,7 +129,7 @@ class BevSensor:
         if len(t.stopline_lane):
             by_value = {}
             # the Leaderboard's target sign only: not the cross traffic's, nor one too far ahead to affect the ego
-            target = w.hazards()["stop_sign"]
+            target = target_stop_sign(w.hazards())
             for j in np.flatnonzero(np.sum((t.stopline_xy - p) ** 2, 1) < r2).tolist():
                 if t.stopline_is_stop[j]:
                     if t.stopline_sign[j] == target:
@@ -151,8 +162,8 @@ class BevSensor:
         a00, a01, a10, a11, b0, b1 = self._affine_terms(w)
         return np.array([[a00, a01], [a10, a11]]), np.array([b0, b1])
 
-    def observe(self, env) -> np.ndarray:
-        w = env.world
+    def observe(self, world) -> np.ndarray:
+        w = world
         t = w.town
         S = self.size
         out = np.zeros((N_CHANNELS, S, S), np.uint8)
@@ -193,7 +204,7 @@ class BevSensor:
             base += len(pts)
         return out
 
-    def pixel_of(self, env, xy) -> np.ndarray:
+    def pixel_of(self, world, xy) -> np.ndarray:
         """BEV (col, row) of world points; tests and pictures use it."""
-        A, b = self._affine(env.world)
+        A, b = self._affine(world)
         return np.asarray(xy, float) @ A.T + b

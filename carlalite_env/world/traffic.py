@@ -25,8 +25,7 @@ LOOKAHEAD = 60.0  # [m] no leader beyond this
 SIBLING_M = 8.0  # [m] a vehicle this far into a connector blocks the entries of its sibling connectors
 STUCK_RESPAWN_S = 60.0  # [s] a vehicle stopped this long, away from the ego, is moved elsewhere
 RESPAWN_MIN_DIST = 80.0  # [m] respawns and initial spawns stay this far from the ego (no pop-in in view)
-VEHICLE_COLORS = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [25, 25, 25], [120, 120, 125],
-                           [200, 170, 40], [40, 120, 60], [150, 60, 140], [220, 110, 30], [90, 160, 200]], np.uint8)
+N_PAINTS = 10  # each NPC draws a paint id in [0, N_PAINTS); the renderers own the colours (camera scene.py)
 
 
 @njit(cache=True, nogil=True)
@@ -231,7 +230,7 @@ class Traffic:
         self.v = self.v0 * rng.uniform(0.3, 0.8, self.n)
         self.length = rng.uniform(3.9, 5.2, self.n)
         self.width = rng.uniform(1.75, 2.05, self.n)
-        self.color = rng.integers(0, len(VEHICLE_COLORS), self.n)
+        self.paint = rng.integers(0, N_PAINTS, self.n)  # per vehicle: which of the renderers' paints
         self.next_lane = np.array([self._pick_next(li) for li in self.lane], np.int64)
         self.granted = np.zeros(self.n, bool)
         self.stopped_at_line = np.zeros(self.n, bool)
@@ -255,7 +254,7 @@ class Traffic:
         self.speed_factor = np.append(self.speed_factor, v0 / limit)
         self.length = np.append(self.length, length)
         self.width = np.append(self.width, width)
-        self.color = np.append(self.color, 0)
+        self.paint = np.append(self.paint, 0)
         self.next_lane = np.append(self.next_lane, self._pick_next(lane))
         self.granted = np.append(self.granted, False)
         self.stopped_at_line = np.append(self.stopped_at_line, False)
@@ -264,6 +263,11 @@ class Traffic:
         self.n += 1
         self.update_pose()
         return self.n - 1
+
+    def connectors_taken(self) -> np.ndarray:
+        """(number of junction connectors,) bool: an NPC is on the connector or has been cleared to enter it (the
+        junction gate's reservations; a privileged driver yields to them)."""
+        return self.occ > 0
 
     def _pick_next(self, li):
         succ = self.town.successors[li]

@@ -8,6 +8,8 @@ front-wheel angle = -steer * MAX_STEER [rad] in this counter-clockwise frame.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 from numba import njit
@@ -34,7 +36,61 @@ STOP_SPEED = 0.1  # [m/s] a stop at a stop sign counts below this (Leaderboard R
 # or one of its next 20 waypoints, 1 m apart, lies in the sign's trigger volume at the line; any stop below
 # STOP_SPEED while affected completes it. So a stop counts with the centre anywhere up to 20 m before the line.
 STOP_LOOKAHEAD_M = 20.0  # [m] multi_step 20 x WAYPOINT_STEP 1 m
-STOP_AT_LINE_M = 6.0  # [m] a careful driver's stop: the front bumper this close to the line (hazards' stop_line_m)
+
+
+@dataclass(frozen=True)
+class Hazards:
+    """What lies ahead of the ego on its route (World.hazards): distances along the route [m] from the ego's front
+    bumper (a vehicle's rear, a walker's centre, a stop line), inf where there is none within reach. World facts
+    only: each consumer (the reward, the autopilot, the BEV) derives its own quantities from them."""
+
+    vehicle_m: float  # the nearest NPC vehicle on the path ahead
+    walker_m: float  # the nearest walker on the path ahead
+    light_m: float  # the next traffic-light stop line the route crosses
+    light_state: int  # that light's state (lights.GREEN, YELLOW, RED); -1: no light within reach
+    stop_sign_m: float  # the next stop-sign line whose sign a stop has not served yet (Leaderboard RunningStopTest)
+    stop_sign: int  # that line's sign (town.stopline_sign, one per approach); -1: none within reach
+    stop_lines: tuple[tuple[int, float], ...]  # (stop line, distance [m]): every stop-sign line in reach, served or not
+
+
+@dataclass(frozen=True)
+class StopLinePassage:
+    """The ego against the stop lines near it over one step (stopline_passage): the town's line indices and, per
+    line, the ego centre's signed distance past it [m] (< 0: short of it) before and after the step."""
+
+    lines: np.ndarray  # (N,) int64 stop lines within STOP_LOOKAHEAD_M + 2 m of the ego
+    before_m: np.ndarray  # (N,) before the step
+    after_m: np.ndarray  # (N,) after the step
+    facing: np.ndarray  # (N,) bool: the ego is within the line's lane and faces its way
+
+    @property
+    def crossed(self) -> np.ndarray:
+        """The lines the ego's centre crossed in this step (Leaderboard RunningRedLightTest, RunningStopTest)."""
+        return self.lines[(self.before_m < 0) & (self.after_m >= 0) & self.facing]
+
+    def affecting(self, town: Town) -> np.ndarray:
+        """Mask of the stop-sign lines whose sign affects the ego: centre less than STOP_LOOKAHEAD_M before the line."""
+        a1 = self.after_m
+        return self.facing & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & town.stopline_is_stop[self.lines]
+
+
+def stopline_passage(town: Town, p0, p1, heading: float) -> StopLinePassage | None:
+    """The ego's passage from p0 to p1 (its centre before and after a step; heading after it) against the town's
+    stop lines near p1; None where there is none. The world counts infractions from it, a driver may keep its own
+    memory from it (agents/autopilot.py)."""
+    if not len(town.stopline_lane):
+        return None
+    near = within(town.stopline_xy, float(p1[0]), float(p1[1]), STOP_LOOKAHEAD_M + 2.0)
+    if not len(near):
+        return None
+    xy, hd = town.stopline_xy[near], town.stopline_heading[near]
+    d = np.stack([np.cos(hd), np.sin(hd)], 1)
+    a0 = np.sum((p0 - xy) * d, 1)
+    a1 = np.sum((p1 - xy) * d, 1)
+    lat = np.abs((p1 - xy)[:, 0] * d[:, 1] - (p1 - xy)[:, 1] * d[:, 0])
+    inside = lat < town.lane_width / 2 + 0.3
+    heading_ok = np.abs(wrap_angle(heading - hd)) < np.pi / 2
+    return StopLinePassage(lines=near, before_m=a0, after_m=a1, facing=inside & heading_ok)
 
 
 @njit(cache=True, nogil=True)
@@ -91,7 +147,6 @@ class World:
         # line (Leaderboard RunningStopTest drops its target sign then; Roach's BEV draws only the target sign)
         self.sign_done = np.zeros(self.town.n_stop_signs, bool)
         self._passed_sign: dict[int, int] = {}  # sign -> the line crossed; re-armed once the ego is away from it
-        self.stop_at_line = np.zeros(len(self.town.stopline_lane), bool)  # stopped at the line itself
         self._route_stoplines()
         self.ego_lane, self.ego_s = int(route.lane[0]), float(route.lane_s[0])
         self.events: list[str] = []
@@ -239,24 +294,14 @@ class World:
             if np.hypot(*(t.stopline_xy[line] - p1)) > STOP_LOOKAHEAD_M + 2.0:
                 self.sign_done[sign] = False
                 del self._passed_sign[sign]
-        near = within(t.stopline_xy, float(p1[0]), float(p1[1]), STOP_LOOKAHEAD_M + 2.0)
-        if not len(near):
+        passage = stopline_passage(t, p0, p1, self.ego.heading)
+        if passage is None:
             return
-        xy, hd = t.stopline_xy[near], t.stopline_heading[near]
-        d = np.stack([np.cos(hd), np.sin(hd)], 1)
-        a0 = np.sum((p0 - xy) * d, 1)
-        a1 = np.sum((p1 - xy) * d, 1)
-        lat = np.abs((p1 - xy)[:, 0] * d[:, 1] - (p1 - xy)[:, 1] * d[:, 0])
-        inside = lat < t.lane_width / 2 + 0.3
-        heading_ok = np.abs(wrap_angle(self.ego.heading - hd)) < np.pi / 2
         # a full stop while the stop sign affects the ego: centre less than STOP_LOOKAHEAD_M before its line
-        zone = inside & heading_ok & (a1 > -STOP_LOOKAHEAD_M) & (a1 < 0.0) & t.stopline_is_stop[near]
+        zone = passage.affecting(t)
         if self.ego.speed < STOP_SPEED and zone.any():  # serves the sign: every lane line of its approach
-            self.sign_done[t.stopline_sign[near[zone]]] = True
-            front = a1 + 0.5 * EGO_LENGTH
-            self.stop_at_line[near[zone & (front > -STOP_AT_LINE_M)]] = True
-        crossed = near[(a0 < 0) & (a1 >= 0) & inside & heading_ok]
-        for j in crossed:
+            self.sign_done[t.stopline_sign[passage.lines[zone]]] = True
+        for j in passage.crossed:
             lane = t.stopline_lane[j]
             if t.stopline_is_stop[j]:
                 if not self.sign_done[t.stopline_sign[j]]:
@@ -266,7 +311,6 @@ class World:
                 # under itself and waits for ever) until the ego has left it
                 self.sign_done[t.stopline_sign[j]] = True
                 self._passed_sign[int(t.stopline_sign[j])] = int(j)
-                self.stop_at_line[j] = False
             else:
                 k = t.light_of_lane[lane]
                 if k >= 0 and light_state[k] == RED:
@@ -306,28 +350,29 @@ class World:
             self.done_reason = "route_timeout"
 
     # ---------------------------------------------------------- for sensors
-    def hazards(self, max_m: float = 50.0) -> dict:
-        """Distances along the ego's path to what it must slow for (Roach's desired-speed inputs).
-
-        Computed once per step (the env's reward, its info and a privileged driver all ask for it)."""
+    def hazards(self, max_m: float = 50.0) -> Hazards:
+        """What lies ahead of the ego on its route within max_m [m] (Hazards): what a driver slows for (Roach's
+        desired-speed inputs). Computed once per step (the env's reward, its info and a privileged driver all ask
+        for it); the cache holds while the world's time and max_m stay."""
         key = (self.time, max_m)
         if self._hazards_key != key:
             self._hazards_cache, self._hazards_key = self._compute_hazards(max_m), key
         return self._hazards_cache
 
-    def _compute_hazards(self, max_m):
+    def _compute_hazards(self, max_m) -> Hazards:
         p = self.ego.position
-        out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf,
-               "stop_line_m": np.inf, "stop_sign": -1}
+        vehicle_m = walker_m = light_m = stop_sign_m = np.inf
+        light_state = stop_sign = -1
+        stop_lines = []
         r = self.route
         path = r.xy[self.k:self.k + int(max_m / 0.5):2]  # every metre of the path ahead
         path_s = r.s[self.k:self.k + int(max_m / 0.5):2] - r.s[self.k]
         fwd = np.array([np.cos(self.ego.heading), np.sin(self.ego.heading)])
         tr, wk = self.traffic, self.walkers
         if tr.n:
-            out["vehicle_m"] = _nearest_on_path(tr.xy, p, fwd, path, path_s, 1.9, 0.5 * tr.length, max_m)
+            vehicle_m = _nearest_on_path(tr.xy, p, fwd, path, path_s, 1.9, 0.5 * tr.length, max_m)
         if wk.n:
-            out["walker_m"] = _nearest_on_path(wk.xy, p, fwd, path, path_s, 2.2, np.zeros(wk.n), max_m)
+            walker_m = _nearest_on_path(wk.xy, p, fwd, path, path_s, 2.2, np.zeros(wk.n), max_m)
         ahead = np.flatnonzero(self.route_stop_k > self.k - 2)
         for j in ahead:
             dist = r.s[self.route_stop_k[j]] - r.s[self.k] - 0.5 * EGO_LENGTH
@@ -338,15 +383,13 @@ class World:
             if dist < -0.5 * EGO_LENGTH:
                 continue  # the centre is past this line already (the Leaderboard tests the centre)
             if self.town.stopline_is_stop[line]:
-                if not self.sign_done[self.town.stopline_sign[line]] and out["stop_m"] == np.inf:
-                    out["stop_m"] = float(dist)  # not served yet (Leaderboard): the reward's
-                    if dist + 0.5 * EGO_LENGTH < STOP_LOOKAHEAD_M:  # and it affects the ego: the target sign (BEV)
-                        out["stop_sign"] = int(self.town.stopline_sign[line])
-                if not self.stop_at_line[line] and out["stop_line_m"] == np.inf:
-                    out["stop_line_m"] = float(dist)  # not stopped at the line yet: the autopilot's
-            elif out["light_state"] < 0:
-                out["light_m"], out["light_state"] = float(dist), self.lights.lane_state(lane)
-        return out
+                stop_lines.append((int(line), float(dist)))
+                if not self.sign_done[self.town.stopline_sign[line]] and stop_sign < 0:
+                    stop_sign_m, stop_sign = float(dist), int(self.town.stopline_sign[line])
+            elif light_state < 0:
+                light_m, light_state = float(dist), int(self.lights.lane_state(lane))
+        return Hazards(vehicle_m=float(vehicle_m), walker_m=float(walker_m), light_m=light_m, light_state=light_state,
+                       stop_sign_m=stop_sign_m, stop_sign=stop_sign, stop_lines=tuple(stop_lines))
 
     @property
     def stop_done(self) -> np.ndarray:

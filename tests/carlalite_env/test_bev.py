@@ -16,10 +16,10 @@ def test_vehicle_ahead_lights_the_vehicle_channel_where_expected():
     lane, s, k = route_point_ahead(w, 12.0)
     i = w.traffic.add_vehicle(lane, s, v=0.0, v0=0.0)
     obs = env._observe()["bev"]
-    sensor = env._sensors["bev"]
-    sensor.reset(env)  # the history now holds the new vehicle
-    obs = sensor.observe(env)
-    col, row = sensor.pixel_of(env, w.traffic.xy[i])
+    sensor = env.sensors["bev"]
+    sensor.reset(w)  # the history now holds the new vehicle
+    obs = sensor.observe(w)
+    col, row = sensor.pixel_of(w, w.traffic.xy[i])
     cfg = env.config["bev"]
     # straight ahead: centred column, 12 m ahead of the ego row
     assert abs(col - cfg["size"] / 2) < 3
@@ -38,9 +38,9 @@ def test_walker_is_drawn_at_twice_its_size():
     seg = int(np.argmin([np.min(np.linalg.norm(t.walk.points(i) - p, axis=1)) for i in range(t.walk.count)]))
     j = int(np.argmin(np.linalg.norm(t.walk.points(seg) - p, axis=1)))
     w.walkers.add_walker(seg, 0.5 * j)
-    sensor = env._sensors["bev"]
-    sensor.reset(env)
-    obs = sensor.observe(env)
+    sensor = env.sensors["bev"]
+    sensor.reset(w)
+    obs = sensor.observe(w)
     ppm = env.config["bev"]["pixels_per_m"]
     area = (obs[7] > 0).sum()
     assert area >= 0.6 * (2.0 * ppm) ** 2  # 2 m x 2 m box, not the 1 m body
@@ -56,12 +56,12 @@ def test_red_light_lights_the_light_channel_with_its_value():
     w.k = k - 30
     w.ego.position = w.route.xy[w.k].copy()
     w.ego.heading = float(w.route.heading[w.k])
-    sensor = env._sensors["bev"]
+    sensor = env.sensors["bev"]
     for state in (RED, GREEN):
         w.lights.state = np.full(len(w.town.light_lanes), state)
-        sensor.reset(env)
-        obs = sensor.observe(env)
-        col, row = sensor.pixel_of(env, w.town.stopline_xy[j])
+        sensor.reset(w)
+        obs = sensor.observe(w)
+        col, row = sensor.pixel_of(w, w.town.stopline_xy[j])
         patch = obs[11, int(row) - 2:int(row) + 3, int(col) - 2:int(col) + 3]
         assert patch.max() == LIGHT_VALUE[state]
 
@@ -79,16 +79,16 @@ def test_only_the_stop_sign_that_affects_the_ego_is_drawn():
                   and np.hypot(*(t.stopline_xy[i] - t.stopline_xy[stops[0][0]])) < 25.0]
         if others:
             break
-    (j, k), sensor = stops[0], env._sensors["bev"]
+    (j, k), sensor = stops[0], env.sensors["bev"]
 
     def red_at(line, metres_before):
         w.k = k - int(metres_before / 0.5)  # route points 0.5 m apart
         w.ego.position = w.route.xy[w.k].copy()
         w.ego.heading = float(w.route.heading[w.k])
         w._hazards_key = None
-        sensor.reset(env)
-        obs = sensor.observe(env)
-        col, row = (int(v) for v in sensor.pixel_of(env, t.stopline_xy[line]))
+        sensor.reset(w)
+        obs = sensor.observe(w)
+        col, row = (int(v) for v in sensor.pixel_of(w, t.stopline_xy[line]))
         assert 3 <= row < sensor.size - 3 and 3 <= col < sensor.size - 3  # in view
         return obs[11, row - 2:row + 3, col - 2:col + 3].max() == 255
 

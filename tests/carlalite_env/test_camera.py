@@ -1,6 +1,4 @@
 """Front camera: pinhole geometry, occlusion, what it shows, and its place in the env."""
-import types
-
 import numpy as np
 import pytest
 
@@ -34,7 +32,7 @@ def set_vehicles(w, poses, colors):
     tr.xy = np.array([p[:2] for p in poses], float).reshape(n, 2)
     tr.heading = np.array([p[2] for p in poses], float)
     tr.length, tr.width = np.full(n, 4.6), np.full(n, 1.9)
-    tr.color = np.array(colors, np.int64)
+    tr.paint = np.array(colors, np.int64)
     tr.accel = np.zeros(n)
 
 
@@ -63,9 +61,8 @@ def pinhole(w, pts):
 
 
 def test_frame_shape_dtype_and_observe(world, cam):
-    env = types.SimpleNamespace(world=world, weather="ClearNoon", _episode_seed=3, _steps=0)
-    cam.reset(env)
-    obs = cam.observe(env)
+    cam.reset(world, seed=3, weather="ClearNoon")  # a sensor resets from the world alone, no env
+    obs = cam.observe(world)
     assert obs.shape == (H, W, 3) and obs.dtype == np.uint8
     assert obs.flags["C_CONTIGUOUS"]
     clean = cam.render(world)
@@ -254,17 +251,18 @@ def test_weather_light_folded_into_the_render_matches_grading_the_frame(world, w
     set_vehicles(world, [(*ahead(world, 12.0), float(world.ego.heading))], [2])
     try:
         cam = CameraSensor(CFG)
-        env = types.SimpleNamespace(world=world, weather=weather, _episode_seed=3, _steps=7)
-        cam.reset(env)
-        cam.after_step(env)
-        lit = cam.observe(env)
+        cam.reset(world, seed=3, weather=weather)
+        for _ in range(7):
+            cam.after_step(world)
+        assert cam.step == 7  # the rain's step: the camera counts the world steps since its reset
+        lit = cam.observe(world)
         clean = cam.render_labelled(world)
         assert np.array_equal(clean, CameraSensor(CFG).render_labelled(world))
         graded = cam.weather(np.ascontiguousarray(cv2.cvtColor(clean, cv2.COLOR_RGBA2RGB)), cam.step,
                              surface=clean[..., 3], yaw=float(world.ego.heading))
         diff = np.abs(lit.astype(int) - graded).max(-1)
         assert diff.mean() < 1.0 and (diff > 8).mean() < 0.001
-        assert np.array_equal(cam.observe(env), lit)
+        assert np.array_equal(cam.observe(world), lit)
     finally:
         set_vehicles(world, [], [])
 
@@ -287,3 +285,13 @@ def test_ground_texture_paints_the_town_markings_with_the_cameras_parameters(wor
             white.append(((r > 190) & (g > 190) & (b > 190)).any())
     assert len(yellow) > 10 and np.mean(yellow) > 0.9
     assert len(white) > 10 and np.mean(white) > 0.9
+
+
+def test_each_traffic_paint_id_has_its_own_camera_colour():
+    # the traffic draws paint ids, the camera owns the colours
+    from carlalite_env.sensors.camera.scene import VEHICLE_COLORS, agent_colors
+    from carlalite_env.world.traffic import N_PAINTS
+
+    assert len(np.unique(VEHICLE_COLORS, axis=0)) == len(VEHICLE_COLORS) == N_PAINTS
+    col = agent_colors(np.arange(N_PAINTS), 0)
+    assert np.array_equal(col[:, 1], VEHICLE_COLORS) and np.array_equal(col[:, 2], VEHICLE_COLORS)  # body, cabin

@@ -99,25 +99,22 @@ def test_red_light():
     red = np.full(len(w.town.light_lanes), RED)
     w.lights.update = lambda time_s: red  # every light red
     w.lights.state = red
-    info = _autopilot_run(env, 3000, ignore=("light_m",),
+    info = _autopilot_run(env, 3000, blind=dict(light_m=np.inf),
                           stop_when=lambda i: i["metrics"]["infractions"]["red_light"] > 0)
     m = info["metrics"]
     assert m["infractions"]["red_light"] == 1
     assert m["infraction_penalty"] == pytest.approx(PENALTY["red_light"] * (1 - m["off_lane_pct"] / 100))
 
 
-def _autopilot_run(env, n, ignore=(), stop_when=None):
-    """The autopilot, blind to the hazards named in ignore."""
+def _autopilot_run(env, n, blind=None, stop_when=None):
+    """The autopilot, blind to what blind names (Hazards fields and the values it sees instead)."""
+    import dataclasses
+
     from agents.autopilot import Autopilot
 
     w = env.world
     real = w.hazards
-
-    def blind(*a, **k):
-        hz = real(*a, **k)
-        return {**hz, **{key: np.inf for key in ignore}}
-
-    w.hazards = blind
+    w.hazards = lambda *a, **k: dataclasses.replace(real(*a, **k), **(blind or {}))
     ap = Autopilot(env)
     info = None
     for _ in range(n):
@@ -130,7 +127,7 @@ def _autopilot_run(env, n, ignore=(), stop_when=None):
 
 def test_stop_sign_run_and_respected():
     env = _route_with_line(True)
-    info = _autopilot_run(env, 3000, ignore=("stop_m", "stop_line_m"),
+    info = _autopilot_run(env, 3000, blind=dict(stop_sign_m=np.inf, stop_sign=-1, stop_lines=()),
                           stop_when=lambda i: i["metrics"]["infractions"]["stop_infraction"] > 0)
     m = info["metrics"]
     assert m["infractions"]["stop_infraction"] == 1
@@ -149,14 +146,14 @@ def test_a_stop_sign_run_leaves_the_bev_until_the_ego_has_left_it():
         stops = [line for line in w.route_stop_line if t.stopline_is_stop[line]]
         if stops:
             break
-    j, sensor = stops[0], env._sensors["bev"]
+    j, sensor = stops[0], env.sensors["bev"]
     sign = t.stopline_sign[j]
     for _ in range(3000):
         obs, _, term, trunc, info = env.step(follow(env, 0.6))  # never stops
         if info["metrics"]["infractions"]["stop_infraction"] or term or trunc:
             break
     assert info["metrics"]["infractions"]["stop_infraction"] == 1 and w.sign_done[sign]
-    col, row = (int(v) for v in sensor.pixel_of(env, t.stopline_xy[j]))
+    col, row = (int(v) for v in sensor.pixel_of(w, t.stopline_xy[j]))
     assert abs(row - sensor.ego_row) < 3  # just crossed: the line is under the ego, and not drawn
     assert obs["bev"][11, row - 3:row + 4, col - 5:col + 6].max() < 255
     while np.hypot(*(t.stopline_xy[j] - w.ego.position)) < 23.0:

@@ -60,3 +60,14 @@ def test_human_render_opens_a_pygame_window():
     env.step(env.action_space.sample())
     assert env.unwrapped._viewer is not None
     env.close()
+
+
+def test_the_env_shows_its_sensors_read_only():
+    from carlalite_env.env import LeaderboardLiteEnv
+
+    env = LeaderboardLiteEnv(split="train", route="Town01-train-00", obs_keys=["bev", "speed"])
+    obs, _ = env.reset(seed=0)
+    assert set(env.sensors) == {"bev"}
+    assert np.array_equal(env.sensors["bev"].observe(env.world), obs["bev"])
+    with pytest.raises(TypeError):
+        env.sensors["camera"] = object()

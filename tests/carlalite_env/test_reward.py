@@ -5,6 +5,7 @@ import pytest
 from carlalite_env.config import DEFAULT_CONFIG
 from carlalite_env.reward import desired_speed, roach_reward
 from carlalite_env.world.lights import GREEN, RED
+from carlalite_env.world.world import Hazards
 from tests.carlalite_env.helpers import follow, make_env
 
 WEIGHTS = DEFAULT_CONFIG["reward"]
@@ -12,9 +13,9 @@ V_MAX = WEIGHTS["v_max"]
 
 
 def hazards(**near):
-    out = {"vehicle_m": np.inf, "walker_m": np.inf, "light_m": np.inf, "light_state": -1, "stop_m": np.inf}
-    out.update(near)
-    return out
+    free = dict(vehicle_m=np.inf, walker_m=np.inf, light_m=np.inf, light_state=-1, stop_sign_m=np.inf, stop_sign=-1,
+                stop_lines=())
+    return Hazards(**{**free, **near})
 
 
 def reward(speed, haz=None, **kw):
@@ -50,7 +51,7 @@ def test_speeding_past_v_desired_is_penalised_like_driving_too_slowly():
     (dict(vehicle_m=20.0), V_MAX),  # beyond the ramp
     (dict(light_m=7.5, light_state=RED), V_MAX * 2.5 / 5.0),
     (dict(light_m=7.5, light_state=GREEN), V_MAX),  # a green light does not slow it
-    (dict(stop_m=6.0), V_MAX * 1.0 / 5.0),
+    (dict(stop_sign_m=6.0, stop_sign=0), V_MAX * 1.0 / 5.0),
     (dict(walker_m=7.0, vehicle_m=12.0), V_MAX * 1.0 / 5.0),  # the nearest constraint wins
 ])
 def test_v_desired_drops_for_each_hazard_over_its_margin(near, v_expected):

@@ -19,7 +19,6 @@ from ...render import MapCanvas
 from ...world.geometry import offset
 from ...world.markings import CAMERA_DASHES, CENTRE, road_edges, road_markings
 from ...world.town import CROSSWALK_DEPTH, Town
-from ...world.traffic import VEHICLE_COLORS
 from ..weather import SKY_NOON, rgba_grade
 from .kernels import (CORNER_X, CORNER_Y, CORNER_Z, K_BUILDING, K_LIGHT_HEAD, K_LIGHT_POLE, K_POLE, K_SIGN_POLE,
                       K_TREE, OWNER_BOXES, SHADE_BINS)
@@ -51,6 +50,9 @@ WALKER_SKIN = np.array([[230, 190, 160], [190, 140, 100], [140, 95, 60], [90, 60
 LAMP_ON = {0: (60, 255, 110), 1: (255, 200, 40), 2: (255, 40, 30)}  # green yellow red
 LAMP_OFF = ((70, 25, 25), (70, 60, 20), (20, 60, 30))  # red yellow green (top to bottom)
 VEHICLE_WHEELS = 25.0  # grey level of wheels
+# body and cabin colour of each traffic paint id (Traffic.paint, world.traffic.N_PAINTS of them)
+VEHICLE_COLORS = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [25, 25, 25], [120, 120, 125],
+                           [200, 170, 40], [40, 120, 60], [150, 60, 140], [220, 110, 30], [90, 160, 200]], np.uint8)
 
 
 # ------------------------------------------------------------------------------------------ ground texture
@@ -370,13 +372,13 @@ def building_windows(town: Town):
     return pts, np.array(start, np.int64), glass
 
 
-def agent_colors(vehicle_color: np.ndarray, n_walkers: int) -> np.ndarray:
+def agent_colors(vehicle_paint: np.ndarray, n_walkers: int) -> np.ndarray:
     """(n, 3, 3) per agent (vehicles, then walkers) the colour of its three boxes: a vehicle's wheels, body and
-    cabin (its traffic colour), a walker's trousers, shirt and skin (drawn by its index)."""
-    nv = len(vehicle_color)
+    cabin (VEHICLE_COLORS of its paint id), a walker's trousers, shirt and skin (drawn by its index)."""
+    nv = len(vehicle_paint)
     col = np.empty((nv + n_walkers, OWNER_BOXES, 3))
     col[:nv, 0] = VEHICLE_WHEELS
-    col[:nv, 1:] = VEHICLE_COLORS[vehicle_color][:, None]
+    col[:nv, 1:] = VEHICLE_COLORS[vehicle_paint][:, None]
     iw = np.arange(n_walkers)
     col[nv:, 0], col[nv:, 1], col[nv:, 2] = WALKER_TROUSERS[iw % 5], WALKER_SHIRTS[iw % 10], WALKER_SKIN[(iw // 7) % 4]
     return col

@@ -161,7 +161,8 @@ def _clip_near(poly, near: float = NEAR):
 
 
 class CameraSensor:
-    """Front RGB camera (see the module doc). observe(env) returns (H, W, 3) uint8 RGB under env.weather."""
+    """Front RGB camera (see the module doc). observe(world) returns (H, W, 3) uint8 RGB under the weather of the
+    last reset(world, seed=, weather=)."""
 
     def __init__(self, cfg: dict):
         self.height, self.width = int(cfg["height"]), int(cfg["width"])
@@ -235,20 +236,21 @@ class CameraSensor:
         return uv, z
 
     # ------------------------------------------------------------------- sensor API
-    def reset(self, env):
+    def reset(self, world, *, seed: int, weather: str):
+        """A new episode in world under weather (a carlalite_env.sensors.weather name); seed draws the episode's
+        rain (WeatherAugmentation)."""
         self.step = 0
-        self.weather = WeatherAugmentation(env.weather, env._episode_seed, self.height, self.width,
-                                           self.horizon_v, self.f)
-        self._prepare(env.world.town)
+        self.weather = WeatherAugmentation(weather, seed, self.height, self.width, self.horizon_v, self.f)
+        self._prepare(world.town)
         self._lit = self._make_look(self.weather)
 
-    def after_step(self, env):
-        self.step = int(getattr(env, "_steps", self.step + 1))
+    def after_step(self, world):
+        self.step += 1  # the rain moves with the episode's steps
 
-    def observe(self, env) -> np.ndarray:
-        frame = self.render_labelled(env.world, lit=True)
+    def observe(self, world) -> np.ndarray:
+        frame = self.render_labelled(world, lit=True)
         rgb, label = cv2.cvtColor(frame, cv2.COLOR_RGBA2RGB), frame[..., 3]
-        return self.weather(rgb, self.step, surface=label, yaw=float(env.world.ego.heading), lit=True)
+        return self.weather(rgb, self.step, surface=label, yaw=float(world.ego.heading), lit=True)
 
     def render(self, world) -> np.ndarray:
         """The clean frame (H, W, 3) uint8 RGB: ClearNoon, no augmentation."""
@@ -376,13 +378,13 @@ class CameraSensor:
     def _agent_table(self, tr, wk):
         """kernels.agent_table of the traffic and walkers in the current look, kept while the traffic arrays stay
         (rebuilt when a vehicle is added)."""
-        key = (id(tr.length), id(tr.width), id(tr.color), tr.n, wk.n, self._look.serial)
+        key = (id(tr.length), id(tr.width), id(tr.paint), tr.n, wk.n, self._look.serial)
         if self._agents is not None and self._agents[0] == key:
             return self._agents[1]
         nw = wk.n
         tab = agent_table(np.concatenate([tr.length, np.ones(nw)]), np.concatenate([tr.width, np.ones(nw)]),
-                          agent_colors(tr.color, nw), tr.n, self._look.lin, self._sec_h)
-        self._agents = (key, tab, (tr.length, tr.width, tr.color))  # the arrays held: their ids stay unique
+                          agent_colors(tr.paint, nw), tr.n, self._look.lin, self._sec_h)
+        self._agents = (key, tab, (tr.length, tr.width, tr.paint))  # the arrays held: their ids stay unique
         return tab
 
     def _dynamic(self, world, c):
