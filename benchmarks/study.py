@@ -56,6 +56,7 @@ from carlalite_env.cli import option
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
+ARCHIVE_ROOT = Path(__file__).resolve().parent / "study_archive"  # <preset>/: the stages' small files, committed
 EVAL_SPLITS = ("eval", "test")
 SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 RATES_NAME = "study_rates_{preset}.json"
@@ -113,7 +114,7 @@ class Study:
     def __init__(self, *, preset: StudyPreset, out: str | os.PathLike, weights: Optional[Mapping[str, str]] = None,
                  report_dir: Optional[str | os.PathLike] = None, expert: Any = None,
                  env_fn: Optional[Callable[[], Any]] = None, command: Optional[str] = None,
-                 log: Callable[[str], None] = print):
+                 archive_dir: Optional[str | os.PathLike] = None, log: Callable[[str], None] = print):
         self.preset = preset
         self.out = Path(out)
         self.weights = dict(weights or {})
@@ -121,7 +122,7 @@ class Study:
         self._expert, self.env_fn, self.log = expert, env_fn, log
         self.command = command or "python -m benchmarks.study " + " ".join(sys.argv[1:])
         self.stage_log: List[Dict[str, Any]] = []
-        self.archive_dir = self.report_dir / "stages"
+        self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.name
 
     # -------------------------------------------------------------------------------------------- stages
     def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any]) -> Dict[str, Any]:
@@ -170,8 +171,8 @@ class Study:
         return sorted(out + list(stage.glob("agents/round_*/head.pt")))
 
     def archive(self) -> int:
-        """Copy every stage folder's small files to ``report_dir/stages`` (what a later session on a fresh
-        machine restores from). Returns the number of files written."""
+        """Copy every stage folder's small files to ``archive_dir`` (benchmarks/study_archive/<preset>: what a
+        later session on a fresh machine restores from). Returns the number of files written."""
         n = 0
         for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir()):
             for f in self.archive_files(stage):

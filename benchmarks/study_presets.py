@@ -74,7 +74,7 @@ class StudyPreset:
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
     traffic: str = "busy"
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
-    archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to <report>/stages
+    archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to benchmarks/study_archive/<preset>
     device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
 
     def __post_init__(self):

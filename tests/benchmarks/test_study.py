@@ -71,6 +71,7 @@ def test_the_archive_lets_a_fresh_run_folder_skip_every_stage(tmp_path, dino_wei
     torch.set_num_threads(1)
     preset = PRESETS["smoke"].with_overrides(archive=True)
     kw = dict(preset=preset, weights={"dino": dino_weights}, report_dir=tmp_path / "report", log=lambda m: None,
+              archive_dir=tmp_path / "archive",
               command="python -m benchmarks.study --preset smoke (test)")
     a = Study(out=tmp_path / "a", **kw)
     report = a.run()
