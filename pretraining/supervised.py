@@ -43,9 +43,9 @@ from pretraining.run import TrainingRun, last_step, mean_stats, preset_config
 from pretraining.transforms import EvalTransform, TrainTransform
 
 
-from pretraining.cli import option
+from carlalite_env.cli import option
 
-_opt = option  # a field with its help text (pretraining/cli.py)
+_opt = option  # a field with its help text (carlalite_env/cli.py)
 
 
 @dataclasses.dataclass
@@ -263,7 +263,7 @@ def train_supervised(cfg: SupervisedConfig, *, progress: bool = True) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from pretraining.cli import run_cli
+    from carlalite_env.cli import run_cli
 
     return run_cli(SupervisedConfig, train_supervised, prog="python -m pretraining.supervised", presets=PRESETS,
                    argv=argv, description="Supervised classification pre-training of a ResNet encoder (ImageFolder or the "

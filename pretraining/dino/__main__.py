@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from pretraining.cli import run_cli
+from carlalite_env.cli import run_cli
 from pretraining.dino.train import PRESETS, DINOConfig, train_dino
 
 

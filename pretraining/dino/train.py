@@ -39,9 +39,9 @@ from pretraining.schedules import cosine_schedule, teacher_temp_schedule, warmup
 from pretraining.transforms import EvalTransform
 
 
-from pretraining.cli import option
+from carlalite_env.cli import option
 
-_opt = option  # a field with its help text (pretraining/cli.py)
+_opt = option  # a field with its help text (carlalite_env/cli.py)
 
 
 @dataclasses.dataclass

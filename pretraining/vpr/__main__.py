@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from pretraining.cli import run_cli
+from carlalite_env.cli import run_cli
 from pretraining.vpr.train import PRESETS, VPRConfig, train_vpr
 
 

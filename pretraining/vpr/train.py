@@ -43,9 +43,9 @@ from pretraining.vpr.mining import hardest, negative_mask, positive_mask
 from pretraining.vpr.recall import recall_at_k
 
 
-from pretraining.cli import option
+from carlalite_env.cli import option
 
-_opt = option  # a field with its help text (pretraining/cli.py)
+_opt = option  # a field with its help text (carlalite_env/cli.py)
 
 
 @dataclasses.dataclass

@@ -71,7 +71,7 @@ def test_downsizes_frames_to_image_size(tmp_path, fake_env_factory):
 
 
 def test_cli_takes_an_image_size():
-    from pretraining.cli import parse_config
+    from carlalite_env.cli import parse_config
     from pretraining.collect import CollectConfig
 
     assert parse_config(CollectConfig, prog="x", description="d", argv=["--image-size", "72", "128"]).image_size == (72, 128)

@@ -1,10 +1,10 @@
-"""The throughput helper and the thin CLIs (pretraining/throughput.py, pretraining/cli.py)."""
+"""The throughput helper and the thin CLIs (pretraining/throughput.py, carlalite_env/cli.py)."""
 
 from __future__ import annotations
 
 import pytest
 
-from pretraining.cli import build_parser, parse_config
+from carlalite_env.cli import build_parser, parse_config
 from pretraining.dino.train import PRESETS, DINOConfig
 from pretraining.throughput import measure_throughput
 
