@@ -695,8 +695,10 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
         for r, res in sorted(run["eval"]["curve"].items()):
             for split in EVAL_SPLITS:
                 d = res["summary"][split]
+                one = len(d["seeds"]) == 1  # no spread to show over one seed
+                cell = (lambda k: f"{d[k]['mean']:.1f}") if one else (lambda k: _ms(d, k))  # noqa: E731
                 L.append(f"| {run['method']} | {run['mode']} | {r} | {frames.get(r, '-')} | {SPLIT_TITLE[split]} | "
-                         f"{_ms(d, 'success_rate')} | {_ms(d, 'route_completion')} | {_ms(d, 'driving_score')} | "
+                         f"{cell('success_rate')} | {cell('route_completion')} | {cell('driving_score')} | "
                          f"{d['routes']['mean']:.0f} x {len(d['seeds'])} |")
     figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
     L += ["", "## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
@@ -726,6 +728,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
                 ax.errorbar(rs, m, yerr=s, ls=ls, marker="o", capsize=3, label=f"{run['method']} ({run['mode']})")
             ax.set_title(SPLIT_TITLE[split])
             ax.set_xlabel("DAgger round")
+            ax.set_xticks(range(preset.rounds + 1))
             ax.grid(alpha=0.3)
         axes[0].set_ylabel(label)
         axes[1].legend(fontsize=7)
