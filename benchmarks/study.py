@@ -373,7 +373,8 @@ class Study:
         from agents.cilrs.train import TrainOptions
 
         p = self.preset
-        dev = {"device": p.device, "amp": p.device == "cuda"}  # the full preset's CUDA path: bf16 mixed precision
+        # bf16 mixed precision: the full preset's CUDA path, and CPU fine-tuning with train_precision="bf16"
+        dev = {"device": p.device, "amp": p.device == "cuda" or (mode == "finetune" and p.train_precision == "bf16")}
         if mode == "frozen":
             return TrainOptions(epochs=p.head_epochs, batch_size=p.head_batch_size, lr=p.head_lr,
                                 lr_step_epoch=p.head_lr_step_epoch, seed=p.seed, **dev)
@@ -786,13 +787,17 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
 # ------------------------------------------------------------------------------------------------ rates, dry run
 
 
-def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int) -> float:
-    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch."""
+def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf16: bool = False) -> float:
+    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch (``bf16``: under
+    bfloat16 autocast, as TrainOptions(amp=True))."""
+    import torch
+
     from agents.cilrs.train import batch_loss
 
     t = time.perf_counter()
     for _ in range(steps):
-        loss = batch_loss(model, batch, 0.05)["loss"]
+        with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = batch_loss(model, batch, 0.05)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -849,6 +854,9 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
          "action": np.zeros((bs, 2), np.float32)}
     rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs)
     log(f"finetune training: {rates['finetune_frames_per_s']:.1f} frames/s")
+    _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=True)  # oneDNN's first bf16 pass builds its kernels
+    rates["finetune_bf16_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs, bf16=True)
+    log(f"finetune training, bf16 autocast: {rates['finetune_bf16_frames_per_s']:.1f} frames/s")
     from agents.cilrs import save_cilrs
     import tempfile
 
@@ -921,9 +929,12 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; features at "
                    f"{rates['feature_img_per_s']:.0f} img/s; head {p.head_epochs} epochs at {rates['head_frames_per_s']:.0f} frames/s")
         else:
-            fit = sum(p.epochs * f / rates["finetune_frames_per_s"] for f in frames)
+            key = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
+            rate = rates.get(key) or rates["finetune_frames_per_s"]
+            fit = sum(p.epochs * f / rate for f in frames)
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; {p.epochs} epochs "
-                   f"over {frames[0]}..{frames[-1]} frames at {rates['finetune_frames_per_s']:.1f} frames/s")
+                   f"over {frames[0]}..{frames[-1]} frames at {rate:.1f} frames/s"
+                   + (" (bf16 autocast)" if key != "finetune_frames_per_s" and key in rates else ""))
         rows.append({"stage": f"dagger-<method>-{mode} (each of {n_methods})", "hours": (collect + fit) / 3600,
                      "per_method": True, "how": how})
         rows.append({"stage": f"eval-<method>-{mode} (each of {n_methods})",
@@ -970,10 +981,50 @@ class StudyOptions:
     dry_run: bool = option(False, "print each stage's estimated time from the measured rates and exit")
     measure_rates: bool = option(False, "measure the rates --dry-run uses (short probes, minutes) and exit")
     threads: int = option(1, "torch CPU threads (the machine is shared: keep 1)")
+    set: tuple[str, ...] = option((), "KEY=VALUE: change one setting of the preset (repeatable; tuples comma-separated), "
+                                      "e.g. --set modes=frozen,finetune --set train_precision=bf16; the preset is then "
+                                      "named <preset>-custom (its own run folder and report)", repeat=True)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}; valid: {list(PRESETS)}")
+
+
+def apply_settings(preset: StudyPreset, settings: Sequence[str]) -> StudyPreset:
+    """``preset`` with KEY=VALUE settings applied, each parsed by the type of the preset's current value."""
+    if not settings:
+        return preset
+    kw: Dict[str, Any] = {}
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        if not hasattr(preset, key):
+            preset.with_overrides(**{key: None})  # raises, naming the valid settings
+        cur = getattr(preset, key)
+
+        def one(t: str, like: Any) -> Any:
+            if t.lower() == "none":
+                return None
+            if isinstance(like, bool):
+                if t.lower() not in ("true", "false"):
+                    raise ValueError(f"--set {key}: {t!r} is not true/false")
+                return t.lower() == "true"
+            for kind in (int, float):
+                if isinstance(like, kind) or like is None:
+                    try:
+                        return kind(t)
+                    except ValueError:
+                        if like is not None:
+                            raise ValueError(f"--set {key}: {t!r} is not {kind.__name__}") from None
+            return t
+
+        if isinstance(cur, tuple):
+            kw[key] = tuple(one(t, cur[0] if cur else "") for t in text.split(",") if t)
+        else:
+            kw[key] = one(text, cur)
+    kw.setdefault("name", f"{preset.name}-custom")
+    return preset.with_overrides(**kw)
 
 
 def main(argv: Optional[Sequence[str]] = None):
@@ -984,8 +1035,8 @@ def main(argv: Optional[Sequence[str]] = None):
     args = vars(build_parser(StudyOptions, prog="python -m benchmarks.study", description=__doc__,
                              presets=None).parse_args(argv))
     o = StudyOptions(**{k: v for k, v in args.items() if v is not None})
-    preset = PRESETS[o.preset]
-    rates_path = RESULTS / RATES_NAME.format(preset=preset.name)
+    preset = apply_settings(PRESETS[o.preset], o.set)
+    rates_path = RESULTS / RATES_NAME.format(preset=o.preset)  # a custom preset's sizes are its base preset's
     command = "python -m benchmarks.study " + " ".join(argv if argv is not None else sys.argv[1:])
     if o.measure_rates:
         rates = {"command": command, **measure_rates(preset)}

@@ -57,6 +57,7 @@ class StudyPreset:
     lr: float = 1e-4
     lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     finetune_freeze: str = "bn"  # f_E in finetune mode: none (the paper) | bn (BatchNorm fixed: small CPU batches)
+    train_precision: str = "fp32"  # finetune on the CPU: fp32 | bf16 (autocast; CPUs with AMX / AVX512-BF16)
     head_epochs: int = 30  # frozen: epochs of the head on cached features (cheap)
     head_batch_size: int = 256
     head_lr: float = 1e-3
@@ -97,6 +98,8 @@ class StudyPreset:
             raise ValueError(f"ceilings={self.ceilings!r}; valid: ['files', 'rerun', 'none']")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if self.train_precision not in ("fp32", "bf16"):
+            raise ValueError(f"train_precision={self.train_precision!r}; valid: ['fp32', 'bf16']")
         if self.eval_precision not in ("fp32", "bf16"):
             raise ValueError(f"eval_precision={self.eval_precision!r}; valid: ['fp32', 'bf16']")
         if self.finetune_freeze not in ("none", "bn"):

@@ -55,15 +55,14 @@ class TrainOptions:
     grad_clip: Optional[float] = None  # max gradient norm (None: no clipping, as the paper)
     seed: int = 0  # minibatch order of epoch e is drawn from default_rng([seed, e])
     device: str = "cpu"  # cpu | cuda: where the model trains (the saved agent is on the CPU either way)
-    amp: bool = False  # CUDA mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16)
+    amp: bool = False  # mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16); on CUDA, or a
+    # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 here, study --measure-rates)
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError("epochs >= 1, batch_size >= 1 and lr > 0 are required")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
-        if self.amp and self.device != "cuda":
-            raise ValueError("amp=True needs device='cuda' (CPU training stays in float32)")
 
 
 def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
@@ -74,8 +73,8 @@ def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
 def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_speed: torch.Tensor,
                target_speed: torch.Tensor, lambda_speed: float) -> Dict[str, torch.Tensor]:
     """Paper eq. 5-7. pred_action/target_action (B, 2); pred_speed/target_speed (B,) in the same units."""
-    action_l1 = (pred_action - target_action).abs().sum(dim=-1).mean()
-    speed_l1 = F.l1_loss(pred_speed.reshape(-1), target_speed.reshape(-1))
+    action_l1 = (pred_action.float() - target_action).abs().sum(dim=-1).mean()  # float32 sums under bf16 autocast
+    speed_l1 = F.l1_loss(pred_speed.reshape(-1).float(), target_speed.reshape(-1))
     return {"loss": action_l1 + lambda_speed * speed_l1, "action_l1": action_l1, "speed_l1": speed_l1}
 
 
@@ -134,7 +133,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         starts = range(0, n, options.batch_size)
         for start in _progress(starts, desc=f"epoch {epoch + 1}/{options.epochs}"):
             idx = perm[start:start + options.batch_size]
-            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=options.amp):
+            with torch.autocast(device_type=options.device, dtype=torch.bfloat16, enabled=options.amp):
                 losses = batch_loss(model, dataset.gather(idx), options.lambda_speed)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
