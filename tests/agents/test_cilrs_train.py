@@ -119,3 +119,14 @@ def test_training_fits_and_resumes_after_a_kill(tmp_path, rng):
     with pytest.raises(ValueError, match="other options"):
         train_cilrs(model=tiny_cilrs(config), dataset=ds, options=TrainOptions(epochs=4, batch_size=16),
                     out_dir=tmp_path / "a", log=lambda s: None)
+
+
+def test_bf16_autocast_trains_on_the_cpu(tmp_path, rng):
+    write_shard(record(rng, 32), shard_dir(tmp_path / "data", 0, 0))
+    ds = FrameDataset.from_rounds(tmp_path / "data", [0])
+    config = CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), seed=0)
+    opts = TrainOptions(epochs=3, batch_size=16, lr=1e-3, seed=0, amp=True)  # bf16 autocast of the forward
+    history = train_cilrs(model=tiny_cilrs(config), dataset=ds, options=opts, out_dir=tmp_path / "a", log=lambda s: None)
+    assert all(np.isfinite(h["loss"]) for h in history) and history[-1]["loss"] < history[0]["loss"]
+    state = read_cilrs_file(tmp_path / "a" / "agent.pt")["state_dict"]
+    assert all(v.dtype == torch.float32 for v in state.values() if v.is_floating_point())  # weights stay float32

@@ -160,3 +160,19 @@ def test_dry_run_estimates_every_stage_from_rates():
     assert {"demos", "dagger-<method>-frozen", "dagger-<method>-finetune", "eval-<method>-frozen", "total"} <= set(by)
     assert by["dagger-<method>-frozen"]["hours"] < by["dagger-<method>-finetune"]["hours"]
     assert by["total"]["hours"] > by["demos"]["hours"]
+
+
+def test_set_changes_one_setting_by_its_type_and_names_the_valid_ones():
+    from benchmarks.study import apply_settings
+
+    lite = PRESETS["lite"]
+    p = apply_settings(lite, ["modes=frozen,finetune", "train_precision=bf16", "final_routes=8", "archive=false"])
+    assert p.modes == ("frozen", "finetune") and p.train_precision == "bf16" and p.final_routes == 8
+    assert p.archive is False and p.name == "lite-custom" and p.demo_frames == lite.demo_frames
+    assert apply_settings(lite, []) is lite
+    with pytest.raises(ValueError, match="demo_frames"):
+        apply_settings(lite, ["demo_framez=3"])
+    with pytest.raises(ValueError, match="not int"):
+        apply_settings(lite, ["rounds=two"])
+    with pytest.raises(ValueError, match="valid"):
+        apply_settings(lite, ["train_precision=fp8"])
