@@ -751,14 +751,27 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
         rs = {r["method"]: r for r in runs.values() if r["mode"] == mode}
         if not rs:
             continue
-        for split in EVAL_SPLITS:
-            score = {m: best_over_rounds(r["eval"], split, "success_rate") for m, r in rs.items()}
-            order = sorted(score, key=lambda m: -score[m]["mean"])
-            text = f"{order[0]} {score[order[0]]['mean']:.1f} +- {score[order[0]]['std']:.1f}"
-            for prev, m in zip(order, order[1:]):
-                sign = ">" if score[prev]["mean"] > score[m]["mean"] else "="
-                text += f" {sign} {m} {score[m]['mean']:.1f} +- {score[m]['std']:.1f}"
-            out.append(f"{mode}, {SPLIT_TITLE[split]}, best success %: {text}")
+        for metric, label in (("success_rate", "best success %"), ("route_completion", "best RC %")):
+            for split in EVAL_SPLITS:
+                score = {m: best_over_rounds(r["eval"], split, metric) for m, r in rs.items()}
+                order = sorted(score, key=lambda m: -score[m]["mean"])
+                text = f"{order[0]} {score[order[0]]['mean']:.1f} +- {score[order[0]]['std']:.1f}"
+                for prev, m in zip(order, order[1:]):
+                    sign = ">" if score[prev]["mean"] > score[m]["mean"] else "="
+                    text += f" {sign} {m} {score[m]['mean']:.1f} +- {score[m]['std']:.1f}"
+                out.append(f"{mode}, {SPLIT_TITLE[split]}, {label}: {text}")
+        if "random" in rs and len(rs) > 1:  # the control every pre-trained row is read against
+            for split in EVAL_SPLITS:
+                ctrl = best_over_rounds(rs["random"]["eval"], split, "route_completion")
+                parts = []
+                for m, r in rs.items():
+                    if m == "random":
+                        continue
+                    b = best_over_rounds(r["eval"], split, "route_completion")
+                    gap, spread = b["mean"] - ctrl["mean"], max(b["std"], ctrl["std"])
+                    parts.append(f"{m} {gap:+.1f}" + (" (within the seed spread)" if abs(gap) <= spread else ""))
+                out.append(f"{mode}, {SPLIT_TITLE[split]}: best RC against the random-encoder control ("
+                           f"{ctrl['mean']:.1f}): " + ", ".join(parts))
         if "dino" in rs and any(b in rs for b in ("supervised", "imagenet")):
             base = "imagenet" if "imagenet" in rs else "supervised"
             d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
