@@ -1,7 +1,7 @@
 """The demonstrations on disk: one folder ("shard") per episode of memory-mapped ``.npy`` arrays (``bev`` uint8
 (T, 15, 96, 96), ``measurements`` (T, 8), ``actions`` (T, 2) clean labels, ``returns`` (T,) discounted Roach
 returns), written to a temporary folder and renamed, so a killed collection leaves only whole shards; and
-``DemoDataset``, which reads minibatches across shards. ``agents/coach/bc.py`` collects and fits them.
+``DemoDataset``, which reads minibatches across shards. ``agents/coach/bc`` collects and fits them.
 """
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
     :param ignored_measurements: indices of measurement fields zeroed before the MLP. A policy cloned
         from demonstrations that sees its own previous action (``last_acc``, ``last_steer``: fields 3, 4)
         learns to copy it (the "copycat" problem of behaviour cloning, Wen et al. 2020) and then never
-        corrects a drift; the BC warm start (``agents/coach/bc.py``) therefore hides them. Roach (pure RL)
+        corrects a drift; the BC warm start (``agents/coach/bc``) therefore hides them. Roach (pure RL)
         reads them all: the default ().
     """
 

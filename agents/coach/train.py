@@ -84,16 +84,16 @@ class TrainOptions:
     progress: bool = option(True, "tqdm progress bar")
     train_threads: int = option(1, "torch threads for the PPO update (collection always uses 1); 2 helps only on idle "
                                    "cores")
-    init_from: str = option("", "fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc.py's, "
+    init_from: str = option("", "fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc's, "
                                 "or a state-dict .pth)")
-    bc_data: str = option("", "demonstrations folder (agents/coach/bc.py's OUT/data): after each PPO update, clone "
+    bc_data: str = option("", "demonstrations folder (agents/coach/bc's OUT/data): after each PPO update, clone "
                               "them for bc_steps steps")
     bc_steps: int = option(8, "with bc_data: behaviour-cloning steps (minibatches of batch_size) after each PPO update")
-    bc_standing: str = option("10,200", "with bc_data: bc.py fit's --standing-keep, --standing-go-keep for the frames "
+    bc_standing: str = option("10,200", "with bc_data: agents.coach.bc fit's --standing-keep, --standing-go-keep for the frames "
                                         "cloned")
-    bc_layout_mirror: float = option(0.0, "with bc_data: bc.py fit's --layout-mirror for the frames cloned (share of "
+    bc_layout_mirror: float = option(0.0, "with bc_data: agents.coach.bc fit's --layout-mirror for the frames cloned (share of "
                                           "frames whose road gains its mirror image)")
-    bc_layout_mix: float = option(0.0, "with bc_data: bc.py fit's --layout-mix for the frames cloned (share of frames "
+    bc_layout_mix: float = option(0.0, "with bc_data: agents.coach.bc fit's --layout-mix for the frames cloned (share of frames "
                                        "that gain another frame's road off their own)")
 
     def __post_init__(self):
@@ -233,7 +233,7 @@ class ProgressAndSpeed(BaseCallback):
 
 class PPOWithBC(PPO):
     """PPO whose every update is followed by behaviour-cloning steps on demonstrations (the autopilot's labels, as
-    agents/coach/bc.py fits them): RL fine-tuning of a cloned coach drifts from the clone's stops and yields
+    agents/coach/bc fits them): RL fine-tuning of a cloned coach drifts from the clone's stops and yields
     faster than it learns them back (runs/coach_ppo1: red lights 0.04 -> 0.4-0.6 /km in 150-260k steps), and the
     cloning steps hold it near them while PPO fixes what cloning missed. Not part of Roach; off unless bc_data is set.
     The demonstrations are not saved with the model: ``attach_demonstrations`` again after ``load``."""
@@ -373,7 +373,7 @@ def init_policy_kwargs(path: str) -> Dict:
 def load_policy_weights(policy: CoachPolicy, path: str) -> None:
     """Load a coach file's (or a plain state-dict file's) weights into ``policy``; shapes must match exactly.
 
-    The warm start of PPO fine-tuning (``--init-from``): e.g. the behaviour-cloned coach of ``agents/coach/bc.py``.
+    The warm start of PPO fine-tuning (``--init-from``): e.g. the behaviour-cloned coach of ``agents/coach/bc``.
     Only weights are read (no optimiser state, no hyper-parameters): those come from ``TrainOptions``.
     """
     path = Path(path)
