@@ -244,8 +244,22 @@ def _set_torch_threads(n: Optional[int]):
     torch.set_num_threads(n)  # one worker per core: more OpenMP threads only compete
 
 
+def _exit_with_parent(parent: int, every_s: float = 2.0):
+    """A spawned worker outlives a killed parent (``daemon`` covers only a normal exit): end it when the parent is
+    gone, so that killing a study or a Leaderboard run frees the CPU."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _worker(agent, jobs: "mp.Queue", out: "mp.Queue", episodes_per_worker: int, batch: bool,
             torch_threads: Optional[int]):
+    _exit_with_parent(os.getppid())
     try:
         _set_torch_threads(torch_threads)
         policy = make_policy(agent)
