@@ -177,11 +177,11 @@ class Study:
         for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir()):
             for f in self.archive_files(stage):
                 dst = self.archive_dir / f.relative_to(self.out)
-                if dst.is_file() and dst.stat().st_size == f.stat().st_size and dst.read_bytes() == f.read_bytes():
-                    continue
-                dst.parent.mkdir(parents=True, exist_ok=True)
+                a, b = f.stat(), dst.stat() if dst.is_file() else None
+                if b is not None and (b.st_size, b.st_mtime_ns) == (a.st_size, a.st_mtime_ns):
+                    continue  # copied already (copy2 keeps the time): no re-reading of heads every 12 episodes
                 with atomic_path(dst) as tmp:
-                    shutil.copyfile(f, tmp)
+                    shutil.copy2(f, tmp)
                 n += 1
         return n
 
