@@ -61,6 +61,7 @@ EVAL_SPLITS = ("eval", "test")
 SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 RATES_NAME = "study_rates_{preset}.json"
 ARCHIVE_SUFFIXES = (".json", ".jsonl", ".csv", ".md")  # a stage folder's small files (records, logs, rows)
+BC_SUFFIX, BC_LABEL = "-bcll", " + imitation BC (log-likelihood)"  # the BC baseline's stage/row names
 ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive this often
 
 
@@ -213,7 +214,7 @@ class Study:
         if p.archive:
             self.restore()
         methods = self.methods()
-        n_stages = 3 + 2 * len(methods) * len(p.modes)
+        n_stages = 3 + 2 * (len(methods) + len(p.bc_baseline)) * len(p.modes)
         bar = _tqdm(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
         step = (lambda name: (bar.set_postfix_str(name), bar.update(1))) if bar else (lambda name: None)
         enc = self.stage_encoders(methods)
@@ -228,12 +229,18 @@ class Study:
                 dag = self.stage_dagger(m, mode, enc, demos)
                 step(f"dagger {m} {mode}")
                 curves[f"{m}/{mode}"] = (dag, self.stage_curves(m, mode, dag))
+        for m in p.bc_baseline:  # the "imitation BC (log-likelihood)" rows: round 0 only, BC's own loss
+            for mode in p.modes:
+                bc = self.stage_bc_baseline(m, mode, enc, demos)
+                step(f"bc {m} {mode}")
+                curves[f"{m}/{mode}{BC_SUFFIX}"] = (bc, self.stage_curves(m, mode + BC_SUFFIX, bc))
         write_curves_report(preset=p, curves={k: (d["result"], c["result"]) for k, (d, c) in curves.items()},
                             out_dir=self.report_dir, command=self.command)
         runs: Dict[str, Dict[str, Any]] = {}
         for key, (dag, cur) in curves.items():
             m, mode = key.split("/")
             ev = self.stage_finals(m, mode, dag, cur)
+            mode = mode.replace(BC_SUFFIX, BC_LABEL)
             step(f"eval {m} {mode}")
             runs[key] = {"method": m, "mode": mode, "dagger": dag["result"], "eval": ev["result"],
                          "dagger_folder": dag["folder"], "eval_folder": ev["folder"]}
@@ -418,6 +425,42 @@ class Study:
             return {"agents": [str(Path(a).relative_to(self.out)) for a in agents], "log": rows}
 
         return self.run_stage(f"dagger-{method}-{mode}", config, fn)
+
+    def stage_bc_baseline(self, method: str, mode: str, enc: Mapping[str, Any], demos: Mapping[str, Any]) -> Dict[str, Any]:
+        """imitation's BC with its own loss (Gaussian log-likelihood; agents/cilrs/imitation_data.py) on the round-0
+        demonstrations: the same CILRS network and encoder as ``method``'s ``mode`` row, another loss, no DAgger.
+        Returns a record shaped like ``stage_dagger``'s (one agent)."""
+        if method not in self.methods():
+            raise ValueError(f"bc_baseline method {method!r} is not among this study's methods {self.methods()}")
+        p = self.preset
+        model = self.model_config(method, mode, enc)
+        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": portable(asdict(model)),
+                  "loss": "imitation BC log-likelihood", "epochs": p.bc_epochs, "batch_size": p.bc_batch_size,
+                  "lr": p.bc_lr, "seed": p.seed, "expert": self.expert_id()}
+
+        def fn(d: Path):
+            import torch
+
+            from agents.cilrs.conditions import check_training_shards
+            from agents.cilrs.data import list_shards, round_dir
+            from agents.cilrs.imitation_data import train_bc_baseline
+            from agents.cilrs.model import CILRS, save_cilrs, save_cilrs_head
+
+            shards = list_shards(round_dir(self.out / demos["result"]["data"], 0))
+            check_training_shards(shards, stage="imitation BC baseline")
+            torch.manual_seed(p.seed)  # the head's init
+            net = CILRS(model)
+            res = train_bc_baseline(shards=shards, model=net, out_dir=d, epochs=p.bc_epochs,
+                                    batch_size=p.bc_batch_size, lr=p.bc_lr, seed=p.seed, log=self.log)
+            meta = {"loss": "imitation BC log-likelihood", "epochs": res["epochs"]}
+            agent = (save_cilrs_head(net, d / "agents/round_00/head.pt", meta=meta) if mode == "frozen"
+                     else save_cilrs(net, d / "agents/round_00/agent.pt", meta=meta))
+            write_text(d / "bc_log.json", json.dumps(res, indent=1) + "\n")
+            row = {"round": "0", "visited_steps": demos["result"]["visited_steps"], "frames_kept": res["frames"],
+                   "frames_used": res["frames"], "train_frames": res["frames"]}
+            return {"agents": [str(Path(agent).relative_to(self.out))], "log": [row], "bc": res["epochs"]}
+
+        return self.run_stage(f"bc-{method}-{mode}", config, fn)
 
     # ------------------------------------------------------------------------------------- d. evaluation
     def route_ids(self, split: str, n: Optional[int]) -> List[str]:

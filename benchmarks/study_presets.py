@@ -62,6 +62,12 @@ class StudyPreset:
     head_batch_size: int = 256
     head_lr: float = 1e-3
     head_lr_step_epoch: int = 24
+    # c2. the "imitation BC (log-likelihood)" baseline rows: imitation's BC with its own loss (a Gaussian's
+    # negative log-likelihood) on the round-0 demonstrations, the same network as these methods' rows, no DAgger
+    bc_baseline: Tuple[str, ...] = ()  # methods that get the row (each in every mode of ``modes``)
+    bc_epochs: int = 5
+    bc_batch_size: int = 64
+    bc_lr: float = 1e-3  # BC keeps one lr (no step schedule)
     # d. evaluation
     eval_seeds: Tuple[int, ...] = (0, 1, 2)  # env seeds (the paper: 3)
     curve_routes: Optional[int] = 4  # per-round curves on this many routes of each split (town-stratified; None: all)
@@ -81,12 +87,12 @@ class StudyPreset:
     def __post_init__(self):
         from agents.encoders import ARCHS, ENCODER_METHODS
 
-        for k in ("methods", "extra_methods", "modes", "eval_seeds", "noise_steer_peak"):
+        for k in ("methods", "extra_methods", "modes", "eval_seeds", "noise_steer_peak", "bc_baseline"):
             object.__setattr__(self, k, tuple(getattr(self, k)))
         for k in ("train_routes", "eval_routes", "curve_seeds"):
             if getattr(self, k) is not None:
                 object.__setattr__(self, k, tuple(getattr(self, k)))
-        bad = [m for m in (*self.methods, *self.extra_methods) if m not in ENCODER_METHODS]
+        bad = [m for m in (*self.methods, *self.extra_methods, *self.bc_baseline) if m not in ENCODER_METHODS]
         if bad:
             raise ValueError(f"methods {bad}; valid: {list(ENCODER_METHODS)}")
         bad = [m for m in self.modes if m not in MODES]
@@ -104,6 +110,8 @@ class StudyPreset:
             raise ValueError(f"eval_precision={self.eval_precision!r}; valid: ['fp32', 'bf16']")
         if self.finetune_freeze not in ("none", "bn"):
             raise ValueError(f"finetune_freeze={self.finetune_freeze!r}; valid: ['none', 'bn']")
+        if self.bc_epochs < 1 or self.bc_batch_size < 1:
+            raise ValueError("bc_epochs >= 1 and bc_batch_size >= 1 are required")
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1 or not self.eval_seeds:
             raise ValueError("rounds >= 0, demo_frames >= 1, dagger_steps >= 1 and one eval seed at least are required")
 
@@ -129,7 +137,8 @@ PRESETS = {
                          batch_size=16, lr_step_epoch=1, head_epochs=2, head_batch_size=32, head_lr_step_epoch=2,
                          eval_seeds=(0,), eval_routes=("Town01-train-00", "Town02-test-00"),
                          eval_max_episode_steps=15, workers=0,
-                         episodes_per_worker=4, ceilings="rerun", eval_precision="bf16"),
+                         episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
+                         bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
     # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run):
     # fine-tuning f_E on this CPU is out of reach (its row of the dry run), so lite probes the representations in
     # frozen mode; the full preset runs both modes.

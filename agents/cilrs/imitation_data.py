@@ -23,12 +23,17 @@ What BC cannot carry is the data volume: ``Transitions`` holds obs and next_obs 
 (``transitions_nbytes``: 2 x frames x H x W x 3 bytes of camera for round 0), where agents/cilrs/data.py
 memory-maps shards; and imitation's ``DAgger`` rejects Dict observations (``assert isinstance(obs, np.ndarray)``
 at imitation/algorithms/dagger.py:224), so the DAgger loop stays agents/cilrs/dagger.py's.
-``make_bc(..., loss="log_likelihood")`` keeps BC's own loss (negative log-likelihood of an SB3
-``ActorCriticPolicy`` with a CameraEncoderExtractor) for an "imitation BC (log-likelihood)" baseline row.
+``make_bc(..., loss="log_likelihood")`` keeps BC's own loss, the negative log-likelihood of the expert's action
+(minus BC's small entropy bonus), for the study's "imitation BC (log-likelihood)" baseline row. With a ``model``
+it is the same CILRS network as a diagonal Gaussian: mean = CILRS's action, a learned state-independent log-std
+(``CILRSGaussianBCPolicy``, SB3's parameterisation for a Box action); no speed term. So that row differs from
+the paper's rows only in the loss, and its agent file is a plain CILRS file (the mean: what a deterministic
+agent drives). Without a model it is an SB3 ``ActorCriticPolicy`` on a CameraEncoderExtractor.
 """
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -133,6 +138,25 @@ class CILRSBCPolicy(nn.Module):
         return next(self.parameters()).device
 
 
+class CILRSGaussianBCPolicy(CILRSBCPolicy):
+    """CILRS as a diagonal Gaussian policy for BC's own log-likelihood loss (module docstring): BC's loss calculator
+    calls ``evaluate_actions(obs, acts)`` -> (values, log_prob, entropy); values are unused by BC."""
+
+    def __init__(self, *, model: CILRS, camera_shape: Sequence[int], log_std_init: float = 0.0):
+        super().__init__(model=model, camera_shape=camera_shape)
+        self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
+
+    def evaluate_actions(self, obs, acts):
+        self.model.train()  # a frozen f_E (freeze="all" / "bn") keeps its BatchNorm in eval mode (CILRS.train)
+        dev = self.device
+        speed = torch.as_tensor(obs["speed"], device=dev).float().reshape(-1)
+        mean = self.model(torch.as_tensor(obs["camera"], device=dev), speed,
+                          torch.as_tensor(obs["command"], device=dev))["action"]
+        dist = torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
+        acts = torch.as_tensor(acts, device=dev).float()
+        return None, dist.log_prob(acts).sum(-1), dist.entropy().sum(-1)
+
+
 class CILRSLossCalculator:
     """BC's ``loss_calculator`` with the paper's loss: L1 action + lambda_S L1 speed (agents/cilrs/train.py)."""
 
@@ -158,10 +182,12 @@ class CILRSLossCalculator:
 
 
 def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model: Optional[CILRS] = None,
-            batch_size: int = 32, lr: float = 1e-4, lambda_speed: float = 0.05, encoder_kwargs: Optional[dict] = None):
+            batch_size: int = 32, lr: float = 1e-4, lambda_speed: float = 0.05, encoder_kwargs: Optional[dict] = None,
+            custom_logger=None):
     """imitation's ``BC`` on ``transitions``. loss="cilrs": ``model`` (a CILRS) trained with the paper's loss;
-    loss="log_likelihood": BC's own loss on an SB3 ActorCriticPolicy whose features are a CameraEncoderExtractor
-    (``encoder_kwargs``: method, arch, weights, image_size, ...)."""
+    loss="log_likelihood": BC's own loss, on ``model`` as a Gaussian (``CILRSGaussianBCPolicy``) or, with no model,
+    on an SB3 ActorCriticPolicy whose features are a CameraEncoderExtractor (``encoder_kwargs``: method, arch,
+    weights, image_size, ...)."""
     from imitation.algorithms.bc import BC
 
     camera_shape = transitions.obs.get("camera").shape[1:]
@@ -170,9 +196,15 @@ def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model
             raise ValueError("loss='cilrs' needs model=<a CILRS>")
         policy = CILRSBCPolicy(model=model, camera_shape=camera_shape)
         bc = BC(observation_space=policy.observation_space, action_space=ACTION_SPACE, rng=rng, policy=policy,
-                demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu")
+                demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu",
+                custom_logger=custom_logger)
         bc.loss_calculator = CILRSLossCalculator(lambda_speed=lambda_speed)
         return bc
+    if loss == "log_likelihood" and model is not None:
+        policy = CILRSGaussianBCPolicy(model=model, camera_shape=camera_shape)
+        return BC(observation_space=policy.observation_space, action_space=ACTION_SPACE, rng=rng, policy=policy,
+                  demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu",
+                custom_logger=custom_logger)
     if loss == "log_likelihood":
         from stable_baselines3.common.policies import ActorCriticPolicy
 
@@ -184,5 +216,58 @@ def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model
                                    features_extractor_kwargs={"method": "random", "arch": "resnet18", "seed": 0,
                                                               **(encoder_kwargs or {})})
         return BC(observation_space=space, action_space=ACTION_SPACE, rng=rng, policy=policy,
-                  demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu")
+                  demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu",
+                custom_logger=custom_logger)
     raise ValueError(f"loss={loss!r}; valid: ['cilrs', 'log_likelihood']")
+
+
+def train_bc_baseline(*, shards: Sequence[Path], model: CILRS, out_dir: Path, epochs: int, batch_size: int, lr: float,
+                      seed: int = 0, log=print) -> Dict[str, Any]:
+    """The study's "imitation BC (log-likelihood)" row: imitation's ``BC`` with its own loss on ``model`` as a
+    Gaussian (``make_bc(loss="log_likelihood", model=...)``), on the round-0 ``shards``, one ``BC.train`` call per
+    epoch. After each epoch the state (model, log-std, optimizer, epoch) is written atomically to
+    ``out_dir/bc_state.pt``, so a killed run resumes at its last finished epoch. Returns {"epochs": [per-epoch
+    means of BC's metrics], "frames"}; the trained ``model`` is left in eval mode."""
+    from imitation.util import logger as imit_logger
+
+    from agents.encoders import atomic_torch_save
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    transitions = to_transitions(shards)
+    torch.manual_seed(seed)  # BC's DataLoader shuffles with torch's global RNG
+    bc = make_bc(transitions=transitions, rng=np.random.default_rng(seed), loss="log_likelihood", model=model,
+                 batch_size=batch_size, lr=lr,
+                 custom_logger=imit_logger.configure(folder=str(out_dir / "bc_log"), format_strs=["csv"]))
+    state_path, history = out_dir / "bc_state.pt", []
+    if state_path.is_file():
+        st = torch.load(state_path, map_location="cpu", weights_only=True)
+        bc.policy.load_state_dict(st["policy"])
+        bc.optimizer.load_state_dict(st["optimizer"])
+        history = json.loads(st["history"])
+        log(f"bc: resumed after epoch {len(history)}/{epochs}")
+    for epoch in range(len(history), epochs):
+        metrics: List[Dict[str, float]] = []
+        orig = bc.loss_calculator
+
+        def calc(policy, obs, acts):  # record each batch's metrics (BC's logger keeps only every 500th)
+            m = orig(policy, obs, acts)
+            metrics.append({"loss": float(m.loss.detach()), "neglogp": float(m.neglogp.detach()),
+                            "entropy": float(m.entropy.detach()) if m.entropy is not None else float("nan")})
+            return m
+
+        bc.loss_calculator = calc
+        t0 = time.time()
+        try:
+            bc.train(n_epochs=1, progress_bar=False, log_interval=10**9)
+        finally:
+            bc.loss_calculator = orig
+        row = {k: float(np.mean([m[k] for m in metrics])) for k in metrics[0]}
+        row.update(epoch=epoch + 1, seconds=round(time.time() - t0, 1),
+                   std=[float(v) for v in bc.policy.log_std.detach().exp()])
+        history.append(row)
+        atomic_torch_save({"policy": bc.policy.state_dict(), "optimizer": bc.optimizer.state_dict(),
+                           "history": json.dumps(history)}, state_path)
+        log(f"  bc epoch {epoch + 1}/{epochs}: -log p {row['neglogp']:.3f}, std {row['std']}, {row['seconds']} s")
+    model.eval()
+    return {"epochs": history, "frames": int(len(transitions))}

@@ -84,3 +84,50 @@ def test_log_likelihood_baseline_and_the_dagger_limit(rounds):
 
     line = Path(idagger.__file__).read_text().splitlines()[223]  # dagger.py:224, why the DAgger loop stays ours
     assert "assert isinstance(obs, np.ndarray)" in line
+
+
+def test_bc_log_likelihood_on_cilrs_is_a_gaussian_around_its_action(rounds):
+    from agents.cilrs.imitation_data import CILRSGaussianBCPolicy
+
+    tr = to_transitions(rounds[0])
+    torch.manual_seed(0)
+    model = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), freeze="all", seed=0))
+    bc = make_bc(transitions=tr, rng=np.random.default_rng(0), loss="log_likelihood", model=model, batch_size=16)
+    assert isinstance(bc.policy, CILRSGaussianBCPolicy) and bc.policy.model is model
+    obs = {"camera": torch.as_tensor(tr.obs.get("camera")[:8]), "speed": torch.as_tensor(tr.obs.get("speed")[:8]),
+           "command": torch.as_tensor(tr.obs.get("command")[:8])}
+    acts = torch.as_tensor(tr.acts[:8])
+    with torch.no_grad():
+        bc.policy.log_std.fill_(np.log(0.5))
+        _, logp, ent = bc.policy.evaluate_actions(obs, acts)
+        mean = model(obs["camera"], obs["speed"].reshape(-1), obs["command"])["action"]
+    # oracle: the diagonal Gaussian's log density, written out
+    z = (acts - mean) / 0.5
+    expect = (-0.5 * z ** 2 - np.log(0.5) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    assert torch.allclose(logp, expect, atol=1e-5)
+    assert torch.allclose(ent, torch.full((8,), 2 * (0.5 + 0.5 * np.log(2 * np.pi) + np.log(0.5))), atol=1e-5)
+    m = bc.loss_calculator(bc.policy, obs, acts)  # BC's own loss calculator runs on it
+    assert abs(float(m.neglogp) + float(logp.mean())) < 1e-4
+
+
+def test_bc_baseline_trains_and_resumes_at_its_last_epoch(rounds, tmp_path):
+    from agents.cilrs.imitation_data import train_bc_baseline
+
+    def net():
+        torch.manual_seed(0)
+        return CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), freeze="all", seed=0))
+
+    model = net()
+    before = {k: v.clone() for k, v in model.branches.state_dict().items()}
+    logs = []
+    res = train_bc_baseline(shards=rounds[0], model=model, out_dir=tmp_path, epochs=1, batch_size=16, lr=1e-3,
+                            log=logs.append)
+    assert len(res["epochs"]) == 1 and res["frames"] == len(to_transitions(rounds[0]))
+    assert any(not torch.equal(before[k], v) for k, v in model.branches.state_dict().items())
+    assert not model.training
+    # a second call with more epochs starts after the saved one (its state file), not from scratch
+    again = net()
+    res2 = train_bc_baseline(shards=rounds[0], model=again, out_dir=tmp_path, epochs=2, batch_size=16, lr=1e-3,
+                             log=logs.append)
+    assert any("resumed after epoch 1/2" in m for m in logs)
+    assert res2["epochs"][0] == res["epochs"][0] and len(res2["epochs"]) == 2

@@ -44,10 +44,13 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
     for m in ("random", "dino"):
         for mode in ("frozen", "finetune"):
             assert f"dagger-{m}-{mode}" in names and f"eval-{m}-{mode}" in names
+    for mode in ("frozen", "finetune"):  # the imitation BC (log-likelihood) baseline rows
+        assert f"bc-random-{mode}" in names and f"eval-random-{mode}-bcll" in names
     md = (out / "report" / "study_smoke.md").read_text()
     assert md.startswith("<!-- made by: python -m benchmarks.study --preset smoke")
     for title in ("Table 3: route completion", "Table 4: distance completion", "Driving score and infractions",
-                  "autopilot (ceiling)", "coach (ceiling)", "Verdict", "72.67 +- 3"):
+                  "autopilot (ceiling)", "coach (ceiling)", "Verdict", "72.67 +- 3",
+                  "| random | frozen + imitation BC (log-likelihood) |"):
         assert title in md
     for f in report["figures"]:
         assert (out / "report" / f).stat().st_size > 1000
@@ -59,6 +62,9 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
     for run in report["runs"].values():
         log = run["dagger"]["log"]
         assert int(log[0]["train_frames"]) == demos["frames"]
+        if "imitation BC" in run["mode"]:  # round 0 only: BC on the demonstrations
+            assert len(log) == 1 and len(run["dagger"]["agents"]) == 1
+            continue
         assert int(log[1]["frames_used"]) <= PRESETS["smoke"].frame_cap
     # a rerun skips every stage (same hashes) and writes the same tables
     s2, report2 = run_smoke(out, s.weights["dino"])
@@ -116,7 +122,7 @@ def test_killed_mid_stage_resumes_to_identical_results(tmp_path, smoke, dino_wei
             a = torch.load(tmp_path / "run" / f, weights_only=True)["state_dict"]
             b = torch.load(out0 / "run" / f, weights_only=True)["state_dict"]
             assert all(torch.equal(a[k], b[k]) for k in a), key
-        for r in (0, 1):
+        for r in range(len(run["dagger"]["agents"])):
             name = f"round_{r:02d}_curve.episodes.jsonl"
             rows = lambda p: [comparable(json.loads(x)) for x in p.read_text().splitlines()[1:]]  # noqa: E731
             assert sorted(map(json.dumps, rows(tmp_path / "run" / run["eval_folder"] / name))) == \
