@@ -123,6 +123,8 @@ class Study:
         self._expert, self.env_fn, self.log = expert, env_fn, log
         self.command = command or "python -m benchmarks.study " + " ".join(sys.argv[1:])
         self.stage_log: List[Dict[str, Any]] = []
+        self._stages: Dict[str, tuple] = {}
+        self._rebuilt: set = set()  # stage folders run again in this process (rebuild_stage)
         self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.name
 
     # -------------------------------------------------------------------------------------------- stages
@@ -131,6 +133,7 @@ class Study:
         h = config_hash(config)
         d = self.out / f"{name}-{h}"
         done = d / "DONE.json"
+        self._stages[d.name] = (name, config, fn)  # how to rebuild it (rebuild_stage)
         if done.is_file():
             rec = json.loads(done.read_text())
             self.log(f"[study] {name}: done already ({d.name}, {rec['seconds']:.0f} s when run)")
@@ -148,6 +151,27 @@ class Study:
             self.archive()
         self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False})
         return rec
+
+    def rebuild_stage(self, folder: str, why: str = "an evaluation needs its agent files") -> Dict[str, Any]:
+        """Run a finished stage again from its seeds: what a fresh machine does when an evaluation still needs an
+        agent file that the archive does not keep (fine-tuned agents, ~50 MB each). The old folder is kept aside
+        as ``<folder>.stale-<time>``."""
+        name, config, fn = self._stages[folder]
+        self._rebuilt.add(folder)
+        d = self.out / folder
+        if d.is_dir():
+            d.rename(d.with_name(f"{folder}.stale-{int(time.time())}"))
+        self.log(f"[study] {name}: {why}, which are not here (not archived): running it again from its seeds "
+                 f"into {d}")
+        return self.run_stage(name, config, fn)
+
+    def ensure_demos(self, demos: Mapping[str, Any]) -> None:
+        """The demonstrations' frames are not archived (only their record): on a fresh machine a training stage
+        collects them again first, from the same seeds."""
+        from agents.cilrs.data import round_dir
+
+        if not (round_dir(self.out / demos["result"]["data"], 0) / "COMPLETE.json").is_file():
+            self.rebuild_stage(demos["folder"], why="a training stage needs its frames")
 
     @property
     def expert(self):
@@ -175,7 +199,7 @@ class Study:
         """Copy every stage folder's small files to ``archive_dir`` (benchmarks/study_archive/<preset>: what a
         later session on a fresh machine restores from). Returns the number of files written."""
         n = 0
-        for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir()):
+        for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir() and ".stale-" not in p.name):
             for f in self.archive_files(stage):
                 dst = self.archive_dir / f.relative_to(self.out)
                 a, b = f.stat(), dst.stat() if dst.is_file() else None
@@ -406,6 +430,7 @@ class Study:
             from agents.cilrs.frozen import FrozenDaggerTrainer
             from agents.cilrs.model import OBS_KEYS
 
+            self.ensure_demos(demos)
             opts = self.dagger_options(rounds=p.rounds)
             obs_keys = tuple(dict.fromkeys((*OBS_KEYS, *getattr(self.expert, "obs_keys", ()))))
             cls = FrozenDaggerTrainer if mode == "frozen" else DaggerTrainer
@@ -436,7 +461,7 @@ class Study:
         model = self.model_config(method, mode, enc)
         config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": portable(asdict(model)),
                   "loss": "imitation BC log-likelihood", "epochs": p.bc_epochs, "batch_size": p.bc_batch_size,
-                  "lr": p.bc_lr, "seed": p.seed, "expert": self.expert_id()}
+                  "lr": p.bc_lr, "seed": p.seed, "amp": self.train_options(mode).amp, "expert": self.expert_id()}
 
         def fn(d: Path):
             import torch
@@ -446,12 +471,14 @@ class Study:
             from agents.cilrs.imitation_data import train_bc_baseline
             from agents.cilrs.model import CILRS, save_cilrs, save_cilrs_head
 
+            self.ensure_demos(demos)
             shards = list_shards(round_dir(self.out / demos["result"]["data"], 0))
             check_training_shards(shards, stage="imitation BC baseline")
             torch.manual_seed(p.seed)  # the head's init
             net = CILRS(model)
             res = train_bc_baseline(shards=shards, model=net, out_dir=d, epochs=p.bc_epochs,
-                                    batch_size=p.bc_batch_size, lr=p.bc_lr, seed=p.seed, log=self.log)
+                                    batch_size=p.bc_batch_size, lr=p.bc_lr, seed=p.seed,
+                                    amp=self.train_options(mode).amp, log=self.log)
             meta = {"loss": "imitation BC log-likelihood", "epochs": res["epochs"]}
             agent = (save_cilrs_head(net, d / "agents/round_00/head.pt", meta=meta) if mode == "frozen"
                      else save_cilrs(net, d / "agents/round_00/agent.pt", meta=meta))
@@ -488,6 +515,11 @@ class Study:
         jobs = [EpisodeJob(split=s, route=r, seed=seed, weather=benchmark_weather(s, r, seed), traffic=p.traffic,
                            max_episode_steps=p.eval_max_episode_steps)
                 for s in splits for seed in (seeds or p.eval_seeds) for r in ids[s]]
+        kind, _, path = agent.partition(":")
+        stage = Path(path).relative_to(self.out).parts[0] if kind == "cilrs" and Path(path).is_relative_to(self.out) else None
+        if stage and not Path(path).is_file():
+            self.rebuild_stage(stage)
+        rebuilt = stage in self._rebuilt
         header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
                   "max_episode_steps": p.eval_max_episode_steps}
         policy: Any = agent
@@ -498,7 +530,13 @@ class Study:
 
             header["precision"] = p.eval_precision
             policy = functools.partial(CILRSPolicy, path=agent.split(":", 1)[1], precision=p.eval_precision)
-        log = EpisodeLog(out / f"{name}.episodes.jsonl", header)
+        log_path = out / f"{name}.episodes.jsonl"
+        if rebuilt and log_path.is_file():  # rows of the agent file before it was trained again: not mixed in
+            stale = log_path.with_name(f"{name}.stale-{int(time.time())}.jsonl.old")
+            log_path.rename(stale)
+            self.log(f"[study] {name}: its rows came from the agent before it was trained again; kept as "
+                     f"{stale.name}, starting over")
+        log = EpisodeLog(log_path, header)
         pending = [j for j in jobs if j.key not in log.rows]
         bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
                     smoothing=0.0)
@@ -1001,6 +1039,15 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
             rows.append({"stage": f"final-<method>-{mode}-rRR (each of {n_methods}, x2: best and last)",
                          "hours": (final_steps / eval_rate + build) / 3600, "per_method": True, "times": 2,
                          "how": f"{final_steps:.0f} env steps (all routes x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
+        if p.bc_baseline:  # BC's loop runs f_E on every batch (no feature cache); round 0 only
+            ft = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
+            rate = rates["feature_img_per_s"] if mode == "frozen" else rates.get(ft) or rates["finetune_frames_per_s"]
+            n_bc = len(p.bc_baseline)
+            rows.append({"stage": f"bc-<method>-{mode} + its curves and final (each of {n_bc})", "times": n_bc,
+                         "hours": (p.bc_epochs * p.demo_frames / rate + curve_steps / (p.rounds + 1) / eval_rate
+                                   + final_steps / eval_rate + 2 * build) / 3600,
+                         "how": f"{p.bc_epochs} epochs over {p.demo_frames} frames at {rate:.0f} frames/s; one "
+                                f"round's curves; one final"})
     if p.ceilings == "rerun":
         rows.append({"stage": "ceilings", "hours": 2 * final_steps / (rates["demo_steps_per_s"] * workers) / 3600,
                      "how": "autopilot + coach at coach-step speed"})

@@ -1,7 +1,7 @@
 """The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | full), and the paper's numbers.
 
     smoke  every stage on its real code path at tiny sizes (a test runs it end to end on 2 CPU cores)
-    lite   a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods in frozen mode, 2 DAgger
+    lite   a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods x {frozen, finetune}, 2 DAgger
            rounds; final and best rounds on all 76 routes x 3 seeds, per-round curves on 4 town-stratified
            routes of each split, seed 0; estimate with ``--dry-run``
     full   the paper's scale for one GPU: resnet50 at 128 px (shorter side), 20 epochs (x0.1 from 15), batch
@@ -139,12 +139,15 @@ PRESETS = {
                          eval_max_episode_steps=15, workers=0,
                          episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
                          bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
-    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run):
-    # fine-tuning f_E on this CPU is out of reach (its row of the dry run), so lite probes the representations in
-    # frozen mode; the full preset runs both modes.
-    # supervised_scene (in-domain labels) is left out of lite's rows to keep it inside 8 h; add it with a custom
-    # preset or --weights.
-    "lite": StudyPreset(name="lite", modes=("frozen",), extra_methods=("imagenet",), demo_frames=10_000, rounds=2, dagger_steps=3_000,
+    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run). Both
+    # modes: frozen (the representation probe; its heads train in minutes) and finetune (the paper's protocol),
+    # fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from epoch 4 (a 5-epoch round-0
+    # pilot of dino fine-tuned doubled the frozen rows' RC on the train towns: docs/study.md). One imitation BC
+    # (log-likelihood) row per mode on the supervised encoder. supervised_scene (in-domain labels) is left out
+    # to save time; add it with --set extra_methods=imagenet,supervised_scene.
+    "lite": StudyPreset(name="lite", modes=("frozen", "finetune"), extra_methods=("imagenet",), demo_frames=10_000,
+                        rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, train_precision="bf16",
+                        bc_baseline=("supervised",),
                         curve_routes=4, curve_seeds=(0,), eval_precision="bf16", archive=True),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,

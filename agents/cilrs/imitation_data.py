@@ -142,16 +142,20 @@ class CILRSGaussianBCPolicy(CILRSBCPolicy):
     """CILRS as a diagonal Gaussian policy for BC's own log-likelihood loss (module docstring): BC's loss calculator
     calls ``evaluate_actions(obs, acts)`` -> (values, log_prob, entropy); values are unused by BC."""
 
-    def __init__(self, *, model: CILRS, camera_shape: Sequence[int], log_std_init: float = 0.0):
+    def __init__(self, *, model: CILRS, camera_shape: Sequence[int], log_std_init: float = 0.0, amp: bool = False):
         super().__init__(model=model, camera_shape=camera_shape)
         self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
+        self.amp = bool(amp)  # bf16 autocast of the network's forward (agents/cilrs/train.py's CPU path); the
+        # Gaussian's log-density stays float32
 
     def evaluate_actions(self, obs, acts):
         self.model.train()  # a frozen f_E (freeze="all" / "bn") keeps its BatchNorm in eval mode (CILRS.train)
         dev = self.device
         speed = torch.as_tensor(obs["speed"], device=dev).float().reshape(-1)
-        mean = self.model(torch.as_tensor(obs["camera"], device=dev), speed,
-                          torch.as_tensor(obs["command"], device=dev))["action"]
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.amp):
+            mean = self.model(torch.as_tensor(obs["camera"], device=dev), speed,
+                              torch.as_tensor(obs["command"], device=dev))["action"]
+        mean = mean.float()
         dist = torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
         acts = torch.as_tensor(acts, device=dev).float()
         return None, dist.log_prob(acts).sum(-1), dist.entropy().sum(-1)
@@ -183,7 +187,7 @@ class CILRSLossCalculator:
 
 def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model: Optional[CILRS] = None,
             batch_size: int = 32, lr: float = 1e-4, lambda_speed: float = 0.05, encoder_kwargs: Optional[dict] = None,
-            custom_logger=None):
+            custom_logger=None, amp: bool = False):
     """imitation's ``BC`` on ``transitions``. loss="cilrs": ``model`` (a CILRS) trained with the paper's loss;
     loss="log_likelihood": BC's own loss, on ``model`` as a Gaussian (``CILRSGaussianBCPolicy``) or, with no model,
     on an SB3 ActorCriticPolicy whose features are a CameraEncoderExtractor (``encoder_kwargs``: method, arch,
@@ -201,7 +205,7 @@ def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model
         bc.loss_calculator = CILRSLossCalculator(lambda_speed=lambda_speed)
         return bc
     if loss == "log_likelihood" and model is not None:
-        policy = CILRSGaussianBCPolicy(model=model, camera_shape=camera_shape)
+        policy = CILRSGaussianBCPolicy(model=model, camera_shape=camera_shape, amp=amp)
         return BC(observation_space=policy.observation_space, action_space=ACTION_SPACE, rng=rng, policy=policy,
                   demonstrations=transitions, batch_size=batch_size, optimizer_kwargs={"lr": lr}, device="cpu",
                 custom_logger=custom_logger)
@@ -222,7 +226,7 @@ def make_bc(*, transitions, rng: np.random.Generator, loss: str = "cilrs", model
 
 
 def train_bc_baseline(*, shards: Sequence[Path], model: CILRS, out_dir: Path, epochs: int, batch_size: int, lr: float,
-                      seed: int = 0, log=print) -> Dict[str, Any]:
+                      seed: int = 0, amp: bool = False, log=print) -> Dict[str, Any]:
     """The study's "imitation BC (log-likelihood)" row: imitation's ``BC`` with its own loss on ``model`` as a
     Gaussian (``make_bc(loss="log_likelihood", model=...)``), on the round-0 ``shards``, one ``BC.train`` call per
     epoch. After each epoch the state (model, log-std, optimizer, epoch) is written atomically to
@@ -237,7 +241,7 @@ def train_bc_baseline(*, shards: Sequence[Path], model: CILRS, out_dir: Path, ep
     transitions = to_transitions(shards)
     torch.manual_seed(seed)  # BC's DataLoader shuffles with torch's global RNG
     bc = make_bc(transitions=transitions, rng=np.random.default_rng(seed), loss="log_likelihood", model=model,
-                 batch_size=batch_size, lr=lr,
+                 batch_size=batch_size, lr=lr, amp=amp,
                  custom_logger=imit_logger.configure(folder=str(out_dir / "bc_log"), format_strs=["csv"]))
     state_path, history = out_dir / "bc_state.pt", []
     if state_path.is_file():

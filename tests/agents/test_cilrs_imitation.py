@@ -131,3 +131,20 @@ def test_bc_baseline_trains_and_resumes_at_its_last_epoch(rounds, tmp_path):
                              log=logs.append)
     assert any("resumed after epoch 1/2" in m for m in logs)
     assert res2["epochs"][0] == res["epochs"][0] and len(res2["epochs"]) == 2
+
+
+def test_bc_log_likelihood_in_bf16_autocast_keeps_a_float32_density(rounds):
+    from agents.cilrs.imitation_data import CILRSGaussianBCPolicy
+
+    tr = to_transitions(rounds[0])
+    torch.manual_seed(0)
+    model = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), freeze="bn", seed=0))
+    obs = {"camera": torch.as_tensor(tr.obs.get("camera")[:8]), "speed": torch.as_tensor(tr.obs.get("speed")[:8]),
+           "command": torch.as_tensor(tr.obs.get("command")[:8])}
+    acts = torch.as_tensor(tr.acts[:8])
+    fp32 = CILRSGaussianBCPolicy(model=model, camera_shape=tr.obs.get("camera").shape[1:])
+    bf16 = CILRSGaussianBCPolicy(model=model, camera_shape=tr.obs.get("camera").shape[1:], amp=True)
+    _, a, _ = fp32.evaluate_actions(obs, acts)
+    _, b, _ = bf16.evaluate_actions(obs, acts)
+    assert b.dtype == torch.float32 and b.requires_grad
+    assert torch.allclose(a, b, atol=0.1)  # bf16 keeps ~3 significant digits of the action mean

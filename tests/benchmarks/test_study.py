@@ -88,6 +88,18 @@ def test_the_archive_lets_a_fresh_run_folder_skip_every_stage(tmp_path, dino_wei
     report_b = b.run()
     assert all(st["cached"] for st in b.stage_log)
     assert report_b["rows"] == report["rows"]
+    # a fine-tuned agent (not archived) that a half-done evaluation still needs is trained again from its seeds,
+    # (to the same weights here), and its half-done evaluation starts over
+    run = report["runs"]["dino/finetune"]
+    next(a.archive_dir.glob("eval-dino-finetune-*/DONE.json")).unlink()
+    c = Study(out=tmp_path / "c", **kw)
+    logs = []
+    c.log = logs.append
+    report_c = c.run()
+    assert any("running it again from its seeds" in m for m in logs)
+    assert {st["stage"] for st in c.stage_log if not st["cached"]} == {"demos", "dagger-dino-finetune", "eval-dino-finetune"}
+    assert (tmp_path / "c" / run["dagger"]["agents"][-1]).is_file()
+    assert report_c["rows"] == report["rows"]
 
 
 def test_a_changed_config_runs_into_a_new_folder():
