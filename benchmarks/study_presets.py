@@ -148,7 +148,7 @@ PRESETS = {
     "lite": StudyPreset(name="lite", modes=("frozen", "finetune"), extra_methods=("imagenet",), demo_frames=10_000,
                         rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, train_precision="bf16",
                         bc_baseline=("supervised",),
-                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16", archive=True),
+                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16", episodes_per_worker=16, archive=True),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,

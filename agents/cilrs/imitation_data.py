@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -263,7 +264,9 @@ def train_bc_baseline(*, shards: Sequence[Path], model: CILRS, out_dir: Path, ep
         bc.loss_calculator = calc
         t0 = time.time()
         try:
-            bc.train(n_epochs=1, progress_bar=False, log_interval=10**9)
+            with warnings.catch_warnings():  # BC's logger calls float() on the loss tensors (imitation bc.py:236)
+                warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad")
+                bc.train(n_epochs=1, progress_bar=False, log_interval=10**9)
         finally:
             bc.loss_calculator = orig
         row = {k: float(np.mean([m[k] for m in metrics])) for k in metrics[0]}
