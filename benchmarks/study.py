@@ -864,6 +864,24 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                        f"{pd} vs {pb}) {'holds' if holds else 'does not hold'} here: dino - {base} = {gap:+.1f} "
                        f"points, against a seed spread (largest std) of {spread:.1f}"
                        + (" (within the spread: not resolved)" if abs(gap) <= spread else ""))
+    by = {(r["method"], r["mode"]): r for r in runs.values()}
+    for (m, mode), r in by.items():
+        if mode == "finetune" and (m, "frozen") in by:  # what fine-tuning adds to the same encoder
+            parts = []
+            for split in EVAL_SPLITS:
+                a = best_over_rounds(r["eval"], split, "route_completion")
+                b = best_over_rounds(by[(m, "frozen")]["eval"], split, "route_completion")
+                parts.append(f"{SPLIT_TITLE[split]} {a['mean'] - b['mean']:+.1f}")
+            out.append(f"{m}: best RC of finetune - frozen: " + ", ".join(parts))
+        if mode.endswith(BC_LABEL) and (m, mode[: -len(BC_LABEL)]) in by:  # the loss, same network and data
+            base = mode[: -len(BC_LABEL)]
+            parts = []
+            for split in EVAL_SPLITS:
+                a = best_over_rounds(r["eval"], split, "route_completion")
+                b = best_over_rounds(by[(m, base)]["eval"], split, "route_completion")
+                parts.append(f"{SPLIT_TITLE[split]} {a['mean']:.1f} vs {b['mean']:.1f}")
+            out.append(f"{m}, {base}: RC of imitation BC (log-likelihood, round 0) vs the paper's L1 loss (best over "
+                       f"DAgger rounds): " + ", ".join(parts))
     r0 = next(iter(runs.values()), None)
     if r0:
         last = r0["eval"]["final"][r0["eval"]["last_round"]]["summary"]

@@ -50,7 +50,8 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
     assert md.startswith("<!-- made by: python -m benchmarks.study --preset smoke")
     for title in ("Table 3: route completion", "Table 4: distance completion", "Driving score and infractions",
                   "autopilot (ceiling)", "coach (ceiling)", "Verdict", "72.67 +- 3",
-                  "| random | frozen + imitation BC (log-likelihood) |"):
+                  "| random | frozen + imitation BC (log-likelihood) |", "dino: best RC of finetune - frozen",
+                  "random, finetune: RC of imitation BC (log-likelihood, round 0) vs the paper's L1 loss"):
         assert title in md
     for f in report["figures"]:
         assert (out / "report" / f).stat().st_size > 1000
