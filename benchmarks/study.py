@@ -761,7 +761,8 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
     runs = {}
     for key, (dag, cur) in curves.items():
         m, mode = key.split("/")
-        runs[key] = {"method": m, "mode": mode, "dagger": dag, "eval": {"curve": {int(r): v for r, v in cur.items()}}}
+        runs[key] = {"method": m, "mode": mode.replace(BC_SUFFIX, BC_LABEL), "dagger": dag,
+                     "eval": {"curve": {int(r): v for r, v in cur.items()}}}
     L = [f"<!-- made by: {command} -->", "", f"Command: `{command}`", "",
          f"# The study ({preset.name}), interim: every round on the curve routes", ""]
     first = next(iter(runs.values()))["eval"]["curve"]
@@ -796,7 +797,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = []
+    names, colours = [], {}
     for fig_no, metric, label in ((1, "success_rate", "route completion (success %)"),
                                   (2, "route_completion", "distance completion (RC %)")):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
@@ -806,8 +807,11 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
                 rs = sorted(curve)
                 m = [curve[r]["summary"][split][metric]["mean"] for r in rs]
                 s = [curve[r]["summary"][split][metric]["std"] for r in rs]
-                ls = "-" if run["mode"] == "finetune" else "--"
-                ax.errorbar(rs, m, yerr=s, ls=ls, marker="o", capsize=3, label=f"{run['method']} ({run['mode']})")
+                # one colour per method; the mode is the line style (a BC row is one point: round 0)
+                ls = "-" if run["mode"].startswith("finetune") else "--"
+                colour = colours.setdefault(run["method"], f"C{len(colours)}")
+                ax.errorbar(rs, m, yerr=s, ls=ls, color=colour, marker="s" if BC_LABEL in run["mode"] else "o",
+                            capsize=3, label=f"{run['method']} ({run['mode']})")
             ax.set_title(SPLIT_TITLE[split])
             ax.set_xlabel("DAgger round")
             ax.set_xticks(range(preset.rounds + 1))
