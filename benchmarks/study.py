@@ -191,7 +191,10 @@ class Study:
     # -------------------------------------------------------------------------------------------- archive
     def archive_files(self, stage: Path) -> List[Path]:
         """The small files of a stage folder that the archive keeps: its records, logs, episode rows and
-        frozen-mode head files (not demos, features, full agent files or training states)."""
+        frozen-mode head files (not demos, features, full agent files or training states); a training stage's only
+        once it is done, an evaluation's as its rows come."""
+        if not (stage / "DONE.json").is_file() and not stage.name.startswith(("eval-", "final-")):
+            return []  # a training stage's logs are of no use without its frames and states: kept once it is done
         out = [f for f in stage.iterdir() if f.is_file() and f.suffix in ARCHIVE_SUFFIXES and not is_temporary(f)]
         return sorted(out + list(stage.glob("agents/round_*/head.pt")))
 
@@ -695,7 +698,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
             res = run["eval"]
             b = {s: best_over_rounds(res, s, metric) for s in EVAL_SPLITS}
             last = res["final"][res["last_round"]]["summary"]
-            pc = paper_cols(run["method"], pk)
+            pc = paper_cols(run["method"], pk) if run["mode"] in MODES else None  # the paper has no BC row
             paper = (f"{pc[0][0]} +- {pc[0][1]} ({PAPER_ROW_OF[run['method']]})", f"{pc[1][0]} +- {pc[1][1]}") if pc else ("-", "-")
             L.append(f"| {run['method']} | {run['mode']} | {b['eval']['mean']:.1f} +- {b['eval']['std']:.1f} | "
                      f"{b['test']['mean']:.1f} +- {b['test']['std']:.1f} | {b['eval']['round']}/{b['test']['round']} | "

@@ -195,3 +195,15 @@ def test_set_changes_one_setting_by_its_type_and_names_the_valid_ones():
         apply_settings(lite, ["rounds=two"])
     with pytest.raises(ValueError, match="valid"):
         apply_settings(lite, ["train_precision=fp8"])
+
+
+def test_the_archive_keeps_a_training_stage_once_it_is_done(tmp_path):
+    s = Study(preset=PRESETS["smoke"], out=tmp_path / "run", archive_dir=tmp_path / "archive", log=lambda m: None)
+    for name in ("dagger-dino-finetune-0123456789", "final-dino-finetune-r00-0123456789"):
+        d = tmp_path / "run" / name
+        d.mkdir(parents=True)
+        (d / "dagger_log.csv").write_text("round\n0\n")
+    assert [p.parent.name for p in s.archive_files(tmp_path / "run" / "dagger-dino-finetune-0123456789")] == []
+    assert len(s.archive_files(tmp_path / "run" / "final-dino-finetune-r00-0123456789")) == 1  # rows as they come
+    (tmp_path / "run" / "dagger-dino-finetune-0123456789" / "DONE.json").write_text("{}")
+    assert len(s.archive_files(tmp_path / "run" / "dagger-dino-finetune-0123456789")) == 2
