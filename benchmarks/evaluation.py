@@ -317,7 +317,9 @@ def run_episodes(agent: Union[str, Callable[[], Any]], jobs: Sequence[EpisodeJob
                 dead = [p for p in procs if p.exitcode not in (None, 0)]
                 if dead:
                     raise RuntimeError(f"evaluation worker died (exit code {dead[0].exitcode}) with "
-                                       f"{len(jobs) - received} episodes left")
+                                       f"{len(jobs) - received} episodes left. Workers are spawned and import "
+                                       f"the main module: a script that runs an evaluation must guard its code "
+                                       f"with `if __name__ == \"__main__\":`")
                 continue
             if kind == "error":
                 raise RuntimeError(f"evaluation worker failed:\n{value}")
