@@ -1038,6 +1038,8 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
     every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
     # each Leaderboard call starts fresh workers, and a worker builds every town it meets once (6 towns)
     build = 6 * rates.get("first_reset_s", reset)
+    key = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
+    ft_rate = rates.get(key) or rates["finetune_frames_per_s"]  # fine-tuning frames/s (bf16 autocast where set)
     for mode in p.modes:
         frames = [p.demo_frames + r * p.frame_cap for r in range(p.rounds + 1)]
         collect = p.rounds * (p.dagger_steps / rates["dagger_steps_per_s"] + math.ceil(p.dagger_steps / cap) * reset)
@@ -1048,8 +1050,7 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; features at "
                    f"{rates['feature_img_per_s']:.0f} img/s; head {p.head_epochs} epochs at {rates['head_frames_per_s']:.0f} frames/s")
         else:
-            key = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
-            rate = rates.get(key) or rates["finetune_frames_per_s"]
+            rate = ft_rate
             fit = sum(p.epochs * f / rate for f in frames)
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; {p.epochs} epochs "
                    f"over {frames[0]}..{frames[-1]} frames at {rate:.1f} frames/s"
@@ -1065,8 +1066,7 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
                          "hours": (final_steps / eval_rate + build) / 3600, "per_method": True, "times": 2,
                          "how": f"{final_steps:.0f} env steps (all routes x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
         if p.bc_baseline:  # BC's loop runs f_E on every batch (no feature cache); round 0 only
-            ft = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
-            rate = rates["feature_img_per_s"] if mode == "frozen" else rates.get(ft) or rates["finetune_frames_per_s"]
+            rate = rates["feature_img_per_s"] if mode == "frozen" else ft_rate
             n_bc = len(p.bc_baseline)
             rows.append({"stage": f"bc-<method>-{mode} + its curves and final (each of {n_bc})", "times": n_bc,
                          "hours": (p.bc_epochs * p.demo_frames / rate + curve_steps / (p.rounds + 1) / eval_rate
