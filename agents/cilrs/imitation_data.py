@@ -138,6 +138,15 @@ class CILRSBCPolicy(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
+    def forward_obs(self, obs, *, amp: bool = False) -> Dict[str, torch.Tensor]:
+        """CILRS's outputs (and the speed input, as "speed_in") on a BC batch of Dict observations."""
+        dev = self.device
+        speed = torch.as_tensor(obs["speed"], device=dev).float().reshape(-1)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+            out = self.model(torch.as_tensor(obs["camera"], device=dev), speed,
+                             torch.as_tensor(obs["command"], device=dev))
+        return {**out, "speed_in": speed}
+
 
 class CILRSGaussianBCPolicy(CILRSBCPolicy):
     """CILRS as a diagonal Gaussian policy for BC's own log-likelihood loss (module docstring): BC's loss calculator
@@ -151,14 +160,9 @@ class CILRSGaussianBCPolicy(CILRSBCPolicy):
 
     def evaluate_actions(self, obs, acts):
         self.model.train()  # a frozen f_E (freeze="all" / "bn") keeps its BatchNorm in eval mode (CILRS.train)
-        dev = self.device
-        speed = torch.as_tensor(obs["speed"], device=dev).float().reshape(-1)
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.amp):
-            mean = self.model(torch.as_tensor(obs["camera"], device=dev), speed,
-                              torch.as_tensor(obs["command"], device=dev))["action"]
-        mean = mean.float()
+        mean = self.forward_obs(obs, amp=self.amp)["action"].float()
         dist = torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
-        acts = torch.as_tensor(acts, device=dev).float()
+        acts = torch.as_tensor(acts, device=self.device).float()
         return None, dist.log_prob(acts).sum(-1), dist.entropy().sum(-1)
 
 
@@ -173,9 +177,8 @@ class CILRSLossCalculator:
 
         model = policy.model
         model.train()
-        speed = torch.as_tensor(obs["speed"], device=policy.device).float().reshape(-1)
-        out = model(torch.as_tensor(obs["camera"], device=policy.device), speed,
-                    torch.as_tensor(obs["command"], device=policy.device))
+        out = policy.forward_obs(obs)
+        speed = out["speed_in"]
         losses = cilrs_loss(pred_action=out["action"], target_action=torch.as_tensor(acts, device=policy.device).float(),
                             pred_speed=out["speed"], target_speed=speed / model.config.speed_scale,
                             lambda_speed=self.lambda_speed)
