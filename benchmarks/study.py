@@ -125,7 +125,7 @@ class Study:
         self.stage_log: List[Dict[str, Any]] = []
         self._stages: Dict[str, tuple] = {}
         self._rebuilt: set = set()  # stage folders run again in this process (rebuild_stage)
-        self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.name
+        self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.home_name
 
     # -------------------------------------------------------------------------------------------- stages
     def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any]) -> Dict[str, Any]:
@@ -747,7 +747,10 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     verdict = make_verdict(runs=runs, preset=preset)
     L += ["## Verdict (generated from the numbers above)", ""] + [f"- {v}" for v in verdict] + [""]
     L += ["## Stages", "", "| stage | folder | seconds | cached now |", "|---|---|---|---|"]
-    L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {s['cached']} |" for s in stages] + [""]
+    L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {s['cached']} |" for s in stages]
+    total = sum(float(s["seconds"]) for s in stages)
+    # a stage restarted after a kill records only its last process, so the sum is a lower bound
+    L += [f"| total | | {total:.0f} ({total / 3600:.2f} h; restarted stages count their last process only) | |", ""]
     md = head + "\n".join(L)
     write_text(out_dir / f"{name}.md", md)
     payload = {"command": command, "preset": asdict(preset), "rows": payload_rows, "runs": runs, "ceilings": ceilings,
@@ -865,12 +868,16 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
             d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
             b = best_over_rounds(rs[base]["eval"], "test", "success_rate")
             gap, spread = d["mean"] - b["mean"], max(d["std"], b["std"])
-            holds = gap > 0
             pd, pb = PAPER_TABLES["success"]["DINO"][1][0], PAPER_TABLES["success"]["ImageNet baseline"][1][0]
+            if abs(gap) <= spread:  # a gap inside the seed spread (0 = 0 included) settles nothing either way
+                answer = "is not resolved"
+                why = (" (neither completes a route)" if d["mean"] == b["mean"] == 0
+                       else f", within the seed spread (largest std) of {spread:.1f}")
+            else:
+                answer = "holds" if gap > 0 else "does not hold"
+                why = f", against a seed spread (largest std) of {spread:.1f}"
             out.append(f"{mode}: the paper's headline (DINO above the supervised baseline in new towns & weathers: "
-                       f"{pd} vs {pb}) {'holds' if holds else 'does not hold'} here: dino - {base} = {gap:+.1f} "
-                       f"points, against a seed spread (largest std) of {spread:.1f}"
-                       + (" (within the spread: not resolved)" if abs(gap) <= spread else ""))
+                       f"{pd} vs {pb}) {answer} here: dino - {base} = {gap:+.1f} points{why}")
     by = {(r["method"], r["mode"]): r for r in runs.values()}
     for (m, mode), r in by.items():
         if mode == "finetune" and (m, "frozen") in by:  # what fine-tuning adds to the same encoder
@@ -1077,7 +1084,7 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
         rows.append({"stage": "ceilings", "hours": 2 * final_steps / (rates["demo_steps_per_s"] * workers) / 3600,
                      "how": "autopilot + coach at coach-step speed"})
     total = sum(r["hours"] * (n_methods if r.get("per_method") else 1) * r.get("times", 1) for r in rows)
-    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods x {len(p.modes)} modes"})
+    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods x {len(p.modes)} mode{'s' if len(p.modes) > 1 else ''} ({', '.join(p.modes)})"})
     return rows
 
 
@@ -1102,7 +1109,8 @@ class StudyOptions:
     """Options of python -m benchmarks.study."""
 
     preset: str = option("smoke", f"study scale: {' | '.join(PRESETS)} (benchmarks/study_presets.py)")
-    out: str = option("", "run folder (empty: runs/study_<preset>); rerun the same command to resume")
+    out: str = option("", "run folder (empty: runs/study_<preset>, or its home preset's); rerun the same command "
+                          "to resume")
     weights: str = option("", "METHOD=PATH[,METHOD=PATH]: encoder checkpoints instead of the shipped "
                               "agents/encoder_weights/<method>_<arch>.pth")
     report_dir: str = option("", "where the report goes (empty: benchmarks/results/study_<preset>)")
@@ -1152,6 +1160,7 @@ def apply_settings(preset: StudyPreset, settings: Sequence[str]) -> StudyPreset:
         else:
             kw[key] = one(text, cur)
     kw.setdefault("name", f"{preset.name}-custom")
+    kw.setdefault("home", "")  # a custom preset gets its own run folder and archive
     return preset.with_overrides(**kw)
 
 
@@ -1164,7 +1173,8 @@ def main(argv: Optional[Sequence[str]] = None):
                              presets=None).parse_args(argv))
     o = StudyOptions(**{k: v for k, v in args.items() if v is not None})
     preset = apply_settings(PRESETS[o.preset], o.set)
-    rates_path = RESULTS / RATES_NAME.format(preset=o.preset)  # a custom preset's sizes are its base preset's
+    # a custom preset's sizes are its base preset's; a preset with a home shares that one's
+    rates_path = RESULTS / RATES_NAME.format(preset=PRESETS[o.preset].home_name)
     command = "python -m benchmarks.study " + " ".join(argv if argv is not None else sys.argv[1:])
     if o.measure_rates:
         rates = {"command": command, **measure_rates(preset)}
@@ -1176,7 +1186,7 @@ def main(argv: Optional[Sequence[str]] = None):
     import torch
 
     torch.set_num_threads(o.threads)
-    study = Study(preset=preset, out=o.out or f"runs/study_{preset.name}", weights=parse_weights(o.weights),
+    study = Study(preset=preset, out=o.out or f"runs/study_{preset.home_name}", weights=parse_weights(o.weights),
                   report_dir=o.report_dir or None, command=command)
     report = study.run()
     print("\n".join(report["verdict"]))

@@ -1,9 +1,10 @@
-"""The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | full), and the paper's numbers.
+"""The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | lite-frozen | full), and the paper's numbers.
 
-    smoke  every stage on its real code path at tiny sizes (a test runs it end to end on 2 CPU cores)
-    lite   a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods x {frozen, finetune}, 2 DAgger
-           rounds; final and best rounds on all 76 routes x 3 seeds, per-round curves on 4 town-stratified
-           routes of each split, seed 0; estimate with ``--dry-run``
+    smoke        every stage on its real code path at tiny sizes (a test runs it end to end on 2 CPU cores)
+    lite         a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods fine-tuned (the
+                 paper's protocol), 2 DAgger rounds; final and best rounds on all 76 routes x 3 seeds, per-round
+                 curves on 4 town-stratified routes of each split, seed 0; estimate with ``--dry-run``
+    lite-frozen  the same with f_E frozen (the representation probe), in lite's run folder
     full   the paper's scale for one GPU: resnet50 at 128 px (shorter side), 20 epochs (x0.1 from 15), batch
            256, 5 DAgger rounds, every round on every route x 3 seeds; CUDA in mixed precision
 
@@ -35,6 +36,7 @@ class StudyPreset:
     """Every knob of the study. Sizes in frames/steps at 10 Hz; image sizes are the camera's shorter side [px]."""
 
     name: str = "custom"
+    home: str = ""  # the preset whose run folder, archive and measured rates this one shares (empty: its own name)
     # a. encoders
     methods: Tuple[str, ...] = METHODS  # rows of the tables
     extra_methods: Tuple[str, ...] = EXTRA_METHODS  # rows added when their weights exist (imagenet: torchvision's file)
@@ -116,6 +118,10 @@ class StudyPreset:
             raise ValueError("rounds >= 0, demo_frames >= 1, dagger_steps >= 1 and one eval seed at least are required")
 
     @property
+    def home_name(self) -> str:
+        return self.home or self.name
+
+    @property
     def frame_cap(self) -> int:
         return max(1, int(round(self.frame_cap_fraction * self.demo_frames)))
 
@@ -139,13 +145,13 @@ PRESETS = {
                          eval_max_episode_steps=15, workers=0,
                          episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
                          bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
-    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run). Both
-    # modes: frozen (the representation probe; its heads train in minutes) and finetune (the paper's protocol),
-    # fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from epoch 4 (a 5-epoch round-0
-    # pilot of dino fine-tuned doubled the frozen rows' RC on the train towns: docs/study.md). One imitation BC
-    # (log-likelihood) row per mode on the supervised encoder. supervised_scene (in-domain labels) is left out
-    # to save time; add it with --set extra_methods=imagenet,supervised_scene.
-    "lite": StudyPreset(name="lite", modes=("frozen", "finetune"), extra_methods=("imagenet",), demo_frames=10_000,
+    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run): the
+    # paper's protocol (finetune), fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from
+    # epoch 4, plus one imitation BC (log-likelihood) row on the supervised encoder. Frozen mode (the representation
+    # probe) is its own preset, lite-frozen, in the same run folder: both together are over the 8 h a lite run may
+    # take (docs/study.md). supervised_scene (in-domain labels) is left out to save time; add it with
+    # --set extra_methods=imagenet,supervised_scene.
+    "lite": StudyPreset(name="lite", modes=("finetune",), extra_methods=("imagenet",), demo_frames=10_000,
                         rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, train_precision="bf16",
                         bc_baseline=("supervised",),
                         curve_routes=4, curve_seeds=(0,), eval_precision="bf16", episodes_per_worker=16, archive=True),
@@ -154,3 +160,6 @@ PRESETS = {
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,
                         curve_routes=None, final_routes=None, workers=4, episodes_per_worker=16, device="cuda"),
 }
+# The frozen-encoder rows at lite's scale (f_E fixed, features cached, the head trained in minutes): they share
+# lite's demonstrations, encoders, run folder and archive.
+PRESETS["lite-frozen"] = replace(PRESETS["lite"], name="lite-frozen", home="lite", modes=("frozen",))

@@ -189,6 +189,13 @@ def test_set_changes_one_setting_by_its_type_and_names_the_valid_ones():
     assert p.modes == ("frozen", "finetune") and p.train_precision == "bf16" and p.final_routes == 8
     assert p.archive is False and p.name == "lite-custom" and p.demo_frames == lite.demo_frames
     assert apply_settings(lite, []) is lite
+    # lite-frozen shares lite's run folder and archive (same stage hashes: its stages are lite's frozen ones);
+    # a custom preset gets its own
+    frozen = PRESETS["lite-frozen"]
+    assert frozen.modes == ("frozen",) and lite.modes == ("finetune",) and frozen.home_name == "lite"
+    assert replace(frozen, modes=lite.modes, name="lite", home="") == lite
+    assert Study(preset=frozen, out="unused").archive_dir == study_mod.ARCHIVE_ROOT / "lite"
+    assert apply_settings(frozen, ["rounds=1"]).home_name == "lite-frozen-custom"
     with pytest.raises(ValueError, match="demo_frames"):
         apply_settings(lite, ["demo_framez=3"])
     with pytest.raises(ValueError, match="not int"):
@@ -207,3 +214,22 @@ def test_the_archive_keeps_a_training_stage_once_it_is_done(tmp_path):
     assert len(s.archive_files(tmp_path / "run" / "final-dino-finetune-r00-0123456789")) == 1  # rows as they come
     (tmp_path / "run" / "dagger-dino-finetune-0123456789" / "DONE.json").write_text("{}")
     assert len(s.archive_files(tmp_path / "run" / "dagger-dino-finetune-0123456789")) == 2
+
+
+def test_the_verdict_calls_a_gap_inside_the_seed_spread_unresolved():
+    from benchmarks.study import make_verdict
+
+    def run(method, success, std):
+        summary = {s: {"success_rate": {"mean": success, "std": std}, "route_completion": {"mean": 30.0, "std": std},
+                       "routes": {"mean": 10}, "seeds": [0, 1, 2]} for s in ("eval", "test")}
+        return {"method": method, "mode": "finetune",
+                "eval": {"every_round_final": False, "best_round": 0, "last_round": 0, "final": {0: {"summary": summary}}}}
+
+    def headline(dino, supervised, std=1.0):
+        runs = {"a": run("supervised", supervised, std), "b": run("dino", dino, std)}
+        return next(v for v in make_verdict(runs=runs, preset=PRESETS["lite"]) if "headline" in v)
+
+    assert "is not resolved here" in headline(0.0, 0.0, 0.0) and "neither completes a route" in headline(0.0, 0.0, 0.0)
+    assert "is not resolved here" in headline(5.0, 4.5) and "within the seed spread" in headline(5.0, 4.5)
+    assert " holds here: dino - supervised = +6.0" in headline(8.0, 2.0)
+    assert "does not hold here: dino - supervised = -6.0" in headline(2.0, 8.0)
