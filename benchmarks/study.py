@@ -44,7 +44,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
@@ -504,13 +504,51 @@ class Study:
             return [r for r in self.preset.eval_routes if r in valid]
         return stratified_routes(split, n)
 
+    def _stage_of(self, agent: str) -> Optional[str]:
+        """The stage folder a ``cilrs:PATH`` agent file lives in when it is this study's (None otherwise)."""
+        kind, _, path = agent.partition(":")
+        return Path(path).relative_to(self.out).parts[0] if kind == "cilrs" and Path(path).is_relative_to(self.out) else None
+
+    def _prepare_agent(self, agent: str) -> Tuple[Any, Dict[str, Any]]:
+        """The policy to evaluate ``agent`` with (an agent spec, or a CILRSPolicy factory at ``eval_precision``)
+        and its episode-log header; a study agent file that is missing is trained again first (rebuild_stage)."""
+        p = self.preset
+        kind, _, path = agent.partition(":")
+        stage = self._stage_of(agent)
+        if stage and not Path(path).is_file():
+            self.rebuild_stage(stage)
+        from benchmarks.leaderboard import agent_fingerprint
+
+        header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
+                  "max_episode_steps": p.eval_max_episode_steps}
+        policy: Any = agent
+        if kind == "cilrs" and p.eval_precision != "fp32":
+            import functools
+
+            from benchmarks.evaluation import CILRSPolicy
+
+            header["precision"] = p.eval_precision
+            policy = functools.partial(CILRSPolicy, path=path, precision=p.eval_precision)
+        return policy, header
+
+    def _episode_log(self, log_path: Path, header: Mapping[str, Any], *, name: str, agent: str):
+        """The evaluation's episode log (rows appended, resumed); rows scored by an agent file that this process
+        trained again are set aside (``*.stale-*.jsonl.old``), never mixed with the new file's."""
+        from benchmarks.leaderboard import EpisodeLog
+
+        if self._stage_of(agent) in self._rebuilt and log_path.is_file():
+            stale = log_path.with_name(f"{name}.stale-{int(time.time())}.jsonl.old")
+            log_path.rename(stale)
+            self.log(f"[study] {name}: its rows came from the agent before it was trained again; kept as "
+                     f"{stale.name}, starting over")
+        return EpisodeLog(log_path, dict(header))
+
     def leaderboard(self, *, agent: str, routes: Optional[int], name: str, out: Path,
                     splits: Sequence[str] = EVAL_SPLITS, seeds: Optional[Sequence[int]] = None) -> Dict[str, Any]:
         """benchmarks.leaderboard's run on explicit routes: its episode log (rows appended, resumed), engine
         (batched lockstep), summary and files, in ``out``. Returns {"summary", "routes_note", "file"}."""
         from benchmarks.evaluation import EpisodeJob, run_episodes
-        from benchmarks.leaderboard import (EpisodeLog, agent_fingerprint, benchmark_weather, markdown, subset_note,
-                                            summarise)
+        from benchmarks.leaderboard import benchmark_weather, markdown, subset_note, summarise
         from benchmarks.results_io import write_results
 
         p = self.preset
@@ -518,28 +556,8 @@ class Study:
         jobs = [EpisodeJob(split=s, route=r, seed=seed, weather=benchmark_weather(s, r, seed), traffic=p.traffic,
                            max_episode_steps=p.eval_max_episode_steps)
                 for s in splits for seed in (seeds or p.eval_seeds) for r in ids[s]]
-        kind, _, path = agent.partition(":")
-        stage = Path(path).relative_to(self.out).parts[0] if kind == "cilrs" and Path(path).is_relative_to(self.out) else None
-        if stage and not Path(path).is_file():
-            self.rebuild_stage(stage)
-        rebuilt = stage in self._rebuilt
-        header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
-                  "max_episode_steps": p.eval_max_episode_steps}
-        policy: Any = agent
-        if agent.startswith("cilrs:") and p.eval_precision != "fp32":
-            import functools
-
-            from benchmarks.evaluation import CILRSPolicy
-
-            header["precision"] = p.eval_precision
-            policy = functools.partial(CILRSPolicy, path=agent.split(":", 1)[1], precision=p.eval_precision)
-        log_path = out / f"{name}.episodes.jsonl"
-        if rebuilt and log_path.is_file():  # rows of the agent file before it was trained again: not mixed in
-            stale = log_path.with_name(f"{name}.stale-{int(time.time())}.jsonl.old")
-            log_path.rename(stale)
-            self.log(f"[study] {name}: its rows came from the agent before it was trained again; kept as "
-                     f"{stale.name}, starting over")
-        log = EpisodeLog(log_path, header)
+        policy, header = self._prepare_agent(agent)
+        log = self._episode_log(out / f"{name}.episodes.jsonl", header, name=name, agent=agent)
         pending = [j for j in jobs if j.key not in log.rows]
         bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
                     smoothing=0.0)
