@@ -35,6 +35,7 @@ at most the episode or epoch in flight. Every training stage refuses test towns/
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -45,6 +46,11 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+
+try:
+    import fcntl  # POSIX: per-stage locks (Study._stage_lock)
+except ImportError:  # Windows: one process per run folder is then the user's to keep
+    fcntl = None
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
@@ -125,6 +131,7 @@ class Study:
         self.stage_log: List[Dict[str, Any]] = []
         self._stages: Dict[str, tuple] = {}
         self._rebuilt: set = set()  # stage folders run again in this process (rebuild_stage)
+        self._held: set = set()  # stage folders whose lock this process holds (_stage_lock)
         self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.home_name
 
     # -------------------------------------------------------------------------------------------- stages
@@ -134,6 +141,32 @@ class Study:
         d = self.out / f"{name}-{h}"
         done = d / "DONE.json"
         self._stages[d.name] = (name, config, fn)  # how to rebuild it (rebuild_stage)
+        with self._stage_lock(d.name):
+            return self._run_stage_locked(name, config, fn, h=h, d=d, done=done)
+
+    @contextlib.contextmanager
+    def _stage_lock(self, folder: str):
+        """One process at a time per stage folder: a second ``python -m benchmarks.study`` (or a helper script) on
+        the same run folder waits here, then finds the stage done instead of writing the same rows twice."""
+        if folder in self._held or fcntl is None:  # a stage this process is already inside (or no POSIX locks)
+            yield
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        with open(self.out / f".{folder}.lock", "a") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self.log(f"[study] {folder}: another process is running this stage; waiting for it to finish")
+                fcntl.flock(f, fcntl.LOCK_EX)
+            self._held.add(folder)
+            try:
+                yield
+            finally:
+                self._held.discard(folder)
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def _run_stage_locked(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any], *, h: str, d: Path,
+                          done: Path) -> Dict[str, Any]:
         if done.is_file():
             rec = json.loads(done.read_text())
             self.log(f"[study] {name}: done already ({d.name}, {rec['seconds']:.0f} s when run)")

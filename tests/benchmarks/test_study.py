@@ -233,3 +233,23 @@ def test_the_verdict_calls_a_gap_inside_the_seed_spread_unresolved():
     assert "is not resolved here" in headline(5.0, 4.5) and "within the seed spread" in headline(5.0, 4.5)
     assert " holds here: dino - supervised = +6.0" in headline(8.0, 2.0)
     assert "does not hold here: dino - supervised = -6.0" in headline(2.0, 8.0)
+
+
+def test_a_second_process_on_the_run_folder_waits_for_a_stage_and_finds_it_done(tmp_path):
+    import fcntl
+    import threading
+
+    study = Study(preset=PRESETS["smoke"], out=tmp_path, log=lambda m: None)
+    config, calls, out = {"x": 1}, [], {}
+    folder = tmp_path / f"toy-{config_hash(config)}"
+    with open(tmp_path / f".{folder.name}.lock", "a") as f:  # another process is inside that stage
+        fcntl.flock(f, fcntl.LOCK_EX)
+        t = threading.Thread(target=lambda: out.update(rec=study.run_stage("toy", config, lambda d: calls.append(d))))
+        t.start()
+        t.join(0.5)
+        assert t.is_alive() and not calls  # waiting, not running the stage a second time
+        folder.mkdir()  # the other process finishes the stage, then lets go
+        (folder / "DONE.json").write_text(json.dumps({"stage": "toy", "seconds": 2.0, "result": 7}))
+        fcntl.flock(f, fcntl.LOCK_UN)
+    t.join(30)
+    assert not t.is_alive() and not calls and out["rec"]["result"] == 7
