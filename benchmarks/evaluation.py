@@ -107,9 +107,12 @@ class CILRSPolicy:
       arm's env steps per CPU-second at batch 8 (benchmarks/results/eval_speed.md); actions move by ~1e-6.
     - ``bf16``: bfloat16 weights, channels-last (``bf16_encoder``); fast only on CPUs with bf16 units
       (AMX / AVX512-BF16) or on CUDA.
+
+    ``device="cuda"`` runs the forward on the GPU (the env stays on the CPU; the full preset's evaluation).
     """
 
-    def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True, precision: str = "fp32"):
+    def __init__(self, *, path: Optional[str] = None, model: Any = None, script: bool = True, precision: str = "fp32",
+                 device: str = "cpu"):
         import copy
 
         import torch
@@ -121,9 +124,15 @@ class CILRSPolicy:
             raise ValueError("CILRSPolicy takes a path or a model (one of them)")
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r}; valid: {list(PRECISIONS)}")
-        changes = script or precision != "fp32"
+        if device not in ("cpu", "cuda"):
+            raise ValueError(f"device={device!r}; valid: ['cpu', 'cuda']")
+        if device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("device='cuda' but torch sees no CUDA device on this machine")
+        script = script and device == "cpu"  # TorchScript's freeze is the CPU path's speed-up; CUDA runs eager
+        changes = script or precision != "fp32" or device != "cpu"
         self.model = load_cilrs(path) if model is None else (copy.deepcopy(model) if changes else model).eval()
-        self.precision = precision
+        self.precision, self.device = precision, device
+        self.model.to(device)  # act_batch feeds the model on its parameters' device
         if precision == "bf16":
             self.model.encoder = bf16_encoder(self.model.encoder)
         elif script:

@@ -555,13 +555,15 @@ class Study:
         header = {"agent": agent, "agent_sha256": agent_fingerprint(agent), "traffic": p.traffic,
                   "max_episode_steps": p.eval_max_episode_steps}
         policy: Any = agent
-        if kind == "cilrs" and p.eval_precision != "fp32":
+        if kind == "cilrs" and (p.eval_precision != "fp32" or p.device != "cpu"):
             import functools
 
             from benchmarks.evaluation import CILRSPolicy
 
             header["precision"] = p.eval_precision
-            policy = functools.partial(CILRSPolicy, path=path, precision=p.eval_precision)
+            if p.device != "cpu":  # (CPU logs keep the header they were started with)
+                header["device"] = p.device
+            policy = functools.partial(CILRSPolicy, path=path, precision=p.eval_precision, device=p.device)
         return policy, header
 
     def _episode_log(self, log_path: Path, header: Mapping[str, Any], *, name: str, agent: str):
@@ -618,8 +620,9 @@ class Study:
 
     def _eval_base(self, dag: Mapping[str, Any]) -> Dict[str, Any]:
         p = self.preset
-        return {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
+        base = {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
                 "max_episode_steps": p.eval_max_episode_steps, "precision": p.eval_precision}
+        return base if p.device == "cpu" else {**base, "device": p.device}  # CPU stages keep their hashes
 
     def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
         """Every round's agent on ``curve_routes`` routes x ``curve_seeds`` (one stage): Figs 1-2 and the choice
@@ -964,24 +967,37 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
 # ------------------------------------------------------------------------------------------------ rates, dry run
 
 
-def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf16: bool = False) -> float:
-    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch (``bf16``: under
-    bfloat16 autocast, as TrainOptions(amp=True))."""
+def _sync(device: str) -> None:
+    import torch
+
+    if device == "cuda":  # CUDA kernels run asynchronously: wait for them before reading the clock
+        torch.cuda.synchronize()
+
+
+def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf16: bool = False,
+                        device: str = "cpu") -> float:
+    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch on the model's
+    ``device`` (``bf16``: under bfloat16 autocast, as TrainOptions(amp=True))."""
     import torch
 
     from agents.cilrs.train import batch_loss
 
+    _sync(device)
     t = time.perf_counter()
     for _ in range(steps):
-        with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=bf16):
             loss = batch_loss(model, batch, 0.05)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
+    _sync(device)
     return steps * frames / (time.perf_counter() - t)
 
+
 def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
-    """Short timed probes of each stage's unit of work at the preset's sizes, on this machine now."""
+    """Short timed probes of each stage's unit of work at the preset's sizes and device, on this machine now.
+    On CUDA (the full preset) the training probes run in bf16 autocast, as the study's training does there, and
+    the evaluation probe runs the policy on the GPU."""
     import torch
 
     from agents.cilrs.dagger import make_expert
@@ -990,8 +1006,12 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     from carlalite_env.env import LeaderboardLiteEnv
 
     torch.set_num_threads(1)
+    dev = preset.device
+    if dev == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"preset {preset.name} runs on CUDA, and torch sees no CUDA device here: measure its rates "
+                           "on the GPU machine that will run it")
     size = image_size_for(preset.image_size)
-    rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch,
+    rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch, "device": dev,
                              "load_average": list(os.getloadavg()), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     expert = make_expert("coach")
     env = LeaderboardLiteEnv(split="train", traffic=preset.traffic, obs_keys=["camera", "speed", "command", "bev", "measurements"])
@@ -1003,7 +1023,7 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
         obs, *_ = env.step(expert.label(env, obs))
     rates["demo_steps_per_s"] = steps / (time.perf_counter() - t)
     log(f"demo collection: {rates['demo_steps_per_s']:.1f} steps/s")
-    model = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze="all"))
+    model = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze="all")).to(dev)
     t = time.perf_counter()
     for _ in range(steps):
         a = model.predict({k: obs[k] for k in ("camera", "speed", "command")})[0]
@@ -1012,34 +1032,41 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     rates["dagger_steps_per_s"] = steps / (time.perf_counter() - t)
     log(f"DAgger collection: {rates['dagger_steps_per_s']:.1f} steps/s")
     env.close()
-    cam = torch.randint(0, 256, (images, *size, 3), dtype=torch.uint8)
+    cam = torch.randint(0, 256, (images, *size, 3), dtype=torch.uint8, device=dev)
     with torch.inference_mode():
         model.encode(cam[:8])
+        _sync(dev)
         t = time.perf_counter()
         feat = model.encode(cam)
+        _sync(dev)
     rates["feature_img_per_s"] = images / (time.perf_counter() - t)
     log(f"feature extraction: {rates['feature_img_per_s']:.1f} img/s")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
-    fb = {"feature": feat.numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
+    fb = {"feature": feat.cpu().numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
           "action": np.zeros((images, 2), np.float32)}
-    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images)
+    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images, device=dev)
     log(f"head training: {rates['head_frames_per_s']:.0f} frames/s")
-    ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze=preset.finetune_freeze))
+    ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0,
+                           freeze=preset.finetune_freeze)).to(dev)
     opt = torch.optim.Adam(ft.parameters(), lr=1e-4)
-    bs = min(preset.batch_size, images)
-    b = {"camera": cam[:bs].numpy(), "speed": np.ones(bs, np.float32), "command": np.full(bs, 3),
+    bs = preset.batch_size if dev == "cuda" else min(preset.batch_size, images)
+    cam_ft = torch.randint(0, 256, (bs, *size, 3), dtype=torch.uint8)
+    b = {"camera": cam_ft.numpy(), "speed": np.ones(bs, np.float32), "command": np.full(bs, 3),
          "action": np.zeros((bs, 2), np.float32)}
-    rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs)
-    log(f"finetune training: {rates['finetune_frames_per_s']:.1f} frames/s")
-    _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=True)  # oneDNN's first bf16 pass builds its kernels
-    rates["finetune_bf16_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs, bf16=True)
-    log(f"finetune training, bf16 autocast: {rates['finetune_bf16_frames_per_s']:.1f} frames/s")
+    cuda = dev == "cuda"  # the study trains in mixed precision there (TrainOptions.amp)
+    _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=cuda, device=dev)  # first pass: kernels, allocator
+    rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3 + 7 * cuda, frames=bs, bf16=cuda, device=dev)
+    log(f"finetune training{' (bf16 autocast, CUDA)' if cuda else ''}: {rates['finetune_frames_per_s']:.1f} frames/s")
+    if not cuda:
+        _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=True)  # oneDNN's first bf16 pass builds its kernels
+        rates["finetune_bf16_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs, bf16=True)
+        log(f"finetune training, bf16 autocast: {rates['finetune_bf16_frames_per_s']:.1f} frames/s")
     from agents.cilrs import save_cilrs
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = save_cilrs(model, Path(tmp) / "agent.pt")
-        policy = CILRSPolicy(path=str(path), precision=preset.eval_precision)
+        path = save_cilrs(model.cpu(), Path(tmp) / "agent.pt")
+        policy = CILRSPolicy(path=str(path), precision=preset.eval_precision, device=dev)
         rates["eval_precision"] = preset.eval_precision
         n = preset.episodes_per_worker
         jobs = iter([EpisodeJob(split="train", route=f"Town01-train-0{i % 10}", seed=i, weather="ClearNoon",

@@ -91,6 +91,11 @@ def test_cilrs_act_batch_is_predict_row_by_row():
     assert next(model.encoder.parameters()).dtype == torch.float32
     with pytest.raises(ValueError, match="fp32"):
         CILRSPolicy(model=model, precision="fp16")
+    with pytest.raises(ValueError, match="cuda"):
+        CILRSPolicy(model=model, device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA"):
+            CILRSPolicy(model=model, device="cuda")
     assert model.act_batch([]).shape == (0, 2)
     with pytest.raises(KeyError, match="camera"):
         model.act_batch([{"speed": np.zeros(1), "command": 0}])

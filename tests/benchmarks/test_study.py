@@ -253,3 +253,16 @@ def test_a_second_process_on_the_run_folder_waits_for_a_stage_and_finds_it_done(
         fcntl.flock(f, fcntl.LOCK_UN)
     t.join(30)
     assert not t.is_alive() and not calls and out["rec"]["result"] == 7
+
+
+def test_measure_rates_times_every_unit_the_dry_run_needs():
+    from benchmarks.study import measure_rates
+
+    rates = measure_rates(PRESETS["smoke"], steps=5, images=8, log=lambda m: None)
+    for key in ("reset_s", "demo_steps_per_s", "dagger_steps_per_s", "feature_img_per_s", "head_frames_per_s",
+                "finetune_frames_per_s", "finetune_bf16_frames_per_s", "eval_steps_per_s_per_worker"):
+        assert rates[key] > 0, key
+    assert rates["device"] == "cpu"
+    if not torch.cuda.is_available():  # the full preset's rates are measured on the GPU machine that runs it
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            measure_rates(PRESETS["full"], steps=5, images=8, log=lambda m: None)
