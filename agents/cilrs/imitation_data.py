@@ -269,6 +269,9 @@ def train_bc_baseline(*, shards: Sequence[Path], model: CILRS, out_dir: Path, ep
         try:
             with warnings.catch_warnings():  # BC's logger calls float() on the loss tensors (imitation bc.py:236)
                 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad")
+                # BC re-unwraps each batch's observations, which its collate already made a plain dict of (imitation
+                # data/types.py maybe_unwrap_dictobs): the dict passes through unchanged, once per batch
+                warnings.filterwarnings("ignore", message="trying to unwrap object of type <class 'dict'>")
                 bc.train(n_epochs=1, progress_bar=False, log_interval=10**9)
         finally:
             bc.loss_calculator = orig
