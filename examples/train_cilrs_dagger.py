@@ -16,7 +16,7 @@ Presets (explicit flags override them):
          guess. A GPU job (10-25 h per round in the paper).
 
 --mode frozen keeps f_E fixed and trains only the rest on its cached features (minutes per round on a CPU);
-the study runs both modes for every pre-training method: python -m benchmarks.study --preset smoke|lite|full.
+the study runs either mode for every pre-training method: python -m benchmarks.study --preset smoke|lite|lite-frozen|full.
 
 Outputs in --out: options.json, data/round_RR/ (shards), agents/round_RR/agent.pt (agents 0..rounds),
 agents/round_RR/train_log.csv, dagger_log.csv. All options: --help.
