@@ -135,32 +135,38 @@ class Study:
         self.archive_dir = Path(archive_dir) if archive_dir else ARCHIVE_ROOT / preset.home_name
 
     # -------------------------------------------------------------------------------------------- stages
-    def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any]) -> Dict[str, Any]:
+    def run_stage(self, name: str, config: Mapping[str, Any], fn: Callable[[Path], Any], *,
+                  wait: bool = True) -> Dict[str, Any] | None:
         """Run ``fn(folder)`` unless ``name-hash(config)/DONE.json`` exists; returns that stage's record."""
         h = config_hash(config)
         d = self.out / f"{name}-{h}"
         done = d / "DONE.json"
         self._stages[d.name] = (name, config, fn)  # how to rebuild it (rebuild_stage)
-        with self._stage_lock(d.name):
-            return self._run_stage_locked(name, config, fn, h=h, d=d, done=done)
+        with self._stage_lock(d.name, wait=wait) as held:
+            return self._run_stage_locked(name, config, fn, h=h, d=d, done=done) if held else None
 
     @contextlib.contextmanager
-    def _stage_lock(self, folder: str):
+    def _stage_lock(self, folder: str, *, wait: bool = True):
         """One process at a time per stage folder: a second ``python -m benchmarks.study`` (or a helper script) on
-        the same run folder waits here, then finds the stage done instead of writing the same rows twice."""
+        the same run folder waits here, then finds the stage done instead of writing the same rows twice. With
+        ``wait=False`` it yields False at once instead of waiting, so the caller can do other work first."""
         if folder in self._held or fcntl is None:  # a stage this process is already inside (or no POSIX locks)
-            yield
+            yield True
             return
         self.out.mkdir(parents=True, exist_ok=True)
         with open(self.out / f".{folder}.lock", "a") as f:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
+                if not wait:
+                    self.log(f"[study] {folder}: another process is running this stage; coming back to it later")
+                    yield False
+                    return
                 self.log(f"[study] {folder}: another process is running this stage; waiting for it to finish")
                 fcntl.flock(f, fcntl.LOCK_EX)
             self._held.add(folder)
             try:
-                yield
+                yield True
             finally:
                 self._held.discard(folder)
                 fcntl.flock(f, fcntl.LOCK_UN)
@@ -649,15 +655,18 @@ class Study:
         # best round: the eval split's (train towns) curve DS; the test split never selects
         best = max(curve, key=lambda r: (curve[r]["summary"]["eval"]["driving_score"]["mean"], r))
         last = len(agents) - 1
-        final = {}
-        for r in (sorted(curve) if every else sorted({best, last})):
-            if every:
-                final[r] = curve[r]
-                continue
-            fr = self.run_stage(f"final-{method}-{mode}-r{r:02d}", {**base, "routes": p.final_routes, "round": r},
-                                lambda d, r=r: self.leaderboard(agent=f"cilrs:{self.out / agents[r]}",
-                                                                routes=p.final_routes, name=f"round_{r:02d}_final", out=d))
-            final[r] = fr["result"]
+        if every:
+            final = {r: curve[r] for r in sorted(curve)}
+        else:
+            def one(r: int, wait: bool) -> Dict[str, Any] | None:
+                return self.run_stage(f"final-{method}-{mode}-r{r:02d}", {**base, "routes": p.final_routes, "round": r},
+                                      lambda d: self.leaderboard(agent=f"cilrs:{self.out / agents[r]}",
+                                                                 routes=p.final_routes, name=f"round_{r:02d}_final",
+                                                                 out=d), wait=wait)
+            # a round that another process is evaluating now is left to last, so this one is not idle meanwhile
+            final = {r: fr["result"] for r in sorted({best, last}) if (fr := one(r, wait=False)) is not None}
+            final.update({r: one(r, wait=True)["result"] for r in sorted({best, last}) if r not in final})
+            final = dict(sorted(final.items()))
         return {"folder": rec["folder"], "result": {"curve": curve, "final": final, "best_round": best,
                                                     "last_round": last, "every_round_final": every}}
 

@@ -255,6 +255,19 @@ def test_a_second_process_on_the_run_folder_waits_for_a_stage_and_finds_it_done(
     assert not t.is_alive() and not calls and out["rec"]["result"] == 7
 
 
+def test_a_stage_another_process_holds_is_skipped_without_waiting_when_asked(tmp_path):
+    import fcntl
+
+    study = Study(preset=PRESETS["smoke"], out=tmp_path, log=lambda m: None)
+    config, calls = {"x": 2}, []
+    folder = tmp_path / f"toy-{config_hash(config)}"
+    with open(tmp_path / f".{folder.name}.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        assert study.run_stage("toy", config, lambda d: calls.append(d), wait=False) is None and not calls
+        fcntl.flock(f, fcntl.LOCK_UN)
+    assert study.run_stage("toy", config, lambda d: calls.append(d) or 5, wait=False)["result"] == 5
+
+
 def test_measure_rates_times_every_unit_the_dry_run_needs():
     from benchmarks.study import measure_rates
 
