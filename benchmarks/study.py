@@ -114,6 +114,39 @@ def _tqdm(**kw):
 
 # ------------------------------------------------------------------------------------------------ the study
 
+CLOCK_EVERY_S = 30.0
+
+
+@contextlib.contextmanager
+def _clock(d: Path):
+    """Keeps ``d/seconds-<pid>-<start>.json`` (archived with the stage) at this process's time inside the stage,
+    rewritten every CLOCK_EVERY_S, so a stage that was killed and resumed, here or on a fresh machine, records the
+    time of every process that worked on it (``_clocked_seconds``), not only the last one's (at most CLOCK_EVERY_S
+    lost per kill)."""
+    import threading
+
+    t0, stop = time.time(), threading.Event()
+    path = d / f"seconds-{os.getpid()}-{int(t0)}.json"
+
+    def tick():
+        while not stop.wait(CLOCK_EVERY_S):
+            write_text(path, f"{time.time() - t0:.1f}")
+
+    write_text(path, "0.0")
+    th = threading.Thread(target=tick, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+        write_text(path, f"{time.time() - t0:.1f}")
+
+
+def _clocked_seconds(d: Path) -> float:
+    return sum(float(f.read_text() or 0) for f in d.glob("seconds-*.json") if not is_temporary(f))
+
+
 class Study:
     """Runs (and resumes) the stages of one preset in ``out``; ``expert``/``env_fn`` override the coach and
     the env (tests). ``command`` heads every report file."""
@@ -176,19 +209,22 @@ class Study:
         if done.is_file():
             rec = json.loads(done.read_text())
             self.log(f"[study] {name}: done already ({d.name}, {rec['seconds']:.0f} s when run)")
-            self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": True})
+            self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": True,
+                                   "every_process": "seconds_last_process" in rec})
             return rec
         d.mkdir(parents=True, exist_ok=True)
         write_text(d / "config.json", json.dumps(config, indent=1, sort_keys=True, default=str))
         self.log(f"[study] {name}: running in {d}")
         t0 = time.time()
-        result = fn(d)
+        with _clock(d):
+            result = fn(d)
         rec = {"stage": name, "hash": h, "folder": d.name, "config": config, "result": result,
-               "seconds": round(time.time() - t0, 1)}
+               "seconds": round(_clocked_seconds(d), 1), "seconds_last_process": round(time.time() - t0, 1)}
         write_text(done, json.dumps(rec, indent=1, sort_keys=True, default=str))
         if self.preset.archive:
             self.archive()
-        self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False})
+        self.stage_log.append({"stage": name, "folder": d.name, "seconds": rec["seconds"], "cached": False,
+                               "every_process": True})
         return rec
 
     def rebuild_stage(self, folder: str, why: str = "an evaluation needs its agent files") -> Dict[str, Any]:
@@ -809,11 +845,15 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     L += ["## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
     verdict = make_verdict(runs=runs, preset=preset)
     L += ["## Verdict (generated from the numbers above)", ""] + [f"- {v}" for v in verdict] + [""]
-    L += ["## Stages", "", "| stage | folder | seconds | cached now |", "|---|---|---|---|"]
-    L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {s['cached']} |" for s in stages]
+    # "every process": the seconds of every process that worked on the stage (_clock); a stage recorded before
+    # that existed counts only its last process, so where one is "no" after a restart the total is a lower bound
+    L += ["## Stages", "", "| stage | folder | seconds | every process | cached now |", "|---|---|---|---|---|"]
+    L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {'yes' if s.get('every_process') else 'no'} "
+          f"| {s['cached']} |" for s in stages]
     total = sum(float(s["seconds"]) for s in stages)
-    # a stage restarted after a kill records only its last process, so the sum is a lower bound
-    L += [f"| total | | {total:.0f} ({total / 3600:.2f} h; restarted stages count their last process only) | |", ""]
+    partial = sum(not s.get("every_process") for s in stages)
+    note = f"; {partial} stages count their last process only" if partial else ""
+    L += [f"| total | | {total:.0f} ({total / 3600:.2f} h{note}) | | |", ""]
     md = head + "\n".join(L)
     write_text(out_dir / f"{name}.md", md)
     payload = {"command": command, "preset": asdict(preset), "rows": payload_rows, "runs": runs, "ceilings": ceilings,

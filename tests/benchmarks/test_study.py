@@ -268,6 +268,17 @@ def test_a_stage_another_process_holds_is_skipped_without_waiting_when_asked(tmp
     assert study.run_stage("toy", config, lambda d: calls.append(d) or 5, wait=False)["result"] == 5
 
 
+def test_a_resumed_stage_records_the_seconds_of_every_process_that_worked_on_it(tmp_path):
+    study = Study(preset=PRESETS["smoke"], out=tmp_path, log=lambda m: None)
+    config = {"x": 3}
+    folder = tmp_path / f"toy-{config_hash(config)}"
+    folder.mkdir()
+    (folder / "seconds-1-1.json").write_text("100.0")  # what a killed earlier process left behind
+    rec = study.run_stage("toy", config, lambda d: 1)
+    assert 100.0 <= rec["seconds"] < 130.0 and rec["seconds_last_process"] < 30.0
+    assert study.stage_log[-1]["every_process"]
+
+
 def test_measure_rates_times_every_unit_the_dry_run_needs():
     from benchmarks.study import measure_rates
 
