@@ -842,7 +842,8 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     L.append("")
 
     figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
-    L += ["## Figures 1-2 (per DAgger round, curve routes)", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    L += ["## Figures 1-2 (per DAgger round)", "", "Lines: the per-round curves on the curve routes; hollow diamonds: "
+          "the best and last rounds on all routes x seeds (the tables' numbers).", ""] + [f"![{f}]({f})" for f in figs] + [""]
     verdict = make_verdict(runs=runs, preset=preset)
     L += ["## Verdict (generated from the numbers above)", ""] + [f"- {v}" for v in verdict] + [""]
     # "every process": the seconds of every process that worked on the stage (_clock); a stage recorded before
@@ -910,6 +911,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
     for fig_no, metric, label in ((1, "success_rate", "route completion (success %)"),
                                   (2, "route_completion", "distance completion (RC %)")):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        top = 5.0  # percent: an all-zero figure still reads as "0 of 100", not as noise around 0
         for ax, split in zip(axes, EVAL_SPLITS):
             for key, run in runs.items():
                 curve = run["eval"]["curve"]
@@ -921,12 +923,23 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
                 colour = colours.setdefault(run["method"], f"C{len(colours)}")
                 ax.errorbar(rs, m, yerr=s, ls=ls, color=colour, marker="s" if BC_LABEL in run["mode"] else "o",
                             capsize=3, label=f"{run['method']} ({run['mode']})")
+                final = {} if run["eval"].get("every_round_final", True) else run["eval"].get("final", {})
+                for r, res in sorted(final.items()):  # the best and last rounds on all routes: hollow, beside
+                    d = res["summary"][split][metric]
+                    ax.errorbar([int(r) + 0.06], [d["mean"]], yerr=[d["std"]], color=colour, marker="D", ms=6,
+                                mfc="none", ls="none", capsize=2)
+                top = max(top, *(v + e for v, e in zip(m, s)),
+                          *(f["summary"][split][metric]["mean"] for f in final.values()))
             ax.set_title(SPLIT_TITLE[split])
             ax.set_xlabel("DAgger round")
             ax.set_xticks(range(preset.rounds + 1))
             ax.grid(alpha=0.3)
         axes[0].set_ylabel(label)
-        axes[1].legend(fontsize=7)
+        axes[0].set_ylim(0, top * 1.1)
+        if any(not r["eval"].get("every_round_final", True) and r["eval"].get("final") for r in runs.values()):
+            axes[0].errorbar([], [], color="grey", marker="D", mfc="none", ls="none", label="hollow: all routes x seeds")
+        handles = [h for a in axes for h in zip(*a.get_legend_handles_labels())]
+        axes[1].legend(*zip(*dict((lbl, (h, lbl)) for h, lbl in handles).values()), fontsize=7)
         fig.suptitle(f"Fig. {fig_no}: {label} per DAgger round ({preset.name})")
         fig.text(0.01, 0.01, command, fontsize=6, color="grey")  # the command that made it, on the figure itself
         fig.tight_layout(rect=(0, 0.03, 1, 1))
@@ -962,23 +975,35 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                     if m == "random":
                         continue
                     b = best_over_rounds(r["eval"], split, "route_completion")
-                    gap, spread = b["mean"] - ctrl["mean"], max(b["std"], ctrl["std"])
+                    gap, spread = b["mean"] - ctrl["mean"], b["std"] + ctrl["std"]
                     parts.append(f"{m} {gap:+.1f}" + (" (within the seed spread)" if abs(gap) <= spread else ""))
                 out.append(f"{mode}, {SPLIT_TITLE[split]}: best RC against the random-encoder control ("
-                           f"{ctrl['mean']:.1f}): " + ", ".join(parts))
+                           f"{ctrl['mean']:.1f}; a gap within the two rows' summed std is marked): " + ", ".join(parts))
+        if not any(r["eval"]["every_round_final"] for r in rs.values()) and len(rs) > 1:
+            # +- is over eval seeds of one trained agent: training noise is not in it. The change between one
+            # method's own rounds (same encoder, a little more data) bounds what a between-method gap can mean.
+            for split in EVAL_SPLITS:
+                best = {m: best_over_rounds(r["eval"], split, "route_completion")["mean"] for m, r in rs.items()}
+                own = {m: abs(best[m] - r["eval"]["final"][r["eval"]["last_round"]]["summary"][split]
+                              ["route_completion"]["mean"]) for m, r in rs.items()}
+                widest = max(own, key=own.get)
+                out.append(f"{mode}, {SPLIT_TITLE[split]}: the methods' best RC spans {max(best.values()) - min(best.values()):.1f}"
+                           f" points; one method's own best and last rounds differ by up to {own[widest]:.1f} ({widest}). "
+                           "Each row is one trained agent per round, and +- is over eval seeds only, so a gap smaller "
+                           "than the round-to-round change ranks nothing")
         if "dino" in rs and any(b in rs for b in ("supervised", "imagenet")):
             base = "imagenet" if "imagenet" in rs else "supervised"
             d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
             b = best_over_rounds(rs[base]["eval"], "test", "success_rate")
-            gap, spread = d["mean"] - b["mean"], max(d["std"], b["std"])
+            gap, spread = d["mean"] - b["mean"], d["std"] + b["std"]
             pd, pb = PAPER_TABLES["success"]["DINO"][1][0], PAPER_TABLES["success"]["ImageNet baseline"][1][0]
             if abs(gap) <= spread:  # a gap inside the seed spread (0 = 0 included) settles nothing either way
                 answer = "is not resolved"
                 why = (" (neither completes a route)" if d["mean"] == b["mean"] == 0
-                       else f", within the seed spread (largest std) of {spread:.1f}")
+                       else f", within the seed spread (summed std) of {spread:.1f}")
             else:
                 answer = "holds" if gap > 0 else "does not hold"
-                why = f", against a seed spread (largest std) of {spread:.1f}"
+                why = f", against a seed spread (summed std) of {spread:.1f}"
             out.append(f"{mode}: the paper's headline (DINO above the supervised baseline in new towns & weathers: "
                        f"{pd} vs {pb}) {answer} here: dino - {base} = {gap:+.1f} points{why}")
     by = {(r["method"], r["mode"]): r for r in runs.values()}
