@@ -1242,9 +1242,12 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
 
 def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] = None, log=print) -> List[Dict[str, Any]]:
     if not rates_path.is_file():
-        raise FileNotFoundError(f"no measured rates at {rates_path}; run python -m benchmarks.study --preset "
-                                f"{preset.name} --measure-rates first")
+        raise FileNotFoundError(f"no measured rates at {rates_path} (preset {preset.name}, device {preset.device}): "
+                                "run the same command with --measure-rates instead of --dry-run first")
     rates = json.loads(rates_path.read_text())
+    if rates.get("device", "cpu") != preset.device:
+        raise ValueError(f"{rates_path} was measured on {rates.get('device', 'cpu')!r} and preset {preset.name} runs "
+                         f"on {preset.device!r}: measure its rates on that device (--measure-rates)")
     rows = estimate(preset, rates, n_methods=n_methods)
     log(f"study {preset.name}: estimated from {rates_path} (measured {rates.get('date')}, load average "
         f"{rates.get('load_average')})")
@@ -1326,7 +1329,10 @@ def main(argv: Optional[Sequence[str]] = None):
     o = StudyOptions(**{k: v for k, v in args.items() if v is not None})
     preset = apply_settings(PRESETS[o.preset], o.set)
     # a custom preset's sizes are its base preset's; a preset with a home shares that one's
-    rates_path = RESULTS / RATES_NAME.format(preset=PRESETS[o.preset].home_name)
+    # on another device than the preset's own (e.g. full on this CPU) the rates are a file of their own
+    home = PRESETS[o.preset].home_name
+    rates_path = RESULTS / RATES_NAME.format(preset=home if preset.device == PRESETS[home].device
+                                             else f"{home}-{preset.device}")
     command = "python -m benchmarks.study " + " ".join(argv if argv is not None else sys.argv[1:])
     if o.measure_rates:
         rates = {"command": command, **measure_rates(preset)}

@@ -181,6 +181,15 @@ def test_dry_run_estimates_every_stage_from_rates():
     assert by["total"]["hours"] > by["demos"]["hours"]
 
 
+def test_dry_run_refuses_rates_measured_on_another_device(tmp_path):
+    from benchmarks.study import dry_run
+
+    path = tmp_path / "rates.json"
+    path.write_text(json.dumps({"device": "cpu", "reset_s": 1.0}))
+    with pytest.raises(ValueError, match="measured on 'cpu' and preset full runs on 'cuda'"):
+        dry_run(PRESETS["full"], rates_path=path, log=lambda m: None)
+
+
 def test_set_changes_one_setting_by_its_type_and_names_the_valid_ones():
     from benchmarks.study import apply_settings
 
