@@ -4,6 +4,9 @@
         -> benchmarks/results/pretraining_throughput.{json,md}
     python -m benchmarks.pretraining runs RUN_DIR [RUN_DIR ...] [--docs]
         -> benchmarks/results/pretraining_runs.{json,csv,md}; with --docs also docs/pretraining_*.png
+    python -m benchmarks.pretraining knn --pool runs/pool_real --encoder random --encoder dino=PATH ...
+        -> benchmarks/results/pretraining_knn.{json,csv,md}: DINO's k-NN monitor on every encoder, so a DINO
+           run's monitor figure can be read against the random encoder and the other methods
 
 Throughput is model compute only (random tensors in place of decoded, augmented frames,
 pretraining/throughput.py): DINO's two global views through teacher and student plus the local views through
@@ -219,6 +222,64 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         fig.tight_layout(); fig.savefig(docs_dir / "pretraining_supervised_accuracy.png", dpi=100); plt.close(fig)
 
 
+def knn_table(o: "KnnOptions") -> Path:
+    """The DINO run's own k-NN monitor (pretraining/dino/train.py: weighted k-NN on the scene class, bank = the
+    training drives, queries = the held-out drives, the same split, sizes and cap) for each encoder."""
+    import numpy as np
+    from torch.utils.data import DataLoader
+
+    from agents.encoders import make_encoder
+    from benchmarks.representation import parse_encoder_spec
+    from pretraining import common
+    from pretraining.dino.train import DINOConfig, build_datasets
+
+    specs = [parse_encoder_spec(e) for e in o.encoder]
+    torch.set_num_threads(o.threads)
+    cfg = DINOConfig(pool=o.pool, eval_size=o.eval_size, knn_max_frames=o.max_frames, seed=o.seed)
+    _, bank, query = build_datasets(cfg, rng=np.random.default_rng(cfg.seed))  # as a DINO run with this seed
+    kw = dict(batch_size=64, num_workers=0)
+    rows = []
+    for spec in specs:
+        enc = (make_encoder("random", o.arch, seed=o.random_seed) if spec.method == "random"
+               else make_encoder(spec.method, o.arch, spec.path)).eval()
+        bf, by = common.extract_features(enc, DataLoader(bank, **kw), device="cpu")
+        qf, qy = common.extract_features(enc, DataLoader(query, **kw), device="cpu")
+        row = {"encoder": spec.name, "method": spec.method, "path": spec.path or ""}
+        for k in o.k:
+            row[f"knn_k{k}"] = round(common.knn_accuracy(bf, by, qf, qy, k=k, temperature=o.temperature), 4)
+        rows.append(row)
+        print(row, flush=True)
+    majority = float((qy == torch.bincount(by).argmax()).float().mean())
+    ks = list(o.k)
+    md = [f"# DINO's k-NN monitor on every encoder ({o.arch}, {o.eval_size} px)", "",
+          f"Weighted k-NN (T = {o.temperature}) on the pooled frames' scene class (light ahead x junction x vehicle "
+          f"close: pretraining/labels.py), bank = {len(bank)} frames of the training drives, queries = {len(query)} "
+          f"frames of the held-out drives of `{o.pool}` (split seed {o.seed}: the split a DINO run with that seed "
+          f"monitors on). Majority class of the queries: {majority:.4f}.", "",
+          "| encoder | method | " + " | ".join(f"k-NN k={k}" for k in ks) + " | weights |",
+          "|---|---|" + "---|" * len(ks) + "---|"]
+    md += [f"| {r['encoder']} | {r['method']} | " + " | ".join(f"{r[f'knn_k{k}']:.4f}" for k in ks)
+           + f" | {r['path'] or 'random init'} |" for r in rows]
+    payload = {"options": {f: getattr(o, f) for f in o.__dataclass_fields__}, "majority": majority,
+               "bank": len(bank), "queries": len(query), "rows": rows}
+    return write_results("pretraining_knn", payload, "\n".join(md), rows=rows)
+
+
+@dataclass(frozen=True, kw_only=True)
+class KnnOptions:
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | METHOD=PATH | NAME=METHOD:PATH",
+                                      repeat=True)
+    pool: str = option("runs/pool_real", "image pool (python -m pretraining.collect) the DINO run trained on")
+    arch: str = option("resnet18", "backbone of every encoder")
+    eval_size: int = option(72, "eval image size (DINOConfig.eval_size)")
+    max_frames: int = option(2000, "cap of the bank and query sets (DINOConfig.knn_max_frames)")
+    seed: int = option(0, "split seed (DINOConfig.seed)")
+    k: tuple[int, ...] = option((20, 1), "k values (DINO eval_knn uses 20)")
+    temperature: float = option(0.07, "vote temperature")
+    random_seed: int = option(0, "init seed of the random encoder")
+    threads: int = option(2, "torch threads")
+
+
 @dataclass(frozen=True, kw_only=True)
 class ThroughputOptions:
     presets: tuple[str, ...] = option(("lite",), "DINO presets whose sizes to time")
@@ -235,10 +296,13 @@ class RunsOptions:
 def main(argv: list[str] | None = None) -> None:
     command, a = parse_command(
         {"throughput": (ThroughputOptions, "DINO vs supervised images/s of the same backbone, one run"),
-         "runs": (RunsOptions, "table of finished pre-training runs (and --docs figures)")},
+         "runs": (RunsOptions, "table of finished pre-training runs (and --docs figures)"),
+         "knn": (KnnOptions, "DINO's k-NN monitor on every encoder given")},
         prog="python -m benchmarks.pretraining", description=__doc__, argv=argv)
     if command == "throughput":
         print(throughput(list(a.presets), steps=a.steps, warmup=a.warmup))
+    elif command == "knn":
+        print(knn_table(a).with_suffix(".md").read_text())
     else:
         print(runs_table([Path(r) for r in a.runs], docs=a.docs))
 

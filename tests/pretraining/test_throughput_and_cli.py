@@ -26,3 +26,21 @@ def test_cli_preset_then_flags_override():
     assert cfg.global_scale == (0.14, 1.0) and cfg.amp is False
     help_text = build_parser(DINOConfig, prog="x", description="d", presets=PRESETS).format_help()
     assert "teacher EMA momentum" in help_text and "smoke:" in help_text
+
+
+def test_knn_table_scores_every_encoder_on_the_dino_monitor_split(tiny_pool, tmp_path, monkeypatch):
+    import benchmarks.pretraining as bp
+    from agents.encoders import make_encoder, save_encoder_checkpoint
+
+    weights = save_encoder_checkpoint(tmp_path / "enc.pth", encoder=make_encoder("random", "resnet18", seed=1),
+                                      method="supervised")
+    written = {}
+    monkeypatch.setattr(bp, "write_results", lambda name, payload, md, rows: written.update(
+        name=name, payload=payload, md=md) or tmp_path / f"{name}.json")
+    opts = bp.KnnOptions(encoder=("random", f"other=supervised:{weights}"), pool=str(tiny_pool.root), eval_size=32,
+                         max_frames=0, threads=1)
+    bp.knn_table(opts)
+    rows = written["payload"]["rows"]
+    assert [r["encoder"] for r in rows] == ["random", "other"]
+    assert all(0.0 <= r["knn_k20"] <= 1.0 and 0.0 <= r["knn_k1"] <= 1.0 for r in rows)
+    assert "| random | random |" in written["md"] and written["payload"]["queries"] > 0
