@@ -64,6 +64,9 @@ class DINOConfig:
     n_local_crops: int = _opt(4, "number of local crops (DINO 8); 0 trains on the 2 global views only")
     global_scale: tuple[float, float] = _opt((0.4, 1.0), "global crop area range; ResNet-50 recipe (0.14, 1)")
     local_scale: tuple[float, float] = _opt((0.05, 0.4), "local crop area range; ResNet-50 recipe (0.05, 0.14)")
+    hue: float = _opt(0.1, "colour jitter's hue shift, a share of the colour circle (DINO 0.1); 0 keeps a traffic "
+                           "light's red and green apart")
+    grayscale_p: float = _opt(0.2, "probability of a grayscale view (DINO 0.2); 0 keeps colour in every view")
     epochs: int = _opt(30, "passes over the training frames; schedules span all of them")
     max_steps: int | None = _opt(None, "stop after this many optimiser steps in all (schedules still span `epochs`)")
     batch_size: int = _opt(32, "images per step (each gives 2 + n_local_crops views)")
@@ -256,7 +259,7 @@ def setup_dino(cfg: DINOConfig) -> DINOTraining:
                scaler=scaler)
     return DINOTraining(cfg=cfg, run=run, train_set=train_set, bank_set=bank_set, query_set=query_set, student=student,
                         teacher=teacher, loss_fn=loss_fn, optimizer=optimizer, scaler=scaler,
-                        photometric=DINOPhotometric(), n_steps_epoch=n_steps_epoch, total_steps=total_steps,
+                        photometric=DINOPhotometric(jitter=(0.4, 0.4, 0.2, cfg.hue), grayscale_p=cfg.grayscale_p), n_steps_epoch=n_steps_epoch, total_steps=total_steps,
                         last_step=last_step(total_steps=total_steps, max_steps=cfg.max_steps))
 
 
