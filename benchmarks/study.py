@@ -760,6 +760,16 @@ def best_over_rounds(res: Mapping[str, Any], split: str, key: str) -> Mapping[st
     return {"round": r, **res["final"][r]["summary"][split][key]}
 
 
+def last_round_summary(res: Mapping[str, Any]) -> Mapping[str, Any]:
+    """{split: summary} of the last DAgger round on the final routes (results of stage_finals)."""
+    return res["final"][res["last_round"]]["summary"]
+
+
+def _gap(a: Mapping[str, float], b: Mapping[str, float]) -> Tuple[float, float]:
+    """(a - b, the two rows' summed std): a gap no larger than that spread is read as no difference."""
+    return a["mean"] - b["mean"], a["std"] + b["std"]
+
+
 def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapping[str, Any], demos: Mapping[str, Any],
                  stages: Sequence[Mapping[str, Any]], out_dir: Path, command: str) -> Dict[str, Any]:
     """Tables 3-4, DS and infractions, Figs 1-2 and the verdict under ``out_dir`` (each file names ``command``)."""
@@ -796,7 +806,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
         for key, run in runs.items():
             res = run["eval"]
             b = {s: best_over_rounds(res, s, metric) for s in EVAL_SPLITS}
-            last = res["final"][res["last_round"]]["summary"]
+            last = last_round_summary(res)
             pc = paper_cols(run["method"], pk) if run["mode"] in MODES else None  # the paper has no BC row
             paper = (f"{pc[0][0]} +- {pc[0][1]} ({PAPER_ROW_OF[run['method']]})", f"{pc[1][0]} +- {pc[1][1]}") if pc else ("-", "-")
             L.append(f"| {run['method']} | {run['mode']} | {b['eval']['mean']:.1f} +- {b['eval']['std']:.1f} | "
@@ -819,7 +829,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     L += ["## Driving score and infractions per km (last round)", "",
           "| method | mode | split | DS | penalty | coll. ped/km | coll. veh/km | coll. layout/km | red light/km | "
           "stop/km | route dev/km | blocked eps |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    rows_ds = [(f"{r['method']}", r["mode"], r["eval"]["final"][r["eval"]["last_round"]]["summary"]) for r in runs.values()]
+    rows_ds = [(f"{r['method']}", r["mode"], last_round_summary(r["eval"])) for r in runs.values()]
     rows_ds += [(f"{k} (ceiling)", "-", {s: _ceiling_split(c["summary"], s) for s in EVAL_SPLITS}) for k, c in ceilings.items()]
     for m, mode, summ in rows_ds:
         for s in EVAL_SPLITS:
@@ -900,6 +910,12 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
     return path
 
 
+def _all_route_finals(run: Mapping[str, Any]) -> Mapping[int, Any]:
+    """The rounds scored on all routes apart from the curve ({} in the interim report and where every round ran
+    on the final routes, since the curve is then those scores)."""
+    return {} if run["eval"].get("every_round_final", True) else run["eval"].get("final", {})
+
+
 def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path, command: str) -> List[str]:
     """Fig 1 (success %) and Fig 2 (RC %) per DAgger round: train vs new conditions, one line per method/mode."""
     import matplotlib
@@ -923,7 +939,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
                 colour = colours.setdefault(run["method"], f"C{len(colours)}")
                 ax.errorbar(rs, m, yerr=s, ls=ls, color=colour, marker="s" if BC_LABEL in run["mode"] else "o",
                             capsize=3, label=f"{run['method']} ({run['mode']})")
-                final = {} if run["eval"].get("every_round_final", True) else run["eval"].get("final", {})
+                final = _all_route_finals(run)
                 for r, res in sorted(final.items()):  # the best and last rounds on all routes: hollow, beside
                     d = res["summary"][split][metric]
                     ax.errorbar([int(r) + 0.06], [d["mean"]], yerr=[d["std"]], color=colour, marker="D", ms=6,
@@ -936,7 +952,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
             ax.grid(alpha=0.3)
         axes[0].set_ylabel(label)
         axes[0].set_ylim(0, top * 1.1)
-        if any(not r["eval"].get("every_round_final", True) and r["eval"].get("final") for r in runs.values()):
+        if any(_all_route_finals(r) for r in runs.values()):
             axes[0].errorbar([], [], color="grey", marker="D", mfc="none", ls="none", label="hollow: all routes x seeds")
         handles = [h for a in axes for h in zip(*a.get_legend_handles_labels())]
         axes[1].legend(*zip(*dict((lbl, (h, lbl)) for h, lbl in handles).values()), fontsize=7)
@@ -975,7 +991,7 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                     if m == "random":
                         continue
                     b = best_over_rounds(r["eval"], split, "route_completion")
-                    gap, spread = b["mean"] - ctrl["mean"], b["std"] + ctrl["std"]
+                    gap, spread = _gap(b, ctrl)
                     parts.append(f"{m} {gap:+.1f}" + (" (within the seed spread)" if abs(gap) <= spread else ""))
                 out.append(f"{mode}, {SPLIT_TITLE[split]}: best RC against the random-encoder control ("
                            f"{ctrl['mean']:.1f}; a gap within the two rows' summed std is marked): " + ", ".join(parts))
@@ -984,8 +1000,8 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
             # method's own rounds (same encoder, a little more data) bounds what a between-method gap can mean.
             for split in EVAL_SPLITS:
                 best = {m: best_over_rounds(r["eval"], split, "route_completion")["mean"] for m, r in rs.items()}
-                own = {m: abs(best[m] - r["eval"]["final"][r["eval"]["last_round"]]["summary"][split]
-                              ["route_completion"]["mean"]) for m, r in rs.items()}
+                own = {m: abs(best[m] - last_round_summary(r["eval"])[split]["route_completion"]["mean"])
+                       for m, r in rs.items()}
                 widest = max(own, key=own.get)
                 out.append(f"{mode}, {SPLIT_TITLE[split]}: the methods' best RC spans {max(best.values()) - min(best.values()):.1f}"
                            f" points; one method's own best and last rounds differ by up to {own[widest]:.1f} ({widest}). "
@@ -995,7 +1011,7 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
             base = "imagenet" if "imagenet" in rs else "supervised"
             d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
             b = best_over_rounds(rs[base]["eval"], "test", "success_rate")
-            gap, spread = d["mean"] - b["mean"], d["std"] + b["std"]
+            gap, spread = _gap(d, b)
             pd, pb = PAPER_TABLES["success"]["DINO"][1][0], PAPER_TABLES["success"]["ImageNet baseline"][1][0]
             if abs(gap) <= spread:  # a gap inside the seed spread (0 = 0 included) settles nothing either way
                 answer = "is not resolved"
@@ -1026,7 +1042,7 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                        f"DAgger rounds): " + ", ".join(parts))
     r0 = next(iter(runs.values()), None)
     if r0:
-        last = r0["eval"]["final"][r0["eval"]["last_round"]]["summary"]
+        last = last_round_summary(r0["eval"])
         for split in EVAL_SPLITS:
             n_routes = int(last[split]["routes"]["mean"])
             n_seeds = len(last[split]["seeds"])
