@@ -235,13 +235,16 @@ def knn_table(o: "KnnOptions") -> Path:
 
     specs = [parse_encoder_spec(e) for e in o.encoder]
     torch.set_num_threads(o.threads)
-    cfg = DINOConfig(pool=o.pool, eval_size=o.eval_size, knn_max_frames=o.max_frames, seed=o.seed)
+    source = dict(image_folder=o.image_folder) if o.image_folder else dict(pool=o.pool)
+    cfg = DINOConfig(**source, eval_size=o.eval_size, knn_max_frames=o.max_frames, seed=o.seed)
     _, bank, query = build_datasets(cfg, rng=np.random.default_rng(cfg.seed))  # as a DINO run with this seed
     kw = dict(batch_size=64, num_workers=0)
     rows = []
     for spec in specs:
         enc = (make_encoder("random", o.arch, seed=o.random_seed) if spec.method == "random"
                else make_encoder(spec.method, o.arch, spec.path)).eval()
+        if spec.recalibrate_bn:  # the random_bn control: BatchNorm statistics of the bank frames, no weight learnt
+            common.recalibrate_bn(enc, DataLoader(bank, **kw))
         bf, by = common.extract_features(enc, DataLoader(bank, **kw), device="cpu")
         qf, qy = common.extract_features(enc, DataLoader(query, **kw), device="cpu")
         row = {"encoder": spec.name, "method": spec.method, "path": spec.path or ""}
@@ -252,24 +255,33 @@ def knn_table(o: "KnnOptions") -> Path:
     majority = float((qy == torch.bincount(by).argmax()).float().mean())
     ks = list(o.k)
     md = [f"# DINO's k-NN monitor on every encoder ({o.arch}, {o.eval_size} px)", "",
-          f"Weighted k-NN (T = {o.temperature}) on the pooled frames' scene class (light ahead x junction x vehicle "
-          f"close: pretraining/labels.py), bank = {len(bank)} frames of the training drives, queries = {len(query)} "
-          f"frames of the held-out drives of `{o.pool}` (split seed {o.seed}: the split a DINO run with that seed "
-          f"monitors on). Majority class of the queries: {majority:.4f}.", "",
+          (f"Weighted k-NN (T = {o.temperature}) on the classes of the image folder `{o.image_folder}`, bank = "
+           f"{len(bank)} images, queries = {len(query)} others (split seed {o.seed}: the split a DINO run on that "
+           f"folder with that seed monitors on). Majority class of the queries: {majority:.4f}."
+           if o.image_folder else
+           f"Weighted k-NN (T = {o.temperature}) on the pooled frames' scene class (light ahead x junction x vehicle "
+           f"close: pretraining/labels.py), bank = {len(bank)} frames of the training drives, queries = {len(query)} "
+           f"frames of the held-out drives of `{o.pool}` (split seed {o.seed}: the split a DINO run with that seed "
+           f"monitors on). Majority class of the queries: {majority:.4f}."), "",
+          ("`random_bn`: the random init with its BatchNorm statistics re-estimated on the bank images, no weight "
+           "learnt (pretraining.common.recalibrate_bn)." if any(s.recalibrate_bn for s in specs) else ""), "",
           "| encoder | method | " + " | ".join(f"k-NN k={k}" for k in ks) + " | weights |",
           "|---|---|" + "---|" * len(ks) + "---|"]
     md += [f"| {r['encoder']} | {r['method']} | " + " | ".join(f"{r[f'knn_k{k}']:.4f}" for k in ks)
            + f" | {r['path'] or 'random init'} |" for r in rows]
     payload = {"options": {f: getattr(o, f) for f in o.__dataclass_fields__}, "majority": majority,
                "bank": len(bank), "queries": len(query), "rows": rows}
-    return write_results("pretraining_knn", payload, "\n".join(md), rows=rows)
+    return write_results(o.name, payload, "\n".join(md), rows=rows)
 
 
 @dataclass(frozen=True, kw_only=True)
 class KnnOptions:
-    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | METHOD=PATH | NAME=METHOD:PATH",
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD=PATH | NAME=METHOD:PATH",
                                       repeat=True)
     pool: str = option("runs/pool_real", "image pool (python -m pretraining.collect) the DINO run trained on")
+    image_folder: str | None = option(None, "instead of --pool: an ImageFolder root (e.g. the fractal classes), "
+                                            "split as a DINO run on it splits")
+    name: str = option("pretraining_knn", "results name: writes benchmarks/results/NAME.{json,csv,md}")
     arch: str = option("resnet18", "backbone of every encoder")
     eval_size: int = option(72, "eval image size (DINOConfig.eval_size)")
     max_frames: int = option(2000, "cap of the bank and query sets (DINOConfig.knn_max_frames)")

@@ -9,7 +9,9 @@
         -> representation.{json,csv,md}: one row per encoder; each probe on the held-out train drives and on
         the test domain (mean +- std over probe seeds), place-recognition Recall@1/5 per domain, and the gate
 
-``--encoder`` forms: ``random`` (make_encoder("random", seed=--random-seed), the control), ``METHOD=PATH``
+``--encoder`` forms: ``random`` (make_encoder("random", seed=--random-seed), the control), ``random_bn`` (the
+same init with its BatchNorm statistics re-estimated on --bn-pool frames, no weight learnt:
+pretraining.common.recalibrate_bn), ``METHOD=PATH``
 (the row is named after the method) or ``NAME=METHOD:PATH`` (two files of one method in two rows), METHOD one
 of agents.encoders.ENCODER_METHODS. Features are cached per (encoder file sha256, data) under DATA/features.
 
@@ -66,30 +68,37 @@ class TableOptions:
     held_out_fraction: float = option(0.3, "share of each train town's drives held out for scoring")
     batch_size: int = option(64, "feature extraction batch")
     threads: int = option(1, "torch threads (the 2-core machine is shared)")
+    bn_pool: str = option("runs/pool_real", "image pool whose training drives re-estimate random_bn's BatchNorm "
+                                            "statistics (the pre-training pool: python -m pretraining.collect)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class EncoderSpec:
-    """One table row: its name, the make_encoder method and the checkpoint (None for random)."""
+    """One table row: its name, the make_encoder method and the checkpoint (None for random); ``recalibrate_bn``
+    re-estimates the BatchNorm statistics on pre-training frames first (the ``random_bn`` control)."""
 
     name: str
     method: str
     path: str | None = None
+    recalibrate_bn: bool = False
 
 
 def parse_encoder_spec(text: str) -> EncoderSpec:
-    """``random`` | ``METHOD=PATH`` | ``NAME=METHOD:PATH`` | ``NAME=random`` -> EncoderSpec."""
+    """``random`` | ``random_bn`` | ``METHOD=PATH`` | ``NAME=METHOD:PATH`` | ``NAME=random`` | ``NAME=random_bn``
+    -> EncoderSpec."""
     from agents.encoders import ENCODER_METHODS
 
-    forms = "random, METHOD=PATH, NAME=METHOD:PATH or NAME=random"
+    forms = "random, random_bn, METHOD=PATH, NAME=METHOD:PATH, NAME=random or NAME=random_bn"
     if "=" not in text:
-        if text == "random":
-            return EncoderSpec(name="random", method="random")
+        if text in ("random", "random_bn"):
+            return EncoderSpec(name=text, method="random", recalibrate_bn=text == "random_bn")
         raise ValueError(f"--encoder {text!r}: use {forms}; METHOD one of {list(ENCODER_METHODS)}")
     name, rest = text.split("=", 1)
     head, sep, tail = rest.partition(":")
-    if rest == "random":
-        method, path = "random", None
+    if rest in ("random", "random_bn"):
+        if not name:
+            raise ValueError(f"--encoder {text!r}: a row needs a name ({forms})")
+        return EncoderSpec(name=name, method="random", recalibrate_bn=rest == "random_bn")
     elif sep and head in ENCODER_METHODS:
         method, path = head, tail
     elif name in ENCODER_METHODS:
@@ -112,7 +121,7 @@ def _sha256(path: str) -> str:
 
 
 def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: int, batch_size: int,
-                     progress: bool = True) -> tuple[dict, str]:
+                     bn_pool: str | None = None, progress: bool = True) -> tuple[dict, str]:
     """({domain: (N, D) features}, cache key), from DATA/features when this (encoder, data) was encoded before."""
     import torch
 
@@ -120,6 +129,8 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
 
     key = (f"random-{arch}-seed{random_seed}" if spec.method == "random"
            else f"{spec.method}-{arch}-{_sha256(spec.path)[:16]}")
+    if spec.recalibrate_bn:
+        key = f"random_bn-{arch}-seed{random_seed}-{Path(bn_pool).name}"
     cache = store.root / "features" / f"{key}_{store.fingerprint()[:16]}.pt"
     if cache.is_file():
         obj = torch.load(cache, map_location="cpu", weights_only=True)
@@ -128,9 +139,29 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
 
     encoder = (make_encoder("random", arch, seed=random_seed) if spec.method == "random"
                else make_encoder(spec.method, arch, spec.path))
+    if spec.recalibrate_bn:
+        from pretraining.common import recalibrate_bn
+
+        recalibrate_bn(encoder, calibration_loader(bn_pool, batch_size=batch_size))
     feats = encode_store(encoder, store, batch_size=batch_size, progress=progress)
     atomic_torch_save({"train": feats["train"], "test": feats["test"], "encoder": key}, cache)
     return feats, key
+
+
+def calibration_loader(pool: str | None, *, batch_size: int, max_frames: int = 2000, seed: int = 0):
+    """The frames ``random_bn`` re-estimates its BatchNorm statistics on: those a DINO run on ``pool`` with this
+    seed trains on and k-NN-monitors as its bank (training drives, capped at ``max_frames``), full 72 px frames."""
+    import numpy as np
+    from torch.utils.data import DataLoader
+
+    from pretraining.dino.train import DINOConfig, build_datasets
+
+    if not pool or not Path(pool).is_dir():
+        raise FileNotFoundError(f"random_bn needs the pre-training pool --bn-pool {pool!r}; build it with python -m "
+                                "pretraining.collect (pretraining/README.md, 'Pool')")
+    cfg = DINOConfig(pool=pool, eval_size=72, knn_max_frames=max_frames, seed=seed)
+    bank = build_datasets(cfg, rng=np.random.default_rng(seed))[1]
+    return DataLoader(bank, batch_size=batch_size, num_workers=0)
 
 
 def gate(row: dict, control: dict | None) -> str:
@@ -166,7 +197,7 @@ def table(opts: TableOptions, encoders: Sequence[EncoderSpec], *, command: str, 
     rows, details = [], {}
     for spec in encoders:
         feats, key = encoder_features(spec, store, arch=opts.arch, random_seed=opts.random_seed,
-                                      batch_size=opts.batch_size, progress=progress)
+                                      batch_size=opts.batch_size, bn_pool=opts.bn_pool, progress=progress)
         res = evaluate_probes(feats, frames, seeds=tuple(range(opts.seeds)), subsample=opts.subsample,
                               held_out_fraction=opts.held_out_fraction, progress=progress)
         recall = {"train": place_recall(feats["train"], frames["train"], query_drives=res["held_out_drives"]),
@@ -188,7 +219,7 @@ def table(opts: TableOptions, encoders: Sequence[EncoderSpec], *, command: str, 
             row[f"recall_queries_{domain}"] = recall[domain]["queries"]
         rows.append(row)
         details[spec.name] = {"probes": res, "recall": recall}
-    control = next((r for r in rows if r["method"] == "random"), None)
+    control = next((r for r, e in zip(rows, encoders) if e.method == "random" and not e.recalibrate_bn), None)
     for r in rows:
         r["gate"] = gate(r, control)
     payload = {"command": command, "options": dataclasses.asdict(opts), "data": data,
@@ -220,7 +251,10 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
         "of a logistic regression (chance 1 / classes present); acc, steer: R^2 of a ridge regression on the "
         "shipped coach's action. R@1/5: place recognition of held-out drives against the other drives of the "
         "domain (5 m, 30 deg). Gate: beats `random` on all 5 train-domain driving probes by more than the summed "
-        "seed std.", "",
+        "seed std." + (" `random_bn` is the same random init with its BatchNorm statistics re-estimated on 2000 "
+                       f"frames of the pre-training pool `{opts.bn_pool}` and no weight learnt: what any pre-training "
+                       "run gets for free (pretraining/README.md, 'BatchNorm statistics')."
+                       if any(r["features"].startswith("random_bn-") for r in rows) else ""), "",
         "| encoder | " + " | ".join(f"{c} {d}" for d in ("train", "test")
                                    for c in ("light", "hazard", "junction", "acc R^2", "steer R^2", "R@1", "R@5"))
         + " | gate |",
@@ -260,7 +294,7 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
 class TableCommand(TableOptions):
     """``table``'s command line: its options and the rows."""
 
-    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | METHOD=PATH | NAME=METHOD:PATH | NAME=random",
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD=PATH | NAME=METHOD:PATH | NAME=random",
                                       repeat=True)
 
 

@@ -16,7 +16,7 @@ from torch import nn
 from agents.encoders import ResNetBackbone, atomic_torch_save, make_encoder
 from carlalite_env.atomic import atomic_path
 
-INITS = ("random", "imagenet")
+INITS = ("random", "imagenet", "supervised")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -27,7 +27,9 @@ def resolve_device(device: str) -> torch.device:
 
 
 def initial_backbone(arch: str, init: str) -> ResNetBackbone:
-    """The backbone a run starts from: random, or torchvision's ImageNet weights (the local file, agents/encoders.py)."""
+    """The backbone a run starts from: random, torchvision's ImageNet weights (the local file, agents/encoders.py),
+    or the shipped out-of-domain supervised encoder (FractalDB classes, pretraining/README.md): this package's
+    stand-in for starting from ImageNet weights, as VPRPre does."""
     if init not in INITS:
         raise ValueError(f"init={init!r} is not valid; choose one of {list(INITS)}")
     return make_encoder(init, arch)
@@ -131,6 +133,28 @@ def extract_features(model: nn.Module, loader: Iterable, *, device: torch.device
         labels.append(torch.as_tensor(y))
     model.train(was_training)
     return torch.cat(feats), torch.cat(labels)
+
+
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, loader: Iterable, *, device: torch.device | str = "cpu") -> nn.Module:
+    """Re-estimate every BatchNorm's running mean and variance as the plain average over ``loader`` (forward
+    passes in train mode, no gradient: no weight changes); returns the model in eval mode.
+
+    A fresh ResNet's running statistics are the init's (mean 0, variance 1), so in eval mode its BatchNorms
+    pass activations through unnormalised. Any training run, even at learning rate 0, replaces them with the
+    data's, and that alone moves a frozen-feature k-NN a long way (pretraining/README.md, "BatchNorm
+    statistics"). A random init with recalibrated statistics is the control that separates what a
+    pre-training run learned in its weights from what its BatchNorms measured."""
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average: every batch counts alike
+    model.train()
+    for x, *_ in loader:
+        model(x.to(device))
+    for m in bns:
+        m.momentum = 0.1  # torch's default, for any later training
+    return model.eval()
 
 
 def knn_accuracy(

@@ -56,7 +56,8 @@ class SupervisedConfig:
     image_folder: str | None = _opt(None, "alternatively an ImageFolder root (root/<class>/<img> or root/train, root/val)")
     out: str = _opt("runs/supervised", "output folder: checkpoint.pth, log.csv, loss.png, accuracy.png, encoder.pth")
     arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50")
-    init: str = _opt("random", "backbone init: 'random' or 'imagenet' (fine-tunes the local torchvision file)")
+    init: str = _opt("random", "backbone init: 'random', 'imagenet' (fine-tunes the local torchvision file) or "
+                               "'supervised' (the shipped fractal-supervised encoder)")
     image_size: int = _opt(96, "shorter side [px] of frames (use the agent's image_size)")
     epochs: int = _opt(10, "passes over the training frames")
     max_steps: int | None = _opt(None, "stop after this many steps in all")

@@ -29,6 +29,8 @@ class Options:
     runs: tuple[str, ...] = option(REQUIRED, "NAME=LOG.csv", positional=True)
     out: str = option(REQUIRED, "the PNG to write")
     out_dim: int = option(1024, "K, for the ln K line")
+    knn_ref: tuple[str, ...] = option((), "NAME=VALUE, repeatable: a dashed k-NN reference line (a control "
+                                          "encoder's figure from python -m benchmarks.pretraining knn)", repeat=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -46,6 +48,10 @@ def main(argv: list[str] | None = None) -> None:
                      label=name)
         axes[3].plot([int(r["step"]) for r in steps], [int(r["teacher_prototypes"]) for r in steps], lw=0.8,
                      color=line.get_color(), label=name)
+    for ref in a.knn_ref:
+        name, _, value = ref.partition("=")
+        axes[0].axhline(float(value), color="grey", ls=":", lw=1.2)
+        axes[0].annotate(name, (0, float(value)), xytext=(2, 2), textcoords="offset points", fontsize=7, color="grey")
     axes[0].set_title("k-NN accuracy, held-out drives")
     axes[1].axhline(math.log(a.out_dim), color="grey", ls="--", lw=1, label=f"ln K = {math.log(a.out_dim):.2f}")
     axes[1].set_title("teacher entropy h(P_t) per image, training batch")

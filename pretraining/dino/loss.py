@@ -32,6 +32,22 @@ from torch import nn
 CENTERINGS = ("ema", "sinkhorn")
 
 
+def koleo_loss(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """DINOv2's KoLeo regulariser (Sablayrolles et al. 2019, "Spreading vectors"): -mean_i log(d_i), d_i the
+    distance from L2-normalised row i to its nearest other row. (B, D) -> scalar. It grows without bound as
+    the rows of a batch come together, so it keeps the features from collapsing to a point, which Sinkhorn
+    targets alone do not: identical rows get uniform targets and a zero KL (pretraining/README.md)."""
+    if len(x) < 2:
+        raise ValueError("KoLeo needs at least 2 rows")
+    x = F.normalize(x.float(), dim=-1, eps=eps)
+    with torch.no_grad():
+        dots = x @ x.T
+        dots.fill_diagonal_(-2.0)  # never its own neighbour
+        nearest = dots.argmax(dim=1)
+    d = (x - x[nearest]).norm(dim=-1)
+    return -torch.log(d + eps).mean()
+
+
 @torch.no_grad()
 def sinkhorn_knopp(logits: torch.Tensor, *, temp: float, iters: int = 3) -> torch.Tensor:
     """Teacher targets by Sinkhorn-Knopp (SwAV; DINOv2's teacher centering): exp(logits / temp) rescaled, row

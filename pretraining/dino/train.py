@@ -30,7 +30,7 @@ from tqdm import tqdm
 from agents.encoders import ARCHS, ResNetBackbone
 from pretraining import common
 from pretraining.dino.head import DINOHead
-from pretraining.dino.loss import DINOLoss
+from pretraining.dino.loss import DINOLoss, koleo_loss
 from pretraining.dino.transform import DINOCrops, DINOPhotometric
 from pretraining.labels import scene_class
 from pretraining.pool import ImagePool, PoolDataset, image_folder_dataset, split_by_episode
@@ -52,7 +52,8 @@ class DINOConfig:
     image_folder: str | None = _opt(None, "alternatively an ImageFolder root (root/<class>/<img>); its classes label the k-NN monitor")
     out: str = _opt("runs/dino", "output folder: checkpoint.pth, log.csv, loss.png, knn.png, encoder.pth")
     arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50 for every method")
-    init: str = _opt("random", "backbone init before DINO: 'random' or 'imagenet' (needs the local torchvision file)")
+    init: str = _opt("random", "backbone init before DINO: 'random', 'imagenet' (needs the local torchvision file) or "
+                               "'supervised' (the shipped fractal-supervised encoder, the offline stand-in for ImageNet)")
     out_dim: int = _opt(4096, "K, number of prototypes of the head's last layer. DINO: 65536. Larger K helps on big data, costs memory")
     hidden_dim: int = _opt(1024, "head MLP width (DINO 2048)")
     bottleneck_dim: int = _opt(256, "head bottleneck before the weight-normalised last layer (DINO 256)")
@@ -88,6 +89,10 @@ class DINOConfig:
     center_init: str = _opt("first_batch", "centre at step 0: 'first_batch' (mean of the first teacher batch) or "
                                            "'zeros' (DINO). With zeros the logged loss of a short run rises for ~20 "
                                            "steps while the centre catches up (pretraining/dino/loss.py)")
+    koleo_weight: float = _opt(0.0, "weight of DINOv2's KoLeo term on the student's backbone features of each global "
+                                    "view (DINOv2: 0.1); spreads a batch's features so they cannot meet in a point")
+    koleo_on: str = _opt("backbone", "what KoLeo spreads: 'backbone' (DINOv2: the pooled feature) or 'bottleneck' (the "
+                                     "head's z before the prototypes, where a small-pool run collapses)")
     clip_grad: float = _opt(3.0, "max gradient norm per parameter tensor (DINO clips each at 3.0); 0 disables")
     freeze_last_layer_epochs: float = _opt(1.0, "keep the head's last layer fixed this long [epochs] (DINO: 1)")
     held_out_fraction: float = _opt(0.2, "fraction of drives (episodes) held out for the k-NN monitor")
@@ -137,6 +142,9 @@ def config_from_preset(name: str, **overrides: Any) -> DINOConfig:
     return preset_config(DINOConfig, PRESETS, name, **overrides)
 
 
+KOLEO_ON = ("backbone", "bottleneck")
+
+
 class DINOModel(nn.Module):
     """backbone f -> head h (paper §3.1: g = h o f); DINO features are the backbone's."""
 
@@ -146,16 +154,27 @@ class DINOModel(nn.Module):
 
     def forward(self, views: list[torch.Tensor]) -> list[torch.Tensor]:
         """One head output per view; views of equal size share a forward pass (as DINO's MultiCropWrapper)."""
+        return self.forward_with_features(views)[0]
+
+    def forward_with_features(self, views: list[torch.Tensor], *, features: str = "backbone"
+                              ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """(head outputs, features), one of each per view; ``features``: 'backbone' (pooled backbone output) or
+        'bottleneck' (the head's L2-normalised z before the prototypes)."""
+        if features not in KOLEO_ON:
+            raise ValueError(f"features={features!r} is not valid; choose one of {list(KOLEO_ON)}")
         out: list[torch.Tensor] = []
+        feats: list[torch.Tensor] = []
         i = 0
         while i < len(views):
             j = i
             while j < len(views) and views[j].shape[-2:] == views[i].shape[-2:]:
                 j += 1
-            y = self.head(self.backbone(torch.cat(views[i:j])))
-            out.extend(y.chunk(j - i))
+            f = self.backbone(torch.cat(views[i:j]))
+            z = self.head.embed(f)
+            out.extend(self.head.last_layer(z).chunk(j - i))
+            feats.extend((f if features == "backbone" else z).chunk(j - i))
             i = j
-        return out
+        return out, feats
 
 
 def build_datasets(cfg: DINOConfig, *, rng: np.random.Generator) -> tuple[Dataset, Dataset, Dataset]:
@@ -225,13 +244,15 @@ class DINOTraining:
                                      warmup_temp=cfg.warmup_teacher_temp, temp=cfg.teacher_temp)
 
 
-LOG_FIELDS = ["step", "epoch", "loss", "teacher_entropy", "mean_entropy", "kl", "lr", "momentum", "teacher_temp",
+LOG_FIELDS = ["step", "epoch", "loss", "teacher_entropy", "mean_entropy", "kl", "koleo", "lr", "momentum", "teacher_temp",
               "teacher_std", "teacher_prototypes", "images_per_s", "knn_acc",
               "heldout_entropy", "heldout_mean_entropy", "heldout_prototypes"]
 
 
 def setup_dino(cfg: DINOConfig) -> DINOTraining:
     """Data, student and EMA teacher, loss, optimiser; resumed from OUT/checkpoint.pth when there is one."""
+    if cfg.koleo_on not in KOLEO_ON:
+        raise ValueError(f"koleo_on={cfg.koleo_on!r} is not valid; choose one of {list(KOLEO_ON)}")
     run = TrainingRun(cfg)
     rng = np.random.default_rng(cfg.seed)
     train_set, bank_set, query_set = build_datasets(cfg, rng=rng)
@@ -313,8 +334,12 @@ def train_one_epoch(t: DINOTraining, *, bar: tqdm) -> dict[str, float]:
         with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=run.use_amp):
             with torch.no_grad():
                 teacher_out = teacher(views[:2])  # only the global views go through the teacher
-            student_out = student(views)
+            student_out, student_feats = student.forward_with_features(views, features=cfg.koleo_on)
             loss = loss_fn(student_output=student_out, teacher_output=teacher_out, teacher_temp=t_temp)
+            koleo = sum(koleo_loss(f) for f in student_feats[:2]) / 2 if cfg.koleo_weight > 0 else None
+        dino_loss = loss.item()
+        if koleo is not None:
+            loss = loss + cfg.koleo_weight * koleo
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"DINO loss is {loss.item()} at step {step}; lower lr or teacher_temp")
         optimizer.zero_grad(set_to_none=True)
@@ -335,19 +360,19 @@ def train_one_epoch(t: DINOTraining, *, bar: tqdm) -> dict[str, float]:
             t_all = torch.cat(teacher_out).float()
             teacher_std = float(t_all.std(dim=0).mean())  # ~0 for a collapsed (constant) teacher
             n_protos = int(torch.unique(t_all.argmax(dim=1)).numel())  # 1 if every image picks one prototype
-        t_entropy = loss_fn.last_teacher_entropy  # loss = h(P_t) + KL(P_t || P_s) (DINO paper §5.3)
+        t_entropy = loss_fn.last_teacher_entropy  # DINO loss = h(P_t) + KL(P_t || P_s) (DINO paper §5.3)
         run.step = step = step + 1
         dt = time.perf_counter() - t0
         t0 = time.perf_counter()
-        run.log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{loss.item():.5f}",
+        run.log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{dino_loss:.5f}",
                       teacher_entropy=f"{t_entropy:.5f}", mean_entropy=f"{loss_fn.last_mean_entropy:.5f}",
-                      kl=f"{loss.item() - t_entropy:.5f}", lr=f"{lr:.3e}", momentum=f"{momentum:.6f}",
+                      kl=f"{dino_loss - t_entropy:.5f}", koleo="" if koleo is None else f"{koleo.item():.5f}", lr=f"{lr:.3e}", momentum=f"{momentum:.6f}",
                       teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}", teacher_prototypes=n_protos,
                       images_per_s=f"{cfg.batch_size / dt:.1f}")
-        stats.append({"loss": loss.item(), "teacher_entropy": t_entropy, "kl": loss.item() - t_entropy,
+        stats.append({"loss": dino_loss, "teacher_entropy": t_entropy, "kl": dino_loss - t_entropy,
                       "teacher_std": teacher_std, "teacher_prototypes": n_protos})
         bar.update(1)
-        bar.set_postfix(loss=f"{loss.item():.3f}", protos=n_protos)
+        bar.set_postfix(loss=f"{dino_loss:.3f}", protos=n_protos)
         end_of_epoch = step % n_steps_epoch == 0
         if ((end_of_epoch and (step // n_steps_epoch) % cfg.knn_every_epochs == 0) or step == t.last_step
                 or (cfg.knn_every_steps > 0 and step % cfg.knn_every_steps == 0)):

@@ -55,7 +55,8 @@ class VPRConfig:
     pool: str | None = _opt(None, "image pool folder; needs revisits: several drives over the same places")
     out: str = _opt("runs/vpr", "output folder: checkpoint.pth, log.csv, loss.png, recall.png, encoder.pth")
     arch: str = _opt("resnet18", f"backbone, one of {list(ARCHS)}; the paper uses resnet50")
-    init: str = _opt("random", "backbone init: 'random' or 'imagenet' (VPRPre starts from ImageNet; needs the local file)")
+    init: str = _opt("random", "backbone init: 'random', 'imagenet' (VPRPre starts from ImageNet; needs the local file) or "
+                               "'supervised' (the shipped fractal-supervised encoder)")
     image_size: int = _opt(72, "shorter side [px] of training frames (use the agent's image_size; 72 = the 72x128 pool as is)")
     gem_p: float = _opt(3.0, "initial GeM exponent p (learnt); 1 = average pooling, large = max pooling")
     margin: float = _opt(math.sqrt(0.1), "triplet margin on L2-normalised descriptors; sqrt(0.1) as SegVPR, 0.1 as NetVLAD")

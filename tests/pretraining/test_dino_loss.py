@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pretraining.dino.head import DINOHead
-from pretraining.dino.loss import DINOLoss
+from pretraining.dino.loss import DINOLoss, koleo_loss
 
 
 def _eq5_oracle(student, teacher, center, tau_s, tau_t):
@@ -144,3 +144,22 @@ def test_sinkhorn_queue_balances_over_past_batches_and_resumes():
     assert not torch.allclose(a, c)  # the window changes the targets
     with pytest.raises(ValueError, match="sinkhorn"):
         DINOLoss(out_dim=16, centering="ema", sinkhorn_queue=8)
+
+
+def test_koleo_is_minus_mean_log_nearest_neighbour_distance_and_pushes_rows_apart():
+    x = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 0.1]])
+    u = torch.nn.functional.normalize(x, dim=-1)
+    nearest = [float((u[0] - u[2]).norm()), float((u[1] - u[2]).norm()), float((u[2] - u[0]).norm())]
+    assert koleo_loss(x).item() == pytest.approx(-np.mean(np.log(nearest)), rel=1e-5)
+    assert koleo_loss(x * 7.0).item() == pytest.approx(koleo_loss(x).item(), rel=1e-5)  # on the unit sphere
+    g = torch.Generator().manual_seed(0)
+    near = (torch.ones(16, 8) + 1e-2 * torch.randn(16, 8, generator=g)).requires_grad_(True)
+    spread = torch.randn(16, 8, generator=g)
+    assert koleo_loss(near).item() > koleo_loss(spread).item() + 2.0  # a batch meeting in a point costs most
+    before = koleo_loss(near)
+    before.backward()
+    with torch.no_grad():
+        after = koleo_loss(near - 1e-3 * near.grad)
+    assert after < before  # its gradient spreads the rows
+    with pytest.raises(ValueError, match="2 rows"):
+        koleo_loss(torch.ones(1, 4))

@@ -41,3 +41,19 @@ def test_short_run_lowers_the_loss_without_collapse_and_resumes(tiny_pool, tmp_p
     enc = make_encoder("dino", "resnet18", weights=summary["encoder"])
     teacher = torch.load(out / "checkpoint.pth", weights_only=True)["teacher"]
     torch.testing.assert_close(enc.conv1.weight, teacher["backbone.conv1.weight"])  # the teacher's backbone is exported
+
+
+def test_koleo_term_is_logged_apart_from_the_dino_loss_and_bad_targets_are_named(tiny_pool, tmp_path):
+    import pytest
+
+    from pretraining.dino.train import setup_dino
+
+    out = tmp_path / "koleo"
+    train_dino(_cfg(tiny_pool, out, max_steps=3, koleo_weight=0.1, koleo_on="bottleneck"), progress=False)
+    with open(out / "log.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["loss"]]
+    assert len(rows) == 3 and all(np.isfinite(float(r["koleo"])) for r in rows)  # logged each step
+    np.testing.assert_allclose([float(r["teacher_entropy"]) + float(r["kl"]) for r in rows],
+                               [float(r["loss"]) for r in rows], atol=1e-3)  # "loss" stays eq. (5)
+    with pytest.raises(ValueError, match="backbone"):
+        setup_dino(_cfg(tiny_pool, tmp_path / "bad", koleo_on="head"))

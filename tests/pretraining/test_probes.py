@@ -175,6 +175,8 @@ def test_encoder_specs():
     assert parse_encoder_spec("dino=a/b.pth") == EncoderSpec(name="dino", method="dino", path="a/b.pth")
     assert parse_encoder_spec("frac=supervised:x.pth") == EncoderSpec(name="frac", method="supervised", path="x.pth")
     assert parse_encoder_spec("rnd=random") == EncoderSpec(name="rnd", method="random")
+    assert parse_encoder_spec("random_bn") == EncoderSpec(name="random_bn", method="random", recalibrate_bn=True)
+    assert parse_encoder_spec("r=random_bn") == EncoderSpec(name="r", method="random", recalibrate_bn=True)
     for bad in ("dino", "frac=x.pth", "frac=sift:x.pth", "vpr="):
         with pytest.raises(ValueError, match="METHOD"):
             parse_encoder_spec(bad)
@@ -208,21 +210,22 @@ def test_collected_frames_are_labelled_per_domain(tiny_data):
     assert next(store.image_batches("test", batch_size=64)).shape == (12, 72, 128, 3)
 
 
-def test_table_cli_end_to_end(tiny_data, tmp_path):
+def test_table_cli_end_to_end(tiny_data, tiny_pool, tmp_path):
     from agents.encoders import make_encoder, save_encoder_checkpoint
     from benchmarks.representation import main
 
     ckpt = save_encoder_checkpoint(tmp_path / "sup.pth", encoder=make_encoder("random", seed=5), method="supervised")
     argv = ["table", "--data", str(tiny_data), "--encoder", "random", "--encoder", f"sup=supervised:{ckpt}",
-            "--out", str(tmp_path / "res" / "representation")]
+            "--encoder", "random_bn", "--bn-pool", str(tiny_pool.root), "--out", str(tmp_path / "res" / "representation")]
     main(argv)
     md = (tmp_path / "res" / "representation.md").read_text()
     assert md.startswith(f"<!-- made by: python -m benchmarks.representation {' '.join(argv)} -->")
     out = json.loads((tmp_path / "res" / "representation.json").read_text())
-    assert [r["encoder"] for r in out["rows"]] == ["random", "sup"] and out["rows"][0]["gate"] == "control"
-    assert out["rows"][1]["gate"].startswith(("pass", "fail"))
+    assert [r["encoder"] for r in out["rows"]] == ["random", "sup", "random_bn"] and out["rows"][0]["gate"] == "control"
+    assert out["rows"][1]["gate"].startswith(("pass", "fail")) and out["rows"][2]["gate"].startswith(("pass", "fail"))
+    assert out["rows"][2]["features"].startswith("random_bn-") and "`random_bn`" in md
     assert (tmp_path / "res" / "representation.csv").read_text().startswith("encoder,method")
-    assert len(list((tiny_data / "features").glob("*.pt"))) == 2  # cached per (encoder, data)
+    assert len(list((tiny_data / "features").glob("*.pt"))) == 3  # cached per (encoder, data)
     main(argv)  # from the cache: the same table
     again = json.loads((tmp_path / "res" / "representation.json").read_text())
     assert json.dumps(again["rows"]) == json.dumps(out["rows"])

@@ -67,9 +67,37 @@ def test_small_helpers():
     assert last_step(total_steps=10, max_steps=30) == 10
     assert mean_stats([{"loss": 1.0}, {"loss": 2.0}]) == {"steps": 2, "loss": 1.5}
     assert mean_stats([]) == {"steps": 0}
-    with pytest.raises(ValueError, match="random.*imagenet"):
+    with pytest.raises(ValueError, match="random.*imagenet.*supervised"):
         initial_backbone("resnet18", "dino")
+    import torch
+
+    from agents.encoders import make_encoder
+
+    start = initial_backbone("resnet18", "supervised")  # the shipped fractal-supervised encoder
+    torch.testing.assert_close(start.conv1.weight, make_encoder("supervised", "resnet18").conv1.weight)
     presets = {"small": {"_doc": "d", "seed": 3}}
     assert preset_config(_Cfg, presets, "small", out="o") == _Cfg(out="o", seed=3)
     with pytest.raises(ValueError, match=r"\['small'\]"):
         preset_config(_Cfg, presets, "big", out="o")
+
+
+def test_recalibrate_bn_measures_the_data_and_leaves_the_weights():
+    import torch
+
+    from agents.encoders import make_encoder
+    from pretraining.common import recalibrate_bn
+
+    enc = make_encoder("random", "resnet18", seed=0)
+    weights = {k: v.clone() for k, v in enc.state_dict().items() if "running" not in k and "num_batches" not in k}
+    g = torch.Generator().manual_seed(0)
+    batches = [(3.0 + 2.0 * torch.randn(8, 3, 32, 32, generator=g), None) for _ in range(3)]
+    assert recalibrate_bn(enc, batches) is enc and not enc.training
+    bn1 = enc.bn1 if hasattr(enc, "bn1") else next(m for m in enc.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    with torch.no_grad():  # the first BatchNorm's mean: the average over all batches of its input's channel means
+        conv = next(m for m in enc.modules() if isinstance(m, torch.nn.Conv2d))
+        expect = torch.stack([conv(x).mean(dim=(0, 2, 3)) for x, _ in batches]).mean(dim=0)
+    torch.testing.assert_close(bn1.running_mean, expect, rtol=1e-4, atol=1e-4)
+    assert bn1.momentum == 0.1
+    for k, v in enc.state_dict().items():
+        if k in weights:
+            assert torch.equal(v, weights[k]), k

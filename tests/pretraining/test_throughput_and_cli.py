@@ -37,10 +37,11 @@ def test_knn_table_scores_every_encoder_on_the_dino_monitor_split(tiny_pool, tmp
     written = {}
     monkeypatch.setattr(bp, "write_results", lambda name, payload, md, rows: written.update(
         name=name, payload=payload, md=md) or tmp_path / f"{name}.json")
-    opts = bp.KnnOptions(encoder=("random", f"other=supervised:{weights}"), pool=str(tiny_pool.root), eval_size=32,
-                         max_frames=0, threads=1)
+    opts = bp.KnnOptions(encoder=("random", "random_bn", f"other=supervised:{weights}"), pool=str(tiny_pool.root),
+                         eval_size=32, max_frames=0, threads=1)
     bp.knn_table(opts)
     rows = written["payload"]["rows"]
-    assert [r["encoder"] for r in rows] == ["random", "other"]
+    assert [r["encoder"] for r in rows] == ["random", "random_bn", "other"]
+    assert written["name"] == "pretraining_knn" and "`random_bn`" in written["md"]
     assert all(0.0 <= r["knn_k20"] <= 1.0 and 0.0 <= r["knn_k1"] <= 1.0 for r in rows)
     assert "| random | random |" in written["md"] and written["payload"]["queries"] > 0
