@@ -284,7 +284,8 @@ class KnnOptions:
     name: str = option("pretraining_knn", "results name: writes benchmarks/results/NAME.{json,csv,md}")
     arch: str = option("resnet18", "backbone of every encoder")
     eval_size: int = option(72, "eval image size (DINOConfig.eval_size)")
-    max_frames: int = option(2000, "cap of the bank and query sets (DINOConfig.knn_max_frames)")
+    max_frames: int = option(2000, "cap of the bank and query sets (DINOConfig.knn_max_frames); a pool only: an "
+                                   "image folder uses every image, as a DINO run on it does")
     seed: int = option(0, "split seed (DINOConfig.seed)")
     k: tuple[int, ...] = option((20, 1), "k values (DINO eval_knn uses 20)")
     temperature: float = option(0.07, "vote temperature")

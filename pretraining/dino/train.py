@@ -89,8 +89,8 @@ class DINOConfig:
     center_init: str = _opt("first_batch", "centre at step 0: 'first_batch' (mean of the first teacher batch) or "
                                            "'zeros' (DINO). With zeros the logged loss of a short run rises for ~20 "
                                            "steps while the centre catches up (pretraining/dino/loss.py)")
-    koleo_weight: float = _opt(0.0, "weight of DINOv2's KoLeo term on the student's backbone features of each global "
-                                    "view (DINOv2: 0.1); spreads a batch's features so they cannot meet in a point")
+    koleo_weight: float = _opt(0.0, "weight of DINOv2's KoLeo term on the student's two global views (DINOv2: 0.1; "
+                                    "--koleo-on picks the features); spreads a batch so it cannot meet in a point")
     koleo_on: str = _opt("backbone", "what KoLeo spreads: 'backbone' (DINOv2: the pooled feature) or 'bottleneck' (the "
                                      "head's z before the prototypes, where a small-pool run collapses)")
     clip_grad: float = _opt(3.0, "max gradient norm per parameter tensor (DINO clips each at 3.0); 0 disables")
@@ -366,7 +366,8 @@ def train_one_epoch(t: DINOTraining, *, bar: tqdm) -> dict[str, float]:
         t0 = time.perf_counter()
         run.log.write(step=step, epoch=f"{step / n_steps_epoch:.3f}", loss=f"{dino_loss:.5f}",
                       teacher_entropy=f"{t_entropy:.5f}", mean_entropy=f"{loss_fn.last_mean_entropy:.5f}",
-                      kl=f"{dino_loss - t_entropy:.5f}", koleo="" if koleo is None else f"{koleo.item():.5f}", lr=f"{lr:.3e}", momentum=f"{momentum:.6f}",
+                      kl=f"{dino_loss - t_entropy:.5f}", koleo="" if koleo is None else f"{koleo.item():.5f}",
+                      lr=f"{lr:.3e}", momentum=f"{momentum:.6f}",
                       teacher_temp=f"{t_temp:.4f}", teacher_std=f"{teacher_std:.4g}", teacher_prototypes=n_protos,
                       images_per_s=f"{cfg.batch_size / dt:.1f}")
         stats.append({"loss": dino_loss, "teacher_entropy": t_entropy, "kl": dino_loss - t_entropy,
