@@ -129,8 +129,8 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
 
     key = (f"random-{arch}-seed{random_seed}" if spec.method == "random"
            else f"{spec.method}-{arch}-{_sha256(spec.path)[:16]}")
-    if spec.recalibrate_bn:
-        key = f"random_bn-{arch}-seed{random_seed}-{Path(bn_pool).name}"
+    if spec.recalibrate_bn:  # the pool's records name it: a pool rebuilt under the same folder is another key
+        key = f"random_bn-{arch}-seed{random_seed}-{Path(bn_pool).name}-{_pool_fingerprint(bn_pool)[:12]}"
     cache = store.root / "features" / f"{key}_{store.fingerprint()[:16]}.pt"
     if cache.is_file():
         obj = torch.load(cache, map_location="cpu", weights_only=True)
@@ -146,6 +146,18 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
     feats = encode_store(encoder, store, batch_size=batch_size, progress=progress)
     atomic_torch_save({"train": feats["train"], "test": feats["test"], "encoder": key}, cache)
     return feats, key
+
+
+def _pool_fingerprint(pool: str | None) -> str:
+    """sha256 of a pool's pool.json and shard records (pretraining/pool.py layout; not the image bytes)."""
+    root = Path(pool or "")
+    if not (root / "pool.json").is_file():
+        raise FileNotFoundError(f"random_bn needs the pre-training pool --bn-pool {pool!r}; build it with python -m "
+                                "pretraining.collect (pretraining/README.md, 'Pool')")
+    h = hashlib.sha256((root / "pool.json").read_bytes())
+    for f in sorted(root.glob("shard_*.json")):
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def calibration_loader(pool: str | None, *, batch_size: int, max_frames: int = 2000, seed: int = 0):

@@ -229,3 +229,18 @@ def test_table_cli_end_to_end(tiny_data, tiny_pool, tmp_path):
     main(argv)  # from the cache: the same table
     again = json.loads((tmp_path / "res" / "representation.json").read_text())
     assert json.dumps(again["rows"]) == json.dumps(out["rows"])
+
+
+def test_random_bn_cache_key_follows_the_pool_records(tiny_pool, tmp_path):
+    import shutil
+
+    from benchmarks.representation import _pool_fingerprint
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_pool.root, copy)
+    assert _pool_fingerprint(str(copy)) == _pool_fingerprint(str(tiny_pool.root))
+    shard = sorted(copy.glob("shard_*.json"))[0]
+    shard.write_text(shard.read_text() + "\n")  # other records: a rebuilt pool under the same folder name
+    assert _pool_fingerprint(str(copy)) != _pool_fingerprint(str(tiny_pool.root))
+    with pytest.raises(FileNotFoundError, match="pretraining.collect"):
+        _pool_fingerprint(str(tmp_path / "none"))
