@@ -160,17 +160,15 @@ def _pool_fingerprint(pool: str | None) -> str:
     return h.hexdigest()
 
 
-def calibration_loader(pool: str | None, *, batch_size: int, max_frames: int = 2000, seed: int = 0):
+def calibration_loader(pool: str, *, batch_size: int, max_frames: int = 2000, seed: int = 0):
     """The frames ``random_bn`` re-estimates its BatchNorm statistics on: those a DINO run on ``pool`` with this
-    seed trains on and k-NN-monitors as its bank (training drives, capped at ``max_frames``), full 72 px frames."""
+    seed trains on and k-NN-monitors as its bank (training drives, capped at ``max_frames``), full 72 px frames.
+    encoder_features has checked the pool exists (_pool_fingerprint)."""
     import numpy as np
     from torch.utils.data import DataLoader
 
     from pretraining.dino.train import DINOConfig, build_datasets
 
-    if not pool or not Path(pool).is_dir():
-        raise FileNotFoundError(f"random_bn needs the pre-training pool --bn-pool {pool!r}; build it with python -m "
-                                "pretraining.collect (pretraining/README.md, 'Pool')")
     cfg = DINOConfig(pool=pool, eval_size=72, knn_max_frames=max_frames, seed=seed)
     bank = build_datasets(cfg, rng=np.random.default_rng(seed))[1]
     return DataLoader(bank, batch_size=batch_size, num_workers=0)
