@@ -228,7 +228,6 @@ def knn_table(o: "KnnOptions") -> Path:
     import numpy as np
     from torch.utils.data import DataLoader
 
-    from agents.encoders import make_encoder
     from benchmarks.representation import parse_encoder_spec
     from pretraining import common
     from pretraining.dino.train import DINOConfig, build_datasets
@@ -241,8 +240,7 @@ def knn_table(o: "KnnOptions") -> Path:
     kw = dict(batch_size=64, num_workers=0)
     rows = []
     for spec in specs:
-        enc = (make_encoder("random", o.arch, seed=o.random_seed) if spec.method == "random"
-               else make_encoder(spec.method, o.arch, spec.path)).eval()
+        enc = spec.build(arch=o.arch, random_seed=o.random_seed).eval()
         if spec.recalibrate_bn:  # the random_bn control: BatchNorm statistics of the bank frames, no weight learnt
             common.recalibrate_bn(enc, DataLoader(bank, **kw))
         bf, by = common.extract_features(enc, DataLoader(bank, **kw), device="cpu")

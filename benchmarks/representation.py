@@ -82,6 +82,15 @@ class EncoderSpec:
     path: str | None = None
     recalibrate_bn: bool = False
 
+    def build(self, *, arch: str, random_seed: int):
+        """The row's encoder as make_encoder gives it (BatchNorm recalibration, for random_bn, is the caller's:
+        it needs frames)."""
+        from agents.encoders import make_encoder
+
+        if self.method == "random":
+            return make_encoder("random", arch, seed=random_seed)
+        return make_encoder(self.method, arch, self.path)
+
 
 def parse_encoder_spec(text: str) -> EncoderSpec:
     """``random`` | ``random_bn`` | ``METHOD=PATH`` | ``NAME=METHOD:PATH`` | ``NAME=random`` | ``NAME=random_bn``
@@ -125,7 +134,7 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
     """({domain: (N, D) features}, cache key), from DATA/features when this (encoder, data) was encoded before."""
     import torch
 
-    from agents.encoders import atomic_torch_save, make_encoder
+    from agents.encoders import atomic_torch_save
 
     key = (f"random-{arch}-seed{random_seed}" if spec.method == "random"
            else f"{spec.method}-{arch}-{_sha256(spec.path)[:16]}")
@@ -137,8 +146,7 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
         return {k: obj[k] for k in ("train", "test")}, key
     from pretraining.probes import encode_store
 
-    encoder = (make_encoder("random", arch, seed=random_seed) if spec.method == "random"
-               else make_encoder(spec.method, arch, spec.path))
+    encoder = spec.build(arch=arch, random_seed=random_seed)
     if spec.recalibrate_bn:
         from pretraining.common import recalibrate_bn
 
