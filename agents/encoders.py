@@ -9,6 +9,9 @@ of parameters, only differ in the values"); only where its weights come from dif
     supervised_scene  classification pre-training on the simulator's 16 scene classes of driving frames
                       (pretraining/supervised.py on a pool; in-domain supervision)
     dino              official ``dino_resnet50_pretrain.pth`` or this project's DINO runs (pretraining/dino)
+    dino_supinit      DINO on driving frames started from the shipped ``supervised`` encoder (pretraining/dino
+                      --init supervised): out-of-domain labels first, then in-domain self-distillation (the
+                      simulator exposure the paper's §5 proposes adding; docs/reference.md §8)
     vpr               this project's place-recognition pre-training (pretraining/vpr)
     random            torchvision's default initialisation
 
@@ -47,7 +50,7 @@ from torch import nn
 
 from carlalite_env.atomic import atomic_path
 
-ENCODER_METHODS = ("imagenet", "supervised", "supervised_scene", "dino", "vpr", "random")
+ENCODER_METHODS = ("imagenet", "supervised", "supervised_scene", "dino", "dino_supinit", "vpr", "random")
 SHIPPED_DIR = Path(__file__).resolve().parent / "encoder_weights"
 ARCHS = ("resnet18", "resnet34", "resnet50")
 FREEZE_CHOICES = ("none", "all", "bn", "0..5 (number of stages frozen: stem, layer1..layer4)")
@@ -209,11 +212,11 @@ def make_encoder(
     if weights is None and shipped_weights_path(method, arch).is_file():
         weights = shipped_weights_path(method, arch)
     if weights is None:
-        trainer = "supervised" if method.startswith("supervised") else method
+        trainer = method.split("_")[0]  # supervised_scene -> pretraining.supervised, dino_supinit -> pretraining.dino
         raise ValueError(
             f"method={method!r} needs weights=<path to a checkpoint>: no shipped {shipped_weights_path(method, arch).name}"
             f" for arch={arch!r} (shipped: {[p.name for p in sorted(SHIPPED_DIR.glob('*.pth'))]}); write one with "
-            f"python -m pretraining.{trainer}"
+            f"python -m pretraining.{trainer}" + (" --init supervised" if method == "dino_supinit" else "")
             + (", or use the official dino_resnet50_pretrain.pth" if method == "dino" else "")
         )
     path = Path(weights)

@@ -245,7 +245,8 @@ def knn_table(o: "KnnOptions") -> Path:
             common.recalibrate_bn(enc, DataLoader(bank, **kw))
         bf, by = common.extract_features(enc, DataLoader(bank, **kw), device="cpu")
         qf, qy = common.extract_features(enc, DataLoader(query, **kw), device="cpu")
-        row = {"encoder": spec.name, "method": spec.method, "path": spec.path or ""}
+        row = {"encoder": spec.name, "method": spec.method,
+               "path": "" if spec.method == "random" else spec.weights_path(o.arch)}
         for k in o.k:
             row[f"knn_k{k}"] = round(common.knn_accuracy(bf, by, qf, qy, k=k, temperature=o.temperature), 4)
         rows.append(row)
@@ -274,7 +275,8 @@ def knn_table(o: "KnnOptions") -> Path:
 
 @dataclass(frozen=True, kw_only=True)
 class KnnOptions:
-    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD=PATH | NAME=METHOD:PATH",
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD (its shipped file) | METHOD=PATH | "
+                                      "NAME=METHOD:PATH",
                                       repeat=True)
     pool: str = option("runs/pool_real", "image pool (python -m pretraining.collect) the DINO run trained on")
     image_folder: str | None = option(None, "instead of --pool: an ImageFolder root (e.g. the fractal classes), "

@@ -84,23 +84,33 @@ class EncoderSpec:
 
     def build(self, *, arch: str, random_seed: int):
         """The row's encoder as make_encoder gives it (BatchNorm recalibration, for random_bn, is the caller's:
-        it needs frames)."""
+        it needs frames). No path: the shipped file (or, for imagenet, torchvision's local file)."""
         from agents.encoders import make_encoder
 
         if self.method == "random":
             return make_encoder("random", arch, seed=random_seed)
         return make_encoder(self.method, arch, self.path)
 
+    def weights_path(self, arch: str) -> str:
+        """The file the row's encoder is loaded from (its checkpoint, else what make_encoder loads by default)."""
+        from agents.encoders import imagenet_weights_path, shipped_weights_path
+
+        if self.path:
+            return self.path
+        return str(imagenet_weights_path(arch) if self.method == "imagenet" else shipped_weights_path(self.method, arch))
+
 
 def parse_encoder_spec(text: str) -> EncoderSpec:
-    """``random`` | ``random_bn`` | ``METHOD=PATH`` | ``NAME=METHOD:PATH`` | ``NAME=random`` | ``NAME=random_bn``
-    -> EncoderSpec."""
+    """``random`` | ``random_bn`` | ``METHOD`` (the shipped file) | ``METHOD=PATH`` | ``NAME=METHOD:PATH`` |
+    ``NAME=random`` | ``NAME=random_bn`` -> EncoderSpec."""
     from agents.encoders import ENCODER_METHODS
 
-    forms = "random, random_bn, METHOD=PATH, NAME=METHOD:PATH, NAME=random or NAME=random_bn"
+    forms = "random, random_bn, METHOD (its shipped file), METHOD=PATH, NAME=METHOD:PATH, NAME=random or NAME=random_bn"
     if "=" not in text:
         if text in ("random", "random_bn"):
             return EncoderSpec(name=text, method="random", recalibrate_bn=text == "random_bn")
+        if text in ENCODER_METHODS:
+            return EncoderSpec(name=text, method=text)
         raise ValueError(f"--encoder {text!r}: use {forms}; METHOD one of {list(ENCODER_METHODS)}")
     name, rest = text.split("=", 1)
     head, sep, tail = rest.partition(":")
@@ -136,8 +146,10 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
 
     from agents.encoders import atomic_torch_save
 
+    if spec.method != "random" and not Path(spec.weights_path(arch)).is_file():
+        spec.build(arch=arch, random_seed=random_seed)  # raises make_encoder's message: which file, how to make it
     key = (f"random-{arch}-seed{random_seed}" if spec.method == "random"
-           else f"{spec.method}-{arch}-{_sha256(spec.path)[:16]}")
+           else f"{spec.method}-{arch}-{_sha256(spec.weights_path(arch))[:16]}")
     if spec.recalibrate_bn:  # the pool's records name it: a pool rebuilt under the same folder is another key
         key = f"random_bn-{arch}-seed{random_seed}-{Path(bn_pool).name}-{_pool_fingerprint(bn_pool)[:12]}"
     cache = store.root / "features" / f"{key}_{store.fingerprint()[:16]}.pt"
@@ -182,19 +194,19 @@ def calibration_loader(pool: str, *, batch_size: int, max_frames: int = 2000, se
     return DataLoader(bank, batch_size=batch_size, num_workers=0)
 
 
-def gate(row: dict, control: dict | None) -> str:
-    """'pass (k/5)' when the row beats the control on every train-domain driving probe by more than the
-    summed seed std; 'fail (k/5)' otherwise; 'control' for the control row itself."""
+def gate(row: dict, control: dict | None, columns: Sequence[str] = GATE_COLUMNS) -> str:
+    """'pass (k/n)' when the row beats the control on every train-domain driving probe in ``columns`` by more
+    than the summed seed std; 'fail (k/n)' otherwise; 'control' for the control row itself."""
     if control is None:
         return "n/a (no random row)"
     if row is control:
         return "control"
     beats = 0
-    for c in GATE_COLUMNS:
+    for c in columns:
         m, s, mr, sr = (row[f"{c}_train_mean"], row[f"{c}_train_std"], control[f"{c}_train_mean"],
                         control[f"{c}_train_std"])
         beats += int(all(map(math.isfinite, (m, s, mr, sr))) and m - mr > s + sr)
-    return f"{'pass' if beats == len(GATE_COLUMNS) else 'fail'} ({beats}/{len(GATE_COLUMNS)})"
+    return f"{'pass' if beats == len(columns) else 'fail'} ({beats}/{len(columns)})"
 
 
 def table(opts: TableOptions, encoders: Sequence[EncoderSpec], *, command: str, progress: bool = True) -> Path:
@@ -221,7 +233,8 @@ def table(opts: TableOptions, encoders: Sequence[EncoderSpec], *, command: str, 
         recall = {"train": place_recall(feats["train"], frames["train"], query_drives=res["held_out_drives"]),
                   "test": place_recall(feats["test"], frames["test"],
                                        query_drives=sorted({f.drive for f in frames["test"]}))}
-        row: dict[str, Any] = {"encoder": spec.name, "method": spec.method, "path": spec.path or "",
+        row: dict[str, Any] = {"encoder": spec.name, "method": spec.method,
+                               "path": "" if spec.method == "random" else spec.weights_path(opts.arch),
                                "features": key}
         s = res["summary"]
         for domain in ("train", "test"):
@@ -240,6 +253,7 @@ def table(opts: TableOptions, encoders: Sequence[EncoderSpec], *, command: str, 
     control = next((r for r, e in zip(rows, encoders) if e.method == "random" and not e.recalibrate_bn), None)
     for r in rows:
         r["gate"] = gate(r, control)
+        r["gate_classification"] = gate(r, control, CLASSIFIERS)
     payload = {"command": command, "options": dataclasses.asdict(opts), "data": data,
                "encoders": [dataclasses.asdict(e) for e in encoders], "rows": rows,
                "details": {n: {"per_seed": d["probes"]["per_seed"], "fit_drives": d["probes"]["fit_drives"],
@@ -269,14 +283,17 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
         "of a logistic regression (chance 1 / classes present); acc, steer: R^2 of a ridge regression on the "
         "shipped coach's action. R@1/5: place recognition of held-out drives against the other drives of the "
         "domain (5 m, 30 deg). Gate: beats `random` on all 5 train-domain driving probes by more than the summed "
-        "seed std." + (" `random_bn` is the same random init with its BatchNorm statistics re-estimated on 2000 "
+        "seed std. Gate (3): the same on light, hazard and junction only: one frame's pooled features give a "
+        "ridge R^2 near 0 on the coach's action for every encoder, `random` included (the action also depends "
+        "on the command, the speed and the route, which the probe does not see), so the 5-probe gate cannot be "
+        "passed." + (" `random_bn` is the same random init with its BatchNorm statistics re-estimated on 2000 "
                        f"frames of the pre-training pool `{opts.bn_pool}` and no weight learnt: what any pre-training "
                        "run gets for free (pretraining/README.md, 'BatchNorm statistics')."
                        if any(r["features"].startswith("random_bn-") for r in rows) else ""), "",
         "| encoder | " + " | ".join(f"{c} {d}" for d in ("train", "test")
                                    for c in ("light", "hazard", "junction", "acc R^2", "steer R^2", "R@1", "R@5"))
-        + " | gate |",
-        "|---|" + "---|" * 15,
+        + " | gate | gate (3) |",
+        "|---|" + "---|" * 16,
     ]
     for r in rows:
         cells = []
@@ -284,7 +301,7 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
             cells += [_cell(r, f"{t}_{d}") for t in CLASSIFIERS]
             cells += [_cell(r, f"{t}_r2_{d}") for t in REGRESSORS]
             cells += [_num(r[f"R@1_{d}"]), _num(r[f"R@5_{d}"])]
-        lines.append(f"| {r['encoder']} | " + " | ".join(cells) + f" | {r['gate']} |")
+        lines.append(f"| {r['encoder']} | " + " | ".join(cells) + f" | {r['gate']} | {r['gate_classification']} |")
     lines += ["", "MAE of the coach's action (mean over seeds):", "",
               "| encoder | acc MAE train | steer MAE train | acc MAE test | steer MAE test |", "|---|---|---|---|---|"]
     for r in rows:
@@ -312,7 +329,8 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
 class TableCommand(TableOptions):
     """``table``'s command line: its options and the rows."""
 
-    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD=PATH | NAME=METHOD:PATH | NAME=random",
+    encoder: tuple[str, ...] = option(REQUIRED, "a row, repeatable: random | random_bn | METHOD (its shipped file) | METHOD=PATH | "
+                                      "NAME=METHOD:PATH | NAME=random",
                                       repeat=True)
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Optional, Tuple
 
 METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
-EXTRA_METHODS = ("imagenet", "supervised_scene")  # added when their weights are on this machine
+EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights are on this machine
 MODES = ("frozen", "finetune")
 
 # Paper Tables 3 ("route completion" = success %) and 4 ("distance completion" = RC %), train town & weather /
@@ -149,8 +149,8 @@ PRESETS = {
     # paper's protocol (finetune), fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from
     # epoch 4, plus one imitation BC (log-likelihood) row on the supervised encoder. Frozen mode (the representation
     # probe) is its own preset, lite-frozen, in the same run folder: both together are over the 8 h a lite run may
-    # take (docs/study.md). supervised_scene (in-domain labels) is left out to save time; add it with
-    # --set extra_methods=imagenet,supervised_scene.
+    # take (docs/study.md). supervised_scene (in-domain labels) and dino_supinit (fractal labels, then DINO) are
+    # left out to save time; add them with --set extra_methods=imagenet,supervised_scene,dino_supinit.
     "lite": StudyPreset(name="lite", modes=("finetune",), extra_methods=("imagenet",), demo_frames=10_000,
                         rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, train_precision="bf16",
                         bc_baseline=("supervised",),

@@ -84,7 +84,9 @@ def probe_line(table: dict, name: str) -> str:
         probes = ", ".join(f"{k} {r[f'{k}_{dom}_mean']:.3f}" for k in ("light", "hazard", "junction"))
         parts.append(f"{dom}: balanced acc {probes}; R^2 acc {r[f'acc_r2_{dom}_mean']:.3f}, steer "
                      f"{r[f'steer_r2_{dom}_mean']:.3f}; R@1 {r[f'R@1_{dom}']:.3f}")
-    return "; ".join(parts) + f"; gate vs random: {r['gate']} ({table['command']})"
+    gate = r["gate"] + (f", {r['gate_classification']} on the 3 classification probes" if "gate_classification" in r
+                        else "")
+    return "; ".join(parts) + f"; gate vs random: {gate} ({table['command']})"
 
 
 def write_cards() -> Path:

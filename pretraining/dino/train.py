@@ -7,7 +7,7 @@ drives (scene classes, pretraining/labels.py). Output folder::
     checkpoint.pth   full training state (resume after a kill: rerun the same command)
     log.csv          one row per step (loss, lr, momentum, teacher temp, collapse stats) + k-NN rows
     loss.png knn.png curves
-    encoder.pth      the teacher backbone, agents.encoders checkpoint format, method "dino"
+    encoder.pth      the teacher backbone, agents.encoders checkpoint format, method "dino" ("dino_supinit" with --init supervised)
 
 As DINO's main_dino.py: setup_dino builds the run, train_one_epoch trains one epoch and returns its stats;
 the run scaffolding (resume, checkpoints, export) is pretraining/run.py.
@@ -401,5 +401,7 @@ def train_dino(cfg: DINOConfig, *, progress: bool = True) -> dict:
     common.plot_curves(rows, x="step", ys=["loss"], path=run.out / "loss.png", title="DINO loss (eq. 5)")
     common.plot_curves(rows, x="step", ys=["knn_acc"], path=run.out / "knn.png", title="k-NN accuracy, held-out drives")
     knn_rows = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
-    return run.finish(rows, encoder=t.teacher.backbone, method="dino",
+    # A start from the supervised (fractal) encoder is its own method: labels were used before DINO.
+    method = "dino_supinit" if cfg.init == "supervised" else "dino"
+    return run.finish(rows, encoder=t.teacher.backbone, method=method,
                       meta={"knn_acc": knn_rows[-1][1] if knn_rows else None}, summary={"knn": knn_rows})

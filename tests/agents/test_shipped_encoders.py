@@ -36,3 +36,19 @@ def test_shipped_file_loads_without_code_and_reproduces_its_features(card):
 def test_a_method_without_a_shipped_file_names_what_is_shipped():
     with pytest.raises(ValueError, match="no shipped dino_resnet50.pth"):
         make_encoder("dino", "resnet50")
+    with pytest.raises(ValueError, match=r"python -m pretraining.dino --init supervised"):
+        make_encoder("dino_supinit", "resnet50")  # labels first, then DINO: the command says so
+
+
+def test_a_card_probe_line_quotes_its_table_row_and_both_gates():
+    from pretraining.ship import probe_line
+
+    row = {"encoder": "vpr", "gate": "fail (3/5)", "gate_classification": "pass (3/3)"}
+    for dom in ("train", "test"):
+        row.update({f"{k}_{dom}_mean": 0.5 for k in ("light", "hazard", "junction", "acc_r2", "steer_r2")})
+        row[f"R@1_{dom}"] = 0.9
+    line = probe_line({"command": "python -m benchmarks.representation table", "rows": [row]}, "vpr")
+    assert line.startswith("train: balanced acc light 0.500") and "R@1 0.900" in line
+    assert line.endswith("fail (3/5), pass (3/3) on the 3 classification probes (python -m benchmarks.representation table)")
+    with pytest.raises(ValueError, match=r"\['vpr'\]"):
+        probe_line({"command": "c", "rows": [row]}, "dino")

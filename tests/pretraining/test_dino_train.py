@@ -57,3 +57,11 @@ def test_koleo_term_is_logged_apart_from_the_dino_loss_and_bad_targets_are_named
                                [float(r["loss"]) for r in rows], atol=1e-3)  # "loss" stays eq. (5)
     with pytest.raises(ValueError, match="backbone"):
         setup_dino(_cfg(tiny_pool, tmp_path / "bad", koleo_on="head"))
+
+
+def test_a_start_from_the_supervised_encoder_is_exported_as_dino_supinit(tiny_pool, tmp_path):
+    from agents.encoders import load_encoder_checkpoint
+
+    summary = train_dino(_cfg(tiny_pool, tmp_path / "supinit", max_steps=1, init="supervised"), progress=False)
+    assert load_encoder_checkpoint(summary["encoder"])["method"] == "dino_supinit"  # labels came first: its own row
+    make_encoder("dino_supinit", "resnet18", weights=summary["encoder"])

@@ -177,9 +177,27 @@ def test_encoder_specs():
     assert parse_encoder_spec("rnd=random") == EncoderSpec(name="rnd", method="random")
     assert parse_encoder_spec("random_bn") == EncoderSpec(name="random_bn", method="random", recalibrate_bn=True)
     assert parse_encoder_spec("r=random_bn") == EncoderSpec(name="r", method="random", recalibrate_bn=True)
-    for bad in ("dino", "frac=x.pth", "frac=sift:x.pth", "vpr="):
+    from agents.encoders import shipped_weights_path
+
+    shipped = parse_encoder_spec("dino_supinit")  # a bare method: its shipped file
+    assert shipped == EncoderSpec(name="dino_supinit", method="dino_supinit")
+    assert shipped.weights_path("resnet18") == str(shipped_weights_path("dino_supinit", "resnet18"))
+    assert parse_encoder_spec("dino=a/b.pth").weights_path("resnet18") == "a/b.pth"
+    for bad in ("sift", "frac=x.pth", "frac=sift:x.pth", "vpr="):
         with pytest.raises(ValueError, match="METHOD"):
             parse_encoder_spec(bad)
+
+
+def test_gate_counts_probes_beyond_the_summed_spread():
+    from benchmarks.representation import CLASSIFIERS, GATE_COLUMNS, gate
+
+    control = {f"{c}_train_{s}": v for c in GATE_COLUMNS for s, v in (("mean", 0.5), ("std", 0.01))}
+    row = dict(control)
+    for c in CLASSIFIERS:
+        row[f"{c}_train_mean"] = 0.6  # clears 0.5 by more than 0.01 + 0.01
+    row["acc_r2_train_mean"] = 0.515  # inside the spread: not counted
+    assert gate(row, control) == "fail (3/5)" and gate(row, control, CLASSIFIERS) == "pass (3/3)"
+    assert gate(control, control) == "control" and gate(row, None).startswith("n/a")
 
 
 @pytest.fixture(scope="module")
@@ -216,16 +234,21 @@ def test_table_cli_end_to_end(tiny_data, tiny_pool, tmp_path):
 
     ckpt = save_encoder_checkpoint(tmp_path / "sup.pth", encoder=make_encoder("random", seed=5), method="supervised")
     argv = ["table", "--data", str(tiny_data), "--encoder", "random", "--encoder", f"sup=supervised:{ckpt}",
-            "--encoder", "random_bn", "--bn-pool", str(tiny_pool.root), "--out", str(tmp_path / "res" / "representation")]
+            "--encoder", "random_bn", "--bn-pool", str(tiny_pool.root), "--encoder", "vpr",
+            "--out", str(tmp_path / "res" / "representation")]
     main(argv)
     md = (tmp_path / "res" / "representation.md").read_text()
     assert md.startswith(f"<!-- made by: python -m benchmarks.representation {' '.join(argv)} -->")
     out = json.loads((tmp_path / "res" / "representation.json").read_text())
-    assert [r["encoder"] for r in out["rows"]] == ["random", "sup", "random_bn"] and out["rows"][0]["gate"] == "control"
-    assert out["rows"][1]["gate"].startswith(("pass", "fail")) and out["rows"][2]["gate"].startswith(("pass", "fail"))
+    assert [r["encoder"] for r in out["rows"]] == ["random", "sup", "random_bn", "vpr"]
+    assert out["rows"][0]["gate"] == out["rows"][0]["gate_classification"] == "control"
+    for r in out["rows"][1:]:
+        assert r["gate"].startswith(("pass", "fail")) and r["gate"].endswith("/5)")
+        assert r["gate_classification"].startswith(("pass", "fail")) and r["gate_classification"].endswith("/3)")
     assert out["rows"][2]["features"].startswith("random_bn-") and "`random_bn`" in md
+    assert out["rows"][3]["path"].endswith("agents/encoder_weights/vpr_resnet18.pth")  # the shipped file
     assert (tmp_path / "res" / "representation.csv").read_text().startswith("encoder,method")
-    assert len(list((tiny_data / "features").glob("*.pt"))) == 3  # cached per (encoder, data)
+    assert len(list((tiny_data / "features").glob("*.pt"))) == 4  # cached per (encoder, data)
     main(argv)  # from the cache: the same table
     again = json.loads((tmp_path / "res" / "representation.json").read_text())
     assert json.dumps(again["rows"]) == json.dumps(out["rows"])
