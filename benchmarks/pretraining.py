@@ -112,7 +112,7 @@ def summarise_run(run: Path) -> dict:
     out = {"run": str(run), "method": method, "arch": ckpt["arch"], "steps": len(steps),
            "loss_first": sum(loss[:n]) / n, "loss_last": sum(loss[-n:]) / n, "loss_window": n,
            "encoder_loads": f"make_encoder({method!r}, {ckpt['arch']!r}) -> {sum(p.numel() for p in enc.parameters())} params"}
-    if method == "dino":
+    if method in ("dino", "dino_supinit"):
         knn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
         out.update(knn_first=knn[0][1], knn_last=knn[-1][1], majority_share=held_out_majority_share(cfg), images=f"{cfg['global_size']}/{cfg['local_size']} px",
                    teacher_entropy_first=float(steps[0]["teacher_entropy"]), teacher_entropy_last=float(steps[-1]["teacher_entropy"]),
@@ -134,7 +134,8 @@ def _share(r: dict) -> str:
     return "n/a" if r.get("majority_share") is None else f"{r['majority_share']:.3f}"
 
 
-def runs_table(runs: list[Path], *, docs: bool, out_dir: Path = RESULTS, docs_dir: Path = DOCS) -> Path:
+def runs_table(runs: list[Path], *, docs: bool, name: str = "pretraining_runs", out_dir: Path = RESULTS,
+               docs_dir: Path = DOCS) -> Path:
     rows = [summarise_run(r) for r in runs]
     md = ["Read from each run folder (log.csv, encoder.pth). Loss: mean of the first / last `loss_window` logged "
           "steps. Wall: sum of the logged step times (includes the monitors run between steps, not start-up). Majority class: "
@@ -142,7 +143,7 @@ def runs_table(runs: list[Path], *, docs: bool, out_dir: Path = RESULTS, docs_di
           "| run | method | arch | images | steps | loss first -> last | monitor first -> last | wall [s] | encoder |",
           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r["method"] == "dino":
+        if r["method"] in ("dino", "dino_supinit"):
             mon = (f"k-NN {r['knn_first']:.3f} -> {r['knn_last']:.3f} (majority class {_share(r)}); h(P_t) {r['teacher_entropy_first']:.2f} -> "
                    f"{r['teacher_entropy_last']:.2f}, {r['teacher_prototypes_last']} prototypes, std {r['teacher_std_last']:.3f}")
         elif r["method"] == "vpr":
@@ -156,7 +157,7 @@ def runs_table(runs: list[Path], *, docs: bool, out_dir: Path = RESULTS, docs_di
     if docs:
         _figures(runs, docs_dir=docs_dir)
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    return write_results("pretraining_runs", {"rows": rows}, "\n".join(md), rows=[{k: r.get(k, "") for k in keys} for r in rows], out_dir=out_dir)
+    return write_results(name, {"rows": rows}, "\n".join(md), rows=[{k: r.get(k, "") for k in keys} for r in rows], out_dir=out_dir)
 
 
 def _figures(runs: list[Path], *, docs_dir: Path) -> None:
@@ -169,7 +170,7 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
     by_method: dict[str, list[Path]] = {}
     for r in runs:
         by_method.setdefault(_method(r), []).append(r)
-    for run in by_method.get("dino", [])[:1]:
+    for run in [*by_method.get("dino", [])[:1], *by_method.get("dino_supinit", [])[:1]]:
         rows = _read_log(run)
         fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(15, 3.8))
         st = [r for r in rows if r["loss"]]
@@ -195,7 +196,7 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
         a3.legend()
         a3.set_xlabel("step"); a3.set_ylabel("accuracy"); a3.grid(alpha=0.3)
         a3.set_title("weighted 20-NN, held-out drives (16 scene classes)")
-        fig.suptitle(str(run)); fig.tight_layout(); fig.savefig(docs_dir / "pretraining_dino_curves.png", dpi=100); plt.close(fig)
+        fig.suptitle(str(run)); fig.tight_layout(); fig.savefig(docs_dir / f"pretraining_{_method(run)}_curves.png", dpi=100); plt.close(fig)
     for run in by_method.get("vpr", [])[:1]:
         rows = [r for r in _read_log(run) if r["recall@1"]]
         fig, ax = plt.subplots(figsize=(6, 3.6))
@@ -304,6 +305,7 @@ class ThroughputOptions:
 class RunsOptions:
     runs: tuple[str, ...] = option(REQUIRED, "run folders (each with log.csv and encoder.pth)", positional=True)
     docs: bool = option(False, "also write docs/pretraining_*.png from the first run of each method")
+    name: str = option("pretraining_runs", "results file name under benchmarks/results/")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -317,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
     elif command == "knn":
         print(knn_table(a).with_suffix(".md").read_text())
     else:
-        print(runs_table([Path(r) for r in a.runs], docs=a.docs))
+        print(runs_table([Path(r) for r in a.runs], docs=a.docs, name=a.name))
 
 
 if __name__ == "__main__":

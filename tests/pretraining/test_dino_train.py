@@ -65,3 +65,8 @@ def test_a_start_from_the_supervised_encoder_is_exported_as_dino_supinit(tiny_po
     summary = train_dino(_cfg(tiny_pool, tmp_path / "supinit", max_steps=1, init="supervised"), progress=False)
     assert load_encoder_checkpoint(summary["encoder"])["method"] == "dino_supinit"  # labels came first: its own row
     make_encoder("dino_supinit", "resnet18", weights=summary["encoder"])
+    from benchmarks.pretraining import runs_table
+
+    md = runs_table([tmp_path / "supinit"], docs=True, name="runs", out_dir=tmp_path / "res", docs_dir=tmp_path / "docs")
+    assert "| dino_supinit |" in md.with_suffix(".md").read_text() and "k-NN" in md.with_suffix(".md").read_text()
+    assert (tmp_path / "docs" / "pretraining_dino_supinit_curves.png").is_file()  # its collapse-check curves
