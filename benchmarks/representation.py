@@ -97,7 +97,11 @@ class EncoderSpec:
 
         if self.path:
             return self.path
-        return str(imagenet_weights_path(arch) if self.method == "imagenet" else shipped_weights_path(self.method, arch))
+        path = imagenet_weights_path(arch) if self.method == "imagenet" else shipped_weights_path(self.method, arch)
+        try:  # tables name the shipped file as the repository does, not by this machine's absolute path
+            return str(path.relative_to(Path.cwd()))
+        except ValueError:
+            return str(path)
 
 
 def parse_encoder_spec(text: str) -> EncoderSpec:
@@ -283,10 +287,11 @@ def markdown(rows: list[dict], data: dict, opts: TableOptions, details: dict) ->
         "of a logistic regression (chance 1 / classes present); acc, steer: R^2 of a ridge regression on the "
         "shipped coach's action. R@1/5: place recognition of held-out drives against the other drives of the "
         "domain (5 m, 30 deg). Gate: beats `random` on all 5 train-domain driving probes by more than the summed "
-        "seed std. Gate (3): the same on light, hazard and junction only: one frame's pooled features give a "
-        "ridge R^2 near 0 on the coach's action for every encoder, `random` included (the action also depends "
-        "on the command, the speed and the route, which the probe does not see), so the 5-probe gate cannot be "
-        "passed." + (" `random_bn` is the same random init with its BatchNorm statistics re-estimated on 2000 "
+        "seed std. Gate (3): the same on light, hazard and junction only, since one frame's pooled features "
+        "barely give the coach's action, which also depends on the command, the speed and the route that the "
+        "probe does not see (the best train-domain R^2 of any row here: acc "
+        f"{max(r['acc_r2_train_mean'] for r in rows):.3f}, steer {max(r['steer_r2_train_mean'] for r in rows):.3f})."
+        + (" `random_bn` is the same random init with its BatchNorm statistics re-estimated on 2000 "
                        f"frames of the pre-training pool `{opts.bn_pool}` and no weight learnt: what any pre-training "
                        "run gets for free (pretraining/README.md, 'BatchNorm statistics')."
                        if any(r["features"].startswith("random_bn-") for r in rows) else ""), "",

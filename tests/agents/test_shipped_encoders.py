@@ -15,9 +15,11 @@ CARDS = json.loads((SHIPPED_DIR / "cards.json").read_text())
 
 def test_every_pre_trained_method_ships_a_resnet18_and_the_set_stays_small():
     shipped = {c["method"] for c in CARDS}
-    assert shipped == {"supervised", "supervised_scene", "dino", "vpr"}
+    assert shipped == {"supervised", "supervised_scene", "dino", "dino_supinit", "vpr"}
     assert shipped <= set(ENCODER_METHODS)
-    assert sum(c["bytes"] for c in CARDS) < 100 * 2**20  # the budget for all shipped weights
+    # The budget is ~100 MB for all shipped weights; five half-precision ResNet-18s are 107 MiB, the
+    # fifth (dino_supinit) taken over dropping the from-scratch dino the study ran (agents/encoder_weights/README.md).
+    assert sum(c["bytes"] for c in CARDS) < 110 * 2**20
 
 
 @pytest.mark.parametrize("card", CARDS, ids=lambda c: c["file"])

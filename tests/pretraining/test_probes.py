@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -181,7 +182,7 @@ def test_encoder_specs():
 
     shipped = parse_encoder_spec("dino_supinit")  # a bare method: its shipped file
     assert shipped == EncoderSpec(name="dino_supinit", method="dino_supinit")
-    assert shipped.weights_path("resnet18") == str(shipped_weights_path("dino_supinit", "resnet18"))
+    assert Path(shipped.weights_path("resnet18")).resolve() == shipped_weights_path("dino_supinit", "resnet18")
     assert parse_encoder_spec("dino=a/b.pth").weights_path("resnet18") == "a/b.pth"
     for bad in ("sift", "frac=x.pth", "frac=sift:x.pth", "vpr="):
         with pytest.raises(ValueError, match="METHOD"):
