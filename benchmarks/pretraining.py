@@ -27,6 +27,8 @@ import torch
 from benchmarks.results_io import RESULTS, write_results
 from carlalite_env.cli import REQUIRED, option, parse_command
 
+DINO_METHODS = ("dino", "dino_supinit")  # what pretraining.dino writes: from a random init / from --init supervised
+
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
@@ -112,7 +114,7 @@ def summarise_run(run: Path) -> dict:
     out = {"run": str(run), "method": method, "arch": ckpt["arch"], "steps": len(steps),
            "loss_first": sum(loss[:n]) / n, "loss_last": sum(loss[-n:]) / n, "loss_window": n,
            "encoder_loads": f"make_encoder({method!r}, {ckpt['arch']!r}) -> {sum(p.numel() for p in enc.parameters())} params"}
-    if method in ("dino", "dino_supinit"):
+    if method in DINO_METHODS:
         knn = [(int(r["step"]), float(r["knn_acc"])) for r in rows if r["knn_acc"]]
         out.update(knn_first=knn[0][1], knn_last=knn[-1][1], majority_share=held_out_majority_share(cfg), images=f"{cfg['global_size']}/{cfg['local_size']} px",
                    teacher_entropy_first=float(steps[0]["teacher_entropy"]), teacher_entropy_last=float(steps[-1]["teacher_entropy"]),
@@ -143,7 +145,7 @@ def runs_table(runs: list[Path], *, docs: bool, name: str = "pretraining_runs", 
           "| run | method | arch | images | steps | loss first -> last | monitor first -> last | wall [s] | encoder |",
           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r["method"] in ("dino", "dino_supinit"):
+        if r["method"] in DINO_METHODS:
             mon = (f"k-NN {r['knn_first']:.3f} -> {r['knn_last']:.3f} (majority class {_share(r)}); h(P_t) {r['teacher_entropy_first']:.2f} -> "
                    f"{r['teacher_entropy_last']:.2f}, {r['teacher_prototypes_last']} prototypes, std {r['teacher_std_last']:.3f}")
         elif r["method"] == "vpr":
@@ -170,7 +172,7 @@ def _figures(runs: list[Path], *, docs_dir: Path) -> None:
     by_method: dict[str, list[Path]] = {}
     for r in runs:
         by_method.setdefault(_method(r), []).append(r)
-    for run in [*by_method.get("dino", [])[:1], *by_method.get("dino_supinit", [])[:1]]:
+    for run in [first for m in DINO_METHODS for first in by_method.get(m, [])[:1]]:
         rows = _read_log(run)
         fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(15, 3.8))
         st = [r for r in rows if r["loss"]]
