@@ -17,7 +17,7 @@ def test_every_pre_trained_method_ships_a_resnet18_and_the_set_stays_small():
     shipped = {c["method"] for c in CARDS}
     assert shipped == {"supervised", "supervised_scene", "dino", "dino_supinit", "vpr"}
     assert shipped <= set(ENCODER_METHODS)
-    # The budget is ~100 MB for all shipped weights; five half-precision ResNet-18s are 107 MiB, the
+    # The budget is ~100 MB for all shipped weights; five half-precision ResNet-18s are 106.9 MiB, the
     # fifth (dino_supinit) taken over dropping the from-scratch dino the study ran (agents/encoder_weights/README.md).
     assert sum(c["bytes"] for c in CARDS) < 110 * 2**20
 
