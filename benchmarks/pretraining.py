@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from benchmarks.results_io import RESULTS, write_results
+from benchmarks.results_io import RESULTS, cpu_model, write_results
 from carlalite_env.cli import REQUIRED, option, parse_command
 
 DINO_METHODS = ("dino", "dino_supinit")  # what pretraining.dino writes: from a random init / from --init supervised
@@ -50,7 +51,7 @@ def throughput(presets: list[str], *, steps: int, warmup: int) -> Path:
           f"medians of {steps} interleaved steps after {warmup} warm-up steps each; model compute only "
           "(no data loading or augmentation). DINO: 2 global + the local views per image, teacher and EMA; "
           "VPR: a tuple of query, positive and 5 negatives per query (batch 8 queries, its presets' size); "
-          "supervised: one view per image.", "",
+          f"supervised: one view per image. CPU: {cpu_model()} ({os.cpu_count()} cores).", "",
           "| preset | arch | global/local px | local crops | batch | K | device | DINO img/s | DINO views/s | "
           "supervised img/s | DINO / supervised | VPR queries/s | VPR img/s | VPR img/s / supervised |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

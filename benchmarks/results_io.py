@@ -27,9 +27,19 @@ def _module_name():
         return p.stem
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; else platform.processor()): speeds differ between the CPUs a
+    session may get (one Intel Xeon and one AMD EPYC have been seen here), so every result names its CPU."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
+
+
 def machine() -> dict:
-    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    return {"python": platform.python_version(), "machine": platform.machine(), "cpu": cpu_model(),
+            "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def write_results(name: str, payload: dict, markdown: str, rows: list[dict] | None = None, out_dir: Path = RESULTS):
