@@ -164,6 +164,15 @@ def shipped_weights_path(method: str, arch: str) -> Path:
     return SHIPPED_DIR / f"{method}_{arch}.pth"
 
 
+def default_weights_path(method: str, arch: str) -> Path:
+    """The file ``make_encoder(method, arch)`` loads when no ``weights`` is given: torchvision's local ImageNet
+    file for ``imagenet``, the shipped file for the project's methods (it may be absent)."""
+    _check_choice("method", method, ENCODER_METHODS)
+    if method == "random":
+        raise ValueError("method='random' has no weights file")
+    return imagenet_weights_path(arch) if method == "imagenet" else shipped_weights_path(method, arch)
+
+
 def make_encoder(
     method: str,
     arch: str = "resnet18",
@@ -198,7 +207,7 @@ def make_encoder(
 
     encoder = ResNetBackbone(arch=arch)
     if method == "imagenet":
-        path = Path(weights) if weights is not None else imagenet_weights_path(arch)
+        path = Path(weights) if weights is not None else default_weights_path(method, arch)
         if not path.is_file():
             url = torchvision.models.get_weight(_IMAGENET_WEIGHTS[arch]).url
             raise FileNotFoundError(
@@ -209,8 +218,8 @@ def make_encoder(
         _load_state(encoder, _drop_fc(state), path)
         return encoder
 
-    if weights is None and shipped_weights_path(method, arch).is_file():
-        weights = shipped_weights_path(method, arch)
+    if weights is None and default_weights_path(method, arch).is_file():
+        weights = default_weights_path(method, arch)
     if weights is None:
         trainer = method.split("_")[0]  # supervised_scene -> pretraining.supervised, dino_supinit -> pretraining.dino
         raise ValueError(

@@ -27,8 +27,7 @@ import torch
 
 from benchmarks.results_io import RESULTS, cpu_model, write_results
 from carlalite_env.cli import REQUIRED, option, parse_command
-
-DINO_METHODS = ("dino", "dino_supinit")  # what pretraining.dino writes: from a random init / from --init supervised
+from pretraining.dino.train import DINO_METHODS
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

@@ -93,11 +93,11 @@ class EncoderSpec:
 
     def weights_path(self, arch: str) -> str:
         """The file the row's encoder is loaded from (its checkpoint, else what make_encoder loads by default)."""
-        from agents.encoders import imagenet_weights_path, shipped_weights_path
+        from agents.encoders import default_weights_path
 
         if self.path:
             return self.path
-        path = imagenet_weights_path(arch) if self.method == "imagenet" else shipped_weights_path(self.method, arch)
+        path = default_weights_path(self.method, arch)
         try:  # tables name the shipped file as the repository does, not by this machine's absolute path
             return str(path.relative_to(Path.cwd()))
         except ValueError:

@@ -357,27 +357,25 @@ class Study:
     # ------------------------------------------------------------------------------------- a. encoders
     def methods(self) -> List[str]:
         """The preset's methods, plus its extra ones whose weights are on this machine (given or shipped)."""
-        from agents.encoders import imagenet_weights_path, shipped_weights_path
+        from agents.encoders import default_weights_path
 
         out = list(self.preset.methods)
         for m in self.preset.extra_methods:
-            present = (m in self.weights or (m == "imagenet" and imagenet_weights_path(self.preset.arch).is_file())
-                       or (m != "imagenet" and shipped_weights_path(m, self.preset.arch).is_file()))
+            present = m in self.weights or default_weights_path(m, self.preset.arch).is_file()
             if present and m not in out:
                 out.append(m)
         return out
 
     def encoder_entry(self, method: str) -> Dict[str, Any]:
-        from agents.encoders import imagenet_weights_path, shipped_weights_path
+        from agents.encoders import default_weights_path
 
         if method == "random":
             return {"source": "random init", "weights": None, "seed": self.preset.seed}
         if method in self.weights:
             path, source = Path(self.weights[method]), "given"
-        elif method == "imagenet":
-            path, source = imagenet_weights_path(self.preset.arch), "torchvision file"
         else:
-            path, source = shipped_weights_path(method, self.preset.arch), "shipped"
+            path = default_weights_path(method, self.preset.arch)
+            source = "torchvision file" if method == "imagenet" else "shipped"
         if not path.is_file():
             raise FileNotFoundError(f"no {method} encoder for {self.preset.arch}: {path} is absent ({source}); pass "
                                     f"--weights {method}=PATH or drop {method!r} from the preset's methods")

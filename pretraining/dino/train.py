@@ -143,6 +143,7 @@ def config_from_preset(name: str, **overrides: Any) -> DINOConfig:
 
 
 KOLEO_ON = ("backbone", "bottleneck")
+DINO_METHODS = ("dino", "dino_supinit")  # what train_dino exports: from a random init / from --init supervised
 
 
 class DINOModel(nn.Module):

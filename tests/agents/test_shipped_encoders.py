@@ -54,3 +54,14 @@ def test_a_card_probe_line_quotes_its_table_row_and_both_gates():
     assert line.endswith("fail (3/5), pass (3/3) on the 3 classification probes (python -m benchmarks.representation table)")
     with pytest.raises(ValueError, match=r"\['vpr'\]"):
         probe_line({"command": "c", "rows": [row]}, "dino")
+
+
+def test_default_weights_path_is_what_make_encoder_loads_without_weights():
+    from agents.encoders import default_weights_path, imagenet_weights_path
+
+    assert default_weights_path("vpr", "resnet18") == shipped_weights_path("vpr", "resnet18")
+    assert default_weights_path("imagenet", "resnet18") == imagenet_weights_path("resnet18")
+    with pytest.raises(ValueError, match="random"):
+        default_weights_path("random", "resnet18")
+    with pytest.raises(ValueError, match="dino_supinit"):
+        default_weights_path("sift", "resnet18")  # the error names the valid methods
