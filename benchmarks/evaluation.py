@@ -5,7 +5,7 @@ worker process drives up to ``episodes_per_worker`` episodes at once and asks th
 in one batched forward per step (``act_batch(obs_list) -> (N, 2)``). An episode that ends drops out of the
 batch and the worker's next job from the shared queue takes its slot. Each episode has its own fresh env, reset
 with its own (route, seed, weather), exactly as one episode run alone: only the policy's batching differs.
-Policies without ``act_batch`` (autopilot, coach) drive one episode at a time per worker, as before.
+Policies without ``act_batch`` (autopilot, coach) drive one episode at a time per worker.
 
     from benchmarks.evaluation import EpisodeJob, run_episodes
     jobs = [EpisodeJob(split="train", route="Town01-train-00", seed=0, weather="ClearNoon")]
@@ -31,6 +31,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
+from carlalite_env.config import DEFAULT_CONFIG
+
 INFRACTION_KEYS = ("collisions_pedestrian", "collisions_vehicle", "collisions_layout", "red_light",
                    "stop_infraction", "outside_route_lanes", "route_dev", "vehicle_blocked", "route_timeout")
 TIMING_KEYS = ("steps_per_s",)  # row fields that depend on the machine's load, not on the episode
@@ -45,7 +47,7 @@ class EpisodeJob:
     route: str
     seed: int
     weather: str
-    traffic: str = "busy"
+    traffic: str = DEFAULT_CONFIG["traffic"]
     max_episode_steps: Optional[int] = None  # None: the Leaderboard's own ends (timeout, blocked, ...)
 
     @property
@@ -64,7 +66,9 @@ class AutopilotPolicy:
         return Autopilot(env).act  # privileged: reads the env's world
 
 
-class CoachPolicy:
+class CoachEvalPolicy:
+    """The shipped (or a given) coach on the BEV; not ``agents.coach.CoachPolicy``, the SB3 policy it wraps."""
+
     obs_keys = ("bev", "measurements", "speed", "command")
 
     def __init__(self, *, path: Optional[str] = None):
@@ -81,7 +85,7 @@ PRECISIONS = ("fp32", "bf16")
 
 def bf16_encoder(encoder):
     """f_E with bfloat16 weights in channels-last layout, fed and returning float32: oneDNN runs it on the CPU's
-    AMX/AVX512-BF16 units (about 2x the TorchScript fp32 encoder at batch 8 on this machine,
+    AMX/AVX512-BF16 units (about 2x the TorchScript fp32 encoder at batch 8 in
     benchmarks/results/eval_speed.md). Features move by under 1 % of their range, so actions move slightly."""
     import torch
     from torch import nn
@@ -127,7 +131,7 @@ class CILRSPolicy:
         if device not in ("cpu", "cuda"):
             raise ValueError(f"device={device!r}; valid: ['cpu', 'cuda']")
         if device == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("device='cuda' but torch sees no CUDA device on this machine")
+            raise RuntimeError("device='cuda' but torch sees no CUDA device")
         script = script and device == "cpu"  # TorchScript's freeze is the CPU path's speed-up; CUDA runs eager
         changes = script or precision != "fp32" or device != "cpu"
         self.model = load_cilrs(path) if model is None else (copy.deepcopy(model) if changes else model).eval()
@@ -159,7 +163,7 @@ def make_policy(agent: Union[str, Callable[[], Any]]):
     if agent == "autopilot":
         return AutopilotPolicy()
     if agent == "coach" or agent.startswith("coach:"):
-        return CoachPolicy(path=agent.split(":", 1)[1] if ":" in agent else None)
+        return CoachEvalPolicy(path=agent.split(":", 1)[1] if ":" in agent else None)
     if agent.startswith("cilrs:") and len(agent) > len("cilrs:"):
         return CILRSPolicy(path=agent.split(":", 1)[1])
     raise ValueError(f"unknown agent {agent!r}; valid: {AGENT_CHOICES}")
