@@ -20,7 +20,6 @@ forward per step. --routes N takes N routes of each split spread over its towns 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import time
@@ -37,12 +36,15 @@ from benchmarks.results_io import RESULTS, write_results
 from carlalite_env import cli
 from carlalite_env.atomic import atomic_path
 from carlalite_env.cli import option
+from carlalite_env.config import DEFAULT_CONFIG, TRAFFIC
+from carlalite_env.digest import file_sha256
+from carlalite_env.progress import progress_bar
 
 __all__ = ["INFRACTION_KEYS", "LeaderboardOptions", "benchmark_weather", "run_leaderboard", "stratified_routes"]
 
 PROG = "python -m benchmarks.leaderboard"
 SPLITS = ("train", "eval", "test")
-TRAFFIC_CHOICES = ("empty", "regular", "dense", "busy")
+TRAFFIC_CHOICES = tuple(TRAFFIC)
 SPLIT_WEATHER_NOTE = {"train": "train towns/routes, train weathers", "eval": "train routes, eval weathers",
                       "test": "test towns/routes, test weathers"}
 
@@ -54,7 +56,7 @@ class LeaderboardOptions:
     agent: str = option("autopilot", AGENT_CHOICES)
     splits: tuple[str, ...] = option(("train", "test"), "splits to run", choices=SPLITS)
     seeds: tuple[int, ...] = option((0, 1, 2), "env reset seeds (the paper uses 3)")
-    traffic: str = option("busy", "traffic density", choices=TRAFFIC_CHOICES)
+    traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic density", choices=TRAFFIC_CHOICES)
     routes: Optional[int] = option(None, "N routes of each split, spread over its towns in proportion (a quick look; "
                                        "None: all)")
     workers: int = option(os.cpu_count() or 1, "worker processes (0: this process)")
@@ -163,7 +165,7 @@ def agent_fingerprint(agent: str) -> Optional[str]:
 
         path = str(DEFAULT_COACH_PATH)
     p = Path(path)
-    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+    return file_sha256(p) if p.is_file() else None
 
 
 class EpisodeLog:
@@ -275,7 +277,7 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
         log(f"resuming {episodes.path}: {resumed} of {len(jobs)} episodes already done")
     todo = pending if opts.max_episodes is None else pending[:opts.max_episodes]
     t0 = time.time()
-    progress = _progress(len(todo))
+    progress = progress_bar(total=len(todo), unit="episode", smoothing=0.0)
     say = getattr(progress, "write", log)  # tqdm.write keeps its bar below the episode lines
     for i, row in enumerate(run_episodes(opts.agent, todo, workers=opts.workers, backend=opts.backend,
                                          episodes_per_worker=opts.episodes_per_worker)):
@@ -304,22 +306,6 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     write_results(opts.stem, payload, md, rows, out_dir=out)
     log(md)
     return payload
-
-
-def _progress(total: int):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm comes with the train extra; the autopilot needs only the core set
-        return _NoProgress()
-    return tqdm(total=total, unit="episode", smoothing=0.0)
-
-
-class _NoProgress:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
 
 
 # ------------------------------------------------------------------------------------------------ CLI

@@ -34,6 +34,8 @@ from typing import Any, Sequence
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 from carlalite_env.cli import REQUIRED, option, parse_command  # noqa: E402
+from carlalite_env.config import DEFAULT_CONFIG, TRAFFIC  # noqa: E402
+from carlalite_env.digest import file_sha256  # noqa: E402
 
 PROG = "python -m benchmarks.representation"
 CLASSIFIERS = ("light", "hazard", "junction")
@@ -49,7 +51,7 @@ class CollectOptions:
     frames_per_domain: int = option(4000, "frames each domain (train, test) should hold at the end")
     frame_skip: int = option(5, "keep every k-th 10 Hz step (neighbouring frames are near duplicates)")
     max_drive_steps: int = option(800, "env steps per drive at most (80 s)")
-    traffic: str = option("busy", "empty | regular | dense | busy (the benchmark's)")
+    traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic density (the default is the benchmark's)", choices=tuple(TRAFFIC))
     seed: int = option(1000, "seed of routes, weathers and resets; the pre-training pool uses 0")
     image_size: tuple[int, int] = option((72, 128), "H W of the stored frames (cv2 INTER_AREA from 144x256)")
     coach: str = option("", "coach file labelling the actions; empty: the shipped agents/coach/checkpoints/coach.zip")
@@ -135,14 +137,6 @@ def parse_encoder_spec(text: str) -> EncoderSpec:
     return EncoderSpec(name=name, method=method, path=path)
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: int, batch_size: int,
                      bn_pool: str | None = None, progress: bool = True) -> tuple[dict, str]:
     """({domain: (N, D) features}, cache key), from DATA/features when this (encoder, data) was encoded before."""
@@ -153,7 +147,7 @@ def encoder_features(spec: EncoderSpec, store: Any, *, arch: str, random_seed: i
     if spec.method != "random" and not Path(spec.weights_path(arch)).is_file():
         spec.build(arch=arch, random_seed=random_seed)  # raises make_encoder's message: which file, how to make it
     key = (f"random-{arch}-seed{random_seed}" if spec.method == "random"
-           else f"{spec.method}-{arch}-{_sha256(spec.weights_path(arch))[:16]}")
+           else f"{spec.method}-{arch}-{file_sha256(spec.weights_path(arch))[:16]}")
     if spec.recalibrate_bn:  # the pool's records name it: a pool rebuilt under the same folder is another key
         key = f"random_bn-{arch}-seed{random_seed}-{Path(bn_pool).name}-{_pool_fingerprint(bn_pool)[:12]}"
     cache = store.root / "features" / f"{key}_{store.fingerprint()[:16]}.pt"

@@ -14,7 +14,6 @@ method, data, steps, wall time, probe figures, sha256) and cards.json from every
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -28,16 +27,9 @@ from agents.encoders import (IMAGENET_MEAN, IMAGENET_STD, SHIPPED_DIR, atomic_to
                              make_encoder, shipped_weights_path)
 from carlalite_env.atomic import is_temporary, write_json, write_text
 from carlalite_env.cli import option, parse_config
+from carlalite_env.digest import file_sha256
 
 FIXED_FRAME = SHIPPED_DIR / "fixed_frame.png"
-
-
-def sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def fixed_frame() -> torch.Tensor:
@@ -65,7 +57,7 @@ def ship(*, method: str, run: str | os.PathLike, card: dict[str, Any]) -> Path:
     state = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
     dst = shipped_weights_path(method, ckpt["arch"])
     meta = {**card, "method": method, "arch": ckpt["arch"], "dtype": "float16", "source": str(src),
-            "source_sha256": sha256(src), "run_meta": ckpt["meta"]}
+            "source_sha256": file_sha256(src), "run_meta": ckpt["meta"]}
     atomic_torch_save({**ckpt, "state_dict": state, "meta": meta}, dst)
     # The features the shipped (half-precision) weights give, loaded as a user loads them.
     meta["fixed_frame_features"] = reference_features(make_encoder(method, ckpt["arch"], weights=dst))
@@ -95,7 +87,7 @@ def write_cards() -> Path:
     for path in sorted(p for p in SHIPPED_DIR.glob("*.pth") if not is_temporary(p)):
         meta = torch.load(path, map_location="cpu", weights_only=True)["meta"]
         card = {k: v for k, v in meta.items() if k not in ("run_meta", "fixed_frame_features")}
-        cards.append({"file": path.name, "bytes": path.stat().st_size, "sha256": sha256(path), **card})
+        cards.append({"file": path.name, "bytes": path.stat().st_size, "sha256": file_sha256(path), **card})
     write_json(SHIPPED_DIR / "cards.json", cards)
     total = sum(c["bytes"] for c in cards)
     md = ["# Shipped encoders", "",

@@ -22,6 +22,7 @@ import numpy as np
 
 from carlalite_env.atomic import atomic_path, is_temporary
 from carlalite_env.cli import REQUIRED, option, parse_command
+from carlalite_env.digest import file_sha256
 
 # (summary key, column title, decimals)
 TABLE_METRICS = (("success_rate", "success rate %", 1), ("route_completion", "RC %", 1), ("driving_score", "DS", 1),
@@ -187,7 +188,6 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
     fit_stdouts: each fit's printed log, in the order of earlier_fits then bc_run (None where there is none): its
     line "BC on N train frames, M val frames (K shards)" records what the fit read. previous: an earlier
     provenance JSON whose fits and demonstration passes came first (their logs may be overwritten since)."""
-    import hashlib
     import re
 
     def load(path: Path):
@@ -224,7 +224,7 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
         passes = [*prev.get("demonstrations", {}).get("passes", []), *passes]
     info = {
         "file": str(coach_file), "bytes": coach_file.stat().st_size,
-        "sha256": hashlib.sha256(coach_file.read_bytes()).hexdigest(), "shipped": shipped, "commands": list(commands),
+        "sha256": file_sha256(coach_file), "shipped": shipped, "commands": list(commands),
         "demonstrations": {"passes": passes, "frames": frames},
         "behaviour_cloning": fits,  # in order; the last made the file
     }

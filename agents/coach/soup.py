@@ -10,7 +10,6 @@ to check (the provenance lists it).
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -20,6 +19,7 @@ import torch as th
 from agents.coach.coach_file import load_coach_file, policy_config, save_coach_file
 from agents.coach.policy import CoachPolicy
 from carlalite_env.cli import REQUIRED, option, parse_config
+from carlalite_env.digest import file_sha256
 
 
 def average_coach_files(paths: Sequence[Union[str, Path]]) -> CoachPolicy:
@@ -43,10 +43,6 @@ def average_coach_files(paths: Sequence[Union[str, Path]]) -> CoachPolicy:
     return policies[0]
 
 
-def sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 @dataclass(frozen=True, kw_only=True)
 class SoupOptions:
     coaches: tuple[str, ...] = option(REQUIRED, "coach files fine-tuned from one parent (>= 2)", positional=True)
@@ -58,8 +54,8 @@ def main(argv: Optional[Sequence[str]] = None):
                         argv=argv)
     out = save_coach_file(average_coach_files(args.coaches), args.out)
     for path in args.coaches:
-        print(f"in  {path} sha256 {sha256(Path(path))[:12]}")
-    print(f"out {out} sha256 {sha256(out)[:12]} (mean of {len(args.coaches)})")
+        print(f"in  {path} sha256 {file_sha256(path)[:12]}")
+    print(f"out {out} sha256 {file_sha256(out)[:12]} (mean of {len(args.coaches)})")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from agents.encoders import ENCODER_METHODS, SHIPPED_DIR, make_encoder, shipped_weights_path
-from pretraining.ship import reference_features, sha256
+from carlalite_env.digest import file_sha256
+from pretraining.ship import reference_features
 
 CARDS = json.loads((SHIPPED_DIR / "cards.json").read_text())
 
@@ -25,7 +26,7 @@ def test_every_pre_trained_method_ships_a_resnet18_and_the_set_stays_small():
 @pytest.mark.parametrize("card", CARDS, ids=lambda c: c["file"])
 def test_shipped_file_loads_without_code_and_reproduces_its_features(card):
     path = SHIPPED_DIR / card["file"]
-    assert path == shipped_weights_path(card["method"], card["arch"]) and sha256(path) == card["sha256"]
+    assert path == shipped_weights_path(card["method"], card["arch"]) and file_sha256(path) == card["sha256"]
     obj = torch.load(path, map_location="cpu", weights_only=True)  # plain tensors and containers only
     assert obj["method"] == card["method"] and obj["meta"]["dtype"] == "float16"
     encoder = make_encoder(card["method"], card["arch"])  # no weights: the shipped file
