@@ -20,7 +20,7 @@ from carlalite_env.cli import option, parse_config
 class Options:
     split: str = option("train", "the benchmark split", choices=carlalite_env.SPLITS)
     route: str | None = option(None, "a route id (carlalite_env.list_routes); none: drawn by the seed")
-    traffic: str = option("busy", "traffic density", choices=list(carlalite_env.TRAFFIC))
+    traffic: str = option(carlalite_env.DEFAULT_CONFIG["traffic"], "traffic density", choices=list(carlalite_env.TRAFFIC))
     seed: int = option(0, "the reset seed")
     max_steps: int | None = option(None, "stop early (a quick look)")
 

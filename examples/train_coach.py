@@ -9,7 +9,7 @@ On a 2-core CPU, warm-start from the behaviour-cloned coach (agents/coach/bc.py)
     python -m agents.coach.bc collect --out runs/coach_bc && python -m agents.coach.bc fit --out runs/coach_bc
     python examples/train_coach.py --init-from runs/coach_bc/bc_coach.zip --learning-rate 3e-5 --out runs/coach_ppo
 
-All options: python examples/train_coach.py --help (agents/coach/train.py TrainOptions).
+All options: python examples/train_coach.py --help (agents/coach/train.py CoachTrainOptions).
 """
 from agents.coach.train import main
 

@@ -17,7 +17,8 @@ import numpy as np
 from tqdm import tqdm
 
 from carlalite_env.cli import option
-from pretraining.pool import FrameRecord, ImagePool
+from carlalite_env.config import DEFAULT_CONFIG, TRAFFIC
+from pretraining.pool import ImagePool, PoolRecord
 from pretraining.splits import TRAIN_TOWNS, TRAIN_WEATHERS, check_train_condition
 
 OBS_KEYS = ("camera", "speed", "command")
@@ -47,7 +48,7 @@ def collect(
     frames: int,
     towns: Sequence[str] = TRAIN_TOWNS,
     weathers: Sequence[str] = TRAIN_WEATHERS,
-    traffic: str = "busy",
+    traffic: str = DEFAULT_CONFIG["traffic"],
     frame_skip: int = 2,
     max_episode_steps: int = 1000,
     shard_size: int = 256,
@@ -90,7 +91,7 @@ def collect(
             obs, info = env.reset(seed=int(ep_rng.integers(2**31)))
             for t in range(max_episode_steps):
                 if t % frame_skip == 0:
-                    rec = FrameRecord.from_info(info, episode=episode, frame=t, split="train",
+                    rec = PoolRecord.from_info(info, episode=episode, frame=t, split="train",
                                                 speed=float(np.asarray(obs["speed"]).reshape(-1)[0]))
                     pool.append(_resize(np.asarray(obs["camera"]), image_size), rec)
                     have += 1
@@ -126,7 +127,7 @@ class CollectConfig:
     frames: int = option(10000, "frames the pool should hold at the end")
     towns: str = option(",".join(TRAIN_TOWNS), "comma-separated train towns; test towns are refused")
     weathers: str = option(",".join(TRAIN_WEATHERS), "comma-separated train weathers; test weathers are refused")
-    traffic: str = option("busy", "empty | regular | dense | busy (the benchmark's)")
+    traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic density (the default is the benchmark's)", choices=tuple(TRAFFIC))
     frame_skip: int = option(2, "keep every k-th 10 Hz frame; higher = more diverse pool")
     max_episode_steps: int = option(1000, "steps per drive at most")
     shard_size: int = option(256, "frames per shard file")

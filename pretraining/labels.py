@@ -11,7 +11,7 @@ visible part of a 256x144 frame and where Roach starts slowing for a hazard vehi
 
 from __future__ import annotations
 
-from pretraining.pool import FrameRecord
+from pretraining.pool import PoolRecord
 
 VEHICLE_CLOSE_M = 20.0  # [m]
 _LIGHTS = ("no_light", "green", "yellow", "red")
@@ -20,6 +20,6 @@ SCENE_CLASSES = tuple(
 )
 
 
-def scene_class(record: FrameRecord) -> int:
+def scene_class(record: PoolRecord) -> int:
     """Index into SCENE_CLASSES of a pooled frame."""
     return int(record.light_ahead) * 4 + int(bool(record.in_junction)) * 2 + int(record.vehicle_ahead_m < VEHICLE_CLOSE_M)

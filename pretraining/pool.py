@@ -4,7 +4,7 @@ Layout of a pool folder::
 
     pool.json            {"format": "leaderboardlite.pool/1", "image_shape": [H, W, 3]}
     shard_000000.npy     (N, H, W, 3) uint8 RGB frames
-    shard_000000.json    {"n": N, "records": [FrameRecord as dict, ...]}   <- the shard's commit marker
+    shard_000000.json    {"n": N, "records": [PoolRecord as dict, ...]}   <- the shard's commit marker
 
 A shard is written to a temporary name and renamed; its JSON index is written (also tmp + rename) only after
 the images have landed. A shard counts only once its JSON exists, so a kill at any point leaves at most a
@@ -37,7 +37,7 @@ _SHARD_RE = re.compile(r"^shard_(\d{6})\.(npy|json)$")
 
 
 @dataclasses.dataclass(frozen=True)
-class FrameRecord:
+class PoolRecord:
     """Metadata of one pooled frame (the env's ``info`` at that step, README.md, "The env")."""
 
     episode: int  # drive id, unique within the pool (VPR positives come from a *different* episode)
@@ -64,7 +64,7 @@ class FrameRecord:
             raise ValueError(f"command must be in 0..5, got {self.command!r}")
 
     @classmethod
-    def from_info(cls, info: dict, *, episode: int, frame: int, split: str, speed: float = 0.0) -> "FrameRecord":
+    def from_info(cls, info: dict, *, episode: int, frame: int, split: str, speed: float = 0.0) -> "PoolRecord":
         """Build a record from the env's step ``info`` dict."""
         scene = info.get("scene", {})
         return cls(
@@ -82,7 +82,7 @@ class FrameRecord:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> "FrameRecord":
+    def from_json(cls, d: dict) -> "PoolRecord":
         d = dict(d)
         d["pose"] = tuple(d["pose"])
         return cls(**d)
@@ -103,7 +103,7 @@ class ImagePool:
         self.image_shape = open_manifest(self.root / "pool.json", fmt=POOL_FORMAT, image_shape=image_shape,
                                          missing=f"no pool at {root} (pass image_shape=(H, W, 3) to create one)")
         self._buf_images: list[np.ndarray] = []
-        self._buf_records: list[FrameRecord] = []
+        self._buf_records: list[PoolRecord] = []
         self._cleaned = False
         self.refresh()
 
@@ -113,11 +113,11 @@ class ImagePool:
         """Re-scan the committed shards (another process may have appended)."""
         ids = sorted(int(m.group(1)) for p in self.root.iterdir() if (m := _SHARD_RE.match(p.name)) and m.group(2) == "json")
         self._shard_ids = ids
-        self.records: list[FrameRecord] = []
+        self.records: list[PoolRecord] = []
         sizes = []
         for i in ids:
             idx = json.loads(self._json_path(i).read_text())
-            self.records.extend(FrameRecord.from_json(r) for r in idx["records"])
+            self.records.extend(PoolRecord.from_json(r) for r in idx["records"])
             sizes.append(int(idx["n"]))
         self._offsets = np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)]).astype(np.int64)
         self._mmaps: dict[int, np.ndarray] = {}
@@ -143,7 +143,7 @@ class ImagePool:
         return np.stack([np.asarray(self.image(int(i))) for i in indices])
 
     def column(self, name: str) -> np.ndarray:
-        """One FrameRecord field for all frames, e.g. column("episode")."""
+        """One PoolRecord field for all frames, e.g. column("episode")."""
         return np.asarray([getattr(r, name) for r in self.records])
 
     def poses(self) -> np.ndarray:
@@ -160,10 +160,10 @@ class ImagePool:
 
     # -- appending ----------------------------------------------------------------------------------------
 
-    def append(self, image: np.ndarray, record: FrameRecord) -> None:
+    def append(self, image: np.ndarray, record: PoolRecord) -> None:
         """Buffer one frame; a shard is written every ``shard_size`` frames (call ``flush`` at the end)."""
-        if not isinstance(record, FrameRecord):
-            raise TypeError(f"record must be a FrameRecord, got {type(record).__name__}")
+        if not isinstance(record, PoolRecord):
+            raise TypeError(f"record must be a PoolRecord, got {type(record).__name__}")
         check_train_condition(town=record.town, weather=record.weather, split=record.split)
         image = np.asarray(image)
         if image.shape != self.image_shape or image.dtype != np.uint8:
@@ -218,7 +218,7 @@ class PoolDataset(Dataset):
     """A torch Dataset over (a subset of) a pool: returns (transform(image), target(record)).
 
     ``transform`` receives the (H, W, 3) uint8 numpy frame (default: a (3, H, W) uint8 tensor);
-    ``target`` receives the FrameRecord (default: the frame's pool index).
+    ``target`` receives the PoolRecord (default: the frame's pool index).
     """
 
     def __init__(
@@ -226,7 +226,7 @@ class PoolDataset(Dataset):
         pool: ImagePool,
         *,
         transform: Callable[[np.ndarray], Any] | None = None,
-        target: Callable[[FrameRecord], Any] | None = None,
+        target: Callable[[PoolRecord], Any] | None = None,
         indices: Sequence[int] | None = None,
     ) -> None:
         self.pool = pool

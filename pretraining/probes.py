@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from carlalite_env.atomic import atomic_path, is_temporary, write_text
+from carlalite_env.config import DEFAULT_CONFIG
 from pretraining.pool import open_manifest
 from pretraining.splits import TEST_WEATHERS, TRAIN_WEATHERS, HeldOutConditionError, check_train_condition
 
@@ -267,7 +268,7 @@ def collect_probe_data(
     out: str | os.PathLike,
     frames_per_domain: int,
     domains: Sequence[str] = DOMAINS,
-    traffic: str = "busy",
+    traffic: str = DEFAULT_CONFIG["traffic"],
     frame_skip: int = 5,
     max_drive_steps: int = 800,
     seed: int = 1000,

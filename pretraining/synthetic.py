@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pretraining.pool import FrameRecord, ImagePool
+from pretraining.pool import ImagePool, PoolRecord
 from pretraining.splits import TRAIN_WEATHERS
 
 _TINT = {"ClearNoon": (1.0, 1.0, 1.0), "WetNoon": (0.8, 0.85, 0.95), "HardRainNoon": (0.55, 0.6, 0.7),
@@ -68,7 +68,7 @@ def make_synthetic_pool(
                 half = int(w * 2.0 / vehicle_m)
                 cv2.rectangle(img, (w // 2 - half, int(0.7 * h) - half), (w // 2 + half, int(0.7 * h)), (20, 20, 20), -1)
             theta = s / radius_m
-            rec = FrameRecord(
+            rec = PoolRecord(
                 episode=ep, frame=t, town="Town01", route="synthetic_loop", weather=weather,
                 pose=(radius_m * math.cos(theta), radius_m * math.sin(theta), (theta + math.pi / 2) % (2 * math.pi)),
                 in_junction=in_junction, light_ahead=light, vehicle_ahead_m=vehicle_m,

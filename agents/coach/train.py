@@ -45,15 +45,17 @@ from agents.coach.coach_file import check_state_dict, load_coach_file, save_coac
 from agents.coach.policy import DIST_TYPES, CoachPolicy
 from carlalite_env.atomic import atomic_path, write_json
 from carlalite_env.cli import option, parse_config
+from carlalite_env.config import DEFAULT_CONFIG
 
 # The coach only ever trains on the train towns/routes/weathers (docs/reference.md §1); test conditions stay unseen.
-TRAIN_ENV_KWARGS = dict(split="train", traffic="busy", obs_keys=["bev", "measurements", "speed", "command"], mode="train")
+TRAIN_ENV_KWARGS = dict(split="train", traffic=DEFAULT_CONFIG["traffic"], obs_keys=["bev", "measurements", "speed", "command"],
+                        mode="train")
 VEC_ENVS = ("subproc", "dummy")
 CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")
 
 
 @dataclass
-class TrainOptions:
+class CoachTrainOptions:
     """Options of ``train``; every field is also a ``--flag`` of examples/train_coach.py."""
 
     total_steps: int = option(1_000_000, "env steps in all, counted across envs (Roach: 10M); resume keeps counting")
@@ -121,7 +123,7 @@ def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym
     return make
 
 
-def make_train_venv(options: TrainOptions) -> VecEnv:
+def make_train_venv(options: CoachTrainOptions) -> VecEnv:
     fns = [make_env_fn(options.env_id, seed=options.seed + i, env_kwargs=TRAIN_ENV_KWARGS) for i in range(options.n_envs)]
     return SubprocVecEnv(fns) if options.vec_env == "subproc" else DummyVecEnv(fns)
 
@@ -283,7 +285,7 @@ class PPOWithBC(PPO):
         self.logger.record("train/bc_nll", float(np.mean(nll)))
 
 
-def new_model(options: TrainOptions, venv: VecEnv, out: Path) -> PPO:
+def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
     return PPOWithBC(
         CoachPolicy,
         venv,
@@ -306,7 +308,7 @@ def new_model(options: TrainOptions, venv: VecEnv, out: Path) -> PPO:
     )
 
 
-def train(options: TrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
+def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
     """Train (or resume) the coach to ``options.total_steps`` env steps; returns the PPO model.
 
     :param venv: a ready VecEnv to train on instead of ``make_train_venv(options)`` (tests, custom envs).
@@ -374,7 +376,7 @@ def load_policy_weights(policy: CoachPolicy, path: str) -> None:
     """Load a coach file's (or a plain state-dict file's) weights into ``policy``; shapes must match exactly.
 
     The warm start of PPO fine-tuning (``--init-from``): e.g. the behaviour-cloned coach of ``agents/coach/bc``.
-    Only weights are read (no optimiser state, no hyper-parameters): those come from ``TrainOptions``.
+    Only weights are read (no optimiser state, no hyper-parameters): those come from ``CoachTrainOptions``.
     """
     path = Path(path)
     if zipfile.is_zipfile(path) and "config.json" in zipfile.ZipFile(path).namelist():  # torch.save writes zips too
@@ -394,7 +396,7 @@ def export_checkpoint(checkpoint: str, path: str) -> Path:
 
 
 def main(argv: Optional[Sequence[str]] = None, *, prog: str = "python -m agents.coach.train") -> PPO:
-    return train(parse_config(TrainOptions, prog=prog, description=__doc__, argv=argv))
+    return train(parse_config(CoachTrainOptions, prog=prog, description=__doc__, argv=argv))
 
 
 if __name__ == "__main__":

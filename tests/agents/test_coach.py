@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from agents.coach import DEFAULT_COACH_PATH, BetaDistribution, BevMeasurementsExtractor, Coach, CoachPolicy, load_coach
 from agents.coach.distributions import BetaHead
-from agents.coach.train import TrainOptions, export_checkpoint, list_checkpoints, train
+from agents.coach.train import CoachTrainOptions, export_checkpoint, list_checkpoints, train
 from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
 
 REPO = Path(__file__).resolve().parents[2]
@@ -304,7 +304,7 @@ def test_missing_coach_file_names_the_path_and_the_training_command(tmp_path):
 def tiny_options(out, **kwargs):
     base = dict(out=str(out), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64, batch_size=64,
                 n_epochs=2, checkpoint_every=64, keep_checkpoints=2, progress=False)
-    return TrainOptions(**dict(base, **kwargs))
+    return CoachTrainOptions(**dict(base, **kwargs))
 
 
 def test_tiny_ppo_run_checkpoints_and_resumes(tmp_path):

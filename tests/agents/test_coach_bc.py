@@ -14,7 +14,7 @@ from agents.coach import DEFAULT_COACH_PATH, Coach, CoachPolicy, load_coach
 from agents.coach.bc import LABEL_CLIP, FitOptions, discounted_returns, fit, new_bc_policy
 from agents.coach.demos import DemoDataset, Demonstration, write_shard
 from agents.coach.report import comparison_table
-from agents.coach.train import TrainOptions, load_policy_weights, train
+from agents.coach.train import CoachTrainOptions, load_policy_weights, train
 from test_coach_fakeenv import FAKE_ENV_ID, FakeDrivingEnv
 
 
@@ -149,7 +149,7 @@ def test_init_from_loads_the_weights_into_ppo(rng, tmp_path):
     source = new_bc_policy(_fake_space(), seed=123)
     path = Coach(policy=source).save(tmp_path / "bc_coach.zip")
     # learning_rate 0: PPO's update leaves the weights as loaded, so the trained model must act as the source.
-    options = TrainOptions(out=str(tmp_path / "run"), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64,
+    options = CoachTrainOptions(out=str(tmp_path / "run"), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64,
                            batch_size=64, n_epochs=1, total_steps=64, progress=False, learning_rate=0.0,
                            init_from=str(path))
     model = train(options)
@@ -482,24 +482,24 @@ def test_ppo_with_bc_steps_clones_the_demonstrations_between_updates_and_resumes
     opts = dict(out=str(tmp_path / "run"), env_id=FAKE_ENV_ID, vec_env="dummy", n_envs=1, n_steps=64, batch_size=64,
                 n_epochs=1, checkpoint_every=64, progress=False, learning_rate=1e-3, init_from=str(path),
                 bc_data=str(data), bc_steps=15, bc_standing="0,0")
-    model = train(TrainOptions(**dict(opts, total_steps=128)))
+    model = train(CoachTrainOptions(**dict(opts, total_steps=128)))
     nll1 = bc.bc_losses(model.policy, batch, mode_coef=1.0, value_coef=0.0)[1]["nll"]
     assert nll1 < nll0 - 0.1  # 2 updates x 15 cloning steps moved the policy towards the labels
     with zipfile.ZipFile(tmp_path / "run" / "checkpoints" / "step_000000128.zip") as z:
         saved = json.loads(z.read("data"))
     assert "num_timesteps" in saved and not {"bc_data", "bc_idx", "bc_rng"} & set(saved)  # demos stay out
-    resumed = train(TrainOptions(**dict(opts, total_steps=192, resume=True)))
+    resumed = train(CoachTrainOptions(**dict(opts, total_steps=192, resume=True)))
     assert resumed.num_timesteps == 192 and resumed.bc_data is not None and len(resumed.bc_idx) == len(demos)
     # without demonstrations the same run clones nothing
-    plain = train(TrainOptions(**dict(opts, out=str(tmp_path / "plain"), total_steps=128, bc_data="")))
+    plain = train(CoachTrainOptions(**dict(opts, out=str(tmp_path / "plain"), total_steps=128, bc_data="")))
     assert plain.bc_data is None
     # the cloned frames can carry bc fit's layout mirror: its overlay reaches the batches
-    mirrored = train(TrainOptions(**dict(opts, out=str(tmp_path / "mirror"), total_steps=64, bc_layout_mirror=1.0)))
+    mirrored = train(CoachTrainOptions(**dict(opts, out=str(tmp_path / "mirror"), total_steps=64, bc_layout_mirror=1.0)))
     layout = mirrored._bc_batch()["bev"][:, [0, 2], :, :87]  # columns 0..86 mirror onto 86..0 (S 96, lane 8.75 px)
     np.testing.assert_array_equal(layout, layout[..., ::-1])  # overlaid with its mirror: symmetric
     assert not np.array_equal(batch["bev"][:, [0, 2], :, :87], batch["bev"][:, [0, 2], :, :87][..., ::-1])
     # and its layout mix: every cloned frame gains road off its own (the synthetic frames' roads differ)
-    mixed = train(TrainOptions(**dict(opts, out=str(tmp_path / "mix"), total_steps=64, bc_layout_mix=1.0)))
+    mixed = train(CoachTrainOptions(**dict(opts, out=str(tmp_path / "mix"), total_steps=64, bc_layout_mix=1.0)))
     mixed.bc_rng = np.random.default_rng(0)
     out = mixed._bc_batch()
     mixed.bc_rng = np.random.default_rng(0)
@@ -508,4 +508,4 @@ def test_ppo_with_bc_steps_clones_the_demonstrations_between_updates_and_resumes
     assert (out["bev"] >= plain_batch["bev"]).all() and (out["bev"][:, 0] > plain_batch["bev"][:, 0]).any()
     np.testing.assert_array_equal(out["bev"][:, 1], plain_batch["bev"][:, 1])  # the route stays
     with pytest.raises(ValueError, match="bc_layout_mix"):
-        TrainOptions(bc_layout_mix=2.0)
+        CoachTrainOptions(bc_layout_mix=2.0)

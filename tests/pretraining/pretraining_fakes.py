@@ -61,7 +61,7 @@ def make_place_pool(root, *, n_places: int = 16, n_drives: int = 8, size: int = 
     (std ``pixel_noise``), which a random CNN's descriptor follows and a trained one learns to ignore."""
     import cv2
 
-    from pretraining.pool import FrameRecord, ImagePool
+    from pretraining.pool import ImagePool, PoolRecord
 
     def blocks():
         return cv2.resize(rng.uniform(-1, 1, (2, 4, 3)).astype(np.float32), (size, size // 2),
@@ -74,7 +74,7 @@ def make_place_pool(root, *, n_places: int = 16, n_drives: int = 8, size: int = 
             img = 128 + 40 * np.concatenate([patterns[p], patterns[(7 * p + 3) % n_places]], axis=0)
             img = img + rng.normal(0, pixel_noise, img.shape)
             pool.append(img.clip(0, 255).astype(np.uint8),
-                        FrameRecord(episode=ep, frame=p, town="Town01", route="toy", weather="ClearNoon",
+                        PoolRecord(episode=ep, frame=p, town="Town01", route="toy", weather="ClearNoon",
                                     pose=(10.0 * p + float(rng.uniform(-0.5, 0.5)), 0.0, 0.0)))
     pool.flush()
     return pool

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pretraining.pool import FrameRecord, ImagePool, PoolDataset, split_by_episode
+from pretraining.pool import ImagePool, PoolDataset, PoolRecord, split_by_episode
 from pretraining.splits import HeldOutConditionError
 
 
-def _rec(i: int, **kw) -> FrameRecord:
+def _rec(i: int, **kw) -> PoolRecord:
     base = dict(episode=i // 10, frame=i % 10, town="Town01", route="r", weather="ClearNoon", pose=(float(i), 0.0, 0.1))
-    return FrameRecord(**{**base, **kw})
+    return PoolRecord(**{**base, **kw})
 
 
 def _img(rng, shape=(8, 12, 3)):

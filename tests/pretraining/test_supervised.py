@@ -9,13 +9,13 @@ from tqdm import tqdm
 
 from agents.encoders import make_encoder
 from pretraining.labels import SCENE_CLASSES, scene_class
-from pretraining.pool import FrameRecord
+from pretraining.pool import PoolRecord
 from pretraining.supervised import config_from_preset, setup_supervised, train_one_epoch, train_supervised
 
 
 def test_scene_classes_are_16_and_documented():
     assert len(SCENE_CLASSES) == 16 and len(set(SCENE_CLASSES)) == 16
-    rec = FrameRecord(episode=0, frame=0, town="Town01", route="r", weather="ClearNoon", pose=(0, 0, 0), light_ahead=3,
+    rec = PoolRecord(episode=0, frame=0, town="Town01", route="r", weather="ClearNoon", pose=(0, 0, 0), light_ahead=3,
                       in_junction=True, vehicle_ahead_m=10.0)
     assert SCENE_CLASSES[scene_class(rec)] == "red/junction/vehicle"
 

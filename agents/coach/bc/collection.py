@@ -20,8 +20,9 @@ import torch as th
 from agents.coach.demos import Demonstration, write_shard
 from carlalite_env.atomic import write_json
 from carlalite_env.cli import option
+from carlalite_env.config import DEFAULT_CONFIG
 
-DEMO_ENV_KWARGS = dict(split="train", traffic="busy", mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
+DEMO_ENV_KWARGS = dict(split="train", traffic=DEFAULT_CONFIG["traffic"], mode="eval", obs_keys=["bev", "measurements", "speed", "command"])
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
