@@ -1,5 +1,6 @@
 # Two entry points (README Quickstart): `make demo` and `make test`. Both set up .venv from the pinned
-# pyproject.toml first (once).
+# pyproject.toml first (once), with the ray extra so that the suite runs the evaluation engine's Ray backend
+# (about 20 s more to install).
 PY ?= python3.11
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -7,7 +8,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
-	$(VENV)/bin/pip install -q --no-cache-dir -e '.[train,test]'
+	$(VENV)/bin/pip install -q --no-cache-dir -e '.[train,test,ray]'
 	touch $(STAMP)
 
 .PHONY: setup demo test
