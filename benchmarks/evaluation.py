@@ -99,7 +99,49 @@ def bf16_encoder(encoder):
         def forward(self, x):
             return self.inner(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
 
+        def forward_map(self, x):  # the un-pooled map a spatial CILRS reads (agents/cilrs/model.py)
+            return self.inner.forward_map(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
+
     return Bf16Encoder()
+
+
+def scripted_encoder(encoder, *, spatial: bool = False):
+    """f_E frozen by TorchScript (BatchNorm folded, weights pre-packed). ``spatial``: it serves ``forward_map``
+    (the un-pooled map) as well as ``forward``, from one scripted graph of the map."""
+    import warnings
+
+    import torch
+    from torch import nn
+
+    class MapOf(nn.Module):
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x):
+            return self.inner.forward_map(x)
+
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch deprecates this for torch.compile, which on CPU needs a C++ toolchain and minutes per shape
+        warnings.simplefilter("ignore", FutureWarning)
+        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.script(
+            (MapOf(encoder) if spatial else encoder).eval())))
+    if not spatial:
+        return frozen
+
+    class Spatial(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.map = frozen
+            self.out_dim = getattr(encoder, "out_dim", None)
+
+        def forward_map(self, x):
+            return self.map(x)
+
+        def forward(self, x):
+            return self.map(x).mean(dim=(2, 3))
+
+    return Spatial()
 
 
 class CILRSPolicy:
@@ -140,13 +182,8 @@ class CILRSPolicy:
         if precision == "bf16":
             self.model.encoder = bf16_encoder(self.model.encoder)
         elif script:
-            import warnings
-
-            with torch.no_grad(), warnings.catch_warnings():
-                # torch deprecates this for torch.compile, which on CPU needs a C++ toolchain and minutes per shape
-                warnings.simplefilter("ignore", FutureWarning)
-                frozen = torch.jit.freeze(torch.jit.script(self.model.encoder.eval()))
-                self.model.encoder = torch.jit.optimize_for_inference(frozen)
+            self.model.encoder = scripted_encoder(self.model.encoder,
+                                                  spatial=getattr(self.model.config, "pool", "avg") == "spatial")
         self.obs_keys = tuple(OBS_KEYS)
 
     def episode_actor(self, env):

@@ -76,6 +76,11 @@ class CoachExpert:
     def label(self, env: Any, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         return np.asarray(self.coach.predict(obs, deterministic=True)[0], np.float32)
 
+    def label_batch(self, envs: Sequence[Any], obs_list: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
+        """(N, 2) labels of N episodes' observations in one forward (agents/cilrs/collect.py)."""
+        batch = {k: np.stack([np.asarray(o[k]) for o in obs_list]) for k in self.obs_keys}
+        return np.asarray(self.coach.predict(batch, deterministic=True)[0], np.float32).reshape(len(obs_list), 2)
+
     def distill_targets(self, obs: Mapping[str, np.ndarray]) -> Dict[str, np.ndarray]:
         dist = self.coach.action_distribution(obs)
         if "alpha" not in dist:  # a Gaussian coach has no Beta parameters to distil

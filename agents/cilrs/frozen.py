@@ -45,6 +45,11 @@ class FeatureCache:
         self.model, self.cache_dir, self.batch_size, self.log = model, Path(cache_dir), int(batch_size), log
         self.images = 0
         self.seconds = 0.0
+        spatial = model.config.pool == "spatial"
+        # a spatial map (4096 values a frame for resnet18 at 64 px) is kept in float16: half the RAM and disk,
+        # a relative error of ~5e-4, far below what the head resolves
+        self.dim = int(np.prod(model.map_shape)) if spatial else int(model.encoder.out_dim)
+        self.dtype = np.float16 if spatial else np.float32
 
     def path_of(self, shard: Path) -> Path:
         shard = Path(shard)
@@ -56,14 +61,14 @@ class FeatureCache:
             return np.load(path, mmap_mode="r")
         check_training_shards([shard], stage="feature cache")
         camera = np.load(Path(shard) / "camera.npy", mmap_mode="r")
-        out = np.zeros((len(camera), self.model.encoder.out_dim), np.float32)
+        out = np.zeros((len(camera), self.dim), self.dtype)
         t0 = time.perf_counter()
         self.model.eval()
         with torch.inference_mode():
             device = next(self.model.parameters()).device
             for i in range(0, len(camera), self.batch_size):
                 x = torch.as_tensor(np.array(camera[i:i + self.batch_size]), device=device)  # a copy: memmaps are read-only
-                out[i:i + len(x)] = self.model.encode(x).float().cpu().numpy()
+                out[i:i + len(x)] = self.model.encode(x).flatten(1).float().cpu().numpy()
         self.seconds += time.perf_counter() - t0
         self.images += len(camera)
         with atomic_path(path) as tmp:
@@ -91,8 +96,7 @@ class FeatureDataset:
             parts["feature"].append(np.asarray(cache.features(s)))
             for k in FEATURE_KEYS:
                 parts[k].append(np.load(Path(s) / f"{k}.npy"))
-        dim = cache.model.encoder.out_dim
-        empty = {"feature": np.zeros((0, dim), np.float32), "speed": np.zeros(0, np.float32),
+        empty = {"feature": np.zeros((0, cache.dim), cache.dtype), "speed": np.zeros(0, np.float32),
                  "command": np.zeros(0, np.int64), "action": np.zeros((0, 2), np.float32)}
         self.arrays = {k: (np.concatenate(v) if v else empty[k]) for k, v in parts.items()}
         self.keys = list(self.arrays)

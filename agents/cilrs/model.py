@@ -13,6 +13,11 @@
   (the paper's "non-corresponding branches are zeroed out").
 - Speed head (CILRS, Codevilla et al. 2019): FC 256, 256, 1 on f_E's features, predicting speed / speed_scale
   for the L1 speed regulariser lambda_S * |s_hat - s| (paper eq. 7).
+- ``pool="spatial"`` (not the paper's): f_E's un-pooled layer4 map (512 x 2 x 4 for resnet18 at 64 x 114) goes
+  through a neck (1x1 conv to ``neck_channels``, ReLU, flatten, FC ``neck_dim``, ReLU) instead of global
+  average pooling, so where things are in the image (the lane's edges, a car ahead in this lane or the next)
+  reaches f_J. With a frozen f_E the map is cached once per frame and only the neck and the head train
+  (docs/cilrs.md).
 
 Action range: the branch outputs are linear, as the paper specifies (no activation on the last layer), and
 are trained with L1 against labels in [-1, 1]; ``predict`` clips them to the action box [-1, 1]^2
@@ -59,9 +64,10 @@ from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
 HEAD_FORMAT = "leaderboardlite.cilrs-head/1"
-HEAD_PREFIXES = ("measurements.", "join.", "branches.", "speed_head.")  # the trained parts of a frozen agent
+HEAD_PREFIXES = ("neck.", "measurements.", "join.", "branches.", "speed_head.")  # the trained parts of a frozen agent
 N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOption)
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
+POOL_CHOICES = ("avg", "spatial")
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,9 @@ class CILRSConfig:
     speed_scale: float = 12.0  # [m/s] speed input and speed target are divided by this (keeps them O(1))
     freeze: str = "none"  # f_E fine-tuning: none (the paper: all trained) | bn (BatchNorm fixed, for small CPU batches) | all
     seed: Optional[int] = None  # init seed of f_E for method="random"
+    pool: str = "avg"  # avg: f_E's global average pool (the paper) | spatial: a neck on f_E's un-pooled map
+    neck_channels: int = 64  # spatial: 1x1 conv channels on the map
+    neck_dim: int = 512  # spatial: the neck's output, f_E's feature for f_J and the speed head
 
     def __post_init__(self):
         if self.method not in ENCODER_METHODS:
@@ -96,6 +105,8 @@ class CILRSConfig:
             raise ValueError("speed_scale must be > 0")
         if self.freeze not in ("none", "bn", "all"):
             raise ValueError(f"freeze={self.freeze!r}; valid: ['none', 'bn', 'all']")
+        if self.pool not in POOL_CHOICES:
+            raise ValueError(f"pool={self.pool!r}; valid: {list(POOL_CHOICES)}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -156,6 +167,14 @@ class CILRS(nn.Module):
         self.normalize = ImageNormalize()
         self.encoder = encoder  # f_E
         feat = int(encoder.out_dim)
+        if config.pool == "spatial":
+            with torch.no_grad():
+                probe = torch.zeros(1, 3, *config.image_size)
+                self.map_shape = tuple(encoder.forward_map(probe).shape[1:])  # (C, h, w)
+            c, h, w = self.map_shape
+            self.neck = nn.Sequential(nn.Conv2d(c, config.neck_channels, 1), nn.ReLU(), nn.Flatten(),
+                                      nn.Linear(config.neck_channels * h * w, config.neck_dim), nn.ReLU())
+            feat = config.neck_dim
         self.measurements = mlp(1 + config.n_commands, config.measurement_dims, last_activation=True)  # f_M
         self.join = mlp(feat + config.measurement_dims[-1], config.join_dims, last_activation=True)  # f_J
         self.branches = nn.ModuleList(  # f_A: one per command, linear output
@@ -183,11 +202,15 @@ class CILRS(nn.Module):
         """f_E(X): camera uint8 (B, H, W, 3) -> features (B, out_dim). With ``freeze="all"`` (eval-mode BN, no
         gradient) this is a fixed function of the frame, so it can be computed once and cached
         (agents/cilrs/frozen.py)."""
-        return self.encoder(self.normalize(resize_frames(camera, self.config.image_size)))
+        x = self.normalize(resize_frames(camera, self.config.image_size))
+        return self.encoder.forward_map(x) if self.config.pool == "spatial" else self.encoder(x)
 
     def head(self, feat: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Everything after f_E (f_M, f_J, the branches, the speed head) on features (B, out_dim); as ``forward``."""
+        """Everything after f_E (f_M, f_J, the branches, the speed head) on features (B, out_dim), or on f_E's
+        map (B, C, h, w) or its flattened (B, C*h*w) with ``pool="spatial"``; as ``forward``."""
         cfg = self.config
+        if cfg.pool == "spatial":
+            feat = self.neck(feat.reshape(len(feat), *self.map_shape))
         command = command.long().reshape(-1)
         if command.numel() and (int(command.min()) < 0 or int(command.max()) >= cfg.n_commands):
             raise ValueError(f"command must lie in 0..{cfg.n_commands - 1}, got {command.tolist()}")

@@ -55,6 +55,8 @@ class TrainOptions:
     grad_clip: Optional[float] = None  # max gradient norm (None: no clipping, as the paper)
     seed: int = 0  # minibatch order of epoch e is drawn from default_rng([seed, e])
     device: str = "cpu"  # cpu | cuda: where the model trains (the saved agent is on the CPU either way)
+    speed_dropout: float = 0.0  # P(a frame's speed INPUT is zeroed) in training; the speed head's target stays the
+    # measured speed. Against the inertia problem: an agent that copies "slow now -> stay slow" (Codevilla et al. 2019)
     amp: bool = False  # mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16); on CUDA, or a
     # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 here, study --measure-rates)
 
@@ -63,6 +65,8 @@ class TrainOptions:
             raise ValueError("epochs >= 1, batch_size >= 1 and lr > 0 are required")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if not 0.0 <= self.speed_dropout <= 1.0:
+            raise ValueError(f"speed_dropout must lie in [0, 1], got {self.speed_dropout}")
 
 
 def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
@@ -78,15 +82,18 @@ def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_s
     return {"loss": action_l1 + lambda_speed * speed_l1, "action_l1": action_l1, "speed_l1": speed_l1}
 
 
-def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float) -> Dict[str, torch.Tensor]:
-    """The loss of one batch of frames (``camera``) or of cached f_E features (``feature``: a frozen encoder)."""
+def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float,
+               speed_input: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+    """The loss of one batch of frames (``camera``) or of cached f_E features (``feature``: a frozen encoder).
+    ``speed_input``: what f_M reads instead of the measured speed (speed dropout); the target stays measured."""
     device = next(model.parameters()).device
     speed = torch.as_tensor(batch["speed"], device=device).float()
     command = torch.as_tensor(batch["command"], device=device)
+    given = speed if speed_input is None else speed_input.to(device)
     if "feature" in batch:
-        out = model.head(torch.as_tensor(batch["feature"], device=device).float(), speed, command)
+        out = model.head(torch.as_tensor(batch["feature"], device=device).float(), given, command)
     else:
-        out = model(torch.as_tensor(batch["camera"], device=device), speed, command)
+        out = model(torch.as_tensor(batch["camera"], device=device), given, command)
     return cilrs_loss(pred_action=out["action"], target_action=torch.as_tensor(batch["action"], device=device),
                       pred_speed=out["speed"], target_speed=speed / model.config.speed_scale, lambda_speed=lambda_speed)
 
@@ -133,8 +140,13 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         starts = range(0, n, options.batch_size)
         for start in _progress(starts, desc=f"epoch {epoch + 1}/{options.epochs}"):
             idx = perm[start:start + options.batch_size]
+            batch = dataset.gather(idx)
+            speed_input = None
+            if options.speed_dropout > 0:  # drawn from (seed, epoch, start): a resumed epoch sees the same masks
+                keep = np.random.default_rng([options.seed, epoch, start, 1]).random(len(idx)) >= options.speed_dropout
+                speed_input = torch.as_tensor(np.where(keep, batch["speed"], 0.0), dtype=torch.float32)
             with torch.autocast(device_type=options.device, dtype=torch.bfloat16, enabled=options.amp):
-                losses = batch_loss(model, dataset.gather(idx), options.lambda_speed)
+                losses = batch_loss(model, batch, options.lambda_speed, speed_input)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if options.grad_clip is not None:

@@ -1,0 +1,186 @@
+"""Lockstep collection (agents/cilrs/collect.py): the same shards as driving each episode alone, resume after a
+kill, the disagreement filter, beta; speed dropout and the spatial pool of the CILRS model."""
+import numpy as np
+import pytest
+import torch
+
+from agents.cilrs.collect import CollectJob, collect, plan_jobs
+from agents.cilrs.data import FrameDataset, list_shards, round_dir
+from agents.cilrs.model import CILRS, CILRSConfig
+from agents.cilrs.train import TrainOptions, batch_loss, train_cilrs
+from tests.agents.test_dagger import FakeEnv
+
+
+class Expert:
+    """Labels (t / 100, -t / 100) from the camera's pixel, so a frame's label says its step; counts batched calls."""
+
+    name, obs_keys = "fake", ("bev",)
+
+    def __init__(self):
+        self.batches = []
+
+    def label(self, env, obs):
+        t = float(obs["camera"][0, 0, 0])
+        return np.array([t / 100.0, -t / 100.0], np.float32)
+
+    def label_batch(self, envs, obs_list):
+        self.batches.append(len(obs_list))
+        return np.stack([self.label(e, o) for e, o in zip(envs, obs_list)])
+
+
+class Agent:
+    def __init__(self, action):
+        self.action = np.asarray(action, np.float32)
+
+    def act_batch(self, obs_list):
+        return np.tile(self.action, (len(obs_list), 1))
+
+
+def jobs(n=5, max_steps=None):
+    return [CollectJob(index=i, route=f"r{i}", reset_seed=100 + i, max_steps=max_steps) for i in range(n)]
+
+
+def test_plan_jobs_is_a_pure_function_and_covers_every_route():
+    routes = [f"R{i}" for i in range(4)]
+    a = plan_jobs(routes, 8, seed=3, round_index=0)
+    assert a == plan_jobs(routes, 8, seed=3, round_index=0)
+    assert [j.route for j in a] == routes * 2  # cover: each route equally often
+    assert a != plan_jobs(routes, 8, seed=4, round_index=0)
+    drawn = plan_jobs(routes, 8, seed=3, round_index=1, cover=False)
+    assert {j.route for j in drawn} <= set(routes)
+    with pytest.raises(ValueError, match="at least one route"):
+        plan_jobs([], 3, seed=0, round_index=0)
+
+
+def test_lockstep_gives_the_shards_of_one_episode_at_a_time(tmp_path):
+    expert = Expert()
+    together = collect(jobs(), data_dir=tmp_path / "a", round_index=0, expert=expert, env_fn=lambda: FakeEnv(30),
+                       n_envs=4, log=lambda s: None)
+    assert max(expert.batches) == 4  # one expert call for the 4 lockstep episodes
+    alone = collect(jobs(), data_dir=tmp_path / "b", round_index=0, expert=Expert(), env_fn=lambda: FakeEnv(30),
+                    n_envs=1, log=lambda s: None)
+    for m1, m2 in zip(together, alone):
+        assert {k: v for k, v in m1.items() if k != "steps_per_s"} == {k: v for k, v in m2.items() if k != "steps_per_s"}
+    a = FrameDataset(list_shards(round_dir(tmp_path / "a", 0)))
+    b = FrameDataset(list_shards(round_dir(tmp_path / "b", 0)))
+    ga, gb = a.gather(np.arange(len(a))), b.gather(np.arange(len(b)))
+    assert len(a) == 5 * 30
+    for k in ga:
+        np.testing.assert_array_equal(ga[k], gb[k])
+    np.testing.assert_allclose(ga["action"][:, 0], ga["camera"][:, 0, 0, 0] / 100.0, atol=1e-6)  # clean labels
+
+
+def test_a_killed_collection_resumes_without_redriving(tmp_path):
+    collect(jobs(3), data_dir=tmp_path, round_index=0, expert=Expert(), env_fn=lambda: FakeEnv(10), n_envs=2,
+            log=lambda s: None)
+    made = []
+
+    def env_fn():
+        made.append(1)
+        return FakeEnv(10)
+
+    metas = collect(jobs(5), data_dir=tmp_path, round_index=0, expert=Expert(), env_fn=env_fn, n_envs=4,
+                    log=lambda s: None)
+    assert [m["episode"] for m in metas] == [0, 1, 2, 3, 4]
+    assert len(made) == 2  # only the two missing episodes were driven
+    assert len(list_shards(round_dir(tmp_path, 0))) == 5
+
+
+def test_disagreement_filter_and_step_cap(tmp_path):
+    # the agent always says (0.5, -0.5): it disagrees with label (t/100, -t/100) except at t in 30..70
+    metas = collect(jobs(2, max_steps=25), data_dir=tmp_path, round_index=1, expert=Expert(),
+                    env_fn=lambda: FakeEnv(100), agent=Agent([0.5, -0.5]), keep="disagree", n_envs=2,
+                    acc_threshold=0.2, steer_threshold=None, log=lambda s: None)
+    assert all(m["visited_steps"] == 25 and m["termination"] == "step_budget" for m in metas)
+    assert all(m["frames"] == 25 for m in metas)  # t = 0..24: |0.5 - t/100| > 0.2 everywhere
+    data = FrameDataset(list_shards(round_dir(tmp_path, 1)))
+    g = data.gather(np.arange(len(data)))
+    np.testing.assert_allclose(g["agent_action"], np.tile([0.5, -0.5], (50, 1)))
+    kept = collect([CollectJob(index=9, route="r", reset_seed=1, max_steps=60)], data_dir=tmp_path, round_index=1,
+                   expert=Expert(), env_fn=lambda: FakeEnv(100), agent=Agent([0.5, -0.5]), keep="disagree",
+                   steer_threshold=None, log=lambda s: None)
+    assert kept[0]["frames"] == 30  # t = 30..59 agree within 0.2 (not more than it): t = 0..29 kept
+    with pytest.raises(ValueError, match="keep="):
+        collect(jobs(1), data_dir=tmp_path, round_index=1, expert=Expert(), env_fn=FakeEnv, agent=Agent([0, 0]),
+                keep="some")
+
+
+def test_beta_one_lets_the_expert_drive_every_step(tmp_path):
+    env = FakeEnv(20)
+    metas = collect(jobs(1), data_dir=tmp_path, round_index=1, expert=Expert(), env_fn=lambda: env,
+                    agent=Agent([0.9, 0.9]), beta=1.0, log=lambda s: None)
+    assert metas[0]["expert_steps"] == 20
+    np.testing.assert_allclose(np.stack(env.executed)[:, 0], np.arange(20) / 100.0, atol=1e-6)
+
+
+def tiny_config(**kw):
+    return CILRSConfig(method="random", arch="resnet18", image_size=(32, 56), seed=0, join_dims=(32, 16),
+                       measurement_dims=(8,), branch_dims=(8,), speed_dims=(8,), **kw)
+
+
+def test_spatial_pool_head_on_the_cached_map_equals_the_forward():
+    torch.manual_seed(0)
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16)).eval()
+    assert model.map_shape == (512, 1, 2)
+    cam = torch.randint(0, 255, (3, 32, 56, 3), dtype=torch.uint8)
+    speed, cmd = torch.tensor([0.0, 3.0, 9.0]), torch.tensor([0, 3, 5])
+    with torch.no_grad():
+        full = model(cam, speed, cmd)
+        cached = model.head(model.encode(cam).flatten(1), speed, cmd)
+    torch.testing.assert_close(full["action"], cached["action"])
+    torch.testing.assert_close(full["speed"], cached["speed"])
+    with pytest.raises(ValueError, match="pool="):
+        tiny_config(pool="max")
+
+
+def test_scripted_spatial_encoder_matches_the_eager_one():
+    from benchmarks.evaluation import CILRSPolicy
+
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16)).eval()
+    obs = [{"camera": np.random.default_rng(i).integers(0, 255, (32, 56, 3), dtype=np.uint8),
+            "speed": np.array([2.0 * i], np.float32), "command": i % 6} for i in range(4)]
+    want = model.act_batch(obs)
+    np.testing.assert_allclose(CILRSPolicy(model=model).act_batch(obs), want, atol=1e-5)
+    np.testing.assert_allclose(CILRSPolicy(model=model, precision="bf16").act_batch(obs), want, atol=0.05)
+
+
+class Frames:
+    def __init__(self, n=64):
+        rng = np.random.default_rng(0)
+        self.data = {"camera": rng.integers(0, 255, (n, 32, 56, 3), dtype=np.uint8),
+                     "speed": rng.uniform(0, 10, n).astype(np.float32), "command": rng.integers(0, 6, n),
+                     "action": rng.uniform(-1, 1, (n, 2)).astype(np.float32)}
+        self.seen = []
+
+    def __len__(self):
+        return len(self.data["speed"])
+
+    def gather(self, idx):
+        return {k: v[idx] for k, v in self.data.items()}
+
+
+def test_speed_dropout_zeroes_the_speed_input_but_not_the_target(monkeypatch, tmp_path):
+    import agents.cilrs.train as train
+
+    seen = []
+    real = train.batch_loss
+
+    def spy(model, batch, lam, speed_input=None):
+        seen.append((batch["speed"].copy(), None if speed_input is None else speed_input.numpy().copy()))
+        return real(model, batch, lam, speed_input)
+
+    monkeypatch.setattr(train, "batch_loss", spy)
+    model = CILRS(tiny_config())
+    train_cilrs(model=model, dataset=Frames(), options=TrainOptions(epochs=1, batch_size=64, speed_dropout=0.5),
+                out_dir=tmp_path, log=lambda s: None)
+    measured, given = seen[0]
+    zeroed = given == 0.0
+    assert 0.3 < zeroed.mean() < 0.7  # about half of 64 frames
+    np.testing.assert_array_equal(given[~zeroed], measured[~zeroed])
+    # the speed head's target is the measured speed whatever f_M read
+    batch = Frames().gather(np.arange(8))
+    loss_a = batch_loss(model, batch, 1.0, torch.zeros(8))["speed_l1"]
+    loss_b = batch_loss(model, batch, 1.0)["speed_l1"]
+    torch.testing.assert_close(loss_a, loss_b)  # the speed head reads f_E only: same prediction, same target
+    with pytest.raises(ValueError, match="speed_dropout"):
+        TrainOptions(speed_dropout=1.5)
