@@ -1,4 +1,4 @@
-"""``progress_bar``: a tqdm bar where tqdm is installed, else a silent stand-in with the same calls.
+"""``progress_bar``: a tqdm bar where tqdm is installed, else a no-op stand-in with the same calls.
 
 tqdm comes with the ``train`` extra; the env, the autopilot and the Leaderboard runner need only the core set
 (tests/carlalite_env/test_core_install.py), so every long loop asks for its bar here instead of importing tqdm.
@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any, Iterable, Optional
 
 
-class SilentProgress:
+class NullProgress:
     """What ``progress_bar`` returns without tqdm: iterates over its iterable unchanged and ignores the bar calls.
 
     It has no ``write``: callers that print beside a bar use ``getattr(bar, "write", print)``."""
@@ -19,7 +19,7 @@ class SilentProgress:
     def __iter__(self):
         return iter(self.iterable if self.iterable is not None else ())
 
-    def __enter__(self) -> "SilentProgress":
+    def __enter__(self) -> "NullProgress":
         return self
 
     def __exit__(self, *exc) -> None:
@@ -36,9 +36,9 @@ class SilentProgress:
 
 
 def progress_bar(iterable: Optional[Iterable] = None, **tqdm_kwargs: Any):
-    """``tqdm(iterable, **tqdm_kwargs)``, or a ``SilentProgress`` over ``iterable`` where tqdm is not installed."""
+    """``tqdm(iterable, **tqdm_kwargs)``, or a ``NullProgress`` over ``iterable`` where tqdm is not installed."""
     try:
         from tqdm import tqdm
     except ImportError:
-        return SilentProgress(iterable)
+        return NullProgress(iterable)
     return tqdm(iterable, **tqdm_kwargs)
