@@ -1,16 +1,17 @@
 """Move the per-experiment result files out of ``benchmarks/results/`` into one archive, with a summary table.
 
-``benchmarks/results/`` keeps the canonical tables a reader needs (``KEEP``); the coach runs of the lab notebook
-(``docs/history/coach.md``) and other one-off measurements (``ARCHIVE``) go into
-``docs/history/coach_runs.tar.gz``, and ``docs/history/coach_runs.md`` gets one row per archived run, read from
-its files: splits, seeds, success / RC / DS per split, and the command in its ``.md``.
+``benchmarks/results/`` keeps the canonical tables a reader needs (``KEEP``); the coach's experiment runs
+(summarised in ``docs/findings.md``) and other one-off measurements (``ARCHIVE``) go into
+``benchmarks/results/archive/coach_runs.tar.gz``, and ``benchmarks/results/archive/coach_runs.md`` gets one row
+per archived run, read from its files: splits, seeds, success / RC / DS per split, and the command in its ``.md``.
 
     python tools/archive_results.py            # archive what is there, remove the moved files
     python tools/archive_results.py --remove 0 # rebuild both files, leave benchmarks/results/ alone
 
 The archive is rebuilt from its own members plus the files still in ``benchmarks/results/`` (those win), so a
 second run writes the same bytes: members sorted, times and owners zeroed, gzip without a timestamp.
-``python -m agents.coach.report table`` reads a results JSON inside it as ``docs/history/coach_runs.tar.gz/NAME.json``.
+``python -m agents.coach.report table`` reads a results JSON inside it as
+``benchmarks/results/archive/coach_runs.tar.gz/NAME.json``.
 """
 from __future__ import annotations
 
@@ -40,8 +41,8 @@ SPLITS = ("train", "eval", "test")
 @dataclass(frozen=True)
 class Options:
     results: str = option("benchmarks/results", "folder of the benchmark results")
-    archive: str = option("docs/history/coach_runs.tar.gz", "the archive to (re)write")
-    summary: str = option("docs/history/coach_runs.md", "its Markdown summary table")
+    archive: str = option("benchmarks/results/archive/coach_runs.tar.gz", "the archive to (re)write")
+    summary: str = option("benchmarks/results/archive/coach_runs.md", "its Markdown summary table")
     table: str = option("benchmarks/results/coach_vs_autopilot.md",
                         "the comparison table whose Sources name the row of each run (column 'table row')")
     remove: int = option(1, "1: delete the archived files from --results once the archive is written; 0: keep them")
@@ -139,13 +140,13 @@ def summary_markdown(runs: Sequence[Run], labels: Dict[str, str], options: Optio
 
     lines = ["<!-- made by: python tools/archive_results.py -->", "",
              "# Archived coach runs", "",
-             f"Every per-experiment result file that used to sit in `benchmarks/results/` is in "
+             f"The per-experiment result files of the coach runs are in "
              f"[`{Path(options.archive).name}`]({link}) (the `.json`, `.csv` and `.md` that "
-             f"`benchmarks.leaderboard` wrote). What each run tried is told in [coach.md](coach.md). Read one with "
+             f"`benchmarks.leaderboard` wrote). What the runs found is in `docs/findings.md`. Read one with "
              f"`tar -xzOf {options.archive} NAME.md`; `python -m agents.coach.report table` reads a JSON in it as "
              f"`{options.archive}/NAME.json`. Most commands name coach files that are not in the tree (under the "
              f"ignored `runs/`, or the unshipped `agents/coach/checkpoints/variants/`, whose sha256s are in "
-             f"coach.md), so they record the run rather than rerun it.", "",
+             f"`agents/coach/checkpoints/README.md`), so they record the run rather than rerun it.", "",
              "Means over the seeds; success % / RC % / DS per split (success = the paper's route completion, RC = "
              "its distance completion). 'table row': the run's row in `benchmarks/results/coach_vs_autopilot.md`.", "",
              "| run | table row | traffic | seeds | " + " | ".join(f"{s} success / RC / DS" for s in splits)

@@ -7,7 +7,7 @@
         --out docs/coach_learning_curve.png
 
 Every number comes from the files named on the command line (which the output cites); none is typed in. A
-results JSON can sit inside an archive: ``docs/history/coach_runs.tar.gz/coach_bc8_seed012.json`` is that member
+results JSON can sit inside an archive: ``benchmarks/results/archive/coach_runs.tar.gz/coach_bc8_seed012.json`` is that member
 of the archive ``tools/archive_results.py`` moved the per-experiment runs into.
 """
 from __future__ import annotations
@@ -82,7 +82,7 @@ def load_result(path: str) -> dict:
                 except KeyError:
                     raise FileNotFoundError(f"{archive} has no member {member!r}") from None
     raise FileNotFoundError(f"no results file {path}: give a JSON file or ARCHIVE{ARCHIVE_SUFFIXES[0]}/MEMBER.json "
-                            f"(archived coach runs: docs/history/coach_runs.tar.gz, listed in docs/history/coach_runs.md)")
+                            f"(archived coach runs: benchmarks/results/archive/coach_runs.tar.gz, listed in benchmarks/results/archive/coach_runs.md)")
 
 
 def read_bc_log(path: Path) -> List[dict]:

@@ -1,11 +1,11 @@
 """Behaviour cloning of the coach from the privileged autopilot (DART-style demonstrations), and DAgger rounds.
 
-A departure from Roach, which is RL-only (10M PPO steps, ~3.4 GPU-days): on a shared 2-core CPU, plain PPO
+A departure from Roach, which is RL-only (10M PPO steps, ~3.4 GPU-days): on a 2-core CPU, plain PPO
 from scratch runs at ~30-40 env steps/s, i.e. ~100-150k steps/hour, far too few to learn to drive. So the
 coach is cloned from ``agents/autopilot.py`` (the rule-based privileged expert) and improved by DAgger rounds
 in which the coach drives and the autopilot labels. The shipped ``agents/coach/checkpoints/coach.zip`` is such
 a clone and holds no PPO update: PPO fine-tunes of clones (``agents/coach/train.py --init-from``) lowered the
-driving score or brought back waiting (``docs/history/coach.md`` §2; the recipe: ``agents/coach/checkpoints/README.md``).
+driving score or brought back waiting (``docs/findings.md``; the recipe: ``agents/coach/checkpoints/README.md``).
 
     python -m agents.coach.bc collect --out runs/coach_bc        # demos on the TRAIN split, 2 workers
     python -m agents.coach.bc fit --out runs/coach_bc            # -> runs/coach_bc/bc_coach.zip + bc_log.csv
@@ -25,9 +25,8 @@ small drifts the noise causes. Fit: the policy's actor maximises the Beta log-li
 on the discounted returns from detached features.
 
 ``fit``'s options are the ones the shipped coach's nine fits were run with
-(``agents/coach/checkpoints/coach_provenance.json``). Knobs that every one of those fits left at their neutral
-value are gone with their code: ``--start-weight`` and ``--hazard-weight`` / ``--hazard-actors`` (loss weights of
-drive-off and hazard frames, ``docs/history/coach.md`` §3 and §7) and ``--layout-shift-px`` (§5).
+(``agents/coach/checkpoints/coach_provenance.json``). Loss weights of drive-off and hazard frames and a shift of
+the road layout, tried and left out of every shipped fit (``docs/findings.md``), are not options.
 """
 from agents.coach.bc.augment import LANE_PX, augment_layout, mirror_layout, mix_layout
 from agents.coach.bc.cli import main

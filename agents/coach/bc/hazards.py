@@ -2,7 +2,7 @@
 
 About 3 % of the autopilot's frames; a cloned coach drives on through most of them (it brakes in 24 %
 of the frames where a walker stands on its route and the label brakes). ``tools/coach_brake_recall.py`` scores
-a coach's braking in them against the labels (``docs/history/coach.md``).
+a coach's braking in them against the labels (``docs/findings.md``).
 """
 from __future__ import annotations
 
