@@ -3,7 +3,7 @@
 Every pre-training method gives the *same* torchvision ResNet backbone (paper §4: "exactly the same number
 of parameters, only differ in the values"); only where its weights come from differs:
 
-    imagenet          torchvision's ImageNet classification weights (a local file; this machine never downloads)
+    imagenet          torchvision's ImageNet classification weights (a local file; nothing is downloaded)
     supervised        classification pre-training on an out-of-domain labelled corpus (pretraining/supervised.py
                       on an ImageFolder: the generated fractals of pretraining/fractal.py stand in for ImageNet)
     supervised_scene  classification pre-training on the simulator's 16 scene classes of driving frames
@@ -211,7 +211,7 @@ def make_encoder(
         if not path.is_file():
             url = torchvision.models.get_weight(_IMAGENET_WEIGHTS[arch]).url
             raise FileNotFoundError(
-                f"ImageNet weights for {arch} not found at {path}. This machine is offline and never downloads: "
+                f"ImageNet weights for {arch} not found at {path}. The package never downloads: "
                 f"copy {_IMAGENET_WEIGHTS[arch]} ({url}) to {path}, or pass weights=<path to that file>."
             )
         state = _torch_load(path)

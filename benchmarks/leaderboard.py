@@ -62,7 +62,7 @@ class LeaderboardOptions:
     workers: int = option(os.cpu_count() or 1, "worker processes (0: this process)")
     episodes_per_worker: int = option(8, "episodes a worker drives at once on one batched forward (agents with "
                                        "act_batch: CILRS); the others drive one at a time")
-    backend: str = option("processes", "who runs the workers: processes (multiprocessing, this machine) or ray "
+    backend: str = option("processes", "who runs the workers: processes (multiprocessing on the local machine) or ray "
                                        "(Ray actors on the cluster ray.init finds, else a local one; the ray extra)",
                           choices=BACKENDS)
     max_episode_steps: Optional[int] = option(None, "cap on an episode's env steps (a quick look; it changes the "

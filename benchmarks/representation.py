@@ -69,7 +69,7 @@ class TableOptions:
     subsample: float = option(0.8, "share of the fit drives each probe seed fits on (the rest picks the L2)")
     held_out_fraction: float = option(0.3, "share of each train town's drives held out for scoring")
     batch_size: int = option(64, "feature extraction batch")
-    threads: int = option(1, "torch threads (the 2-core machine is shared)")
+    threads: int = option(1, "torch threads (1 leaves the other core of a 2-core CPU to other jobs)")
     bn_pool: str = option("runs/pool_real", "image pool whose training drives re-estimate random_bn's BatchNorm "
                                             "statistics (the pre-training pool: python -m pretraining.collect)")
 
@@ -100,7 +100,7 @@ class EncoderSpec:
         if self.path:
             return self.path
         path = default_weights_path(self.method, arch)
-        try:  # tables name the shipped file as the repository does, not by this machine's absolute path
+        try:  # tables name the shipped file as the repository does, not by the checkout's absolute path
             return str(path.relative_to(Path.cwd()))
         except ValueError:
             return str(path)

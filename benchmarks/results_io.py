@@ -28,8 +28,8 @@ def _module_name():
 
 
 def cpu_model() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo; else platform.processor()): speeds differ between the CPUs a
-    session may get (one Intel Xeon and one AMD EPYC have been seen here), so every result names its CPU."""
+    """The CPU's model name (Linux /proc/cpuinfo; else platform.processor()): speeds differ between CPU models of
+    the same core count (a 2-core Intel Xeon and a 2-core AMD EPYC), so every result names its CPU."""
     try:
         with open("/proc/cpuinfo") as f:
             return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))

@@ -4,7 +4,7 @@
     python examples/train_coach.py --out runs/coach --resume            # after a kill
     tensorboard --logdir runs/coach/tensorboard
 
-On a 2-core CPU, warm-start from the behaviour-cloned coach (agents/coach/bc.py) instead of from scratch:
+On a 2-core CPU, warm-start from the behaviour-cloned coach (python -m agents.coach.bc) instead of from scratch:
 
     python -m agents.coach.bc collect --out runs/coach_bc && python -m agents.coach.bc fit --out runs/coach_bc
     python examples/train_coach.py --init-from runs/coach_bc/bc_coach.zip --learning-rate 3e-5 --out runs/coach_ppo

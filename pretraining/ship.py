@@ -95,9 +95,9 @@ def write_cards() -> Path:
           "once loaded). Written by `python -m pretraining.ship` (pretraining/ship.py); each file's meta holds its card, "
           "the training run's config and its features on `fixed_frame.png` (tests/agents/test_shipped_encoders.py "
           f"checks them). {len(cards)} files, {total / 2**20:.1f} MiB in all."
-          + (" That is over the ~100 MB the shipped weights were to keep to: every method keeps its file, since each"
-             " is a row of benchmarks/results/representation.md, and the from-scratch `dino` is the file the study's"
-             " dino rows ran (dino_supinit came later)." if total > 100 * 2**20 else ""), ""]
+          + (" That is over a ~100 MB budget: every method keeps its file, since each is a row of"
+             " benchmarks/results/representation.md, and the from-scratch `dino` is the file the study's dino rows"
+             " ran (not dino_supinit)." if total > 100 * 2**20 else ""), ""]
     for c in cards:
         md += [f"## {c['file']}", ""]
         for key in ("method", "arch", "what", "data", "steps", "wall", "probes", "command"):

@@ -1,9 +1,9 @@
 """Train the coach: SB3 PPO + ``CoachPolicy`` on LeaderboardLite's TRAIN split (docs/reference.md §3).
 
-Roach's PPO settings, and what changes on a 2-core CPU (measured here: one 256-sample XtMaCNN
+Roach's PPO settings, and what changes on a 2-core CPU (measured on one: a 256-sample XtMaCNN
 update step at 96 px takes ~0.27 s on idle cores and 0.5 s on one thread under load, so Roach's
 12288-step x 20-epoch update would cost 4-8 min of gradient steps alone; Roach trained 10M steps,
-we budget ~1M):
+the budget here is ~1M):
 - rollout per update: ``n_envs x n_steps`` = 2 x 1024 = 2048 (Roach 12288): more, smaller updates
   from far fewer env steps.
 - ``n_epochs`` 10 (Roach 20): halves the gradient cost per env step; an update (80 gradient steps) still takes

@@ -104,7 +104,7 @@ class DINOConfig:
                                   "by seed): the monitor's cost on a big pool; 0 uses every frame")
     eval_size: int = _opt(96, "shorter side [px] of frames for the k-NN monitor (use the agent's image_size)")
     ckpt_every_steps: int = _opt(100, "write checkpoint.pth every this many steps (and at each epoch end)")
-    num_workers: int = _opt(0, "DataLoader workers; 0 on a 2-core machine (augmentation then shares the core)")
+    num_workers: int = _opt(0, "DataLoader workers; 0 on a 2-core CPU (augmentation then shares the core)")
     device: str = _opt("auto", "'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ...")
     amp: bool = _opt(True, "mixed precision (float16 autocast + GradScaler) when on CUDA; ignored on CPU")
     seed: int = _opt(0, "seed of init, data order and held-out split")
