@@ -22,6 +22,7 @@ from agents import load_coach
 from agents.autopilot import Autopilot
 from benchmarks.leaderboard import benchmark_weather
 from carlalite_env.cli import REQUIRED, option, parse_config
+from carlalite_env.config import DEFAULT_CONFIG, TRAFFIC
 from carlalite_env.env import LeaderboardLiteEnv
 from coach_stops import counterfactuals  # tools/ is this script's folder, first on sys.path
 
@@ -89,7 +90,7 @@ class Options:
     split: str = option("test", "the benchmark split", choices=("train", "test"))
     routes: tuple[str, ...] = option(REQUIRED, "route ids")
     seeds: tuple[int, ...] = option((0,), "reset seeds")
-    traffic: str = option("busy", "traffic density", choices=("empty", "regular", "dense", "busy"))
+    traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic density", choices=tuple(TRAFFIC))
 
 
 def main(argv=None):

@@ -21,6 +21,7 @@ from agents import load_coach
 from agents.autopilot import Autopilot
 from carlalite_env.atomic import atomic_path
 from carlalite_env.cli import REQUIRED, option, parse_config
+from carlalite_env.config import TRAFFIC
 from carlalite_env.env import LeaderboardLiteEnv
 from carlalite_env.render import bev_composite
 from carlalite_env.sensors import bev
@@ -52,7 +53,7 @@ class Options:
     split: str = option("test", "the benchmark split", choices=("train", "eval", "test"))
     route: str = option(REQUIRED, "the route id")
     seed: int = option(0, "the reset seed")
-    traffic: str = option("empty", "traffic density", choices=("empty", "regular", "dense", "busy"))
+    traffic: str = option("empty", "traffic density", choices=tuple(TRAFFIC))
     min_steps: int = option(600, "standing steps (10 Hz) that count as a stop")
     out: str | None = option(None, "PNG of the stop (camera + BEV)")
 

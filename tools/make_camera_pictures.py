@@ -24,7 +24,7 @@ class Options:
     out_dir: str = option("docs", "where the PNGs go")
     frames_per_town: int = option(2, "sample frames per town in camera_towns.png")
     warmup_steps: int = option(150, "world steps before the first frame (traffic spreads out, lights cycle)")
-    traffic: str = option("busy", "traffic level", choices=tuple(TRAFFIC))
+    traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic level", choices=tuple(TRAFFIC))
     scale: int = option(2, "pixel upscaling of the 256x144 frames in the pictures (nearest neighbour)")
     weather_town: str = option("Town01", "town of the weather picture", choices=TOWN_NAMES)
     seed: int = option(0, "seed of the worlds' traffic and the weathers")
