@@ -1,7 +1,10 @@
-"""BEV A/B: the BEV of fixed episodes, and every town's static rasters, hash as they did when the fixture was
-written. The shipped coach reads these pixels, so they must not change.
+"""BEV A/B: the BEV of fixed episodes, and every town's static layers, are as they were when the fixture was
+written, on any CPU. The shipped coach reads these pixels, so they must not change.
 
-The fixture (tests/carlalite_env/data/bev_frames.json) is written by this module:
+The fixture (tests/carlalite_env/data/bev_frames.json) keeps every frame whole (zlib-packed: the BEV is masks,
+about 100 bytes a frame) and the town layers as block means; both are compared with the tolerance of
+tests/carlalite_env/frame_digest.py (an edge may move by one pixel, as float rounding on another CPU can move it;
+a shifted ego or a missing layer fails). Written by:
 
     python -m tests.carlalite_env.test_bev_ab --write
 
@@ -12,9 +15,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tests.carlalite_env.test_camera_ab import _sha, check_against, episode_hashes, write_fixture
+import numpy as np
+
+from tests.carlalite_env.frame_digest import (LAYER_MEAN_TOL, image_digest, image_mismatch, mask_mismatch, pack_levels,
+                                              unpack)
+from tests.carlalite_env.test_camera_ab import episode_frames, read_fixture, write_fixture
 
 FIXTURE = Path(__file__).parent / "data" / "bev_frames.json"
+LAYER_BLOCK = 32  # [px] the town layers (Town06: 827 x 3477 px) as 32 x 32 block means
+ORIGIN_TOL = 1e-6  # [m] the town layers' world origin
 # (split, route, weather, traffic, reset seed): every town once; the BEV costs no texture, so all six
 EPISODES = (
     ("train", "Town01-train-00", "ClearNoon", "busy", 0),
@@ -26,30 +35,60 @@ EPISODES = (
 )
 
 
-def bev_hashes() -> dict:
+def bev_frames() -> dict:
+    """Per episode: its BEV frames (steps, 15, S, S); per town: its static layers (road, marks) and their origin."""
     from carlalite_env.sensors.bev import static_layers
 
     res, towns = {}, {}
 
-    def on_step(env, obs):
+    def on_step(env, obs, step):
         towns[env.world.town.name] = (env.world.town, env.unwrapped.config["bev"]["pixels_per_m"])
-        return [_sha(obs["bev"])]
+        return obs["bev"]
 
     for ep in EPISODES:
-        res["/".join(map(str, ep))] = episode_hashes(*ep, on_step, obs_key="bev")
+        res["/".join(map(str, ep))] = np.stack(episode_frames(*ep, on_step, obs_key="bev"))
     for name, (town, ppm) in sorted(towns.items()):
         road, marks, origin = static_layers(town, ppm)
-        res[f"static_layers/{name}"] = [[_sha(road), _sha(marks), repr(tuple(float(v) for v in origin))]]
+        res[f"static_layers/{name}"] = {"road": [road], "marks": [marks], "origin": [float(v) for v in origin]}
     return res
 
 
+def bev_digest(frames: dict) -> dict:
+    return {key: pack_levels(v) if isinstance(v, np.ndarray) else
+            {k: x if k == "origin" else image_digest(x, LAYER_BLOCK) for k, x in v.items()}
+            for key, v in frames.items()}
+
+
+def bev_mismatches(frames: dict, want: dict) -> list[str]:
+    """Where frames differ from the fixture beyond the tolerance (empty: they match)."""
+    if sorted(frames) != sorted(want):
+        return [f"entries {sorted(frames)}, fixture {sorted(want)}"]
+    out = []
+    for key, got in frames.items():
+        if isinstance(got, np.ndarray):
+            ref = unpack(want[key])
+            if len(got) != len(ref):
+                out.append(f"{key}: {len(got)} steps, fixture {len(ref)}")
+                continue
+            out += [f"{key} step {k}: {why}" for k, (g, r) in enumerate(zip(got, ref)) if (why := mask_mismatch(g, r))]
+            continue
+        for k, x in got.items():
+            if k == "origin":
+                if np.abs(np.subtract(x, want[key][k])).max() > ORIGIN_TOL:
+                    out.append(f"{key}: origin {x}, fixture {want[key][k]}")
+            elif why := image_mismatch(x, want[key][k], LAYER_MEAN_TOL):
+                out.append(f"{key} {k}: {why}")
+    return out
+
+
 def test_bev_frames_are_unchanged():
-    check_against(FIXTURE, bev_hashes())
+    problems = bev_mismatches(bev_frames(), read_fixture(FIXTURE))
+    assert not problems, "\n".join(problems[:10])
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--write", action="store_true", help=f"(re)write {FIXTURE.name} from the current code")
     if ap.parse_args().write:
-        write_fixture(FIXTURE, bev_hashes())
+        write_fixture(FIXTURE, bev_digest(bev_frames()))
         print("wrote", FIXTURE)
