@@ -6,6 +6,7 @@ raises a ValueError that lists the valid ones (as MetaDrive's Config does).
 from __future__ import annotations
 
 import copy
+import os
 
 SPLITS = ("train", "eval", "test")
 TRAFFIC = {"empty": 0.0, "regular": 0.3, "dense": 0.6, "busy": 1.0}  # share of the busy counts
@@ -17,8 +18,9 @@ MEASUREMENT_FIELDS = ("speed", "vx", "vy", "last_acc", "last_steer", "heading_er
 DEFAULT_CONFIG = {
     "split": "train",  # train | eval (train routes, eval weathers) | test
     "town": None,  # restrict route draws to this town of the split (None: all towns of the split)
-    "route": None,  # a route id (carlalite_env.list_routes); "random": a fresh random route in the split's towns each reset (train/eval only); None: drawn from the split by the reset seed
-    "weather": None,  # a weather name of the split; None: drawn by the reset seed
+    "route": None,  # a route id (carlalite_env.list_routes, or one of routes_file), an inline route dict (docs/routes.md); "random": a fresh random route in the split's towns each reset (train/eval only); None: drawn from the split by the reset seed
+    "weather": None,  # a weather name of the split; None: the route's own weather (route files), else drawn by the reset seed
+    "routes_file": None,  # path of a route file (docs/routes.md): its routes of the split are drawn when route is None, and their ids are valid routes; None: the benchmark's routes
     "traffic": "busy",  # empty | regular | dense | busy
     "mode": "eval",  # eval | train
     "obs_keys": OBS_KEYS,  # subset of OBS_KEYS to compute (a camera agent need not pay for the BEV)
@@ -73,6 +75,8 @@ def make_config(**overrides) -> dict:
         raise ValueError(f"split {cfg['split']!r}; valid: {SPLITS}")
     if cfg["traffic"] not in TRAFFIC:
         raise ValueError(f"traffic {cfg['traffic']!r}; valid: {tuple(TRAFFIC)}")
+    if cfg["routes_file"] is not None and not isinstance(cfg["routes_file"], (str, os.PathLike)):
+        raise ValueError(f"routes_file {cfg['routes_file']!r}: a path (str) or None")
     if cfg["mode"] not in MODES:
         raise ValueError(f"mode {cfg['mode']!r}; valid: {MODES}")
     keys = cfg["obs_keys"]

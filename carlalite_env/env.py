@@ -7,8 +7,9 @@ Observation (a Dict; `obs_keys` picks a subset):
 Action: Box(-1, 1, (2,)) = (acc, steer), see carlalite_env.world.world for the physical mapping. Values outside
 [-1, 1] are clipped (documented behaviour); a wrong shape or a NaN raises ValueError.
 Control at 10 Hz (dt = 0.1 s).
-Routes: a benchmark route id (reset option or config "route"), or "random" for a fresh route in the split's
-towns each reset, as Roach trains its coach (train/eval split only; never a test-only junction movement).
+Routes: a benchmark route id (reset option or config "route"), "random" for a fresh route in the split's
+towns each reset, as Roach trains its coach (train/eval split only; never a test-only junction movement), the id of
+a route in the config's routes_file, or a route written inline as a dict in a route file's forms (docs/routes.md).
 """
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ from gymnasium import spaces
 from .config import MEASUREMENT_FIELDS, TRAFFIC, make_config
 from .reward import roach_reward
 from .sensors.weather import SPLIT_WEATHERS
-from .world.routes import RANDOM_ROUTE, all_routes, build_route, random_route, routes_of_split
+from .world.route_file import load_route_file, parse_route, spec_fits_split
+from .world.routes import RANDOM_ROUTE, RouteSpec, all_routes, build_route, random_route, routes_of_split
 from .world.town import load_town
 from .world.world import MAX_STEER, World
 
@@ -38,12 +40,22 @@ class LeaderboardLiteEnv(gym.Env):
         self.config = make_config(**config)
         self.render_mode = render_mode
         cfg = self.config
-        self._routes = routes_of_split(cfg["split"], cfg["town"])
-        if cfg["town"] is not None and not self._routes:
+        self._benchmark_routes = routes_of_split(cfg["split"], cfg["town"])
+        if cfg["town"] is not None and not self._benchmark_routes:
             towns = sorted({r.town for r in routes_of_split(cfg["split"])})
             raise ValueError(f"town {cfg['town']!r} has no {cfg['split']} routes; valid: {towns}")
+        self._user_routes = {} if cfg["routes_file"] is None else load_route_file(cfg["routes_file"])
+        self._routes = self._benchmark_routes  # the draw when no route is given
+        if self._user_routes:
+            self._routes = [r for r in self._user_routes.values()
+                            if spec_fits_split(r, cfg["split"]) and cfg["town"] in (None, r.town)]
+            if not self._routes:
+                have = sorted({(r.split, r.town) for r in self._user_routes.values()})
+                raise ValueError(f"routes_file {cfg['routes_file']}: no route for split {cfg['split']!r}"
+                                 f"{' in ' + cfg['town'] if cfg['town'] else ''}; its routes' (split, town): {have}")
+        self.route_spec: RouteSpec | None = None  # the episode's route, set by reset
         if cfg["route"] is not None:
-            self._check_route(cfg["route"])
+            self._route_spec(cfg["route"])
         if cfg["weather"] is not None:
             self._check_weather(cfg["weather"])
         self.obs_keys = cfg["obs_keys"]
@@ -66,15 +78,31 @@ class LeaderboardLiteEnv(gym.Env):
         }
         return spaces.Dict({k: all_spaces[k] for k in self.obs_keys})
 
-    def _check_route(self, route_id):
-        if route_id == RANDOM_ROUTE:
-            if self.config["split"] == "test":
+    def _route_spec(self, route) -> RouteSpec | None:
+        """The RouteSpec of a route id or of an inline route (a dict in a route file's forms); None for "random"."""
+        split, town = self.config["split"], self.config["town"]
+        if route == RANDOM_ROUTE:
+            if split == "test":
                 raise ValueError(f"route {RANDOM_ROUTE!r} is for training: the train or eval split, not 'test'")
-            return
-        valid = [r.id for r in self._routes]
-        if route_id not in valid:
-            raise ValueError(f"route {route_id!r} is not a {self.config['split']} route"
-                             f"{' of ' + self.config['town'] if self.config['town'] else ''}; valid: {valid}")
+            return None
+        if isinstance(route, dict):
+            entry = dict(route)
+            spec = parse_route(entry, str(entry.pop("id", "inline")))
+        elif route in self._user_routes:
+            spec = self._user_routes[route]
+        else:
+            valid = [r.id for r in self._benchmark_routes]
+            if route not in valid:
+                user = [r.id for r in self._routes if r.id in self._user_routes]
+                raise ValueError(f"route {route!r} is not a {split} route{' of ' + town if town else ''}; valid: "
+                                 f"{valid + user}, or an inline route (docs/routes.md)")
+            return all_routes()[route]
+        if not spec_fits_split(spec, split):
+            raise ValueError(f"route {spec.id!r} is tagged split {spec.split!r}: an env of split {split!r} drives "
+                             f"{'test' if split == 'test' else 'train'} routes (the leakage rule of the benchmark's own)")
+        if town is not None and spec.town != town:
+            raise ValueError(f"route {spec.id!r} is in {spec.town}; this env drives {town} (config town)")
+        return spec
 
     def _check_weather(self, weather):
         valid = SPLIT_WEATHERS[self.config["split"]]
@@ -89,21 +117,20 @@ class LeaderboardLiteEnv(gym.Env):
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; valid: ['route', 'weather']")
         rng = self.np_random
-        route_id = options.get("route") or self.config["route"]
-        if route_id is None:
-            route_id = self._routes[int(rng.integers(len(self._routes)))].id
-        self._check_route(route_id)
-        weather = options.get("weather") or self.config["weather"]
+        route = options.get("route") or self.config["route"]
+        if route is None:
+            spec = self._routes[int(rng.integers(len(self._routes)))]
+        else:
+            spec = self._route_spec(route)
+        weather = options.get("weather") or self.config["weather"] or (spec.weather if spec is not None else None)
         if weather is None:
             ws = SPLIT_WEATHERS[self.config["split"]]
             weather = ws[int(rng.integers(len(ws)))]
         self._check_weather(weather)
-        if route_id == RANDOM_ROUTE:  # training on fresh routes of the split's towns (Roach)
-            towns = sorted({r.town for r in self._routes})
+        if spec is None:  # "random": training on fresh routes of the split's towns (Roach)
+            towns = sorted({r.town for r in self._benchmark_routes})
             spec = random_route(self.config["split"], towns[int(rng.integers(len(towns)))], rng)
-            route_id = spec.id
-        else:
-            spec = all_routes()[route_id]
+        route_id = spec.id
         town = load_town(spec.town)
         if spec.town not in self._worlds:
             self._worlds[spec.town] = World(town)
@@ -116,7 +143,7 @@ class LeaderboardLiteEnv(gym.Env):
         mode = self.config["mode"]
         self.world.reset(build_route(spec), np.random.default_rng(int(rng.integers(2**63))), n_veh, n_walk,
                          blocked_s=self.config["train_blocked_s"] if mode == "train" else 180.0)
-        self.route_id, self.weather, self.town_name = route_id, weather, spec.town
+        self.route_id, self.weather, self.town_name, self.route_spec = route_id, weather, spec.town, spec
         self._last_steer = None
         self._steps = 0
         sensor_seed = int(rng.integers(2**31))  # the sensors' own randomness this episode (the camera's rain)

@@ -10,6 +10,9 @@ WetNoon, HardRainNoon, ClearSunset). Every training stage checks before it works
     TrainConditionsGuard(env, stage=...)                                      at every reset of a collection env
 
 Each raises ``TestConditionError`` (a ValueError) naming the offending routes/towns/weathers and the valid ones.
+A route that is not a benchmark id (a user's route file, a random route) is given as its RouteSpec and checked by
+what it drives (``carlalite_env.world.route_file.training_leak``: tagged 'train', a train town, no test-only
+junction movement).
 """
 from __future__ import annotations
 
@@ -44,11 +47,20 @@ def _town(route: str) -> str:
 
 def check_training_conditions(*, stage: str, routes: Iterable[str] = (), weathers: Iterable[Optional[str]] = (),
                               split: str = "train") -> None:
-    """Raise TestConditionError unless ``split`` is "train", every route is a train route and every weather a
-    train weather (None: the env draws one of its split's, i.e. a train weather)."""
+    """Raise TestConditionError unless ``split`` is "train", every route is a train route (an id, or the RouteSpec
+    of a route outside the benchmark) and every weather a train weather (None: the env draws one of its split's,
+    i.e. a train weather)."""
+    from carlalite_env.world.route_file import training_leak
+
     if split != "train":
         raise TestConditionError(f"{stage}: split={split!r}; training stages only drive split='train' "
                                  f"(the 'eval' and 'test' splits are for evaluation)")
+    routes = list(routes)
+    leaks = [f"{r.id} ({why})" for r in routes if not isinstance(r, str) and (why := training_leak(r))]
+    if leaks:
+        raise TestConditionError(f"{stage}: {'; '.join(leaks)}: not to be trained on; training uses only "
+                                 f"train-tagged routes in the train towns, Town04 off its test routes' junction movements")
+    routes = [r for r in routes if isinstance(r, str)]
     valid = set(train_routes())
     bad = sorted({r for r in routes if r not in valid})
     if bad:
@@ -84,5 +96,9 @@ class TrainConditionsGuard(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        check_training_conditions(stage=self.stage, routes=[info.get("route")], weathers=[info.get("weather")])
+        from carlalite_env import all_routes
+
+        spec = getattr(self.env.unwrapped, "route_spec", None)  # a route outside the benchmark: checked by its lanes
+        route = spec if spec is not None and spec.id not in all_routes() else info.get("route")
+        check_training_conditions(stage=self.stage, routes=[route], weathers=[info.get("weather")])
         return obs, info

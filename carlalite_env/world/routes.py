@@ -29,7 +29,8 @@ SPLITS = ("train", "eval", "test")
 
 @dataclass(frozen=True)
 class RouteSpec:
-    """A route as shipped in data/routes/routes.json (ids are stable across releases)."""
+    """A route as shipped in data/routes/routes.json (ids are stable across releases), or read from a user's route
+    file (route_file.py)."""
 
     id: str
     town: str
@@ -38,6 +39,7 @@ class RouteSpec:
     start_s: float  # [m] on the first lane
     goal_s: float  # [m] on the last lane
     length_m: float
+    weather: str | None = None  # a user route's own weather (None: the env draws one of its split's)
 
 
 class Route:
