@@ -49,6 +49,7 @@ class EpisodeJob:
     weather: str
     traffic: str = DEFAULT_CONFIG["traffic"]
     max_episode_steps: Optional[int] = None  # None: the Leaderboard's own ends (timeout, blocked, ...)
+    routes_file: Optional[str] = None  # the user's route file (docs/routes.md) that holds route; None: a benchmark id
 
     @property
     def key(self) -> tuple:
@@ -237,7 +238,7 @@ class _Episode:
 
         self.job = job
         self.env = LeaderboardLiteEnv(split=job.split, traffic=job.traffic, obs_keys=list(policy.obs_keys),
-                                      max_episode_steps=job.max_episode_steps)
+                                      max_episode_steps=job.max_episode_steps, routes_file=job.routes_file)
         self.act = policy.episode_actor(self.env)
         self.obs, _ = self.env.reset(seed=job.seed, options={"route": job.route, "weather": job.weather})
         self.steps = 0

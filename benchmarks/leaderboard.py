@@ -15,7 +15,10 @@ commands; runs/leaderboard/<name> for a CILRS agent):
   - NPC-NPC collisions per km and blocked episodes (checks that the traffic itself is sane)
 Agents: autopilot | coach[:path] (agents.load_coach) | cilrs:path. Episodes run in worker processes
 (benchmarks/evaluation.py); a CILRS agent drives --episodes-per-worker episodes per worker on one batched
-forward per step. --routes N takes N routes of each split spread over its towns in proportion.
+forward per step. --routes N takes N routes of each split spread over its towns in proportion. --routes-file PATH
+scores a user's route file (docs/routes.md) beside them, as a table row of its own:
+
+    python -m benchmarks.leaderboard --routes-file examples/routes/my_routes.json --splits train --routes 4
 """
 from __future__ import annotations
 
@@ -68,6 +71,9 @@ class LeaderboardOptions:
     max_episode_steps: Optional[int] = option(None, "cap on an episode's env steps (a quick look; it changes the "
                                                   "results; None: the Leaderboard's own ends only)")
     max_episodes: Optional[int] = option(None, "run at most N new episodes now, then stop; rerunning resumes")
+    routes_file: Optional[str] = option(None, "a route file (docs/routes.md) whose routes are driven with the same "
+                                              "seeds and scored in a row of their own (each under its own weather, "
+                                              "else its split tag's cycle); None: the benchmark's routes only")
     name: Optional[str] = option(None, "results file stem (None: leaderboard_<agent>)")
     out: Optional[str] = option(None, "run folder (None: benchmarks/results for autopilot/coach, "
                                     "runs/leaderboard/<name> otherwise)")
@@ -145,12 +151,26 @@ def subset_note(split: str, routes: list[str]) -> str:
 
 
 def make_jobs(opts: LeaderboardOptions) -> tuple[list[EpisodeJob], dict]:
-    """The (split, route, seed) episodes of a run, and the route ids per split."""
+    """The (split, route, seed) episodes of a run, and the route ids per split (and per --routes-file row)."""
     routes = {split: stratified_routes(split, opts.routes) for split in opts.splits}
     jobs = [EpisodeJob(split=split, route=r, seed=s, weather=benchmark_weather(split, r, s), traffic=opts.traffic,
                        max_episode_steps=opts.max_episode_steps)
             for split in opts.splits for s in opts.seeds for r in routes[split]]
+    if opts.routes_file is not None:
+        from carlalite_env.world.route_file import load_route_file
+
+        specs = load_route_file(opts.routes_file)
+        routes[routes_file_row(opts.routes_file)] = list(specs)
+        jobs += [EpisodeJob(split=spec.split, route=rid, seed=s, traffic=opts.traffic,
+                            weather=spec.weather or benchmark_weather(spec.split, rid, s),
+                            max_episode_steps=opts.max_episode_steps, routes_file=str(opts.routes_file))
+                 for s in opts.seeds for rid, spec in specs.items()]
     return jobs, routes
+
+
+def routes_file_row(path) -> str:
+    """The table row of a --routes-file's routes: the file's name."""
+    return Path(path).name
 
 
 # ------------------------------------------------------------------------------------------------ episode log
@@ -216,9 +236,9 @@ class EpisodeLog:
 
 # ------------------------------------------------------------------------------------------------ tables
 
-def summarise(rows, split):
-    """Mean +- std over seeds of per-seed split means (as the paper's tables)."""
-    rs = [r for r in rows if r["split"] == split]
+def summarise(rows, split: Optional[str]):
+    """Mean +- std over seeds of per-seed split means (as the paper's tables); split None: all the rows."""
+    rs = [r for r in rows if split is None or r["split"] == split]
     seeds = sorted({r["seed"] for r in rs})
     per_seed = []
     for s in seeds:
@@ -251,7 +271,8 @@ def markdown(agent, traffic, summ):
         return f"{d[k]['mean']:.{p}f} +- {d[k]['std']:.{p}f}"
 
     for split, d in summ.items():
-        lines.append(f"| {split} ({SPLIT_WEATHER_NOTE[split]}) | {int(d['routes']['mean'])} | {len(d['seeds'])} | "
+        note = SPLIT_WEATHER_NOTE.get(split, "routes file; each route's weather, else its split tag's")
+        lines.append(f"| {split} ({note}) | {int(d['routes']['mean'])} | {len(d['seeds'])} | "
                      f"{f(d, 'success_rate')} | {f(d, 'route_completion')} | {f(d, 'driving_score')} | "
                      f"{f(d, 'infraction_penalty', 3)} | {f(d, 'collisions_pedestrian_per_km', 3)} | "
                      f"{f(d, 'collisions_vehicle_per_km', 3)} | {f(d, 'collisions_layout_per_km', 3)} | "
@@ -269,6 +290,9 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     jobs, routes = make_jobs(opts)
     header = {"agent": opts.agent, "agent_sha256": agent_fingerprint(opts.agent), "traffic": opts.traffic,
               "max_episode_steps": opts.max_episode_steps}
+    user_row = routes_file_row(opts.routes_file) if opts.routes_file is not None else None
+    if user_row:  # a resumed run must drive the same route file
+        header["routes_file"] = {"path": str(opts.routes_file), "sha256": file_sha256(opts.routes_file)}
     out = opts.out_dir
     episodes = EpisodeLog(out / f"{opts.stem}.episodes.jsonl", header)
     pending = [j for j in jobs if j.key not in episodes.rows]
@@ -292,8 +316,14 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
         return None
     keys = {j.key for j in jobs}
     rows = sorted((r for k, r in episodes.rows.items() if k in keys), key=lambda r: (r["split"], r["route"], r["seed"]))
-    summ = {s: summarise(rows, s) for s in opts.splits}
+    user = set(routes.get(user_row, ()))
+    summ = {s: summarise([r for r in rows if r["route"] not in user], s) for s in opts.splits}
     notes = [f"- {s}: {subset_note(s, routes[s])}" for s in opts.splits]
+    if user_row:
+        summ[user_row] = summarise([r for r in rows if r["route"] in user], None)
+        towns = [r["town"] for r in rows if r["route"] in user and r["seed"] == opts.seeds[0]]
+        notes.append(f"- {user_row}: {len(user)} routes of `{opts.routes_file}` "
+                     f"({', '.join(f'{t} {towns.count(t)}' for t in sorted(set(towns)))})")
     if opts.max_episode_steps is not None:
         notes.append(f"- episodes capped at {opts.max_episode_steps} env steps (a quick look, not the Leaderboard)")
     md = (markdown(opts.agent, opts.traffic, summ) + "\n\nRoutes:\n" + "\n".join(notes)
@@ -303,6 +333,8 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     payload = {"agent": opts.agent, "agent_sha256": header["agent_sha256"], "traffic": opts.traffic,
                "max_episode_steps": opts.max_episode_steps, "routes": routes,
                "routes_note": {s: subset_note(s, routes[s]) for s in opts.splits}, "summary": summ}
+    if user_row:
+        payload["routes_file"] = header["routes_file"]
     write_results(opts.stem, payload, md, rows, out_dir=out)
     log(md)
     return payload

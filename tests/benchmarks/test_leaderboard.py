@@ -74,3 +74,18 @@ def test_cli_options_and_bad_input():
         LeaderboardOptions(splits=("val",))
     with pytest.raises(ValueError, match="busy"):
         LeaderboardOptions(traffic="heavy")
+
+
+def test_a_routes_file_is_scored_in_a_row_of_its_own_beside_the_benchmark(tmp_path):
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "routes" / "my_routes.json"
+    payload = run_leaderboard(options(tmp_path, seeds=(0,), routes=1, routes_file=str(example)), log=lambda s: None)
+    assert list(payload["summary"]) == ["test", "my_routes.json"]
+    assert payload["summary"]["test"]["routes"]["mean"] == 1 and payload["summary"]["my_routes.json"]["routes"]["mean"] == 4
+    rows = {r["route"]: r for r in episode_rows(tmp_path)}
+    assert rows["Town02-held-out"]["weather"] == "WetSunset" and rows["Town01-left-right"]["split"] == "train"
+    md = (tmp_path / "lb.md").read_text()
+    assert "| my_routes.json (routes file" in md and "4 routes of" in md
+    with pytest.raises(ValueError, match="holds episodes of another run"):  # a resumed run drives the same file
+        run_leaderboard(options(tmp_path, seeds=(0,), routes=1), log=lambda s: None)
