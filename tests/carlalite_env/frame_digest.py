@@ -129,3 +129,11 @@ def mask_mismatch(got: np.ndarray, want: np.ndarray) -> str | None:
         return (f"channel {c}: {int(lone.sum())} pixels changed away from any edge, first at row {i}, col {j} "
                 f"({want[c, i, j]} -> {got[c, i, j]})")
     return None
+
+
+def fixture_mismatches(frames: dict, want: dict, entry_mismatches) -> list[str]:
+    """Where a run's entries differ from a fixture's (empty: they match): the same entry names, then
+    ``entry_mismatches(key, got, want[key]) -> list[str]`` for each."""
+    if sorted(frames) != sorted(want):
+        return [f"entries {sorted(frames)}, fixture {sorted(want)}"]
+    return [why for key, got in frames.items() for why in entry_mismatches(key, got, want[key])]

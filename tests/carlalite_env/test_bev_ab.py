@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.carlalite_env.frame_digest import (LAYER_MEAN_TOL, image_digest, image_mismatch, mask_mismatch, pack_levels,
-                                              unpack)
+from tests.carlalite_env.frame_digest import (LAYER_MEAN_TOL, fixture_mismatches, image_digest, image_mismatch,
+                                              mask_mismatch, pack_levels, unpack)
 from tests.carlalite_env.test_camera_ab import episode_frames, read_fixture, write_fixture
 
 FIXTURE = Path(__file__).parent / "data" / "bev_frames.json"
@@ -61,24 +61,18 @@ def bev_digest(frames: dict) -> dict:
 
 def bev_mismatches(frames: dict, want: dict) -> list[str]:
     """Where frames differ from the fixture beyond the tolerance (empty: they match)."""
-    if sorted(frames) != sorted(want):
-        return [f"entries {sorted(frames)}, fixture {sorted(want)}"]
-    out = []
-    for key, got in frames.items():
-        if isinstance(got, np.ndarray):
-            ref = unpack(want[key])
+    def entry(key, got, ref):
+        if isinstance(got, np.ndarray):  # an episode's frames
+            ref = unpack(ref)
             if len(got) != len(ref):
-                out.append(f"{key}: {len(got)} steps, fixture {len(ref)}")
-                continue
-            out += [f"{key} step {k}: {why}" for k, (g, r) in enumerate(zip(got, ref)) if (why := mask_mismatch(g, r))]
-            continue
-        for k, x in got.items():
-            if k == "origin":
-                if np.abs(np.subtract(x, want[key][k])).max() > ORIGIN_TOL:
-                    out.append(f"{key}: origin {x}, fixture {want[key][k]}")
-            elif why := image_mismatch(x, want[key][k], LAYER_MEAN_TOL):
-                out.append(f"{key} {k}: {why}")
-    return out
+                return [f"{key}: {len(got)} steps, fixture {len(ref)}"]
+            return [f"{key} step {k}: {why}" for k, (g, r) in enumerate(zip(got, ref)) if (why := mask_mismatch(g, r))]
+        out = [f"{key} {k}: {why}" for k in ("road", "marks") if (why := image_mismatch(got[k], ref[k], LAYER_MEAN_TOL))]
+        if np.abs(np.subtract(got["origin"], ref["origin"])).max() > ORIGIN_TOL:
+            out.append(f"{key}: origin {got['origin']}, fixture {ref['origin']}")
+        return out
+
+    return fixture_mismatches(frames, want, entry)
 
 
 def test_bev_frames_are_unchanged():

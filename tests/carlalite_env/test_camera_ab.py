@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.carlalite_env.frame_digest import image_digest, image_mismatch
+from tests.carlalite_env.frame_digest import fixture_mismatches, image_digest, image_mismatch
 
 FIXTURE = Path(__file__).parent / "data" / "camera_frames.json"
 STEPS = 40
@@ -103,18 +103,14 @@ def camera_digest(frames: dict) -> dict:
 
 def camera_mismatches(frames: dict, want: dict) -> list[str]:
     """Where frames differ from the fixture's digests beyond the tolerance (empty: they match)."""
-    if sorted(frames) != sorted(want):
-        return [f"entries {sorted(frames)}, fixture {sorted(want)}"]
-    out = []
-    for key, entry in frames.items():
-        if entry.get("steps") != want[key].get("steps"):
-            out.append(f"{key}: steps {entry.get('steps')}, fixture {want[key].get('steps')}")
-            continue
-        for k, images in entry.items():
-            why = None if k == "steps" else image_mismatch(images, want[key][k])
-            if why:
-                out.append(f"{key} {k}: {why}" + (f" (images: steps {entry['steps']})" if "steps" in entry else ""))
-    return out
+    def entry(key, got, ref):
+        if got.get("steps") != ref.get("steps"):
+            return [f"{key}: steps {got.get('steps')}, fixture {ref.get('steps')}"]
+        at = f" (images: steps {got['steps']})" if "steps" in got else ""
+        return [f"{key} {k}: {why}{at}" for k, images in got.items()
+                if k != "steps" and (why := image_mismatch(images, ref[k]))]
+
+    return fixture_mismatches(frames, want, entry)
 
 
 def machine() -> dict:
