@@ -145,3 +145,12 @@ def test_a_missing_route_file_and_a_bad_config_value_are_refused(tmp_path):
         gym.make("LeaderboardLite-v0", routes_file=str(tmp_path / "none.json"))
     with pytest.raises(ValueError, match="routes_file 3: a path"):
         gym.make("LeaderboardLite-v0", routes_file=3)
+
+
+def test_turns_change_lanes_once_to_reach_a_turn_and_name_an_exit_where_one_lane_has_two():
+    spec = parse_route({"town": "Town05", "start": {"lane": "r11b0"}, "turns": ["right", "straight"]}, "x")
+    assert spec.lanes[:3] == ("r11b0", "r11b1", "G21:r11b1>r7b1")  # r11b0 may not turn right: one lane change
+    refused({"town": "Town06", "start": {"lane": "r3f0"}, "turns": ["straight"]},
+            r"'straight' at junction D3 has 2 exits \['r4f0', 'r10f0'\]; name one as 'straight>r4f0'")
+    spec = parse_route({"town": "Town06", "start": {"lane": "r3f0"}, "turns": ["straight>r10f0"]}, "x")
+    assert spec.lanes[1:3] == ("D3:r3f0>r10f0", "r10f0")
