@@ -1,7 +1,7 @@
 """Env speed on one core: LeaderboardLite-v0 world steps/s (no sensors) and with the full observation, in busy
 traffic; camera and BEV ms/frame; reset time; and highway-env's intersection-v0 at 10 Hz in the same run.
 
-    python -m benchmarks.env_speed            # writes benchmarks/results/env_speed.{json,md}
+    python -m benchmarks.env_speed            # writes results/env_speed.{json,md}
     python -m benchmarks.env_speed --quick    # fewer steps, for a look
 All figures are medians over chunks of steps. The process pins itself to one core.
 """

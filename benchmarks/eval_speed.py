@@ -1,7 +1,7 @@
 """Evaluation speed of a CILRS camera agent: episodes one at a time (today's per-step ``predict`` at batch 1)
 against the engine's lockstep batches (benchmarks/evaluation.py), in the same run, one process, 1 torch thread.
 
-    python -m benchmarks.eval_speed                 # writes benchmarks/results/eval_speed.{json,md}
+    python -m benchmarks.eval_speed                 # writes results/eval_speed.{json,md}
     python -m benchmarks.eval_speed --episodes 4 --max-episode-steps 50 --batch 4 --out /tmp/speed   # a quick look
 
 The agent is a random-init resnet18 CILRS at 72x128 input (the speed does not depend on its weights). Its

@@ -1,6 +1,6 @@
 """The evaluation engine: run Leaderboard episodes of one agent, several at a time per worker, in lockstep.
 
-A camera agent at batch 1 spends most of a step in its encoder (benchmarks/results/eval_speed.md), so each
+A camera agent at batch 1 spends most of a step in its encoder (results/eval_speed.md), so each
 worker process drives up to ``episodes_per_worker`` episodes at once and asks the policy for all their actions
 in one batched forward per step (``act_batch(obs_list) -> (N, 2)``). An episode that ends drops out of the
 batch and the worker's next job from the shared queue takes its slot. Each episode has its own fresh env, reset
@@ -87,7 +87,7 @@ PRECISIONS = ("fp32", "bf16")
 def bf16_encoder(encoder):
     """f_E with bfloat16 weights in channels-last layout, fed and returning float32: oneDNN runs it on the CPU's
     AMX/AVX512-BF16 units (about 2x the TorchScript fp32 encoder at batch 8 in
-    benchmarks/results/eval_speed.md). Features move by under 1 % of their range, so actions move slightly."""
+    results/eval_speed.md). Features move by under 1 % of their range, so actions move slightly."""
     import torch
     from torch import nn
 
@@ -151,7 +151,7 @@ class CILRSPolicy:
     ``precision`` is f_E's inference arithmetic (the head stays float32):
     - ``fp32`` with ``script``: the encoder frozen by TorchScript (``torch.jit.freeze`` +
       ``optimize_for_inference``: BatchNorm folded into the convs, weights pre-packed for oneDNN): 1.41x the eager
-      arm's env steps per CPU-second at batch 8 (benchmarks/results/eval_speed.md); actions move by ~1e-6.
+      arm's env steps per CPU-second at batch 8 (results/eval_speed.md); actions move by ~1e-6.
     - ``bf16``: bfloat16 weights, channels-last (``bf16_encoder``); fast only on CPUs with bf16 units
       (AMX / AVX512-BF16) or on CUDA.
 

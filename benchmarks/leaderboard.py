@@ -3,7 +3,7 @@ Leaderboard metrics (README "Metrics") the way the paper names them.
 
     python -m benchmarks.leaderboard --agent autopilot --splits train test --seeds 0 1 2
     python -m benchmarks.leaderboard --agent cilrs:runs/cilrs_dino/agents/round_05/agent.pt --out runs/leaderboard/dino
-writes into the run folder --out (default benchmarks/results for the autopilot and the coach, as their documented
+writes into the run folder --out (default results/ for the autopilot and the coach, as their documented
 commands; runs/leaderboard/<name> for a CILRS agent):
 - <name>.episodes.jsonl  one row per finished (split, route, seed) episode, appended (and flushed) as it ends;
                          a rerun of the same command resumes from it and only runs the missing episodes;
@@ -75,7 +75,7 @@ class LeaderboardOptions:
                                               "seeds and scored in a row of their own (each under its own weather, "
                                               "else its split tag's cycle); None: the benchmark's routes only")
     name: Optional[str] = option(None, "results file stem (None: leaderboard_<agent>)")
-    out: Optional[str] = option(None, "run folder (None: benchmarks/results for autopilot/coach, "
+    out: Optional[str] = option(None, "run folder (None: results/ for autopilot/coach, "
                                     "runs/leaderboard/<name> otherwise)")
 
     def __post_init__(self):

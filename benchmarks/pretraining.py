@@ -1,11 +1,11 @@
 """Pre-training benchmarks: DINO, VPR and supervised training throughput, and a table of finished runs.
 
     python -m benchmarks.pretraining throughput [--presets lite] [--steps 8]
-        -> benchmarks/results/pretraining_throughput.{json,md}
+        -> results/pretraining_throughput.{json,md}
     python -m benchmarks.pretraining runs RUN_DIR [RUN_DIR ...] [--docs]
-        -> benchmarks/results/pretraining_runs.{json,csv,md}; with --docs also docs/pretraining_*.png
+        -> results/pretraining_runs.{json,csv,md}; with --docs also docs/pretraining_*.png
     python -m benchmarks.pretraining knn --pool runs/pool_real --encoder random --encoder dino=PATH ...
-        -> benchmarks/results/pretraining_knn.{json,csv,md}: DINO's k-NN monitor on every encoder, so a DINO
+        -> results/pretraining_knn.{json,csv,md}: DINO's k-NN monitor on every encoder, so a DINO
            run's monitor figure can be read against the random encoder and the other methods
 
 Throughput is model compute only (random tensors in place of decoded, augmented frames,
@@ -284,7 +284,7 @@ class KnnOptions:
     pool: str = option("runs/pool_real", "image pool (python -m pretraining.collect) the DINO run trained on")
     image_folder: str | None = option(None, "instead of --pool: an ImageFolder root (e.g. the fractal classes), "
                                             "split as a DINO run on it splits")
-    name: str = option("pretraining_knn", "results name: writes benchmarks/results/NAME.{json,csv,md}")
+    name: str = option("pretraining_knn", "results name: writes results/NAME.{json,csv,md}")
     arch: str = option("resnet18", "backbone of every encoder")
     eval_size: int = option(72, "eval image size (DINOConfig.eval_size)")
     max_frames: int = option(2000, "cap of the bank and query sets (DINOConfig.knn_max_frames); a pool only: an "
@@ -307,7 +307,7 @@ class ThroughputOptions:
 class RunsOptions:
     runs: tuple[str, ...] = option(REQUIRED, "run folders (each with log.csv and encoder.pth)", positional=True)
     docs: bool = option(False, "also write docs/pretraining_*.png from the first run of each method")
-    name: str = option("pretraining_runs", "results file name under benchmarks/results/")
+    name: str = option("pretraining_runs", "results file name under results/")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -5,7 +5,7 @@
         towns/routes and weathers), labelled frames at 72x128; rerun the same command to resume
     python -m benchmarks.representation table --data runs/probe_data --encoder random \
             --encoder dino=runs/dino/encoder.pth --encoder frac=supervised:runs/sup_frac/encoder.pth \
-            --out benchmarks/results/representation
+            --out results/representation
         -> representation.{json,csv,md}: one row per encoder; each probe on the held-out train drives and on
         the test domain (mean +- std over probe seeds), place-recognition Recall@1/5 per domain, and the gate
 
@@ -62,7 +62,7 @@ class TableOptions:
     """Options of ``table`` (plus the repeated --encoder)."""
 
     data: str = option("runs/probe_data", "probe data folder written by collect")
-    out: str = option("benchmarks/results/representation", "output path prefix: writes PREFIX.{json,csv,md}")
+    out: str = option("results/representation", "output path prefix: writes PREFIX.{json,csv,md}")
     arch: str = option("resnet18", "backbone of every encoder (agents.encoders.ARCHS)")
     random_seed: int = option(0, "init seed of the random encoder(s) (make_encoder('random', seed=...))")
     seeds: int = option(3, "probe seeds 0..n-1 (each draws the fit subsample and the init)")

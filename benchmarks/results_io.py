@@ -1,4 +1,5 @@
-"""Writing benchmark results: JSON + CSV + Markdown under benchmarks/results/, atomically, with the command."""
+"""Writing benchmark results: JSON + CSV + Markdown under the top-level ``results/`` (``RESULTS``), atomically,
+with the command."""
 from __future__ import annotations
 
 import csv
@@ -11,7 +12,7 @@ from pathlib import Path
 
 from carlalite_env.atomic import atomic_path, write_text
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"  # the canonical result tables; data, apart from the code
 
 
 def command_line() -> str:

@@ -24,7 +24,7 @@ Stages (benchmarks/study_presets.py has their settings), each in the run folder 
                            the last round and the best one (chosen on the eval split's curve DS, never on test)
                            on ``final_routes`` (all 76 when None)
     ceilings-H             the autopilot and the coach: the committed results files, or rerun at this scale
-    report                 benchmarks/results/study_<preset>/: Tables 3-4 in the paper's format, DS and
+    report                 results/study_<preset>/: Tables 3-4 in the paper's format, DS and
                            infractions/km, Figs 1-2, the paper's numbers, a verdict (rewritten at every run)
 
 Caching: a stage's folder is named by a hash of its config (upstream stages' hashes included); a finished stage
@@ -56,13 +56,13 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
+from benchmarks.results_io import RESULTS
 from benchmarks.study_presets import MODES, PAPER_ROW_OF, PAPER_TABLES, PRESETS, StudyPreset
 from carlalite_env.atomic import atomic_path, is_temporary, write_text
 from carlalite_env.cli import option
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = Path(__file__).resolve().parent / "results"
-ARCHIVE_ROOT = Path(__file__).resolve().parent / "study_archive"  # <preset>/: the stages' small files, committed
+ARCHIVE_ROOT = RESULTS / "study_archive"  # <preset>/: the stages' small files, committed
 EVAL_SPLITS = ("eval", "test")
 SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 RATES_NAME = "study_rates_{preset}.json"
@@ -274,7 +274,7 @@ class Study:
         return sorted(out + list(stage.glob("agents/round_*/head.pt")))
 
     def archive(self) -> int:
-        """Copy every stage folder's small files to ``archive_dir`` (benchmarks/study_archive/<preset>: what a
+        """Copy every stage folder's small files to ``archive_dir`` (results/study_archive/<preset>: what a
         later session on a fresh machine restores from). Returns the number of files written."""
         n = 0
         for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir() and ".stale-" not in p.name):
@@ -714,7 +714,7 @@ class Study:
                 path = RESULTS / file
                 if path.is_file():
                     d = json.loads(path.read_text())
-                    out[name] = {"summary": d["summary"], "file": f"benchmarks/results/{file}",
+                    out[name] = {"summary": d["summary"], "file": f"results/{file}",
                                  "command": d.get("command"), "note": "committed file (splits train/test)"}
             return {"result": out}
         config = {"seeds": p.eval_seeds, "traffic": p.traffic, "routes": p.final_routes, "eval_routes": p.eval_routes,
@@ -1183,7 +1183,7 @@ def episode_steps_estimate() -> Dict[str, float]:
 
 
 def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Optional[int] = None) -> List[Dict[str, Any]]:
-    """Each stage's expected hours from measured rates (benchmarks/results/study_rates_<preset>.json)."""
+    """Each stage's expected hours from measured rates (results/study_rates_<preset>.json)."""
 
     from benchmarks.leaderboard import stratified_routes
 
@@ -1282,7 +1282,7 @@ class StudyOptions:
                           "to resume")
     weights: str = option("", "METHOD=PATH[,METHOD=PATH]: encoder checkpoints instead of the shipped "
                               "agents/encoder_weights/<method>_<arch>.pth")
-    report_dir: str = option("", "where the report goes (empty: benchmarks/results/study_<preset>)")
+    report_dir: str = option("", "where the report goes (empty: results/study_<preset>)")
     dry_run: bool = option(False, "print each stage's estimated time from the measured rates and exit")
     measure_rates: bool = option(False, "measure the rates --dry-run uses (short probes, minutes) and exit")
     threads: int = option(1, "torch CPU threads (the machine is shared: keep 1)")

@@ -83,7 +83,7 @@ class StudyPreset:
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
     traffic: str = "busy"
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
-    archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to benchmarks/study_archive/<preset>
+    archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to results/study_archive/<preset>
     device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
 
     def __post_init__(self):
@@ -145,7 +145,7 @@ PRESETS = {
                          eval_max_episode_steps=15, workers=0,
                          episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
                          bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
-    # Sized from benchmarks/results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run): the
+    # Sized from results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run): the
     # paper's protocol (finetune), fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from
     # epoch 4, plus one imitation BC (log-likelihood) row on the supervised encoder. Frozen mode (the representation
     # probe) is its own preset, lite-frozen, in the same run folder: both together are over the 8 h a lite run may

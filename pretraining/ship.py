@@ -1,7 +1,7 @@
 """Ship pre-trained encoders with the package: half-precision copies under agents/encoder_weights/ with a card each.
 
     python -m pretraining.ship --run dino=runs/dino_lite --run vpr=runs/vpr_lite ... \
-        [--probes benchmarks/results/representation.json] [--card dino:wall=TEXT ...]
+        [--probes results/representation.json] [--card dino:wall=TEXT ...]
 
 For each run folder's ``encoder.pth`` (agents.encoders checkpoint format) this writes
 ``agents/encoder_weights/<method>_<arch>.pth``: the same format with float tensors in float16 (half the bytes;
@@ -96,7 +96,7 @@ def write_cards() -> Path:
           "the training run's config and its features on `fixed_frame.png` (tests/agents/test_shipped_encoders.py "
           f"checks them). {len(cards)} files, {total / 2**20:.1f} MiB in all."
           + (" That is over a ~100 MB budget: every method keeps its file, since each is a row of"
-             " benchmarks/results/representation.md, and the from-scratch `dino` is the file the study's dino rows"
+             " results/representation.md, and the from-scratch `dino` is the file the study's dino rows"
              " ran (not dino_supinit)." if total > 100 * 2**20 else ""), ""]
     for c in cards:
         md += [f"## {c['file']}", ""]

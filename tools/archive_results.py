@@ -1,17 +1,17 @@
-"""Move the per-experiment result files out of ``benchmarks/results/`` into one archive, with a summary table.
+"""Move the per-experiment result files out of ``results/`` into one archive, with a summary table.
 
-``benchmarks/results/`` keeps the canonical tables a reader needs (``KEEP``); the coach's experiment runs
+``results/`` keeps the canonical tables a reader needs (``KEEP``); the coach's experiment runs
 (summarised in ``docs/findings.md``) and other one-off measurements (``ARCHIVE``) go into
-``benchmarks/results/archive/coach_runs.tar.gz``, and ``benchmarks/results/archive/coach_runs.md`` gets one row
+``results/archive/coach_runs.tar.gz``, and ``results/archive/coach_runs.md`` gets one row
 per archived run, read from its files: splits, seeds, success / RC / DS per split, and the command in its ``.md``.
 
     python tools/archive_results.py            # archive what is there, remove the moved files
-    python tools/archive_results.py --remove 0 # rebuild both files, leave benchmarks/results/ alone
+    python tools/archive_results.py --remove 0 # rebuild both files, leave results/ alone
 
-The archive is rebuilt from its own members plus the files still in ``benchmarks/results/`` (those win), so a
+The archive is rebuilt from its own members plus the files still in ``results/`` (those win), so a
 second run writes the same bytes: members sorted, times and owners zeroed, gzip without a timestamp.
 ``python -m agents.coach.report table`` reads a results JSON inside it as
-``benchmarks/results/archive/coach_runs.tar.gz/NAME.json``.
+``results/archive/coach_runs.tar.gz/NAME.json``.
 """
 from __future__ import annotations
 
@@ -40,10 +40,10 @@ SPLITS = ("train", "eval", "test")
 
 @dataclass(frozen=True)
 class Options:
-    results: str = option("benchmarks/results", "folder of the benchmark results")
-    archive: str = option("benchmarks/results/archive/coach_runs.tar.gz", "the archive to (re)write")
-    summary: str = option("benchmarks/results/archive/coach_runs.md", "its Markdown summary table")
-    table: str = option("benchmarks/results/coach_vs_autopilot.md",
+    results: str = option("results", "folder of the benchmark results")
+    archive: str = option("results/archive/coach_runs.tar.gz", "the archive to (re)write")
+    summary: str = option("results/archive/coach_runs.md", "its Markdown summary table")
+    table: str = option("results/coach_vs_autopilot.md",
                         "the comparison table whose Sources name the row of each run (column 'table row')")
     remove: int = option(1, "1: delete the archived files from --results once the archive is written; 0: keep them")
 
@@ -148,7 +148,7 @@ def summary_markdown(runs: Sequence[Run], labels: Dict[str, str], options: Optio
              f"ignored `runs/`, or the unshipped `agents/coach/checkpoints/variants/`, whose sha256s are in "
              f"`agents/coach/checkpoints/README.md`), so they record the run rather than rerun it.", "",
              "Means over the seeds; success % / RC % / DS per split (success = the paper's route completion, RC = "
-             "its distance completion). 'table row': the run's row in `benchmarks/results/coach_vs_autopilot.md`.", "",
+             "its distance completion). 'table row': the run's row in `results/coach_vs_autopilot.md`.", "",
              "| run | table row | traffic | seeds | " + " | ".join(f"{s} success / RC / DS" for s in splits)
              + " | command (from its .md) |",
              "|---|---|---|---|" + "---|" * len(splits) + "---|"]

@@ -2,7 +2,7 @@
 
     python tools/dino_variants.py NAME=LOG.csv [NAME=LOG.csv ...] --out docs/pretraining_dino_variants.png
 
-Each LOG.csv is a pretraining.dino run's log.csv (benchmarks/results/archive/dino_variants/ holds the variants'
+Each LOG.csv is a pretraining.dino run's log.csv (results/archive/dino_variants/ holds the variants'
 logs, pretraining/README.md the commands that drew the two figures).
 """
 

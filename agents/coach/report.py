@@ -1,13 +1,13 @@
 """The coach's report: the coach vs autopilot table (from the benchmark JSONs) and the learning-curve PNG.
 
-    python -m agents.coach.report table --coach benchmarks/results/coach_d4b_seed012.json \\
-        --autopilot benchmarks/results/leaderboard_autopilot.json \\
-        --extra-from benchmarks/results/coach_vs_autopilot.md --out benchmarks/results/coach_vs_autopilot.md
+    python -m agents.coach.report table --coach results/coach_d4b_seed012.json \\
+        --autopilot results/leaderboard_autopilot.json \\
+        --extra-from results/coach_vs_autopilot.md --out results/coach_vs_autopilot.md
     python -m agents.coach.report curve --bc-log runs/coach_bc/bc_log.csv --ppo-tensorboard runs/coach_ppo/tensorboard \\
         --out docs/coach_learning_curve.png
 
 Every number comes from the files named on the command line (which the output cites); none is typed in. A
-results JSON can sit inside an archive: ``benchmarks/results/archive/coach_runs.tar.gz/coach_bc8_seed012.json`` is that member
+results JSON can sit inside an archive: ``results/archive/coach_runs.tar.gz/coach_bc8_seed012.json`` is that member
 of the archive ``tools/archive_results.py`` moved the per-experiment runs into.
 """
 from __future__ import annotations
@@ -82,7 +82,7 @@ def load_result(path: str) -> dict:
                 except KeyError:
                     raise FileNotFoundError(f"{archive} has no member {member!r}") from None
     raise FileNotFoundError(f"no results file {path}: give a JSON file or ARCHIVE{ARCHIVE_SUFFIXES[0]}/MEMBER.json "
-                            f"(archived coach runs: benchmarks/results/archive/coach_runs.tar.gz, listed in benchmarks/results/archive/coach_runs.md)")
+                            f"(archived coach runs: results/archive/coach_runs.tar.gz, listed in results/archive/coach_runs.md)")
 
 
 def read_bc_log(path: Path) -> List[dict]:
@@ -242,7 +242,7 @@ def provenance(*, coach_file: Path, bc_run: Path, ppo_run: Optional[Path], comma
 
 @dataclass(frozen=True, kw_only=True)
 class TableOptions:
-    coach: str = option(REQUIRED, "the coach's results JSON (benchmarks/results/<name>.json)")
+    coach: str = option(REQUIRED, "the coach's results JSON (results/<name>.json)")
     autopilot: str = option(REQUIRED, "the autopilot's results JSON")
     extra: tuple[str, ...] = option((), "more rows as NAME=PATH (a JSON, or ARCHIVE.tar.gz/MEMBER.json; e.g. "
                                         "coach_bc_only=...json)")
