@@ -2,15 +2,15 @@
 
     python -m benchmarks.study --preset smoke                 # every stage at tiny sizes (minutes, 2 CPU cores)
     python -m benchmarks.study --preset lite --dry-run        # each stage's estimated time from measured rates
-    python -m benchmarks.study --preset lite --measure-rates  # measure those rates here (a few minutes)
+    python -m benchmarks.study --preset lite --measure-rates  # measure the rates --dry-run reads (minutes)
     python -m benchmarks.study --preset lite                  # the same command after a kill resumes
     python -m benchmarks.study --preset lite --weights dino=runs/dino_lite/encoder.pt,vpr=runs/vpr_lite/encoder.pt
 
 Stages (benchmarks/study_presets.py has their settings), each in the run folder ``--out`` (runs/study_<preset>):
 
     encoders-H             which f_E each method gets: the shipped file (make_encoder(method, arch)), a
-                           ``--weights METHOD=PATH``, or the seeded random init; imagenet / supervised_scene rows
-                           join when their weights are on this machine
+                           ``--weights METHOD=PATH``, or the seeded random init; the preset's extra methods
+                           (imagenet, supervised_scene, ...) join when their weights file exists
     demos-H                round-0 coach demonstrations, collected ONCE and shared by every method (the same
                            frames: a controlled comparison), on the train split only, with recovery noise on the
                            executed action while the label stays the coach's (agents/cilrs/recovery.py)
@@ -60,6 +60,8 @@ from benchmarks.results_io import RESULTS
 from benchmarks.study_presets import MODES, PAPER_ROW_OF, PAPER_TABLES, PRESETS, StudyPreset
 from carlalite_env.atomic import atomic_path, is_temporary, write_text
 from carlalite_env.cli import option
+from carlalite_env.digest import file_sha256
+from carlalite_env.progress import progress_bar
 
 ROOT = Path(__file__).resolve().parents[1]
 ARCHIVE_ROOT = RESULTS / "study_archive"  # <preset>/: the stages' small files, committed
@@ -77,8 +79,9 @@ def config_hash(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def _repo_path(path: Path) -> str:
+    """``path`` as the repository-relative name a report cites (``results/leaderboard_autopilot.json``)."""
+    return path.relative_to(ROOT).as_posix() if path.is_relative_to(ROOT) else str(path)
 
 
 def portable(d: Mapping[str, Any]) -> Dict[str, Any]:
@@ -104,14 +107,6 @@ def parse_weights(text: str) -> Dict[str, str]:
     return out
 
 
-def _tqdm(**kw):
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
-    return tqdm(**kw)
-
-
 # ------------------------------------------------------------------------------------------------ the study
 
 CLOCK_EVERY_S = 30.0
@@ -120,9 +115,9 @@ CLOCK_EVERY_S = 30.0
 @contextlib.contextmanager
 def _clock(d: Path):
     """Keeps ``d/seconds-<pid>-<start>.json`` (archived with the stage) at this process's time inside the stage,
-    rewritten every CLOCK_EVERY_S, so a stage that was killed and resumed, here or on a fresh machine, records the
-    time of every process that worked on it (``_clocked_seconds``), not only the last one's (at most CLOCK_EVERY_S
-    lost per kill)."""
+    rewritten every CLOCK_EVERY_S, so a stage that was killed and resumed, in the same run folder or in one restored
+    from the archive, records the time of every process that worked on it (``_clocked_seconds``), not only the
+    last one's (at most CLOCK_EVERY_S lost per kill)."""
     import threading
 
     t0, stop = time.time(), threading.Event()
@@ -228,21 +223,21 @@ class Study:
         return rec
 
     def rebuild_stage(self, folder: str, why: str = "an evaluation needs its agent files") -> Dict[str, Any]:
-        """Run a finished stage again from its seeds: what a fresh machine does when an evaluation still needs an
-        agent file that the archive does not keep (fine-tuned agents, ~50 MB each). The old folder is kept aside
-        as ``<folder>.stale-<time>``."""
+        """Run a finished stage again from its seeds: what a run folder restored from the archive does when an
+        evaluation still needs an agent file that the archive does not keep (fine-tuned agents, ~50 MB each). The
+        old folder is kept aside as ``<folder>.stale-<time>``."""
         name, config, fn = self._stages[folder]
         self._rebuilt.add(folder)
         d = self.out / folder
         if d.is_dir():
             d.rename(d.with_name(f"{folder}.stale-{int(time.time())}"))
-        self.log(f"[study] {name}: {why}, which are not here (not archived): running it again from its seeds "
-                 f"into {d}")
+        self.log(f"[study] {name}: {why}, which the run folder lacks (the archive does not keep them): running "
+                 f"it again from its seeds into {d}")
         return self.run_stage(name, config, fn)
 
     def ensure_demos(self, demos: Mapping[str, Any]) -> None:
-        """The demonstrations' frames are not archived (only their record): on a fresh machine a training stage
-        collects them again first, from the same seeds."""
+        """The demonstrations' frames are not archived (only their record): in a run folder restored from the
+        archive a training stage collects them again first, from the same seeds."""
         from agents.cilrs.data import round_dir
 
         if not (round_dir(self.out / demos["result"]["data"], 0) / "COMPLETE.json").is_file():
@@ -274,8 +269,8 @@ class Study:
         return sorted(out + list(stage.glob("agents/round_*/head.pt")))
 
     def archive(self) -> int:
-        """Copy every stage folder's small files to ``archive_dir`` (results/study_archive/<preset>: what a
-        later session on a fresh machine restores from). Returns the number of files written."""
+        """Copy every stage folder's small files to ``archive_dir`` (results/study_archive/<preset>: what ``restore``
+        fills an empty run folder from, in a fresh clone). Returns the number of files written."""
         n = 0
         for stage in sorted(p for p in self.out.glob("*-*") if p.is_dir() and ".stale-" not in p.name):
             for f in self.archive_files(stage):
@@ -317,8 +312,12 @@ class Study:
             self.restore()
         methods = self.methods()
         n_stages = 3 + 2 * (len(methods) + len(p.bc_baseline)) * len(p.modes)
-        bar = _tqdm(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
-        step = (lambda name: (bar.set_postfix_str(name), bar.update(1))) if bar else (lambda name: None)
+        bar = progress_bar(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
+
+        def step(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
         enc = self.stage_encoders(methods)
         step("encoders")
         demos = self.stage_demos()
@@ -350,13 +349,12 @@ class Study:
         step("ceilings")
         report = write_report(preset=p, runs=runs, ceilings=ceil["result"], demos=demos["result"],
                               stages=self.stage_log, out_dir=self.report_dir, command=self.command)
-        if bar:
-            bar.close()
+        bar.close()
         return report
 
     # ------------------------------------------------------------------------------------- a. encoders
     def methods(self) -> List[str]:
-        """The preset's methods, plus its extra ones whose weights are on this machine (given or shipped)."""
+        """The preset's methods, plus its extra ones whose weights file exists (given by ``--weights`` or shipped)."""
         from agents.encoders import default_weights_path
 
         out = list(self.preset.methods)
@@ -396,7 +394,8 @@ class Study:
             return out
 
         result = self.run_stage("encoders", config, fn)["result"]
-        return {m: {**result[m], "weights": entries[m]["weights"]} for m in entries}  # this machine's paths
+        # the stage record names weights by sha256 (portable); the caller gets the local paths to load them from
+        return {m: {**result[m], "weights": entries[m]["weights"]} for m in entries}
 
     # ------------------------------------------------------------------------------------- b. demos
     def train_routes(self) -> List[str]:
@@ -634,18 +633,16 @@ class Study:
         policy, header = self._prepare_agent(agent)
         log = self._episode_log(out / f"{name}.episodes.jsonl", header, name=name, agent=agent)
         pending = [j for j in jobs if j.key not in log.rows]
-        bar = _tqdm(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
-                    smoothing=0.0)
+        bar = progress_bar(total=len(jobs), initial=len(jobs) - len(pending), unit="episode", desc=name, leave=False,
+                           smoothing=0.0)
         t0 = time.time()
         for i, row in enumerate(run_episodes(policy, pending, workers=p.workers,
                                              episodes_per_worker=p.episodes_per_worker), start=1):
             log.append(row)
             if p.archive and i % ARCHIVE_EVERY == 0:
                 self.archive()
-            if bar:
-                bar.update(1)
-        if bar:
-            bar.close()
+            bar.update(1)
+        bar.close()
         keys = {j.key for j in jobs}
         rows = sorted((r for k, r in log.rows.items() if k in keys), key=lambda r: (r["split"], r["route"], r["seed"]))
         summ = {s: summarise(rows, s) for s in splits}
@@ -714,7 +711,7 @@ class Study:
                 path = RESULTS / file
                 if path.is_file():
                     d = json.loads(path.read_text())
-                    out[name] = {"summary": d["summary"], "file": f"results/{file}",
+                    out[name] = {"summary": d["summary"], "file": _repo_path(path),
                                  "command": d.get("command"), "note": "committed file (splits train/test)"}
             return {"result": out}
         config = {"seeds": p.eval_seeds, "traffic": p.traffic, "routes": p.final_routes, "eval_routes": p.eval_routes,
@@ -854,8 +851,8 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
           "the best and last rounds on all routes x seeds (the tables' numbers).", ""] + [f"![{f}]({f})" for f in figs] + [""]
     verdict = make_verdict(runs=runs, preset=preset)
     L += ["## Verdict (generated from the numbers above)", ""] + [f"- {v}" for v in verdict] + [""]
-    # "every process": the seconds of every process that worked on the stage (_clock); a stage recorded before
-    # that existed counts only its last process, so where one is "no" after a restart the total is a lower bound
+    # "every process": the stage's seconds sum every process that worked on it (_clock); a record without
+    # "seconds_last_process" holds its last process's seconds only, so where one is "no" the total is a lower bound
     L += ["## Stages", "", "| stage | folder | seconds | every process | cached now |", "|---|---|---|---|---|"]
     L += [f"| {s['stage']} | {s['folder']} | {s['seconds']} | {'yes' if s.get('every_process') else 'no'} "
           f"| {s['cached']} |" for s in stages]
@@ -1083,8 +1080,8 @@ def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf1
 
 
 def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
-    """Short timed probes of each stage's unit of work at the preset's sizes and device, on this machine now.
-    On CUDA (the full preset) the training probes run in bf16 autocast, as the study's training does there, and
+    """Short timed probes of each stage's unit of work at the preset's sizes and device, on the machine that runs
+    them. On CUDA (the full preset) the training probes run in bf16 autocast, as the study's training does there, and
     the evaluation probe runs the policy on the GPU."""
     import torch
 
@@ -1096,7 +1093,7 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     torch.set_num_threads(1)
     dev = preset.device
     if dev == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"preset {preset.name} runs on CUDA, and torch sees no CUDA device here: measure its rates "
+        raise RuntimeError(f"preset {preset.name} runs on CUDA, and torch sees no CUDA device: measure its rates "
                            "on the GPU machine that will run it")
     size = image_size_for(preset.image_size)
     rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch, "device": dev,
@@ -1343,7 +1340,7 @@ def main(argv: Optional[Sequence[str]] = None):
     o = StudyOptions(**{k: v for k, v in args.items() if v is not None})
     preset = apply_settings(PRESETS[o.preset], o.set)
     # a custom preset's sizes are its base preset's; a preset with a home shares that one's
-    # on another device than the preset's own (e.g. full on this CPU) the rates are a file of their own
+    # on another device than the preset's own (e.g. full on a CPU) the rates are a file of their own
     home = PRESETS[o.preset].home_name
     rates_path = RESULTS / RATES_NAME.format(preset=home if preset.device == PRESETS[home].device
                                              else f"{home}-{preset.device}")

@@ -16,8 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Optional, Tuple
 
+from carlalite_env import DEFAULT_CONFIG, TRAFFIC
+
 METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
-EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights are on this machine
+EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights file exists
 MODES = ("frozen", "finetune")
 
 # Paper Tables 3 ("route completion" = success %) and 4 ("distance completion" = RC %), train town & weather /
@@ -81,7 +83,7 @@ class StudyPreset:
     episodes_per_worker: int = 8  # CILRS episodes per worker on one batched forward
     eval_precision: str = "fp32"  # f_E's arithmetic when evaluating: fp32 | bf16 (benchmarks.evaluation.CILRSPolicy)
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
-    traffic: str = "busy"
+    traffic: str = DEFAULT_CONFIG["traffic"]  # the env's default (busy): carlalite_env.TRAFFIC names the levels
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
     archive: bool = False  # copy each stage's small files (records, episode rows, frozen heads) to results/study_archive/<preset>
     device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
@@ -102,6 +104,8 @@ class StudyPreset:
             raise ValueError(f"modes {list(self.modes)}; valid: {list(MODES)}")
         if self.arch not in ARCHS:
             raise ValueError(f"arch={self.arch!r}; valid: {list(ARCHS)}")
+        if self.traffic not in TRAFFIC:
+            raise ValueError(f"traffic={self.traffic!r}; valid: {list(TRAFFIC)}")
         if self.ceilings not in ("files", "rerun", "none"):
             raise ValueError(f"ceilings={self.ceilings!r}; valid: ['files', 'rerun', 'none']")
         if self.device not in ("cpu", "cuda"):
@@ -146,7 +150,7 @@ PRESETS = {
                          episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
                          bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
     # Sized from results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run): the
-    # paper's protocol (finetune), fine-tuned in bf16 autocast on this CPU for 5 epochs a round, the lr x0.1 from
+    # paper's protocol (finetune), fine-tuned in bf16 autocast on the CPU for 5 epochs a round, the lr x0.1 from
     # epoch 4, plus one imitation BC (log-likelihood) row on the supervised encoder. Frozen mode (the representation
     # probe) is its own preset, lite-frozen, in the same run folder: both together are over the 8 h a lite run may
     # take (docs/study.md). supervised_scene (in-domain labels) and dino_supinit (fractal labels, then DINO) are

@@ -9,8 +9,9 @@ Presets (explicit flags override them):
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
-         Not run here; from docs/reference.md §6's throughput (resnet18 96 px trains at ~94 images/s on 2 cores) one
-         epoch over 20k frames is ~4 min, so ~35 min of training in round 0, growing with the aggregated data.
+         Its cost is estimated, not measured: at docs/reference.md §6's throughput (resnet18 96 px trains at ~94
+         images/s on 2 cores) one epoch over 20k frames is ~4 min, so ~35 min of training in round 0, growing
+         with the aggregated data.
   paper  the paper's settings: resnet50 at 128 px (shorter side), 20 epochs, lr 1e-4 x0.1 from epoch 15,
          batch 256, 5 DAgger rounds. The paper does not give its data sizes; 100k frames per round is our
          guess. A GPU job (10-25 h per round in the paper).
@@ -35,6 +36,7 @@ from agents.cilrs.dagger import (EXPERT_CHOICES, RETRAIN_CHOICES, ConstantBeta, 
 from agents.cilrs.model import CILRSConfig, image_size_for
 from agents.cilrs.train import TrainOptions
 from agents.encoders import ARCHS, ENCODER_METHODS
+from carlalite_env import DEFAULT_CONFIG, TRAFFIC
 from carlalite_env.cli import build_parser, given_values, option
 
 PRESETS: Dict[str, Dict[str, object]] = {
@@ -45,7 +47,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "paper": {},
 }
 CHOICES = {"preset": tuple(PRESETS), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
-           "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": ("empty", "regular", "dense", "busy"), "env_mode": ("eval", "train")}
+           "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": tuple(TRAFFIC), "env_mode": ("eval", "train")}
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,8 @@ class Options:
     lr: float = option(1e-4, "Adam learning rate")
     lr_step_epoch: int = option(15, "lr x0.1 from this (1-based) epoch on")
     lambda_speed: float = option(0.05, "weight of the L1 speed-prediction loss (Roach: 0.05)")
-    traffic: str = option("busy", "collection traffic: empty | regular | dense | busy", choices=CHOICES["traffic"])
+    traffic: str = option(DEFAULT_CONFIG["traffic"], f"collection traffic: {' | '.join(TRAFFIC)}",
+                          choices=CHOICES["traffic"])
     env_mode: str = option("eval", "eval: Leaderboard terminations | train: Roach's (end at collision/red light)",
                            choices=CHOICES["env_mode"])
     seed: int = option(0, "seeds episodes, minibatch order and initialisation")
