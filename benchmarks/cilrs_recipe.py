@@ -17,10 +17,13 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
+
+from carlalite_env.cli import parse_settings, replace_checked
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,7 @@ class Recipe:
     freeze: str = "all"  # all: f_E fixed, its map cached once per frame
     demo_episodes: int = 100  # round 0: coach episodes (route e % 50: each train route equally often)
     demo_max_steps: Optional[int] = None  # cap per demonstration episode (None: the whole route)
+    demo_cover: bool = True  # True: episode e drives train route e % 50; False: a route drawn at random
     noise: bool = True  # recovery noise in the executed action, clean labels (agents/cilrs/recovery.py)
     noise_start_prob: float = 0.02
     noise_burst_steps: int = 10
@@ -54,11 +58,7 @@ class Recipe:
     seed: int = 0
 
     def with_overrides(self, **kw) -> "Recipe":
-        valid = {f.name for f in fields(self)}
-        unknown = sorted(set(kw) - valid)
-        if unknown:
-            raise ValueError(f"unknown recipe settings {unknown}; valid: {sorted(valid)}")
-        return replace(self, **kw)
+        return replace_checked(self, **kw)
 
     @property
     def store_size(self) -> Tuple[int, int]:
@@ -104,9 +104,16 @@ class _Make:
 # ------------------------------------------------------------------------------------------------- stages
 
 class RecipeRun:
-    def __init__(self, recipe: Recipe, out: str | Path, log=print):
+    """The stages of one recipe in ``out``. ``demos``: a data folder whose complete round_00 is this run's round 0
+    (rungs that differ only after the demonstrations share them)."""
+
+    def __init__(self, recipe: Recipe, out: str | Path, *, demos: Optional[str | Path] = None, log=print):
         self.recipe, self.out, self.log = recipe, Path(out), log
         self.data_dir = self.out / "data"
+        self.demos = Path(demos) if demos else None
+
+    def round_data_dir(self, k: int) -> Path:
+        return self.demos if (k == 0 and self.demos is not None) else self.data_dir
 
     def noise(self) -> Optional[Dict[str, Any]]:
         r = self.recipe
@@ -121,11 +128,14 @@ class RecipeRun:
         from agents.cilrs.data import mark_round_complete, round_summary
 
         r = self.recipe
-        if round_summary(self.data_dir, k) is not None:
+        if round_summary(self.round_data_dir(k), k) is not None:
             return []
+        if k == 0 and self.demos is not None:
+            raise FileNotFoundError(f"the shared demonstrations {self.demos}/round_00 are not complete")
         routes = carlalite_env.list_routes("train")
         if k == 0:
-            jobs = plan_jobs(routes, r.demo_episodes, seed=r.seed, round_index=0, max_steps=r.demo_max_steps)
+            jobs = plan_jobs(routes, r.demo_episodes, seed=r.seed, round_index=0, max_steps=r.demo_max_steps,
+                             cover=r.demo_cover)
             make = _Make(r.traffic, self.noise())
             kw: Dict[str, Any] = {}
         else:
@@ -166,14 +176,21 @@ class RecipeRun:
         if getattr(self, "_cache", None) is None:
             with torch.random.fork_rng(devices=[]):
                 fast = CILRSPolicy(model=CILRS(self.model_config())).model
-            tag = f"{self.recipe.method}-{self.recipe.arch}-{self.recipe.pool}-{self.recipe.image_size}"
-            self._cache = FeatureCache(model=fast, cache_dir=self.out / "features" / tag, batch_size=64, log=self.log)
+            tag = f"{self.recipe.method}-{self.recipe.arch}-{{}}-{self.recipe.image_size}"
+            root = (self.demos.parent if self.demos else self.out) / "features"  # shared with the demos' own run
+            if self.recipe.pool == "avg":  # the pooled feature is the mean of the cached map over its positions
+                spatial = CILRSPolicy(model=CILRS(replace(self.model_config(), pool="spatial"))).model
+                self._cache = PooledCache(FeatureCache(model=spatial, cache_dir=root / tag.format("spatial"),
+                                                       batch_size=64, log=self.log), fast)
+            else:
+                self._cache = FeatureCache(model=fast, cache_dir=root / tag.format(self.recipe.pool), batch_size=64,
+                                           log=self.log)
         return self._cache
 
     def shards(self, k: int) -> List[Path]:
         from agents.cilrs.data import list_shards, round_dir
 
-        return [s for j in range(k + 1) for s in list_shards(round_dir(self.data_dir, j))]
+        return [s for j in range(k + 1) for s in list_shards(round_dir(self.round_data_dir(j), j))]
 
     def fit_round(self, k: int) -> Path:
         import torch
@@ -220,6 +237,24 @@ class RecipeRun:
         return head
 
 
+class PooledCache:
+    """A FeatureCache's face for a pooled (``pool="avg"``) agent over the spatial map cache: f_E's global average
+    pool is the mean of its layer4 map over positions, so one extraction serves both rungs."""
+
+    def __init__(self, spatial, model):
+        self.spatial, self.model = spatial, model
+        self.dim, self.dtype = int(model.encoder.out_dim), np.float32
+        self.cache_dir = spatial.cache_dir
+
+    def fill(self, shards):
+        return self.spatial.fill(shards)
+
+    def features(self, shard):
+        m = np.asarray(self.spatial.features(shard), np.float32)
+        c = self.dim
+        return m.reshape(len(m), c, -1).mean(axis=2)
+
+
 def _count(items) -> Dict[str, int]:
     out: Dict[str, int] = {}
     for x in items:
@@ -237,26 +272,177 @@ def main(argv: Optional[Sequence[str]] = None):
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     f = sub.add_parser("run", help="every stage (collect, features, fit per round); resumes")
     f.add_argument("--out", required=True)
+    f.add_argument("--demos", default=None, help="a data folder whose round_00 is this run's demonstrations")
     f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    e = sub.add_parser("eval", help="score an agent file on a town-stratified route subset (benchmarks.leaderboard)")
+    e.add_argument("--agent", required=True)
+    e.add_argument("--routes", type=int, default=None, help="N routes of each split (None: all 50 + 26)")
+    e.add_argument("--seeds", type=int, nargs="+", default=[0])
+    e.add_argument("--name", required=True)
+    e.add_argument("--out", default="runs/recipe_eval")
+    e.add_argument("--workers", type=int, default=2)
+    h = sub.add_parser("held-out", help="round 0's head on all but every 10th demonstration episode: L1 on those")
+    h.add_argument("--out", required=True)
+    h.add_argument("--demos", default=None)
+    h.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    lad = sub.add_parser("ladder", help="the ablation ladder: every rung trained (resumes), scored, one table")
+    lad.add_argument("--root", default="runs/recipe")
+    lad.add_argument("--rungs", nargs="+", default=[r.name for r in LADDER])
+    lad.add_argument("--routes", type=int, default=12)
+    lad.add_argument("--seeds", type=int, nargs="+", default=[0])
+    lad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
+    if args.cmd == "ladder":
+        run_ladder(args.root, base=_parse_sets(args.set), rungs=args.rungs, routes=args.routes, seeds=args.seeds)
+        return
+    if args.cmd == "eval":
+        evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers)
+        return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
-    run = RecipeRun(recipe, args.out)
+    run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
     if args.cmd == "collect":
         run.collect_round(args.round)
     elif args.cmd == "run":
         run.run()
+    elif args.cmd == "held-out":
+        held_out_l1(run)
+
+
+def held_out_l1(run: "RecipeRun", *, val_every: int = 10, log=print) -> Dict[str, float]:
+    """Fit round 0's head on all demonstration episodes but every ``val_every``-th and report its L1 to the coach on
+    the held-out ones (acc and steer apart) beside a constant predictor's: a quick, driving-free check of what an
+    encoder's features carry (held-out episodes are other routes' drives under other seeds)."""
+    import torch
+
+    from agents.cilrs.frozen import FeatureDataset
+    from agents.cilrs.model import CILRS
+    from agents.cilrs.train import TrainOptions, train_cilrs
+
+    r = run.recipe
+    shards = run.shards(0)
+    run.cache().fill(shards)
+    val = [s for i, s in enumerate(shards) if i % val_every == 0]
+    fit = [s for i, s in enumerate(shards) if i % val_every != 0]
+    train_data, val_data = FeatureDataset(fit, run.cache()), FeatureDataset(val, run.cache())
+    torch.manual_seed(r.seed)
+    model = CILRS(run.model_config())
+    opts = TrainOptions(epochs=r.epochs, batch_size=r.batch_size, lr=r.lr, lr_step_epoch=r.lr_step_epoch,
+                        speed_dropout=r.speed_dropout, seed=r.seed)
+    t0 = time.time()
+    train_cilrs(model=model, dataset=train_data, options=opts, out_dir=run.out / "held_out" / run.cache().cache_dir.name,
+                keep_state=False, log=lambda s: None)
+    model.eval()
+    g = val_data.gather(np.arange(len(val_data)))
+    with torch.no_grad():
+        pred = model.head(torch.as_tensor(g["feature"]).float(), torch.as_tensor(g["speed"]),
+                          torch.as_tensor(g["command"]))["action"].numpy()
+    err = np.abs(pred - g["action"]).mean(axis=0)
+    const = np.abs(g["action"] - train_data.gather(np.arange(len(train_data)))["action"].mean(axis=0)).mean(axis=0)
+    out = {"method": r.method, "pool": r.pool, "train_frames": len(train_data), "val_frames": len(val_data),
+           "l1_acc": float(err[0]), "l1_steer": float(err[1]), "const_acc": float(const[0]),
+           "const_steer": float(const[1]), "fit_s": round(time.time() - t0, 1)}
+    log(json.dumps(out))
+    return out
+
+
+@dataclass(frozen=True)
+class Rung:
+    """One rung of the ablation ladder: a recipe (overrides of ``Recipe()``) in run folder ``out`` (relative to
+    the ladder's root; ``demos``: another rung's folder whose demonstrations it shares), scored at round ``round``."""
+
+    name: str
+    what: str
+    out: str
+    overrides: Tuple[Tuple[str, Any], ...] = ()
+    demos: Optional[str] = None
+
+    @property
+    def round(self) -> int:
+        return int(dict(self.overrides).get("rounds", Recipe().rounds))
+
+
+# From the lite study's recipe up, one factor at a time (docs/cilrs.md says why each rung is there).
+LADDER = (
+    Rung("lite-data", "lite's demonstrations: 17 episodes at random routes, capped at 600 steps (10k frames); "
+         "pooled f_E", "lite", (("demo_episodes", 17), ("demo_max_steps", 600), ("demo_cover", False),
+                                ("pool", "avg"), ("rounds", 0))),
+    Rung("whole-routes", "+ whole routes, every train route twice (100 episodes, 208k frames); pooled f_E", "avg",
+         (("pool", "avg"), ("rounds", 0)), demos="."),
+    Rung("spatial", "+ the spatial head on f_E's un-pooled map", ".", (("rounds", 0),)),
+    Rung("dagger-1", "+ 1 DAgger round (the coach labels the agent's drives; critical frames kept)", ".",
+         (("rounds", 1),)),
+    Rung("dagger-2", "+ 2 DAgger rounds", ".", (("rounds", 2),)),
+    Rung("dagger-3", "+ 3 DAgger rounds", ".", (("rounds", 3),)),
+)
+
+
+def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], routes: Optional[int],
+               seeds: Sequence[int], workers: int = 2, log=print) -> Path:
+    """Every rung's stages (resumable), its agent scored on the same town-stratified routes and seeds, one table."""
+    from benchmarks.results_io import write_results
+
+    root = Path(root)
+    names = [r.name for r in LADDER]
+    bad = [n for n in rungs if n not in names]
+    if bad:
+        raise ValueError(f"unknown rungs {bad}; valid: {names}")
+    rows = []
+    for rung in (r for r in LADDER if r.name in rungs):
+        recipe = Recipe().with_overrides(**{**base, **dict(rung.overrides)})
+        run = RecipeRun(recipe, root / rung.out, demos=(root / rung.demos / "data") if rung.demos else None, log=log)
+        head = run.run()
+        res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
+                       out=str(root / "eval"), workers=workers)
+        meta = json.loads(__import__("torch").load(head, weights_only=True)["meta"])
+        for split, d in res["summary"].items():
+            rows.append({"rung": rung.name, "what": rung.what, "split": split, "frames": meta["frames"],
+                         "success_rate": round(d["success_rate"]["mean"], 1),
+                         "route_completion": round(d["route_completion"]["mean"], 1),
+                         "driving_score": round(d["driving_score"]["mean"], 1),
+                         "blocked_episodes": d["blocked_episodes"]["mean"],
+                         "route_dev_per_km": round(d["route_dev_per_km"]["mean"], 3),
+                         "collisions_vehicle_per_km": round(d["collisions_vehicle_per_km"]["mean"], 3),
+                         "episodes": int(d["routes"]["mean"]) * len(seeds), "agent": str(head)})
+    md = ladder_markdown(rows, routes=routes, seeds=seeds)
+    return write_results("cilrs_ladder", {"rows": rows, "routes": routes, "seeds": list(seeds), "base": base}, md, rows)
+
+
+def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], seeds: Sequence[int]) -> str:
+    from benchmarks.leaderboard import stratified_routes, subset_note
+
+    lines = ["# CILRS ablation ladder: from the lite study's recipe to an agent that drives", "",
+             "Each rung adds one factor to the rung above it. Every rung's agent is scored on the same "
+             f"town-stratified routes, seeds {list(seeds)}, busy traffic: eval = "
+             f"{subset_note('eval', stratified_routes('eval', routes))} under the eval weathers; test = "
+             f"{subset_note('test', stratified_routes('test', routes))} under the test weathers. "
+             "Success = routes fully completed (the paper's route completion); RC = distance completion.", "",
+             "| rung | what it adds | frames | eval success % | eval RC % | eval DS | eval blocked | test success % | "
+             "test RC % | test DS | test blocked |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    by = {}
+    for r in rows:
+        by.setdefault(r["rung"], {})[r["split"]] = r
+    for name, d in by.items():
+        e, t = d.get("eval", {}), d.get("test", {})
+        first = e or t
+        lines.append(f"| {name} | {first['what']} | {first['frames']} | {e.get('success_rate', '-')} | "
+                     f"{e.get('route_completion', '-')} | {e.get('driving_score', '-')} | {e.get('blocked_episodes', '-')} | "
+                     f"{t.get('success_rate', '-')} | {t.get('route_completion', '-')} | {t.get('driving_score', '-')} | "
+                     f"{t.get('blocked_episodes', '-')} |")
+    return "\n".join(lines)
+
+
+def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
+             episodes_per_worker: int = 16) -> Optional[Dict[str, Any]]:
+    """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
+    from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
+
+    opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=("eval", "test"), seeds=tuple(seeds), routes=routes,
+                              workers=workers, episodes_per_worker=episodes_per_worker, name=name, out=out)
+    return run_leaderboard(opts)
 
 
 def _parse_sets(items: Sequence[str]) -> Dict[str, Any]:
-    base = {f.name: f for f in fields(Recipe)}
-    out = {}
-    for it in items:
-        k, _, v = it.partition("=")
-        if k not in base:
-            raise ValueError(f"unknown recipe setting {k!r}; valid: {sorted(base)}")
-        default = getattr(Recipe(), k)
-        out[k] = None if v.lower() == "none" else (type(default)(v) if default is not None and not isinstance(default, (bool, tuple)) else json.loads(v) if not isinstance(default, bool) else v.lower() in ("1", "true", "yes"))
-    return out
+    return parse_settings(Recipe(), items)
 
 
 if __name__ == "__main__":

@@ -59,7 +59,7 @@ import numpy as np
 from benchmarks.results_io import RESULTS
 from benchmarks.study_presets import MODES, PAPER_ROW_OF, PAPER_TABLES, PRESETS, StudyPreset
 from carlalite_env.atomic import atomic_path, is_temporary, write_text
-from carlalite_env.cli import option
+from carlalite_env.cli import option, parse_settings
 from carlalite_env.digest import file_sha256
 from carlalite_env.progress import progress_bar
 
@@ -1296,35 +1296,7 @@ def apply_settings(preset: StudyPreset, settings: Sequence[str]) -> StudyPreset:
     """``preset`` with KEY=VALUE settings applied, each parsed by the type of the preset's current value."""
     if not settings:
         return preset
-    kw: Dict[str, Any] = {}
-    for item in settings:
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        if not hasattr(preset, key):
-            preset.with_overrides(**{key: None})  # raises, naming the valid settings
-        cur = getattr(preset, key)
-
-        def one(t: str, like: Any) -> Any:
-            if t.lower() == "none":
-                return None
-            if isinstance(like, bool):
-                if t.lower() not in ("true", "false"):
-                    raise ValueError(f"--set {key}: {t!r} is not true/false")
-                return t.lower() == "true"
-            for kind in (int, float):
-                if isinstance(like, kind) or like is None:
-                    try:
-                        return kind(t)
-                    except ValueError:
-                        if like is not None:
-                            raise ValueError(f"--set {key}: {t!r} is not {kind.__name__}") from None
-            return t
-
-        if isinstance(cur, tuple):
-            kw[key] = tuple(one(t, cur[0] if cur else "") for t in text.split(",") if t)
-        else:
-            kw[key] = one(text, cur)
+    kw: Dict[str, Any] = parse_settings(preset, settings)
     kw.setdefault("name", f"{preset.name}-custom")
     kw.setdefault("home", "")  # a custom preset gets its own run folder and archive
     return preset.with_overrides(**kw)

@@ -13,10 +13,11 @@ The paper (Juneja et al., Tables 3 and 4: best over DAgger rounds, mean +- std o
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Optional, Tuple
 
 from carlalite_env import DEFAULT_CONFIG, TRAFFIC
+from carlalite_env.cli import replace_checked
 
 METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
 EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights file exists
@@ -130,11 +131,7 @@ class StudyPreset:
         return max(1, int(round(self.frame_cap_fraction * self.demo_frames)))
 
     def with_overrides(self, **kw) -> "StudyPreset":
-        valid = {f.name for f in fields(self)}
-        unknown = sorted(set(kw) - valid)
-        if unknown:
-            raise ValueError(f"unknown study settings {unknown}; valid: {sorted(valid)}")
-        return replace(self, **kw)
+        return replace_checked(self, **kw)
 
 
 PRESETS = {

@@ -132,3 +132,48 @@ def run_cli(cls: type, train: Callable[[Any], dict], *, prog: str | None, descri
     summary = train(parse_config(cls, prog=prog, description=description, presets=presets, argv=argv))
     print(json.dumps(summary, indent=1))
     return summary
+
+
+def replace_checked(obj: C, **kw: Any) -> C:
+    """``dataclasses.replace`` that names the valid fields when a key is unknown (a typo is an error, not a no-op)."""
+    valid = {f.name for f in dataclasses.fields(obj)}
+    unknown = sorted(set(kw) - valid)
+    if unknown:
+        raise ValueError(f"unknown {type(obj).__name__} settings {unknown}; valid: {sorted(valid)}")
+    return dataclasses.replace(obj, **kw)
+
+
+def parse_settings(obj: Any, settings: Sequence[str], *, flag: str = "--set") -> dict:
+    """KEY=VALUE strings -> {key: value}, each parsed by the type of ``obj``'s current value of that field: none ->
+    None; true/false for a bool; an int, then a float, for a number or a None; comma-separated items for a tuple."""
+    valid = {f.name for f in dataclasses.fields(obj)}
+    kw: dict = {}
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"{flag} {item!r}: expected KEY=VALUE")
+        if key not in valid:
+            raise ValueError(f"unknown {type(obj).__name__} setting {key!r}; valid: {sorted(valid)}")
+        cur = getattr(obj, key)
+
+        def one(t: str, like: Any) -> Any:
+            if t.lower() == "none":
+                return None
+            if isinstance(like, bool):
+                if t.lower() not in ("true", "false"):
+                    raise ValueError(f"{flag} {key}: {t!r} is not true/false")
+                return t.lower() == "true"
+            for kind in (int, float):
+                if isinstance(like, kind) or like is None:
+                    try:
+                        return kind(t)
+                    except ValueError:
+                        if like is not None:
+                            raise ValueError(f"{flag} {key}: {t!r} is not {kind.__name__}") from None
+            return t
+
+        if isinstance(cur, tuple):
+            kw[key] = tuple(one(t, cur[0] if cur else "") for t in text.split(",") if t)
+        else:
+            kw[key] = one(text, cur)
+    return kw

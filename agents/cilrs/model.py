@@ -168,9 +168,10 @@ class CILRS(nn.Module):
         self.encoder = encoder  # f_E
         feat = int(encoder.out_dim)
         if config.pool == "spatial":
-            with torch.no_grad():
-                probe = torch.zeros(1, 3, *config.image_size)
-                self.map_shape = tuple(encoder.forward_map(probe).shape[1:])  # (C, h, w)
+            was_training = encoder.training
+            with torch.no_grad():  # in eval mode: a forward in train mode would move BatchNorm's running statistics
+                self.map_shape = tuple(encoder.eval().forward_map(torch.zeros(1, 3, *config.image_size)).shape[1:])
+            encoder.train(was_training)
             c, h, w = self.map_shape
             self.neck = nn.Sequential(nn.Conv2d(c, config.neck_channels, 1), nn.ReLU(), nn.Flatten(),
                                       nn.Linear(config.neck_channels * h * w, config.neck_dim), nn.ReLU())

@@ -184,3 +184,11 @@ def test_speed_dropout_zeroes_the_speed_input_but_not_the_target(monkeypatch, tm
     torch.testing.assert_close(loss_a, loss_b)  # the speed head reads f_E only: same prediction, same target
     with pytest.raises(ValueError, match="speed_dropout"):
         TrainOptions(speed_dropout=1.5)
+
+
+def test_building_a_spatial_agent_leaves_its_encoder_untouched():
+    from agents.cilrs.model import encoder_digest
+    from agents.encoders import make_encoder
+
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16))
+    assert encoder_digest(model.encoder) == encoder_digest(make_encoder("random", "resnet18", seed=0))

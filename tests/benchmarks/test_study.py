@@ -165,7 +165,7 @@ def test_options_and_bad_input(tmp_path, dino_weights):
         parse_weights("vpr=/nowhere.pt")
     with pytest.raises(ValueError, match="valid"):
         StudyPreset(modes=("frozen", "half"))
-    with pytest.raises(ValueError, match="unknown study settings"):
+    with pytest.raises(ValueError, match="unknown StudyPreset settings"):
         PRESETS["lite"].with_overrides(epochz=3)
     with pytest.raises(ValueError, match="preset="):
         study_mod.StudyOptions(preset="huge")

@@ -1,0 +1,44 @@
+"""benchmarks.cilrs_recipe: the staged recipe runs end to end on the real env and coach at tiny size, resumes
+without redoing a stage, and its agent file loads and acts."""
+import json
+
+import numpy as np
+import pytest
+
+from agents.cilrs import load_cilrs
+from agents.cilrs.data import list_shards, round_dir, round_summary
+from benchmarks.cilrs_recipe import LADDER, Recipe, RecipeRun, _parse_sets
+
+TINY = dict(method="random", image_size=24, demo_episodes=2, demo_max_steps=12, rounds=1, dagger_episodes=2,
+            dagger_max_steps=10, epochs=1, batch_size=8, lr_step_epoch=1, n_envs=2, workers=1)
+
+
+def test_tiny_recipe_runs_resumes_and_its_agent_acts(tmp_path):
+    lines = []
+    run = RecipeRun(Recipe().with_overrides(**TINY), tmp_path, log=lines.append)
+    head = run.run()
+    assert head.name == "agent_head.pt" and head.is_file()
+    assert round_summary(tmp_path / "data", 0)["frames_kept"] == 24  # 2 whole-kept coach episodes of 12 steps
+    assert round_summary(tmp_path / "data", 1)["episodes"] == 2
+    assert len(list_shards(round_dir(tmp_path / "data", 1))) == 2
+    agent = load_cilrs(head)
+    assert agent.config.pool == "spatial" and agent.config.freeze == "all"
+    obs = {"camera": np.zeros((144, 256, 3), np.uint8), "speed": np.array([3.0], np.float32), "command": 3}
+    action, _ = agent.predict(obs)
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1)
+    mtime = head.stat().st_mtime_ns
+    again = []
+    RecipeRun(Recipe().with_overrides(**TINY), tmp_path, log=again.append).run()
+    assert head.stat().st_mtime_ns == mtime  # every stage was done: nothing collected, extracted or fitted
+    assert not any("steps/s" in s for s in again)
+    assert json.loads((tmp_path / "recipe.json").read_text())["demo_episodes"] == 2
+
+
+def test_settings_are_checked_and_parsed():
+    with pytest.raises(ValueError, match="unknown Recipe settings"):
+        Recipe().with_overrides(epoch=3)
+    with pytest.raises(ValueError, match="unknown Recipe setting"):
+        _parse_sets(["epoch=3"])
+    assert _parse_sets(["epochs=3", "demo_max_steps=none", "noise=false", "lr=0.001"]) == \
+        {"epochs": 3, "demo_max_steps": None, "noise": False, "lr": 0.001}
+    assert [r.round for r in LADDER][-1] == 3
