@@ -23,6 +23,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from carlalite_env.atomic import write_json
 from carlalite_env.cli import parse_settings, replace_checked
 
 
@@ -47,10 +48,10 @@ class Recipe:
     dagger_max_steps: Optional[int] = 1200  # cap per DAgger episode
     keep: str = "disagree"  # DAgger frames kept: disagree (Roach's critical frames) | all
     retrain: str = "scratch"  # scratch | finetune (from the previous round's head)
-    epochs: int = 20
+    epochs: int = 10  # over the aggregated frames, each round
     batch_size: int = 256
     lr: float = 3e-4
-    lr_step_epoch: int = 15
+    lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     speed_dropout: float = 0.0  # P(the speed input is zeroed) per training frame (the inertia problem)
     traffic: str = "busy"
     n_envs: int = 8  # lockstep episodes per collection worker
@@ -229,7 +230,15 @@ class RecipeRun:
     def run(self) -> Path:
         r = self.recipe
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "recipe.json").write_text(json.dumps(dataclasses.asdict(r), indent=1))
+        path = self.out / "recipe.json"
+        now = json.loads(json.dumps(dataclasses.asdict(r)))
+        if path.is_file():  # a resumed run must be the same recipe; only its number of rounds may grow
+            then = {**now, **json.loads(path.read_text())}
+            diff = sorted(k for k in now if k not in ("rounds", "workers", "n_envs") and then[k] != now[k])
+            if diff:
+                said = "; ".join(f"{k}: {then[k]!r} then, {now[k]!r} now" for k in diff)
+                raise ValueError(f"{self.out} holds a run of another recipe ({said}); use another --out")
+        write_json(path, now)
         head = None
         for k in range(r.rounds + 1):
             self.collect_round(k)
@@ -243,7 +252,7 @@ class PooledCache:
 
     def __init__(self, spatial, model):
         self.spatial, self.model = spatial, model
-        self.dim, self.dtype = int(model.encoder.out_dim), np.float32
+        self.dim, self.dtype = int(spatial.model.map_shape[0]), np.float32  # the map's channels
         self.cache_dir = spatial.cache_dir
 
     def fill(self, shards):
@@ -291,7 +300,15 @@ def main(argv: Optional[Sequence[str]] = None):
     lad.add_argument("--routes", type=int, default=12)
     lad.add_argument("--seeds", type=int, nargs="+", default=[0])
     lad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    for p in (c, f, h, lad):
+        p.add_argument("--threads", type=int, default=None,
+                       help="torch threads of this process (default: torch's, one per core; give 1 when another "
+                            "job shares the cores: two multi-threaded jobs on 2 cores stall each other)")
     args = ap.parse_args(argv)
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.cmd == "ladder":
         run_ladder(args.root, base=_parse_sets(args.set), rungs=args.rungs, routes=args.routes, seeds=args.seeds)
         return

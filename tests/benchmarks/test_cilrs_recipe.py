@@ -42,3 +42,25 @@ def test_settings_are_checked_and_parsed():
     assert _parse_sets(["epochs=3", "demo_max_steps=none", "noise=false", "lr=0.001"]) == \
         {"epochs": 3, "demo_max_steps": None, "noise": False, "lr": 0.001}
     assert [r.round for r in LADDER][-1] == 3
+
+
+def test_a_pooled_rung_reads_the_mean_of_the_spatial_cache(tmp_path):
+    import torch
+
+    from agents.cilrs.model import CILRS
+
+    spatial = RecipeRun(Recipe().with_overrides(**{**TINY, "rounds": 0}), tmp_path, log=lambda s: None)
+    spatial.run()
+    pooled = RecipeRun(Recipe().with_overrides(**{**TINY, "rounds": 0, "pool": "avg"}), tmp_path / "avg",
+                       demos=tmp_path / "data", log=lambda s: None)
+    shard = spatial.shards(0)[0]
+    assert pooled.cache().cache_dir == spatial.cache().cache_dir  # one extraction serves both
+    feats = pooled.cache().features(shard)
+    camera = torch.as_tensor(np.load(shard / "camera.npy"))
+    with torch.no_grad():
+        want = CILRS(pooled.model_config()).eval().encode(camera).numpy()
+    np.testing.assert_allclose(feats, want, rtol=0.01, atol=0.01)  # the map is cached in float16
+    head = pooled.run()
+    assert load_cilrs(head).config.pool == "avg"
+    with pytest.raises(ValueError, match="another recipe"):
+        RecipeRun(Recipe().with_overrides(**{**TINY, "rounds": 0, "epochs": 2}), tmp_path, log=lambda s: None).run()
