@@ -365,13 +365,15 @@ def held_out_l1(run: "RecipeRun", *, val_every: int = 10, log=print) -> Dict[str
 @dataclass(frozen=True)
 class Rung:
     """One rung of the ablation ladder: a recipe (overrides of ``Recipe()``) in run folder ``out`` (relative to
-    the ladder's root; ``demos``: another rung's folder whose demonstrations it shares), scored at round ``round``."""
+    the ladder's root; ``demos``: another rung's folder whose demonstrations it shares), scored at round ``round``;
+    ``on``: the rung it changes one factor of."""
 
     name: str
     what: str
     out: str
     overrides: Tuple[Tuple[str, Any], ...] = ()
     demos: Optional[str] = None
+    on: str = ""
 
     @property
     def round(self) -> int:
@@ -380,16 +382,17 @@ class Rung:
 
 # From the lite study's recipe up, one factor at a time (docs/cilrs.md says why each rung is there).
 LADDER = (
-    Rung("lite-data", "lite's demonstrations: 17 episodes at random routes, capped at 600 steps (10k frames); "
-         "pooled f_E", "lite", (("demo_episodes", 17), ("demo_max_steps", 600), ("demo_cover", False),
-                                ("pool", "avg"), ("rounds", 0))),
-    Rung("whole-routes", "+ whole routes, every train route twice (100 episodes, 208k frames); pooled f_E", "avg",
-         (("pool", "avg"), ("rounds", 0)), demos="."),
-    Rung("spatial", "+ the spatial head on f_E's un-pooled map", ".", (("rounds", 0),)),
-    Rung("dagger-1", "+ 1 DAgger round (the coach labels the agent's drives; critical frames kept)", ".",
-         (("rounds", 1),)),
-    Rung("dagger-2", "+ 2 DAgger rounds", ".", (("rounds", 2),)),
-    Rung("dagger-3", "+ 3 DAgger rounds", ".", (("rounds", 3),)),
+    Rung("lite-data", "lite's demonstrations: 17 episodes on random train routes, capped at 600 steps (10k "
+         "frames); pooled f_E (the paper's head)", "lite",
+         (("demo_episodes", 17), ("demo_max_steps", 600), ("demo_cover", False), ("pool", "avg"), ("rounds", 0))),
+    Rung("whole-routes", "whole routes, each train route twice (100 episodes, 208k frames)", "avg",
+         (("pool", "avg"), ("rounds", 0)), demos=".", on="lite-data"),
+    Rung("spatial", "the spatial head on f_E's un-pooled map", ".", (("rounds", 0),), on="whole-routes"),
+    Rung("speed-dropout", "speed dropout 0.5 (f_M reads speed 0 for half the frames)", "dropout",
+         (("speed_dropout", 0.5), ("rounds", 0)), demos=".", on="spatial"),
+    Rung("dagger-1", "1 DAgger round: the agent drives 50 episodes, the coach labels, critical frames kept", ".",
+         (("rounds", 1),), on="spatial"),
+    Rung("dagger-2", "a 2nd DAgger round", ".", (("rounds", 2),), on="dagger-1"),
 )
 
 
@@ -412,7 +415,7 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
                        out=str(root / "eval"), workers=workers)
         meta = json.loads(__import__("torch").load(head, weights_only=True)["meta"])
         for split, d in res["summary"].items():
-            rows.append({"rung": rung.name, "what": rung.what, "split": split, "frames": meta["frames"],
+            rows.append({"rung": rung.name, "on": rung.on, "what": rung.what, "split": split, "frames": meta["frames"],
                          "success_rate": round(d["success_rate"]["mean"], 1),
                          "route_completion": round(d["route_completion"]["mean"], 1),
                          "driving_score": round(d["driving_score"]["mean"], 1),
@@ -433,15 +436,15 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
              f"{subset_note('eval', stratified_routes('eval', routes))} under the eval weathers; test = "
              f"{subset_note('test', stratified_routes('test', routes))} under the test weathers. "
              "Success = routes fully completed (the paper's route completion); RC = distance completion.", "",
-             "| rung | what it adds | frames | eval success % | eval RC % | eval DS | eval blocked | test success % | "
-             "test RC % | test DS | test blocked |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| rung | changes one factor of | what | frames | eval success % | eval RC % | eval DS | eval blocked | "
+             "test success % | test RC % | test DS | test blocked |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by = {}
     for r in rows:
         by.setdefault(r["rung"], {})[r["split"]] = r
     for name, d in by.items():
         e, t = d.get("eval", {}), d.get("test", {})
         first = e or t
-        lines.append(f"| {name} | {first['what']} | {first['frames']} | {e.get('success_rate', '-')} | "
+        lines.append(f"| {name} | {first['on'] or '-'} | {first['what']} | {first['frames']} | {e.get('success_rate', '-')} | "
                      f"{e.get('route_completion', '-')} | {e.get('driving_score', '-')} | {e.get('blocked_episodes', '-')} | "
                      f"{t.get('success_rate', '-')} | {t.get('route_completion', '-')} | {t.get('driving_score', '-')} | "
                      f"{t.get('blocked_episodes', '-')} |")
