@@ -1,0 +1,95 @@
+"""Coach demonstrations with the camera: env steps/s of one episode at a time (``DaggerTrainer``'s collection, as
+the study's demos stage runs it) against lockstep episodes in one process (agents/cilrs/collect.py) and over two
+processes, in the same run, on the same routes and episode lengths, frames stored at 64 x 114.
+
+    python -m benchmarks.collect_speed --episodes 8 --steps 300
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.results_io import write_results
+
+
+def run(episodes: int, steps: int, n_envs: int) -> dict:
+    import carlalite_env
+    from agents.cilrs.collect import collect, collect_parallel, plan_jobs
+    from agents.cilrs.dagger import DaggerOptions, DaggerTrainer
+    from agents.cilrs.data import shard_dir
+    from agents.cilrs.model import CILRSConfig
+    from agents.cilrs.train import TrainOptions
+    from benchmarks.cilrs_recipe import _Make
+
+    routes = carlalite_env.list_routes("train")
+    size = (64, 114)
+    jobs = plan_jobs(routes, episodes, seed=0, round_index=0, max_steps=steps)
+    noise = {"start_prob": 0.02, "burst_steps": 10, "steer_peak": (0.1, 0.3), "seed": 0}
+    tmp = Path(tempfile.mkdtemp(prefix="collect_speed_"))
+    rows = []
+    try:
+        make = _Make(carlalite_env.DEFAULT_CONFIG["traffic"], noise)
+        parts = make()
+        parts["env_fn"]().close()  # numba's first compile is not part of any arm
+
+        # one at a time: DaggerTrainer's loop (one env, the coach at batch 1), the same jobs
+        trainer = DaggerTrainer(out_dir=tmp / "one", model_config=CILRSConfig(arch="resnet18", method="random"),
+                                train_options=TrainOptions(), options=DaggerOptions(rounds=0, demo_frames=episodes * steps,
+                                max_episode_steps=steps, store_size=size), expert=parts["expert"],
+                                env_fn=parts["env_fn"], routes=[j.route for j in jobs], log=lambda s: None)
+        t0 = time.perf_counter()
+        done = 0
+        for j in jobs:  # the trainer's own per-episode loop on this job's route (it draws its own reset seed)
+            trainer.routes = [j.route]
+            m = trainer._episode(0, j.index, agent=None, beta=1.0, max_steps=steps,
+                                 shard=shard_dir(tmp / "one" / "data", 0, j.index))
+            done += m["visited_steps"]
+        rows.append({"arm": "one episode at a time (DaggerTrainer)", "processes": 1, "episodes_at_once": 1,
+                     "steps": done, "seconds": round(time.perf_counter() - t0, 1)})
+        for label, fn, procs in (
+                (f"lockstep, {n_envs} episodes in one process", lambda: collect(jobs, data_dir=tmp / "lock",
+                 round_index=0, n_envs=n_envs, store_size=size, log=lambda s: None, **make()), 1),
+                (f"lockstep, {n_envs} episodes in each of 2 processes", lambda: collect_parallel(
+                    jobs, make=make, workers=2, data_dir=tmp / "par", round_index=0, n_envs=n_envs, store_size=size,
+                    log=lambda s: None), 2)):
+            t0 = time.perf_counter()
+            metas = fn()
+            rows.append({"arm": label, "processes": procs, "episodes_at_once": n_envs * procs,
+                         "steps": sum(m["visited_steps"] for m in metas),
+                         "seconds": round(time.perf_counter() - t0, 1)})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    base = rows[0]["steps"] / rows[0]["seconds"]
+    for r in rows:
+        r["steps_per_s"] = round(r["steps"] / r["seconds"], 1)
+        r["speedup"] = round(r["steps_per_s"] / base, 2)
+    return {"episodes": episodes, "steps_per_episode": steps, "rows": rows}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.collect_speed", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=300, help="steps per episode (a cap; whole routes are longer)")
+    ap.add_argument("--n-envs", type=int, default=8, help="lockstep episodes per process")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    res = run(args.episodes, args.steps, args.n_envs)
+    lines = [f"# Coach demonstrations with the camera: steps/s, {args.episodes} episodes x {args.steps} steps, busy "
+             "traffic, frames stored at 64 x 114", "",
+             "| arm | processes | episodes at once | steps | seconds | steps/s | x one at a time |", "|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        lines.append(f"| {r['arm']} | {r['processes']} | {r['episodes_at_once']} | {r['steps']} | {r['seconds']} | "
+                     f"{r['steps_per_s']} | {r['speedup']} |")
+    md = "\n".join(lines)
+    write_results("collect_speed", res, md, res["rows"])
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
