@@ -290,6 +290,8 @@ def main(argv: Optional[Sequence[str]] = None):
     e.add_argument("--name", required=True)
     e.add_argument("--out", default="runs/recipe_eval")
     e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--standstill-rule", action="store_true",
+                   help="act with CIL's standstill rule (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)")
     h = sub.add_parser("held-out", help="round 0's head on all but every 10th demonstration episode: L1 on those")
     h.add_argument("--out", required=True)
     h.add_argument("--demos", default=None)
@@ -313,7 +315,8 @@ def main(argv: Optional[Sequence[str]] = None):
         run_ladder(args.root, base=_parse_sets(args.set), rungs=args.rungs, routes=args.routes, seeds=args.seeds)
         return
     if args.cmd == "eval":
-        evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers)
+        evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers,
+                 standstill_rule=args.standstill_rule)
         return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
     run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
@@ -374,6 +377,7 @@ class Rung:
     overrides: Tuple[Tuple[str, Any], ...] = ()
     demos: Optional[str] = None
     on: str = ""
+    standstill_rule: bool = False  # the agent acts with CIL's standstill rule (no retraining)
 
     @property
     def round(self) -> int:
@@ -392,7 +396,10 @@ LADDER = (
          (("speed_dropout", 0.5), ("rounds", 0)), demos=".", on="spatial"),
     Rung("dagger-1", "1 DAgger round: the agent drives 50 episodes, the coach labels, critical frames kept", ".",
          (("rounds", 1),), on="spatial"),
-    Rung("dagger-2", "a 2nd DAgger round", ".", (("rounds", 2),), on="dagger-1"),
+    Rung("standstill-rule", "CIL's standstill rule when acting (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)",
+         ".", (("rounds", 0),), on="spatial", standstill_rule=True),
+    Rung("dagger-1-standstill", "the standstill rule on the dagger-1 agent", ".", (("rounds", 1),), on="dagger-1",
+         standstill_rule=True),
 )
 
 
@@ -412,7 +419,7 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
         run = RecipeRun(recipe, root / rung.out, demos=(root / rung.demos / "data") if rung.demos else None, log=log)
         head = run.run()
         res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
-                       out=str(root / "eval"), workers=workers)
+                       out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule)
         meta = json.loads(__import__("torch").load(head, weights_only=True)["meta"])
         for split, d in res["summary"].items():
             rows.append({"rung": rung.name, "on": rung.on, "what": rung.what, "split": split, "frames": meta["frames"],
@@ -451,10 +458,27 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
     return "\n".join(lines)
 
 
+def with_standstill_rule(head: str | Path) -> Path:
+    """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``); the
+    weights are the same, so no training: ``<stem>_standstill.pt`` beside it."""
+    from agents.cilrs.model import load_cilrs, save_cilrs_head
+
+    head = Path(head)
+    out = head.with_name(head.stem + "_standstill.pt")
+    if not out.is_file():
+        model = load_cilrs(head)
+        model.config = replace(model.config, standstill_rule=True)
+        save_cilrs_head(model, out, meta={**model.meta, "standstill_rule_on": str(head)})
+    return out
+
+
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
-             episodes_per_worker: int = 16) -> Optional[Dict[str, Any]]:
+             episodes_per_worker: int = 16, standstill_rule: bool = False) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
+
+    if standstill_rule:
+        agent = str(with_standstill_rule(agent))
 
     opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=("eval", "test"), seeds=tuple(seeds), routes=routes,
                               workers=workers, episodes_per_worker=episodes_per_worker, name=name, out=out)

@@ -89,6 +89,7 @@ class CILRSConfig:
     pool: str = "avg"  # avg: f_E's global average pool (the paper) | spatial: a neck on f_E's un-pooled map
     neck_channels: int = 64  # spatial: 1x1 conv channels on the map
     neck_dim: int = 512  # spatial: the neck's output, f_E's feature for f_J and the speed head
+    standstill_rule: bool = False  # CIL's inertia rule when acting (``CILRS._act``); training never sees it
 
     def __post_init__(self):
         if self.method not in ENCODER_METHODS:
@@ -250,7 +251,7 @@ class CILRS(nn.Module):
                            torch.as_tensor(speed, device=device), torch.as_tensor(command, device=device))
         finally:
             self.train(was_training)
-        action = np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
+        action = self._act(out, speed)
         return (action if batched else action[0]), None
 
     def act_batch(self, obs_list: Sequence[Mapping[str, Any]]) -> np.ndarray:
@@ -278,7 +279,18 @@ class CILRS(nn.Module):
         finally:
             if was_training:
                 self.train(True)
-        return np.clip(out["action"].cpu().numpy().astype(np.float32), -1.0, 1.0)
+        return self._act(out, speed)
+
+    def _act(self, out: Dict[str, torch.Tensor], speed: np.ndarray) -> np.ndarray:
+        """The branch's action clipped to the box; with ``standstill_rule``, CIL's inertia rule on top (the CARLA
+        imitation agent's: below 2 m/s, when the speed head predicts over 3 m/s, acc is at least 0.4): the image
+        says go where the speed input says stay (docs/cilrs.md)."""
+        action = np.clip(out["action"].float().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        if self.config.standstill_rule:
+            predicted = out["speed"].float().cpu().numpy().reshape(-1) * self.config.speed_scale
+            go = (np.asarray(speed, np.float32).reshape(-1) < 2.0) & (predicted > 3.0)
+            action[go, 0] = np.maximum(action[go, 0], 0.4)
+        return action
 
 
 # ----------------------------------------------------------------------------------------------- files

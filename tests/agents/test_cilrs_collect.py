@@ -192,3 +192,14 @@ def test_building_a_spatial_agent_leaves_its_encoder_untouched():
 
     model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16))
     assert encoder_digest(model.encoder) == encoder_digest(make_encoder("random", "resnet18", seed=0))
+
+
+def test_the_standstill_rule_lifts_acc_only_when_slow_and_the_image_says_go():
+    model = CILRS(tiny_config(standstill_rule=True)).eval()
+    out = {"action": torch.tensor([[-0.5, 0.1], [-0.5, 0.1], [-0.5, 0.1], [0.7, 0.0]]),
+           "speed": torch.tensor([5.0, 1.0, 5.0, 5.0]) / model.config.speed_scale}  # predicted [m/s] / scale
+    act = model._act(out, np.array([0.5, 0.5, 3.0, 0.5], np.float32))  # measured speed [m/s]
+    np.testing.assert_allclose(act[:, 0], [0.4, -0.5, -0.5, 0.7])  # slow + predicted fast only; never lowered
+    np.testing.assert_allclose(act[:, 1], [0.1, 0.1, 0.1, 0.0])
+    plain = CILRS(tiny_config()).eval()
+    np.testing.assert_allclose(plain._act(out, np.array([0.5] * 4, np.float32))[:, 0], [-0.5, -0.5, -0.5, 0.7])

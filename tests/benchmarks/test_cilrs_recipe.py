@@ -41,7 +41,7 @@ def test_settings_are_checked_and_parsed():
         _parse_sets(["epoch=3"])
     assert _parse_sets(["epochs=3", "demo_max_steps=none", "noise=false", "lr=0.001"]) == \
         {"epochs": 3, "demo_max_steps": None, "noise": False, "lr": 0.001}
-    assert [r.round for r in LADDER][-1] == 2 and all(r.on in {x.name for x in LADDER} | {""} for r in LADDER)
+    assert [r.round for r in LADDER][-1] == 1 and all(r.on in {x.name for x in LADDER} | {""} for r in LADDER)
 
 
 def test_a_pooled_rung_reads_the_mean_of_the_spatial_cache(tmp_path):
