@@ -406,7 +406,7 @@ LADDER = (
 def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], routes: Optional[int],
                seeds: Sequence[int], workers: int = 2, log=print) -> Path:
     """Every rung's stages (resumable), its agent scored on the same town-stratified routes and seeds, one table."""
-    from benchmarks.results_io import write_results
+    from benchmarks.results_io import RESULTS, write_results
 
     root = Path(root)
     names = [r.name for r in LADDER]
@@ -431,7 +431,8 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
                          "collisions_vehicle_per_km": round(d["collisions_vehicle_per_km"]["mean"], 3),
                          "episodes": int(d["routes"]["mean"]) * len(seeds), "agent": str(head)})
     md = ladder_markdown(rows, routes=routes, seeds=seeds)
-    return write_results("cilrs_ladder", {"rows": rows, "routes": routes, "seeds": list(seeds), "base": base}, md, rows)
+    return write_results("cilrs_ladder", {"rows": rows, "routes": routes, "seeds": list(seeds), "base": base}, md, rows,
+                         out_dir=RESULTS / "cilrs_recipe")
 
 
 def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], seeds: Sequence[int]) -> str:
