@@ -25,6 +25,7 @@ import numpy as np
 
 from carlalite_env.atomic import write_json
 from carlalite_env.cli import parse_settings, replace_checked
+from carlalite_env.config import DEFAULT_CONFIG
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ class Recipe:
     lr: float = 3e-4
     lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     speed_dropout: float = 0.0  # P(the speed input is zeroed) per training frame (the inertia problem)
-    traffic: str = "busy"
+    traffic: str = DEFAULT_CONFIG["traffic"]
     n_envs: int = 8  # lockstep episodes per collection worker
     workers: int = 2  # collection processes
     seed: int = 0

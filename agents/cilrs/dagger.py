@@ -49,6 +49,7 @@ from agents.cilrs.data import (FrameDataset, FrameRecord, FrameSubset, clean_par
 from agents.cilrs.model import CILRS, OBS_KEYS as AGENT_OBS_KEYS, CILRSConfig, load_cilrs, resize_frames
 from agents.cilrs.train import AGENT_NAME, TrainOptions, train_cilrs
 from carlalite_env.atomic import atomic_path, write_json
+from carlalite_env.config import DEFAULT_CONFIG
 
 EXPERT_CHOICES = ("auto", "coach", "autopilot")
 RETRAIN_CHOICES = ("scratch", "finetune")
@@ -174,7 +175,7 @@ class DaggerOptions:
     acc_threshold: float = 0.2  # disagreement if |acc_agent - acc_expert| exceeds this (Roach)
     steer_threshold: Optional[float] = 0.1  # ... or if |steer_agent - steer_expert| exceeds this (None: acc only)
     retrain: str = "scratch"  # scratch: each round trains a fresh agent (paper); finetune: from the last agent
-    traffic: str = "busy"  # traffic density of the collection episodes (the benchmark's)
+    traffic: str = DEFAULT_CONFIG["traffic"]  # traffic density of the collection episodes (the benchmark's)
     env_mode: str = "eval"  # eval: Leaderboard terminations; train: Roach's (collision, red light, deviation end it)
     store_size: Optional[Tuple[int, int]] = None  # (h, w) [px] frames are stored at (None: full camera size)
     seed: int = 0  # episode e of round r draws its route and reset seed from default_rng([seed, r, e])

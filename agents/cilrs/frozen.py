@@ -17,6 +17,7 @@ frames are already at ``image_size`` when ``store_size`` = ``image_size``).
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
@@ -30,6 +31,7 @@ from agents.cilrs.data import FrameSubset
 from agents.cilrs.model import CILRS
 from agents.cilrs.train import train_cilrs
 from carlalite_env.atomic import atomic_path
+from carlalite_env.progress import progress_bar
 
 FEATURE_KEYS = ("speed", "command", "action")
 
@@ -140,10 +142,4 @@ class FrozenDaggerTrainer(DaggerTrainer):
 
 
 def _progress(it, desc: str):
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return it
-    import sys
-
-    return tqdm(it, desc=desc, leave=False, disable=not sys.stderr.isatty())
+    return progress_bar(it, desc=desc, leave=False, disable=not sys.stderr.isatty())

@@ -257,7 +257,7 @@ class CILRS(nn.Module):
     def act_batch(self, obs_list: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """Actions (N, 2) in [-1, 1]^2 for N Dict observations of N episodes, in one forward (eval mode, no
         autograd): the batched evaluation of benchmarks.evaluation. Row i equals ``predict(obs_list[i])`` up to
-        float rounding (a batch of N runs other conv kernels than a batch of 1: ~1e-8 apart on this CPU)."""
+        float rounding (a batch of N runs other conv kernels than a batch of 1: ~1e-8 apart)."""
         if not len(obs_list):
             return np.zeros((0, 2), np.float32)
         missing = [k for k in OBS_KEYS if k not in obs_list[0]]

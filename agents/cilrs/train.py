@@ -34,6 +34,7 @@ from agents.cilrs.data import FrameDataset
 from agents.cilrs.model import CILRS, save_cilrs
 from agents.encoders import atomic_torch_save
 from carlalite_env.atomic import atomic_path
+from carlalite_env.progress import progress_bar
 
 STATE_FORMAT = "leaderboardlite.cilrs-train/1"
 STATE_NAME = "train_state.pt"
@@ -58,7 +59,7 @@ class TrainOptions:
     speed_dropout: float = 0.0  # P(a frame's speed INPUT is zeroed) in training; the speed head's target stays the
     # measured speed. Against the inertia problem: an agent that copies "slow now -> stay slow" (Codevilla et al. 2019)
     amp: bool = False  # mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16); on CUDA, or a
-    # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 here, study --measure-rates)
+    # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 on an Intel Xeon with AMX, results/study_rates_lite.json)
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
@@ -179,8 +180,4 @@ def _write_log(path: Path, history: List[Dict[str, float]]) -> None:
 
 
 def _progress(it, desc: str):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm is in the train extras; progress bars are a nicety
-        return it
-    return tqdm(it, desc=desc, leave=False, disable=not sys.stderr.isatty())
+    return progress_bar(it, desc=desc, leave=False, disable=not sys.stderr.isatty())
