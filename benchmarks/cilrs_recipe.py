@@ -427,7 +427,7 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
                          "success_rate": round(d["success_rate"]["mean"], 1),
                          "route_completion": round(d["route_completion"]["mean"], 1),
                          "driving_score": round(d["driving_score"]["mean"], 1),
-                         "blocked_episodes": d["blocked_episodes"]["mean"],
+                         "blocked_episodes": int(round(d["blocked_episodes"]["mean"])),
                          "route_dev_per_km": round(d["route_dev_per_km"]["mean"], 3),
                          "collisions_vehicle_per_km": round(d["collisions_vehicle_per_km"]["mean"], 3),
                          "episodes": int(d["routes"]["mean"]) * len(seeds), "agent": str(head)})
@@ -440,7 +440,7 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
     from benchmarks.leaderboard import stratified_routes, subset_note
 
     lines = ["# CILRS ablation ladder: from the lite study's recipe to an agent that drives", "",
-             "Each rung adds one factor to the rung above it. Every rung's agent is scored on the same "
+             "Each rung changes one factor of the rung it names. Every rung's agent is scored on the same "
              f"town-stratified routes, seeds {list(seeds)}, busy traffic: eval = "
              f"{subset_note('eval', stratified_routes('eval', routes))} under the eval weathers; test = "
              f"{subset_note('test', stratified_routes('test', routes))} under the test weathers. "
