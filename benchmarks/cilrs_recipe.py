@@ -54,6 +54,7 @@ class Recipe:
     lr: float = 3e-4
     lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     speed_dropout: float = 0.0  # P(the speed input is zeroed) per training frame (the inertia problem)
+    balance_commands: float = 0.0  # command-balanced epochs (agents.cilrs.train.TrainOptions.balance_commands)
     traffic: str = DEFAULT_CONFIG["traffic"]
     n_envs: int = 8  # lockstep episodes per collection worker
     workers: int = 2  # collection processes
@@ -218,7 +219,7 @@ class RecipeRun:
         else:
             model = CILRS(self.model_config())
         opts = TrainOptions(epochs=r.epochs, batch_size=r.batch_size, lr=r.lr, lr_step_epoch=r.lr_step_epoch,
-                            speed_dropout=r.speed_dropout, seed=r.seed + k)
+                            speed_dropout=r.speed_dropout, balance_commands=r.balance_commands, seed=r.seed + k)
         history = train_cilrs(model=model, dataset=data, options=opts, out_dir=path.parent, keep_state=False,
                               log=self.log, meta={"round": k, "frames": len(data), "recipe": dataclasses.asdict(r)})
         save_cilrs_head(model, head, meta={"round": k, "frames": len(data), "recipe": dataclasses.asdict(r),
@@ -348,7 +349,7 @@ def held_out_l1(run: "RecipeRun", *, val_every: int = 10, log=print) -> Dict[str
     torch.manual_seed(r.seed)
     model = CILRS(run.model_config())
     opts = TrainOptions(epochs=r.epochs, batch_size=r.batch_size, lr=r.lr, lr_step_epoch=r.lr_step_epoch,
-                        speed_dropout=r.speed_dropout, seed=r.seed)
+                        speed_dropout=r.speed_dropout, balance_commands=r.balance_commands, seed=r.seed)
     t0 = time.time()
     train_cilrs(model=model, dataset=train_data, options=opts, out_dir=run.out / "held_out" / run.cache().cache_dir.name,
                 keep_state=False, log=lambda s: None)
@@ -395,6 +396,8 @@ LADDER = (
     Rung("spatial", "the spatial head on f_E's un-pooled map", ".", (("rounds", 0),), on="whole-routes"),
     Rung("speed-dropout", "speed dropout 0.5 (f_M reads speed 0 for half the frames)", "dropout",
          (("speed_dropout", 0.5), ("rounds", 0)), demos=".", on="spatial"),
+    Rung("balanced", "command-balanced epochs (P(frame) ~ count(command)^-0.5; lane changes are ~1 % of frames)",
+         "balanced", (("balance_commands", 0.5), ("rounds", 0)), demos=".", on="standstill-rule", standstill_rule=True),
     Rung("dagger-1", "1 DAgger round: the agent drives 50 episodes, the coach labels, critical frames kept", ".",
          (("rounds", 1),), on="spatial"),
     Rung("standstill-rule", "CIL's standstill rule when acting (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)",

@@ -220,6 +220,12 @@ class FrameDataset(Dataset):
         inverse[order] = np.arange(len(order))
         return {k: v[inverse] for k, v in out.items()}
 
+    def commands(self) -> np.ndarray:
+        """Every frame's command, in index order (for command-balanced sampling)."""
+        if not self.arrays:
+            return np.zeros(0, np.int64)
+        return np.concatenate([np.asarray(a["command"]) for a in self.arrays])
+
     def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
         s, r = self.shard_of[i], self.row_of[i]
         return {k: torch.as_tensor(np.array(self.arrays[s][k][r])) for k in self.keys}  # a copy: memmaps are read-only
@@ -242,3 +248,6 @@ class FrameSubset:
 
     def gather(self, idx: Sequence[int]) -> Dict[str, np.ndarray]:
         return self.base.gather(self.index[np.asarray(idx, dtype=np.int64)])
+
+    def commands(self) -> np.ndarray:
+        return np.asarray(self.base.commands())[self.index]

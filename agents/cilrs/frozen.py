@@ -110,6 +110,9 @@ class FeatureDataset:
         idx = np.asarray(idx, dtype=np.int64)
         return {k: v[idx] for k, v in self.arrays.items()}
 
+    def commands(self) -> np.ndarray:
+        return self.arrays["command"]
+
 
 class FrozenDaggerTrainer(DaggerTrainer):
     """DaggerTrainer with a frozen f_E: each round fits the head on cached features (module docstring).

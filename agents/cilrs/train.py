@@ -58,6 +58,9 @@ class TrainOptions:
     device: str = "cpu"  # cpu | cuda: where the model trains (the saved agent is on the CPU either way)
     speed_dropout: float = 0.0  # P(a frame's speed INPUT is zeroed) in training; the speed head's target stays the
     # measured speed. Against the inertia problem: an agent that copies "slow now -> stay slow" (Codevilla et al. 2019)
+    balance_commands: float = 0.0  # an epoch draws its frames with P(frame) ~ count(its command)^-this, with
+    # replacement (0: every frame once, in a shuffled order; 1: an equal share per command, CILRS's BALANCE_DATA):
+    # the lane-change commands are ~1 % of the frames, so their branches see few of them otherwise
     amp: bool = False  # mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16); on CUDA, or a
     # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 on an Intel Xeon with AMX, results/study_rates_lite.json)
 
@@ -66,6 +69,8 @@ class TrainOptions:
             raise ValueError("epochs >= 1, batch_size >= 1 and lr > 0 are required")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
+        if not 0.0 <= self.balance_commands <= 1.0:
+            raise ValueError(f"balance_commands must lie in [0, 1], got {self.balance_commands}")
         if not 0.0 <= self.speed_dropout <= 1.0:
             raise ValueError(f"speed_dropout must lie in [0, 1], got {self.speed_dropout}")
 
@@ -73,6 +78,19 @@ class TrainOptions:
 def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
     """The step schedule as a pure function of the 0-based epoch: lr until the (1-based) step_epoch, then lr*gamma."""
     return lr * (gamma if epoch + 1 >= step_epoch else 1.0)
+
+
+def epoch_order(dataset, options: TrainOptions, epoch: int) -> np.ndarray:
+    """The frames of an epoch, a pure function of (seed, epoch): a permutation, or with ``balance_commands`` n draws
+    weighted by their command's count (``dataset.commands()``: every frame's command)."""
+    n = len(dataset)
+    rng = np.random.default_rng([options.seed, epoch])
+    if options.balance_commands <= 0:
+        return rng.permutation(n)
+    commands = np.asarray(dataset.commands())
+    counts = np.bincount(commands, minlength=int(commands.max()) + 1).astype(np.float64)
+    p = counts[commands] ** -options.balance_commands
+    return rng.choice(n, size=n, replace=True, p=p / p.sum())
 
 
 def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_speed: torch.Tensor,
@@ -135,7 +153,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
         for g in opt.param_groups:
             g["lr"] = lr
         model.train()
-        perm = np.random.default_rng([options.seed, epoch]).permutation(n)
+        perm = epoch_order(dataset, options, epoch)
         sums = {"loss": 0.0, "action_l1": 0.0, "speed_l1": 0.0}
         t0 = time.perf_counter()
         starts = range(0, n, options.batch_size)

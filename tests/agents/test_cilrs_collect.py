@@ -203,3 +203,29 @@ def test_the_standstill_rule_lifts_acc_only_when_slow_and_the_image_says_go():
     np.testing.assert_allclose(act[:, 1], [0.1, 0.1, 0.1, 0.0])
     plain = CILRS(tiny_config()).eval()
     np.testing.assert_allclose(plain._act(out, np.array([0.5] * 4, np.float32))[:, 0], [-0.5, -0.5, -0.5, 0.7])
+
+
+def test_command_balanced_epochs_draw_rare_commands_more_often():
+    from agents.cilrs.train import epoch_order
+
+    class Commands:
+        def __init__(self):
+            self.c = np.array([3] * 900 + [4] * 100)  # LANEFOLLOW 90 %, CHANGELANELEFT 10 %
+
+        def __len__(self):
+            return len(self.c)
+
+        def commands(self):
+            return self.c
+
+    data = Commands()
+    plain = epoch_order(data, TrainOptions(), 0)
+    assert sorted(plain) == list(range(1000))  # off: every frame once
+    half = epoch_order(data, TrainOptions(balance_commands=0.5), 0)
+    full = epoch_order(data, TrainOptions(balance_commands=1.0), 0)
+    share = lambda idx: float(np.mean(data.c[idx] == 4))  # noqa: E731
+    assert 0.2 < share(half) < 0.32  # sqrt(100) / (sqrt(100) + sqrt(900)) = 0.25
+    assert 0.44 < share(full) < 0.56  # an equal share per command
+    np.testing.assert_array_equal(half, epoch_order(data, TrainOptions(balance_commands=0.5), 0))  # (seed, epoch)
+    with pytest.raises(ValueError, match="balance_commands"):
+        TrainOptions(balance_commands=2.0)
