@@ -114,6 +114,7 @@ class RecipeRun:
         self.recipe, self.out, self.log = recipe, Path(out), log
         self.data_dir = self.out / "data"
         self.demos = Path(demos) if demos else None
+        self._cache = None  # built on first use (it loads f_E)
 
     def round_data_dir(self, k: int) -> Path:
         return self.demos if (k == 0 and self.demos is not None) else self.data_dir
@@ -176,7 +177,7 @@ class RecipeRun:
         from agents.cilrs.model import CILRS
         from benchmarks.evaluation import CILRSPolicy
 
-        if getattr(self, "_cache", None) is None:
+        if self._cache is None:
             with torch.random.fork_rng(devices=[]):
                 fast = CILRSPolicy(model=CILRS(self.model_config())).model
             tag = f"{self.recipe.method}-{self.recipe.arch}-{{}}-{self.recipe.image_size}"
@@ -410,6 +411,7 @@ LADDER = (
 def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], routes: Optional[int],
                seeds: Sequence[int], workers: int = 2, log=print) -> Path:
     """Every rung's stages (resumable), its agent scored on the same town-stratified routes and seeds, one table."""
+    from agents.cilrs.model import read_cilrs_file
     from benchmarks.results_io import RESULTS, write_results
 
     root = Path(root)
@@ -424,7 +426,7 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
         head = run.run()
         res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
                        out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule)
-        meta = json.loads(__import__("torch").load(head, weights_only=True)["meta"])
+        meta = read_cilrs_file(head)["meta"]
         for split, d in res["summary"].items():
             rows.append({"rung": rung.name, "on": rung.on, "what": rung.what, "split": split, "frames": meta["frames"],
                          "success_rate": round(d["success_rate"]["mean"], 1),

@@ -29,6 +29,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from agents.cilrs.dagger import disagreement_mask
 from agents.cilrs.data import FrameRecord, clean_partial, list_shards, read_shard_meta, round_dir, shard_dir, write_shard
 from agents.cilrs.model import OBS_KEYS as AGENT_OBS_KEYS
 from agents.cilrs.model import resize_frames
@@ -97,8 +98,6 @@ def collect(jobs: Sequence[CollectJob], *, data_dir: str | os.PathLike, round_in
     """Drive ``jobs`` (module docstring), ``n_envs`` at a time in lockstep; returns every job's shard meta (those
     written before, read back, and the new ones). ``env_fn()`` makes one env (train split, obs keys of agent and
     expert, recovery noise wrapper if any); ``agent`` has ``act_batch(obs_list)`` (a CILRS)."""
-    from agents.cilrs.dagger import disagreement_mask
-
     if keep not in KEEP_CHOICES:
         raise ValueError(f"keep={keep!r}; valid: {list(KEEP_CHOICES)}")
     if agent is None and beta != 1.0 and round_index > 0:
