@@ -22,6 +22,7 @@ from carlalite_env.cli import replace_checked
 METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
 EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights file exists
 MODES = ("frozen", "finetune")
+EVAL_SPLITS = ("eval", "test")  # the splits every agent is scored on: train routes under eval weathers, test
 
 # Paper Tables 3 ("route completion" = success %) and 4 ("distance completion" = RC %), train town & weather /
 # new town & weather; "Baseline" is ImageNet-supervised; VPRPre is the authors' earlier work, same protocol.

@@ -1,0 +1,233 @@
+"""The study's rates and dry run: time each unit of work a preset needs (a demo step, a DAgger step, a feature,
+a fine-tuning frame, an evaluation step) on the machine it runs on, then estimate every stage from them.
+
+    python -m benchmarks.study --preset lite --measure-rates   # writes results/study_rates_<preset>.json
+    python -m benchmarks.study --preset lite --dry-run
+"""
+from __future__ import annotations
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional
+import numpy as np
+from benchmarks.results_io import RESULTS
+from benchmarks.study_presets import EVAL_SPLITS, StudyPreset
+
+
+
+def _sync(device: str) -> None:
+    import torch
+
+    if device == "cuda":  # CUDA kernels run asynchronously: wait for them before reading the clock
+        torch.cuda.synchronize()
+
+
+def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf16: bool = False,
+                        device: str = "cpu") -> float:
+    """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch on the model's
+    ``device`` (``bf16``: under bfloat16 autocast, as TrainOptions(amp=True))."""
+    import torch
+
+    from agents.cilrs.train import batch_loss
+
+    _sync(device)
+    t = time.perf_counter()
+    for _ in range(steps):
+        with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=bf16):
+            loss = batch_loss(model, batch, 0.05)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    _sync(device)
+    return steps * frames / (time.perf_counter() - t)
+
+
+def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
+    """Short timed probes of each stage's unit of work at the preset's sizes and device, on the machine that runs
+    them. On CUDA (the full preset) the training probes run in bf16 autocast, as the study's training does there, and
+    the evaluation probe runs the policy on the GPU."""
+    import torch
+
+    from agents.cilrs.dagger import make_expert
+    from agents.cilrs.model import CILRS, CILRSConfig, image_size_for
+    from benchmarks.evaluation import CILRSPolicy, EpisodeJob, drive
+    from carlalite_env.env import LeaderboardLiteEnv
+
+    torch.set_num_threads(1)
+    dev = preset.device
+    if dev == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"preset {preset.name} runs on CUDA, and torch sees no CUDA device: measure its rates "
+                           "on the GPU machine that will run it")
+    size = image_size_for(preset.image_size)
+    rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch, "device": dev,
+                             "load_average": list(os.getloadavg()), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    expert = make_expert("coach")
+    env = LeaderboardLiteEnv(split="train", traffic=preset.traffic, obs_keys=["camera", "speed", "command", "bev", "measurements"])
+    t = time.perf_counter(); obs, _ = env.reset(seed=0, options={"route": "Town01-train-00"}); first_reset = time.perf_counter() - t
+    t = time.perf_counter(); obs, _ = env.reset(seed=1, options={"route": "Town01-train-01"}); rates["reset_s"] = time.perf_counter() - t
+    rates["first_reset_s"] = first_reset
+    t = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(expert.label(env, obs))
+    rates["demo_steps_per_s"] = steps / (time.perf_counter() - t)
+    log(f"demo collection: {rates['demo_steps_per_s']:.1f} steps/s")
+    model = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0, freeze="all")).to(dev)
+    t = time.perf_counter()
+    for _ in range(steps):
+        a = model.predict({k: obs[k] for k in ("camera", "speed", "command")})[0]
+        expert.label(env, obs)
+        obs, *_ = env.step(a)
+    rates["dagger_steps_per_s"] = steps / (time.perf_counter() - t)
+    log(f"DAgger collection: {rates['dagger_steps_per_s']:.1f} steps/s")
+    env.close()
+    cam = torch.randint(0, 256, (images, *size, 3), dtype=torch.uint8, device=dev)
+    with torch.inference_mode():
+        model.encode(cam[:8])
+        _sync(dev)
+        t = time.perf_counter()
+        feat = model.encode(cam)
+        _sync(dev)
+    rates["feature_img_per_s"] = images / (time.perf_counter() - t)
+    log(f"feature extraction: {rates['feature_img_per_s']:.1f} img/s")
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    fb = {"feature": feat.cpu().numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
+          "action": np.zeros((images, 2), np.float32)}
+    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images, device=dev)
+    log(f"head training: {rates['head_frames_per_s']:.0f} frames/s")
+    ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0,
+                           freeze=preset.finetune_freeze)).to(dev)
+    opt = torch.optim.Adam(ft.parameters(), lr=1e-4)
+    bs = preset.batch_size if dev == "cuda" else min(preset.batch_size, images)
+    cam_ft = torch.randint(0, 256, (bs, *size, 3), dtype=torch.uint8)
+    b = {"camera": cam_ft.numpy(), "speed": np.ones(bs, np.float32), "command": np.full(bs, 3),
+         "action": np.zeros((bs, 2), np.float32)}
+    cuda = dev == "cuda"  # the study trains in mixed precision there (TrainOptions.amp)
+    _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=cuda, device=dev)  # first pass: kernels, allocator
+    rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3 + 7 * cuda, frames=bs, bf16=cuda, device=dev)
+    log(f"finetune training{' (bf16 autocast, CUDA)' if cuda else ''}: {rates['finetune_frames_per_s']:.1f} frames/s")
+    if not cuda:
+        _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=True)  # oneDNN's first bf16 pass builds its kernels
+        rates["finetune_bf16_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs, bf16=True)
+        log(f"finetune training, bf16 autocast: {rates['finetune_bf16_frames_per_s']:.1f} frames/s")
+    from agents.cilrs import save_cilrs
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_cilrs(model.cpu(), Path(tmp) / "agent.pt")
+        policy = CILRSPolicy(path=str(path), precision=preset.eval_precision, device=dev)
+        rates["eval_precision"] = preset.eval_precision
+        n = preset.episodes_per_worker
+        jobs = iter([EpisodeJob(split="train", route=f"Town01-train-0{i % 10}", seed=i, weather="ClearNoon",
+                                max_episode_steps=steps) for i in range(n)])
+        t = time.perf_counter()
+        total = sum(row["steps"] for row in drive(policy, lambda: next(jobs, None), episodes_per_worker=n))
+        rates["eval_steps_per_s_per_worker"] = total / (time.perf_counter() - t)
+        rates["eval_resets_included"] = n
+    log(f"batched evaluation ({preset.episodes_per_worker} episodes per worker): "
+        f"{rates['eval_steps_per_s_per_worker']:.1f} steps/s per worker (resets included)")
+    return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in rates.items()}
+
+
+def episode_steps_estimate() -> Dict[str, float]:
+    """Mean env steps of a Leaderboard episode per split, from the committed autopilot run's rows (sim_s at 10 Hz;
+    a driving agent: a weak one ends earlier by deviation or later by timeout)."""
+    import csv
+
+    path = RESULTS / "leaderboard_autopilot.csv"
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = lambda r: float(r["steps"]) if r.get("steps") else 10.0 * float(r["sim_s"])  # noqa: E731  (10 Hz)
+    out = {s: float(np.mean([steps(r) for r in rows if r["split"] == s])) for s in ("train", "test")}
+    out["eval"] = out["train"]
+    return out
+
+
+def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Optional[int] = None) -> List[Dict[str, Any]]:
+    """Each stage's expected hours from measured rates (results/study_rates_<preset>.json)."""
+
+    from benchmarks.leaderboard import stratified_routes
+
+    p = preset
+    n_methods = n_methods or len(p.methods)
+    ep_steps = episode_steps_estimate()
+    workers = max(1, p.workers)
+    eval_rate = rates["eval_steps_per_s_per_worker"] * workers  # one worker per core
+    reset = rates["reset_s"]
+    cap = p.collect_max_episode_steps or ep_steps["train"]
+    demo_s = p.demo_frames / rates["demo_steps_per_s"] + math.ceil(p.demo_frames / cap) * reset
+    rows = [{"stage": "encoders", "hours": 0.0, "how": "loads each file once"},
+            {"stage": "demos", "hours": demo_s / 3600,
+             "how": f"{p.demo_frames} frames at {rates['demo_steps_per_s']:.1f} steps/s + {math.ceil(p.demo_frames / cap)} resets"}]
+
+    def n_eval_steps(routes, seeds):
+        n = 0.0
+        for s in EVAL_SPLITS:
+            k = len(stratified_routes(s, routes))
+            n += k * len(seeds) * min(ep_steps[s], p.eval_max_episode_steps or 1e12)
+        return n
+
+    curve_steps = n_eval_steps(p.curve_routes, p.curve_seeds or p.eval_seeds) * (p.rounds + 1)
+    final_steps = n_eval_steps(p.final_routes, p.eval_seeds)
+    every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
+    # each Leaderboard call starts fresh workers, and a worker builds every town it meets once (6 towns)
+    build = 6 * rates.get("first_reset_s", reset)
+    key = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
+    ft_rate = rates.get(key) or rates["finetune_frames_per_s"]  # fine-tuning frames/s (bf16 autocast where set)
+    for mode in p.modes:
+        frames = [p.demo_frames + r * p.frame_cap for r in range(p.rounds + 1)]
+        collect = p.rounds * (p.dagger_steps / rates["dagger_steps_per_s"] + math.ceil(p.dagger_steps / cap) * reset)
+        if mode == "frozen":
+            fit = p.demo_frames / rates["feature_img_per_s"] + sum(
+                p.head_epochs * f / rates["head_frames_per_s"] for f in frames)
+            fit += p.rounds * p.dagger_steps * 0.5 / rates["feature_img_per_s"]  # kept frames (<= all visited) encoded
+            how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; features at "
+                   f"{rates['feature_img_per_s']:.0f} img/s; head {p.head_epochs} epochs at {rates['head_frames_per_s']:.0f} frames/s")
+        else:
+            rate = ft_rate
+            fit = sum(p.epochs * f / rate for f in frames)
+            how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; {p.epochs} epochs "
+                   f"over {frames[0]}..{frames[-1]} frames at {rate:.1f} frames/s"
+                   + (" (bf16 autocast)" if key != "finetune_frames_per_s" and key in rates else ""))
+        rows.append({"stage": f"dagger-<method>-{mode} (each of {n_methods})", "hours": (collect + fit) / 3600,
+                     "per_method": True, "how": how})
+        rows.append({"stage": f"eval-<method>-{mode} (each of {n_methods})",
+                     "hours": (curve_steps / eval_rate + (p.rounds + 1) * build) / 3600, "per_method": True,
+                     "how": f"curves: {curve_steps:.0f} env steps at {eval_rate:.1f} steps/s ({workers} workers) + "
+                            f"{p.rounds + 1} x {build:.0f} s of town builds; episode lengths from the autopilot's rows"})
+        if not every:
+            rows.append({"stage": f"final-<method>-{mode}-rRR (each of {n_methods}, x2: best and last)",
+                         "hours": (final_steps / eval_rate + build) / 3600, "per_method": True, "times": 2,
+                         "how": f"{final_steps:.0f} env steps (all routes x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
+        if p.bc_baseline:  # BC's loop runs f_E on every batch (no feature cache); round 0 only
+            rate = rates["feature_img_per_s"] if mode == "frozen" else ft_rate
+            n_bc = len(p.bc_baseline)
+            rows.append({"stage": f"bc-<method>-{mode} + its curves and final (each of {n_bc})", "times": n_bc,
+                         "hours": (p.bc_epochs * p.demo_frames / rate + curve_steps / (p.rounds + 1) / eval_rate
+                                   + final_steps / eval_rate + 2 * build) / 3600,
+                         "how": f"{p.bc_epochs} epochs over {p.demo_frames} frames at {rate:.0f} frames/s; one "
+                                f"round's curves; one final"})
+    if p.ceilings == "rerun":
+        rows.append({"stage": "ceilings", "hours": 2 * final_steps / (rates["demo_steps_per_s"] * workers) / 3600,
+                     "how": "autopilot + coach at coach-step speed"})
+    total = sum(r["hours"] * (n_methods if r.get("per_method") else 1) * r.get("times", 1) for r in rows)
+    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods x {len(p.modes)} mode{'s' if len(p.modes) > 1 else ''} ({', '.join(p.modes)})"})
+    return rows
+
+
+def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] = None, log=print) -> List[Dict[str, Any]]:
+    if not rates_path.is_file():
+        raise FileNotFoundError(f"no measured rates at {rates_path} (preset {preset.name}, device {preset.device}): "
+                                "run the same command with --measure-rates instead of --dry-run first")
+    rates = json.loads(rates_path.read_text())
+    if rates.get("device", "cpu") != preset.device:
+        raise ValueError(f"{rates_path} was measured on {rates.get('device', 'cpu')!r} and preset {preset.name} runs "
+                         f"on {preset.device!r}: measure its rates on that device (--measure-rates)")
+    rows = estimate(preset, rates, n_methods=n_methods)
+    log(f"study {preset.name}: estimated from {rates_path} (measured {rates.get('date')}, load average "
+        f"{rates.get('load_average')})")
+    for r in rows:
+        flag = "  <-- over 2.5 h" if r["hours"] > 2.5 and r["stage"] != "total" else ""
+        log(f"  {r['stage']:<40} {r['hours']:7.2f} h   {r['how']}{flag}")
+    return rows
