@@ -253,6 +253,27 @@ def make_encoder(
     return encoder
 
 
+def dilate_last_stage(encoder: ResNetBackbone) -> ResNetBackbone:
+    """Run layer4 at layer3's resolution (output stride 16 instead of 32), in place, with the same weights.
+
+    The dilated-ResNet change (Yu & Koltun's dilated residual networks; torchvision's
+    ``replace_stride_with_dilation`` for the last stage): layer4's stride-2 convolutions get stride 1, and the
+    3x3 convolutions of its later blocks a dilation of 2, so each filter sees the image region it saw in
+    pre-training while the map has twice the rows and columns (4 x 8 instead of 2 x 4 at 64 x 114). torchvision
+    refuses dilation in BasicBlock's constructor, so the convolutions are changed after it; the state dict is
+    unchanged, so any pre-trained file loads into the dilated backbone as it is.
+    """
+    for b, block in enumerate(encoder.layer4):
+        for m in block.modules():
+            if not isinstance(m, nn.Conv2d):
+                continue
+            if m.stride == (2, 2):
+                m.stride = (1, 1)
+            elif b > 0 and m.kernel_size == (3, 3):
+                m.dilation, m.padding = (2, 2), (2, 2)
+    return encoder
+
+
 def freeze_encoder(encoder: ResNetBackbone, freeze: str | int) -> list[nn.Module]:
     """Freeze part of ``encoder`` in place; return the modules that must stay in eval mode.
 

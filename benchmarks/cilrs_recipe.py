@@ -36,6 +36,7 @@ class Recipe:
     arch: str = "resnet18"
     image_size: int = 64  # [px] shorter side of the camera f_E sees (frames are stored at this size)
     pool: str = "spatial"  # avg: the paper's pooled f_E | spatial: a head on f_E's un-pooled layer4 map
+    map_stride: int = 32  # spatial: f_E's output stride (16: layer4 dilated, a 4 x 8 map at 64 px; CILRSConfig)
     freeze: str = "all"  # all: f_E fixed, its map cached once per frame
     demo_episodes: int = 100  # round 0: coach episodes (route e % 50: each train route equally often)
     demo_max_steps: Optional[int] = None  # cap per demonstration episode (None: the whole route)
@@ -167,6 +168,7 @@ class RecipeRun:
 
         r = self.recipe
         return CILRSConfig(method=r.method, arch=r.arch, image_size=r.store_size, pool=r.pool, freeze=r.freeze,
+                           map_stride=r.map_stride,
                            seed=r.seed if r.method == "random" else None)
 
     def cache(self):
@@ -187,8 +189,8 @@ class RecipeRun:
                 self._cache = PooledCache(FeatureCache(model=spatial, cache_dir=root / tag.format("spatial"),
                                                        batch_size=64, log=self.log), fast)
             else:
-                self._cache = FeatureCache(model=fast, cache_dir=root / tag.format(self.recipe.pool), batch_size=64,
-                                           log=self.log)
+                pool = self.recipe.pool + ("" if self.recipe.map_stride == 32 else str(self.recipe.map_stride))
+                self._cache = FeatureCache(model=fast, cache_dir=root / tag.format(pool), batch_size=64, log=self.log)
         return self._cache
 
     def shards(self, k: int) -> List[Path]:
@@ -405,6 +407,8 @@ LADDER = (
          "balanced", (("balance_commands", 0.5), ("rounds", 0)), demos=".", on="standstill-rule", standstill_rule=True),
     Rung("dagger-1-standstill", "the standstill rule on the dagger-1 agent", ".", (("rounds", 1),), on="dagger-1",
          standstill_rule=True),
+    Rung("dilated", "layer4 dilated, same weights: a 4 x 8 map instead of 2 x 4 (output stride 16)", "dilated",
+         (("map_stride", 16), ("rounds", 0)), demos=".", on="standstill-rule", standstill_rule=True),
 )
 
 

@@ -17,7 +17,7 @@
   through a neck (1x1 conv to ``neck_channels``, ReLU, flatten, FC ``neck_dim``, ReLU) instead of global
   average pooling, so where things are in the image (the lane's edges, a car ahead in this lane or the next)
   reaches f_J. With a frozen f_E the map is cached once per frame and only the neck and the head train
-  (docs/cilrs.md).
+  (docs/cilrs.md). ``map_stride=16`` runs layer4 dilated, same weights: a 4 x 8 map at 64 x 114.
 
 Action range: the branch outputs are linear, as the paper specifies (no activation on the last layer), and
 are trained with L1 against labels in [-1, 1]; ``predict`` clips them to the action box [-1, 1]^2
@@ -60,7 +60,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agents.encoders import ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, freeze_encoder, make_encoder
+from agents.encoders import (ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, dilate_last_stage, freeze_encoder,
+                             make_encoder)
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
 HEAD_FORMAT = "leaderboardlite.cilrs-head/1"
@@ -68,6 +69,7 @@ HEAD_PREFIXES = ("neck.", "measurements.", "join.", "branches.", "speed_head.") 
 N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOption)
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 POOL_CHOICES = ("avg", "spatial")
+MAP_STRIDES = (32, 16)  # f_E's output stride with pool="spatial": 16 dilates layer4
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,7 @@ class CILRSConfig:
     pool: str = "avg"  # avg: f_E's global average pool (the paper) | spatial: a neck on f_E's un-pooled map
     neck_channels: int = 64  # spatial: 1x1 conv channels on the map
     neck_dim: int = 512  # spatial: the neck's output, f_E's feature for f_J and the speed head
+    map_stride: int = 32  # spatial: f_E's output stride; 16 runs layer4 dilated (agents.encoders.dilate_last_stage)
     standstill_rule: bool = False  # CIL's inertia rule when acting (``CILRS._act``); training never sees it
 
     def __post_init__(self):
@@ -108,6 +111,10 @@ class CILRSConfig:
             raise ValueError(f"freeze={self.freeze!r}; valid: ['none', 'bn', 'all']")
         if self.pool not in POOL_CHOICES:
             raise ValueError(f"pool={self.pool!r}; valid: {list(POOL_CHOICES)}")
+        if self.map_stride not in MAP_STRIDES:
+            raise ValueError(f"map_stride={self.map_stride!r}; valid: {list(MAP_STRIDES)}")
+        if self.map_stride != 32 and self.pool != "spatial":
+            raise ValueError(f"map_stride={self.map_stride} needs pool='spatial' (the paper's pooled f_E keeps 32)")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -168,6 +175,8 @@ class CILRS(nn.Module):
         self.normalize = ImageNormalize()
         self.encoder = encoder  # f_E
         feat = int(encoder.out_dim)
+        if config.map_stride == 16:
+            dilate_last_stage(encoder)
         if config.pool == "spatial":
             was_training = encoder.training
             with torch.no_grad():  # in eval mode: a forward in train mode would move BatchNorm's running statistics
@@ -184,6 +193,7 @@ class CILRS(nn.Module):
         )
         self.speed_head = mlp(feat, (*config.speed_dims, 1), last_activation=False)
         self._eval_modules = freeze_encoder(self.encoder, config.freeze) if hasattr(self.encoder, "stages") else []
+        self.train()  # a frozen f_E's BatchNorm is in eval mode from the start, not only after the first .train()
 
     def train(self, mode: bool = True) -> "CILRS":
         super().train(mode)

@@ -229,3 +229,35 @@ def test_command_balanced_epochs_draw_rare_commands_more_often():
     np.testing.assert_array_equal(half, epoch_order(data, TrainOptions(balance_commands=0.5), 0))  # (seed, epoch)
     with pytest.raises(ValueError, match="balance_commands"):
         TrainOptions(balance_commands=2.0)
+
+
+def test_a_dilated_map_has_twice_the_rows_and_columns_from_the_same_weights(tmp_path):
+    from agents.cilrs.model import encoder_digest, load_cilrs, save_cilrs_head
+    from agents.encoders import dilate_last_stage, make_encoder
+
+    plain = make_encoder("random", "resnet18", seed=0).eval()
+    dilated = dilate_last_stage(make_encoder("random", "resnet18", seed=0)).eval()
+    assert encoder_digest(dilated) == encoder_digest(plain)  # same state dict: any pre-trained file loads
+    x = torch.randn(2, 3, 64, 114)
+    with torch.no_grad():
+        a, b = plain.forward_map(x), dilated.forward_map(x)
+    assert a.shape[1:] == (512, 2, 4) and b.shape[1:] == (512, 4, 8)
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16, map_stride=16)).eval()
+    assert model.map_shape == (512, 2, 4)  # 32 x 56 px: 1 x 2 at stride 32
+    obs = [{"camera": np.random.default_rng(i).integers(0, 255, (32, 56, 3), dtype=np.uint8),
+            "speed": np.array([2.0 * i], np.float32), "command": i % 6} for i in range(3)]
+    head = save_cilrs_head(model, tmp_path / "head.pt")
+    again = load_cilrs(head).eval()
+    assert again.config.map_stride == 16 and again.map_shape == (512, 2, 4)
+    np.testing.assert_allclose(again.act_batch(obs), model.act_batch(obs), atol=0.02)  # the head is kept in float16
+    with pytest.raises(ValueError, match=r"map_stride=8; valid: \[32, 16\]"):
+        tiny_config(pool="spatial", map_stride=8)
+    with pytest.raises(ValueError, match="needs pool='spatial'"):
+        tiny_config(map_stride=16)
+
+
+def test_a_frozen_encoder_is_in_eval_mode_from_construction():
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16))
+    bns = [m for m in model.encoder.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and not any(m.training for m in bns)
+    assert model.neck.training  # the head still trains
