@@ -23,6 +23,7 @@ scores a user's route file (docs/routes.md) beside them, as a table row of its o
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -34,6 +35,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
+from agents.hardware import PRECISION_CHOICES, check_precision, resolve_precision
 from benchmarks.evaluation import AGENT_CHOICES, BACKENDS, INFRACTION_KEYS, EpisodeJob, run_episodes
 from benchmarks.results_io import RESULTS, write_results
 from carlalite_env import cli
@@ -62,6 +64,8 @@ class LeaderboardOptions:
     traffic: str = option(DEFAULT_CONFIG["traffic"], "traffic density", choices=TRAFFIC_CHOICES)
     routes: Optional[int] = option(None, "N routes of each split, spread over its towns in proportion (a quick look; "
                                        "None: all)")
+    route_ids: Optional[tuple[str, ...]] = option(None, "these route ids instead of --routes, each driven in the "
+                                                        "splits that hold it (eval holds the train routes)")
     workers: int = option(os.cpu_count() or 1, "worker processes (0: this process)")
     episodes_per_worker: int = option(8, "episodes a worker drives at once on one batched forward (agents with "
                                        "act_batch: CILRS); the others drive one at a time")
@@ -74,6 +78,11 @@ class LeaderboardOptions:
     routes_file: Optional[str] = option(None, "a route file (docs/routes.md) whose routes are driven with the same "
                                               "seeds and scored in a row of their own (each under its own weather, "
                                               "else its split tag's cycle); None: the benchmark's routes only")
+    precision: str = option("fp32", "f_E's arithmetic for a cilrs agent (benchmarks.evaluation.CILRSPolicy): bf16 "
+                                    "is ~2x fp32 on CPUs with bf16 units and several times slower without them; "
+                                    "auto: bf16 where the CPU's flags name such units or the GPU supports it "
+                                    "(agents/hardware.py)", choices=PRECISION_CHOICES)
+    device: str = option("cpu", "where a cilrs agent's network runs", choices=("cpu", "cuda"))
     name: Optional[str] = option(None, "results file stem (None: leaderboard_<agent>)")
     out: Optional[str] = option(None, "run folder (None: results/ for autopilot/coach, "
                                     "runs/leaderboard/<name> otherwise)")
@@ -81,6 +90,8 @@ class LeaderboardOptions:
     def __post_init__(self):
         object.__setattr__(self, "splits", tuple(self.splits))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        if self.route_ids is not None:
+            object.__setattr__(self, "route_ids", tuple(self.route_ids))
         bad = [s for s in self.splits if s not in SPLITS]
         if bad or not self.splits:
             raise ValueError(f"splits {list(self.splits)}; valid: {list(SPLITS)}")
@@ -90,6 +101,9 @@ class LeaderboardOptions:
             raise ValueError(f"traffic {self.traffic!r}; valid: {list(TRAFFIC_CHOICES)}")
         if not self.seeds:
             raise ValueError("seeds: give at least one")
+        check_precision(self.precision)
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device {self.device!r}; valid: ['cpu', 'cuda']")
         for k, low in (("routes", 1), ("max_episode_steps", 1), ("max_episodes", 0)):
             v = getattr(self, k)
             if v is not None and v < low:
@@ -152,7 +166,12 @@ def subset_note(split: str, routes: list[str]) -> str:
 
 def make_jobs(opts: LeaderboardOptions) -> tuple[list[EpisodeJob], dict]:
     """The (split, route, seed) episodes of a run, and the route ids per split (and per --routes-file row)."""
-    routes = {split: stratified_routes(split, opts.routes) for split in opts.splits}
+    routes = {split: stratified_routes(split, opts.routes) if opts.route_ids is None
+              else [r for r in opts.route_ids if r in set(stratified_routes(split))] for split in opts.splits}
+    empty = [s for s in opts.splits if not routes[s]]
+    if opts.route_ids is not None and empty:
+        raise ValueError(f"route_ids {list(opts.route_ids)} hold no route of split(s) {empty}; give routes of every "
+                         f"split in {list(opts.splits)}")
     jobs = [EpisodeJob(split=split, route=r, seed=s, weather=benchmark_weather(split, r, s), traffic=opts.traffic,
                        max_episode_steps=opts.max_episode_steps)
             for split in opts.splits for s in opts.seeds for r in routes[split]]
@@ -171,6 +190,19 @@ def make_jobs(opts: LeaderboardOptions) -> tuple[list[EpisodeJob], dict]:
 def routes_file_row(path) -> str:
     """The table row of a --routes-file's routes: the file's name."""
     return Path(path).name
+
+
+def agent_policy(opts: LeaderboardOptions) -> tuple:
+    """What drives ``opts.agent`` (its name, or a CILRSPolicy factory at the resolved precision and device) and
+    what that adds to the episode log's header (nothing at fp32 on the CPU, so older logs resume)."""
+    kind, _, path = opts.agent.partition(":")
+    precision = resolve_precision(opts.precision, device=opts.device)
+    if kind != "cilrs" or (precision == "fp32" and opts.device == "cpu"):
+        return opts.agent, {}
+    from benchmarks.evaluation import CILRSPolicy
+
+    extra = {"precision": precision, **({"device": opts.device} if opts.device != "cpu" else {})}
+    return functools.partial(CILRSPolicy, path=path, precision=precision, device=opts.device), extra
 
 
 # ------------------------------------------------------------------------------------------------ episode log
@@ -284,12 +316,14 @@ def markdown(agent, traffic, summ):
 
 # ------------------------------------------------------------------------------------------------ run
 
-def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
+def run_leaderboard(opts: LeaderboardOptions, *, log=print, on_episode=None) -> Optional[dict]:
     """Run (or resume) the episodes of ``opts`` in its run folder; once all are in, write the tables and return
-    the JSON payload (None while episodes are missing, after a --max-episodes stop)."""
+    the JSON payload (None while episodes are missing, after a --max-episodes stop). ``on_episode(row)`` runs
+    after each new row is on disk (the study copies its rows to an archive as they come)."""
     jobs, routes = make_jobs(opts)
+    policy, extra = agent_policy(opts)
     header = {"agent": opts.agent, "agent_sha256": agent_fingerprint(opts.agent), "traffic": opts.traffic,
-              "max_episode_steps": opts.max_episode_steps}
+              "max_episode_steps": opts.max_episode_steps, **extra}
     user_row = routes_file_row(opts.routes_file) if opts.routes_file is not None else None
     if user_row:  # a resumed run must drive the same route file
         header["routes_file"] = {"path": str(opts.routes_file), "sha256": file_sha256(opts.routes_file)}
@@ -303,9 +337,11 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     t0 = time.time()
     progress = progress_bar(total=len(todo), unit="episode", smoothing=0.0)
     say = getattr(progress, "write", log)  # tqdm.write keeps its bar below the episode lines
-    for i, row in enumerate(run_episodes(opts.agent, todo, workers=opts.workers, backend=opts.backend,
+    for i, row in enumerate(run_episodes(policy, todo, workers=opts.workers, backend=opts.backend,
                                          episodes_per_worker=opts.episodes_per_worker)):
         episodes.append(row)
+        if on_episode is not None:
+            on_episode(row)
         progress.update(1)
         say(f"[{resumed + i + 1}/{len(jobs)}] {row['split']} {row['route']} seed {row['seed']}: "
                               f"RC {row['route_completion']} DS {row['driving_score']} {row['termination']}")
@@ -333,6 +369,8 @@ def run_leaderboard(opts: LeaderboardOptions, *, log=print) -> Optional[dict]:
     payload = {"agent": opts.agent, "agent_sha256": header["agent_sha256"], "traffic": opts.traffic,
                "max_episode_steps": opts.max_episode_steps, "routes": routes,
                "routes_note": {s: subset_note(s, routes[s]) for s in opts.splits}, "summary": summ}
+    if opts.agent.startswith("cilrs:"):
+        payload["precision"] = extra.get("precision", "fp32")
     if user_row:
         payload["routes_file"] = header["routes_file"]
     write_results(opts.stem, payload, md, rows, out_dir=out)

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Optional, Tuple
 
+from agents.hardware import check_precision
 from carlalite_env import DEFAULT_CONFIG, TRAFFIC
 from carlalite_env.cli import replace_checked
 
@@ -63,7 +64,9 @@ class StudyPreset:
     lr: float = 1e-4
     lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     finetune_freeze: str = "bn"  # f_E in finetune mode: none (the paper) | bn (BatchNorm fixed: small CPU batches)
-    train_precision: str = "fp32"  # finetune on the CPU: fp32 | bf16 (autocast; CPUs with AMX / AVX512-BF16)
+    train_precision: str = "auto"  # finetune on the CPU: auto | fp32 | bf16 (autocast); auto: bf16 where the CPU has
+    # bf16 units (AMX / AVX512-BF16), else fp32, many times faster there (agents/hardware.py); CUDA always trains in
+    # mixed precision
     head_epochs: int = 30  # frozen: epochs of the head on cached features (cheap)
     head_batch_size: int = 256
     head_lr: float = 1e-3
@@ -83,7 +86,8 @@ class StudyPreset:
     eval_max_episode_steps: Optional[int] = None  # None: the Leaderboard's own ends
     workers: int = 2  # evaluation worker processes (0: in this process)
     episodes_per_worker: int = 8  # CILRS episodes per worker on one batched forward
-    eval_precision: str = "fp32"  # f_E's arithmetic when evaluating: fp32 | bf16 (benchmarks.evaluation.CILRSPolicy)
+    eval_precision: str = "auto"  # f_E's arithmetic when evaluating (benchmarks.evaluation.CILRSPolicy): auto | fp32 |
+    # bf16; auto as train_precision (on CUDA: bf16 where the GPU supports it)
     ceilings: str = "files"  # files: the committed autopilot/coach results | rerun: run them at this scale | none
     traffic: str = DEFAULT_CONFIG["traffic"]  # the env's default (busy): carlalite_env.TRAFFIC names the levels
     seed: int = 0  # seeds demos, DAgger episodes, inits and minibatch order
@@ -112,10 +116,8 @@ class StudyPreset:
             raise ValueError(f"ceilings={self.ceilings!r}; valid: ['files', 'rerun', 'none']")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
-        if self.train_precision not in ("fp32", "bf16"):
-            raise ValueError(f"train_precision={self.train_precision!r}; valid: ['fp32', 'bf16']")
-        if self.eval_precision not in ("fp32", "bf16"):
-            raise ValueError(f"eval_precision={self.eval_precision!r}; valid: ['fp32', 'bf16']")
+        check_precision(self.train_precision, name="train_precision")
+        check_precision(self.eval_precision, name="eval_precision")
         if self.finetune_freeze not in ("none", "bn"):
             raise ValueError(f"finetune_freeze={self.finetune_freeze!r}; valid: ['none', 'bn']")
         if self.bc_epochs < 1 or self.bc_batch_size < 1:
@@ -138,7 +140,8 @@ class StudyPreset:
 PRESETS = {
     # Tiny on purpose: two methods, one round, one short route per split, 24 px images, one process (the two
     # smallest towns, Town01 and Town02, are built once); the agents cannot drive, the point is that every stage,
-    # cache and resume runs on the real code.
+    # cache and resume runs on the real code; it evaluates in bf16 even where the CPU emulates it, so that code path
+    # is tested everywhere (the sizes are tiny).
     "smoke": StudyPreset(name="smoke", methods=("random", "dino"), extra_methods=(), image_size=24,
                          demo_frames=40, train_routes=("Town01-train-00",), collect_max_episode_steps=20,
                          noise_start_prob=0.1, noise_burst_steps=4, rounds=1, dagger_steps=20, epochs=1,
@@ -148,15 +151,15 @@ PRESETS = {
                          episodes_per_worker=4, ceilings="rerun", eval_precision="bf16",
                          bc_baseline=("random",), bc_epochs=1, bc_batch_size=16),
     # Sized from results/study_rates_lite.json (python -m benchmarks.study --preset lite --dry-run): the
-    # paper's protocol (finetune), fine-tuned in bf16 autocast on the CPU for 5 epochs a round, the lr x0.1 from
-    # epoch 4, plus one imitation BC (log-likelihood) row on the supervised encoder. Frozen mode (the representation
-    # probe) is its own preset, lite-frozen, in the same run folder: both together are over the 8 h a lite run may
-    # take (docs/study.md). supervised_scene (in-domain labels) and dino_supinit (fractal labels, then DINO) are
-    # left out to save time; add them with --set extra_methods=imagenet,supervised_scene,dino_supinit.
+    # paper's protocol (finetune), fine-tuned for 5 epochs a round, the lr x0.1 from epoch 4 (bf16 autocast and a
+    # bf16 f_E in evaluation where the CPU has bf16 units: "auto"), plus one imitation BC (log-likelihood) row on the
+    # supervised encoder. Frozen mode (the representation probe) is its own preset, lite-frozen, in the same run
+    # folder: both together are over the 8 h a lite run may take (docs/study.md). supervised_scene (in-domain
+    # labels) and dino_supinit (fractal labels, then DINO) are left out to save time; add them with
+    # --set extra_methods=imagenet,supervised_scene,dino_supinit.
     "lite": StudyPreset(name="lite", modes=("finetune",), extra_methods=("imagenet",), demo_frames=10_000,
-                        rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, train_precision="bf16",
-                        bc_baseline=("supervised",),
-                        curve_routes=4, curve_seeds=(0,), eval_precision="bf16", episodes_per_worker=16, archive=True),
+                        rounds=2, dagger_steps=3_000, epochs=5, lr_step_epoch=4, bc_baseline=("supervised",),
+                        curve_routes=4, curve_seeds=(0,), episodes_per_worker=16, archive=True),
     "full": StudyPreset(name="full", extra_methods=EXTRA_METHODS, arch="resnet50", image_size=128,
                         demo_frames=100_000, collect_max_episode_steps=None, rounds=5, dagger_steps=100_000,
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,

@@ -1,20 +1,25 @@
 """The study's rates and dry run: time each unit of work a preset needs (a demo step, a DAgger step, a feature,
-a fine-tuning frame, an evaluation step) on the machine it runs on, then estimate every stage from them.
+a fine-tuning frame, an evaluation step) on the machine it runs on, then estimate every stage from them. Both
+follow the CPU: the precisions are resolved from its flags (agents/hardware.py) and the rates file records the
+bf16 units and threads they were measured with, so a dry run on another CPU says so.
 
     python -m benchmarks.study --preset lite --measure-rates   # writes results/study_rates_<preset>.json
     python -m benchmarks.study --preset lite --dry-run
 """
 from __future__ import annotations
+
 import json
 import math
 import os
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
+
 import numpy as np
+
+from agents.hardware import Flags, bf16_units, default_threads, resolve_precision
 from benchmarks.results_io import RESULTS
 from benchmarks.study_presets import EVAL_SPLITS, StudyPreset
-
 
 
 def _sync(device: str) -> None:
@@ -44,10 +49,13 @@ def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf1
     return steps * frames / (time.perf_counter() - t)
 
 
-def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log=print) -> Dict[str, Any]:
+def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, threads: Optional[int] = None,
+                  log=print) -> Dict[str, Any]:
     """Short timed probes of each stage's unit of work at the preset's sizes and device, on the machine that runs
-    them. On CUDA (the full preset) the training probes run in bf16 autocast, as the study's training does there, and
-    the evaluation probe runs the policy on the GPU."""
+    them, with ``threads`` torch threads (None: agents.hardware.default_threads(), as the study). On CUDA (the full
+    preset) the training probes run in bf16 autocast, as the study's training does there, and the evaluation probe
+    runs the policy on the GPU. On a CPU the bf16 fine-tuning probe runs where bf16 is the preset's resolved
+    train precision or the CPU has bf16 units (it is many times slower where they are missing)."""
     import torch
 
     from agents.cilrs.dagger import make_expert
@@ -55,13 +63,17 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     from benchmarks.evaluation import CILRSPolicy, EpisodeJob, drive
     from carlalite_env.env import LeaderboardLiteEnv
 
-    torch.set_num_threads(1)
+    threads = default_threads() if threads is None else threads
+    torch.set_num_threads(threads)
     dev = preset.device
     if dev == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"preset {preset.name} runs on CUDA, and torch sees no CUDA device: measure its rates "
                            "on the GPU machine that will run it")
     size = image_size_for(preset.image_size)
+    train_precision = resolve_precision(preset.train_precision, device=dev, name="train_precision")
+    eval_precision = resolve_precision(preset.eval_precision, device=dev, name="eval_precision")
     rates: Dict[str, Any] = {"preset": preset.name, "image_size": list(size), "arch": preset.arch, "device": dev,
+                             "threads": threads, "bf16_units": bf16_units(), "train_precision": train_precision,
                              "load_average": list(os.getloadavg()), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     expert = make_expert("coach")
     env = LeaderboardLiteEnv(split="train", traffic=preset.traffic, obs_keys=["camera", "speed", "command", "bev", "measurements"])
@@ -107,7 +119,7 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
     _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=cuda, device=dev)  # first pass: kernels, allocator
     rates["finetune_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3 + 7 * cuda, frames=bs, bf16=cuda, device=dev)
     log(f"finetune training{' (bf16 autocast, CUDA)' if cuda else ''}: {rates['finetune_frames_per_s']:.1f} frames/s")
-    if not cuda:
+    if not cuda and (train_precision == "bf16" or rates["bf16_units"]):
         _train_frames_per_s(ft, opt, b, steps=1, frames=bs, bf16=True)  # oneDNN's first bf16 pass builds its kernels
         rates["finetune_bf16_frames_per_s"] = _train_frames_per_s(ft, opt, b, steps=3, frames=bs, bf16=True)
         log(f"finetune training, bf16 autocast: {rates['finetune_bf16_frames_per_s']:.1f} frames/s")
@@ -116,8 +128,8 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, log
 
     with tempfile.TemporaryDirectory() as tmp:
         path = save_cilrs(model.cpu(), Path(tmp) / "agent.pt")
-        policy = CILRSPolicy(path=str(path), precision=preset.eval_precision, device=dev)
-        rates["eval_precision"] = preset.eval_precision
+        policy = CILRSPolicy(path=str(path), precision=eval_precision, device=dev)
+        rates["eval_precision"] = eval_precision
         n = preset.episodes_per_worker
         jobs = iter([EpisodeJob(split="train", route=f"Town01-train-0{i % 10}", seed=i, weather="ClearNoon",
                                 max_episode_steps=steps) for i in range(n)])
@@ -144,8 +156,10 @@ def episode_steps_estimate() -> Dict[str, float]:
     return out
 
 
-def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Optional[int] = None) -> List[Dict[str, Any]]:
-    """Each stage's expected hours from measured rates (results/study_rates_<preset>.json)."""
+def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Optional[int] = None,
+             flags: Optional[Flags] = None) -> List[Dict[str, Any]]:
+    """Each stage's expected hours from measured rates (results/study_rates_<preset>.json), fine-tuning at the
+    precision the preset resolves to on a CPU with ``flags`` (None: this CPU's)."""
 
     from benchmarks.leaderboard import stratified_routes
 
@@ -173,7 +187,8 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
     every = (p.final_routes == p.curve_routes or bool(p.eval_routes)) and not p.curve_seeds
     # each Leaderboard call starts fresh workers, and a worker builds every town it meets once (6 towns)
     build = 6 * rates.get("first_reset_s", reset)
-    key = "finetune_bf16_frames_per_s" if p.train_precision == "bf16" and p.device == "cpu" else "finetune_frames_per_s"
+    bf16 = resolve_precision(p.train_precision, device=p.device, flags=flags) == "bf16"
+    key = "finetune_bf16_frames_per_s" if bf16 and p.device == "cpu" else "finetune_frames_per_s"
     ft_rate = rates.get(key) or rates["finetune_frames_per_s"]  # fine-tuning frames/s (bf16 autocast where set)
     for mode in p.modes:
         frames = [p.demo_frames + r * p.frame_cap for r in range(p.rounds + 1)]
@@ -216,7 +231,25 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
     return rows
 
 
-def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] = None, log=print) -> List[Dict[str, Any]]:
+def rates_caveats(preset: StudyPreset, rates: Mapping[str, Any], *, threads: Optional[int] = None,
+                  flags: Optional[Flags] = None) -> List[str]:
+    """Where the rates were measured on another footing than a run here would have: other bf16 units (so another
+    precision), another evaluation precision, other torch threads. Empty where they match or were not recorded."""
+    out = []
+    units = bf16_units(flags)
+    if "bf16_units" in rates and list(rates["bf16_units"]) != units:
+        out.append(f"the rates were measured on a CPU with bf16 units {rates['bf16_units']} and this one has {units}: "
+                   "measure them here (--measure-rates)")
+    here = resolve_precision(preset.eval_precision, device=preset.device, flags=flags)
+    if rates.get("eval_precision", here) != here:
+        out.append(f"evaluation was timed in {rates['eval_precision']} and runs in {here} here")
+    if threads is not None and rates.get("threads", threads) != threads:
+        out.append(f"the rates were measured with {rates['threads']} torch threads and the run would use {threads}")
+    return out
+
+
+def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] = None, threads: Optional[int] = None,
+            log=print) -> List[Dict[str, Any]]:
     if not rates_path.is_file():
         raise FileNotFoundError(f"no measured rates at {rates_path} (preset {preset.name}, device {preset.device}): "
                                 "run the same command with --measure-rates instead of --dry-run first")
@@ -227,6 +260,8 @@ def dry_run(preset: StudyPreset, *, rates_path: Path, n_methods: Optional[int] =
     rows = estimate(preset, rates, n_methods=n_methods)
     log(f"study {preset.name}: estimated from {rates_path} (measured {rates.get('date')}, load average "
         f"{rates.get('load_average')})")
+    for c in rates_caveats(preset, rates, threads=threads):
+        log(f"  note: {c}")
     for r in rows:
         flag = "  <-- over 2.5 h" if r["hours"] > 2.5 and r["stage"] != "total" else ""
         log(f"  {r['stage']:<40} {r['hours']:7.2f} h   {r['how']}{flag}")

@@ -24,9 +24,9 @@ def dino_weights(tmp_path_factory):
 
 
 def run_smoke(out, weights, **kw):
-    torch.set_num_threads(1)
+    # one thread: a resumed run must train to the same weights, and the tests stay within 2 cores
     s = Study(preset=PRESETS["smoke"], out=out / "run", weights={"dino": weights}, report_dir=out / "report",
-              command="python -m benchmarks.study --preset smoke (test)", log=lambda m: None, **kw)
+              command="python -m benchmarks.study --preset smoke (test)", log=lambda m: None, threads=1, **kw)
     return s, s.run()
 
 
@@ -67,6 +67,11 @@ def test_smoke_runs_every_stage_and_writes_the_report(smoke):
             assert len(log) == 1 and len(run["dagger"]["agents"]) == 1
             continue
         assert int(log[1]["frames_used"]) <= PRESETS["smoke"].frame_cap
+    # the arithmetic each row ran in is in its records and the report: fine-tuning at the CPU's resolved precision
+    for run in report["runs"].values():
+        want = s.train_precision() if run["mode"].startswith("finetune") else "fp32"
+        assert run["arithmetic"] == {"training": want, "threads": 1, "evaluation": "bf16"}, run["mode"]
+    assert "## Arithmetic (from the stage records)" in md and "train_precision=auto" in md
     # a rerun skips every stage (same hashes) and writes the same tables
     s2, report2 = run_smoke(out, s.weights["dino"])
     assert all(st["cached"] for st in s2.stage_log)
@@ -78,7 +83,7 @@ def test_the_archive_lets_a_fresh_run_folder_skip_every_stage(tmp_path, dino_wei
     torch.set_num_threads(1)
     preset = PRESETS["smoke"].with_overrides(archive=True)
     kw = dict(preset=preset, weights={"dino": dino_weights}, report_dir=tmp_path / "report", log=lambda m: None,
-              archive_dir=tmp_path / "archive",
+              archive_dir=tmp_path / "archive", threads=1,
               command="python -m benchmarks.study --preset smoke (test)")
     a = Study(out=tmp_path / "a", **kw)
     report = a.run()
@@ -169,6 +174,10 @@ def test_options_and_bad_input(tmp_path, dino_weights):
         PRESETS["lite"].with_overrides(epochz=3)
     with pytest.raises(ValueError, match="preset="):
         study_mod.StudyOptions(preset="huge")
+    with pytest.raises(ValueError, match="threads"):
+        study_mod.StudyOptions(threads=0)
+    with pytest.raises(ValueError, match=r"eval_precision='half'; valid: \['auto', 'fp32', 'bf16'\]"):
+        StudyPreset(eval_precision="half")
 
 
 def test_dry_run_estimates_every_stage_from_rates():
@@ -289,13 +298,106 @@ def test_a_resumed_stage_records_the_seconds_of_every_process_that_worked_on_it(
 
 
 def test_measure_rates_times_every_unit_the_dry_run_needs():
+    from agents.hardware import bf16_units, resolve_precision
     from benchmarks.study import measure_rates
 
-    rates = measure_rates(PRESETS["smoke"], steps=5, images=8, log=lambda m: None)
-    for key in ("reset_s", "demo_steps_per_s", "dagger_steps_per_s", "feature_img_per_s", "head_frames_per_s",
-                "finetune_frames_per_s", "finetune_bf16_frames_per_s", "eval_steps_per_s_per_worker"):
+    rates = measure_rates(PRESETS["smoke"], steps=5, images=8, threads=1, log=lambda m: None)
+    keys = ["reset_s", "demo_steps_per_s", "dagger_steps_per_s", "feature_img_per_s", "head_frames_per_s",
+            "finetune_frames_per_s", "eval_steps_per_s_per_worker"]
+    if bf16_units():  # the bf16 probe runs where it is cheap, or where the preset asks for bf16
+        keys.append("finetune_bf16_frames_per_s")
+    for key in keys:
         assert rates[key] > 0, key
-    assert rates["device"] == "cpu"
+    assert rates["device"] == "cpu" and rates["threads"] == 1 and rates["bf16_units"] == bf16_units()
+    assert rates["train_precision"] == resolve_precision("auto") and rates["eval_precision"] == "bf16"
     if not torch.cuda.is_available():  # the full preset's rates are measured on the GPU machine that runs it
         with pytest.raises(RuntimeError, match="no CUDA device"):
             measure_rates(PRESETS["full"], steps=5, images=8, log=lambda m: None)
+
+
+def test_auto_precision_follows_the_cpu_and_keeps_the_stage_keys_of_the_value_it_resolves_to(monkeypatch):
+    import agents.hardware as hw
+
+    lite, dag = PRESETS["lite"], {"hash": "0123456789"}
+    assert lite.train_precision == lite.eval_precision == "auto"
+    for flags, want in (("fpu sse2 avx2 avx512f", "fp32"), ("fpu avx512f avx512_bf16 amx_bf16 amx_tile", "bf16")):
+        monkeypatch.setattr(hw, "cpu_flags", lambda path="/proc/cpuinfo", f=flags: frozenset(f.split()))
+        auto = Study(preset=lite, out="unused", threads=1)
+        explicit = Study(preset=lite.with_overrides(train_precision=want, eval_precision=want), out="unused", threads=1)
+        assert auto.train_precision() == auto.eval_precision() == want
+        assert auto.train_options("finetune").amp == (want == "bf16") and not auto.train_options("frozen").amp
+        # the same stage folders as the explicit value: runs made with train/eval_precision=bf16 resume under auto
+        assert auto.train_options("finetune") == explicit.train_options("finetune")
+        assert config_hash(auto._eval_base(dag)) == config_hash(explicit._eval_base(dag))
+        assert "emulated" not in auto.arithmetic_note()
+    # bf16 asked of a CPU without bf16 units is honoured, with a warning
+    monkeypatch.setattr(hw, "cpu_flags", lambda path="/proc/cpuinfo": frozenset({"fpu", "avx2"}))
+    bf16 = Study(preset=lite.with_overrides(train_precision="bf16"), out="unused", threads=1)
+    assert bf16.train_options("finetune").amp and "runs emulated" in bf16.arithmetic_note()
+
+
+def test_the_dry_run_follows_the_cpu_it_runs_on():
+    from benchmarks.study_rates import rates_caveats
+
+    rates = {"reset_s": 1.0, "demo_steps_per_s": 40.0, "dagger_steps_per_s": 14.0, "feature_img_per_s": 200.0,
+             "head_frames_per_s": 5000.0, "finetune_frames_per_s": 12.0, "finetune_bf16_frames_per_s": 24.0,
+             "eval_steps_per_s_per_worker": 20.0, "bf16_units": ["amx_bf16"], "eval_precision": "bf16", "threads": 2}
+    lite = PRESETS["lite"]
+
+    def finetune_hours(preset, flags):
+        return next(r["hours"] for r in estimate(preset, rates, flags=flags) if r["stage"].startswith("dagger-"))
+
+    amx, plain = "avx512f amx_bf16", "avx2"
+    assert finetune_hours(lite, plain) > 1.5 * finetune_hours(lite, amx)  # fp32 there: the fp32 rate
+    assert finetune_hours(lite, plain) == finetune_hours(lite.with_overrides(train_precision="fp32"), amx)
+    assert rates_caveats(lite, rates, threads=2, flags=amx) == []
+    notes = rates_caveats(lite, rates, threads=1, flags=plain)
+    assert len(notes) == 3 and "measure them here" in notes[0] and "runs in fp32 here" in notes[1]
+
+
+def test_the_study_trains_on_every_core_unless_told(monkeypatch):
+    from agents.hardware import default_threads
+
+    assert study_mod.StudyOptions().threads is None
+    assert Study(preset=PRESETS["smoke"], out="unused").threads == default_threads()
+    assert Study(preset=PRESETS["smoke"], out="unused", threads=3).threads == 3
+    with pytest.raises(ValueError, match="threads"):
+        Study(preset=PRESETS["smoke"], out="unused", threads=0)
+    seen = []
+
+    class FakeStudy:
+        def __init__(self, **kw):
+            seen.append(kw["threads"])
+
+        def run(self):
+            return {"verdict": []}
+
+    monkeypatch.setattr(study_mod, "Study", FakeStudy)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    study_mod.main(["--preset", "smoke"])
+    study_mod.main(["--preset", "smoke", "--threads", "1"])
+    assert seen == [2, 1]
+    before = torch.get_num_threads()
+    try:  # a training stage sets them at its start (an in-process evaluation leaves one thread)
+        torch.set_num_threads(1)
+        assert Study(preset=PRESETS["smoke"], out="unused", threads=2).use_threads() == 2 == torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_study_evaluates_through_the_leaderboard_runner_on_its_explicit_routes():
+    from benchmarks.leaderboard import LeaderboardOptions, agent_policy, make_jobs
+
+    opts = LeaderboardOptions(agent="autopilot", splits=("eval", "test"), seeds=(0,),
+                              route_ids=PRESETS["smoke"].eval_routes)
+    jobs, routes = make_jobs(opts)
+    assert routes == {"eval": ["Town01-train-00"], "test": ["Town02-test-00"]} and len(jobs) == 2
+    with pytest.raises(ValueError, match="no route of split"):
+        make_jobs(LeaderboardOptions(agent="autopilot", splits=("eval", "test"), route_ids=("Town01-train-00",)))
+    with pytest.raises(ValueError, match="valid"):
+        LeaderboardOptions(precision="half")
+    # the episode log's header names the precision only where it is not fp32 on the CPU (older logs resume)
+    assert agent_policy(LeaderboardOptions(agent="cilrs:a.pt"))[1] == {}
+    policy, extra = agent_policy(LeaderboardOptions(agent="cilrs:a.pt", precision="bf16"))
+    assert extra == {"precision": "bf16"} and policy.keywords == {"path": "a.pt", "precision": "bf16", "device": "cpu"}
+    assert agent_policy(LeaderboardOptions(agent="autopilot", precision="bf16")) == ("autopilot", {})
