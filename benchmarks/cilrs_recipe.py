@@ -469,13 +469,13 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
     return "\n".join(lines)
 
 
-def with_standstill_rule(head: str | Path) -> Path:
+def with_standstill_rule(head: str | Path, out_dir: Optional[str | Path] = None) -> Path:
     """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``); the
-    weights are the same, so no training: ``<stem>_standstill.pt`` beside it."""
+    weights are the same, so no training: ``<stem>_standstill.pt`` in ``out_dir`` (None: beside it)."""
     from agents.cilrs.model import load_cilrs, save_cilrs_head
 
     head = Path(head)
-    out = head.with_name(head.stem + "_standstill.pt")
+    out = (Path(out_dir) if out_dir is not None else head.parent) / (head.stem + "_standstill.pt")
     if not out.is_file():
         model = load_cilrs(head)
         model.config = replace(model.config, standstill_rule=True)
