@@ -2,7 +2,7 @@
 the study's demos stage runs it) against lockstep episodes in one process (agents/cilrs/collect.py) and over two
 processes, in the same run, on the same routes and episode lengths, frames stored at 64 x 114.
 
-    python -m benchmarks.collect_speed --episodes 8 --steps 300
+    python -m benchmarks.collect_speed --episodes 16 --steps 600
 """
 from __future__ import annotations
 
@@ -13,6 +13,27 @@ import time
 from pathlib import Path
 
 from benchmarks.results_io import write_results
+
+
+def _quiet(line: str) -> None:  # module-level: the two-process arm pickles its log function
+    pass
+
+
+def _start_only(make) -> None:  # what a spawned collection worker does before its first step
+    parts = make()
+    parts["env_fn"]().reset(seed=0)
+
+
+def worker_start_s(make) -> float:
+    """Seconds a spawned worker takes to import, load the coach and build its first env (paid once per
+    collection, so a long collection, such as the recipe's 208k demonstration steps, hardly sees it)."""
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    p = mp.get_context("spawn").Process(target=_start_only, args=(make,))
+    p.start()
+    p.join()
+    return time.perf_counter() - t0
 
 
 def run(episodes: int, steps: int, n_envs: int) -> dict:
@@ -39,7 +60,7 @@ def run(episodes: int, steps: int, n_envs: int) -> dict:
         trainer = DaggerTrainer(out_dir=tmp / "one", model_config=CILRSConfig(arch="resnet18", method="random"),
                                 train_options=TrainOptions(), options=DaggerOptions(rounds=0, demo_frames=episodes * steps,
                                 max_episode_steps=steps, store_size=size), expert=parts["expert"],
-                                env_fn=parts["env_fn"], routes=[j.route for j in jobs], log=lambda s: None)
+                                env_fn=parts["env_fn"], routes=[j.route for j in jobs], log=_quiet)
         t0 = time.perf_counter()
         done = 0
         for j in jobs:  # the trainer's own per-episode loop on this job's route (it draws its own reset seed)
@@ -51,29 +72,33 @@ def run(episodes: int, steps: int, n_envs: int) -> dict:
                      "steps": done, "seconds": round(time.perf_counter() - t0, 1)})
         for label, fn, procs in (
                 (f"lockstep, {n_envs} episodes in one process", lambda: collect(jobs, data_dir=tmp / "lock",
-                 round_index=0, n_envs=n_envs, store_size=size, log=lambda s: None, **make()), 1),
+                 round_index=0, n_envs=n_envs, store_size=size, log=_quiet, **make()), 1),
                 (f"lockstep, {n_envs} episodes in each of 2 processes", lambda: collect_parallel(
                     jobs, make=make, workers=2, data_dir=tmp / "par", round_index=0, n_envs=n_envs, store_size=size,
-                    log=lambda s: None), 2)):
+                    log=_quiet), 2)):
             t0 = time.perf_counter()
             metas = fn()
             rows.append({"arm": label, "processes": procs, "episodes_at_once": n_envs * procs,
                          "steps": sum(m["visited_steps"] for m in metas),
                          "seconds": round(time.perf_counter() - t0, 1)})
+        start = worker_start_s(make)  # the spawned arm pays it inside its seconds; the others before t0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     base = rows[0]["steps"] / rows[0]["seconds"]
     for r in rows:
         r["steps_per_s"] = round(r["steps"] / r["seconds"], 1)
         r["speedup"] = round(r["steps_per_s"] / base, 2)
+        r["worker_start_s"] = round(start, 1) if r["processes"] > 1 else 0.0
+        r["steps_per_s_after_start"] = round(r["steps"] / (r["seconds"] - r["worker_start_s"]), 1)
+        r["speedup_after_start"] = round(r["steps_per_s_after_start"] / base, 2)
     return {"episodes": episodes, "steps_per_episode": steps, "rows": rows}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.collect_speed", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=300, help="steps per episode (a cap; whole routes are longer)")
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=600, help="steps per episode (a cap; whole routes are longer)")
     ap.add_argument("--n-envs", type=int, default=8, help="lockstep episodes per process")
     args = ap.parse_args(argv)
     import torch
@@ -82,10 +107,12 @@ def main(argv=None):
     res = run(args.episodes, args.steps, args.n_envs)
     lines = [f"# Coach demonstrations with the camera: steps/s, {args.episodes} episodes x {args.steps} steps, busy "
              "traffic, frames stored at 64 x 114", "",
-             "| arm | processes | episodes at once | steps | seconds | steps/s | x one at a time |", "|---|---|---|---|---|---|---|"]
+             "| arm | processes | episodes at once | steps | seconds | steps/s | x one at a time | worker start s | "
+             "steps/s after the start | x one at a time after the start |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['arm']} | {r['processes']} | {r['episodes_at_once']} | {r['steps']} | {r['seconds']} | "
-                     f"{r['steps_per_s']} | {r['speedup']} |")
+                     f"{r['steps_per_s']} | {r['speedup']} | {r['worker_start_s']} | {r['steps_per_s_after_start']} | "
+                     f"{r['speedup_after_start']} |")
     md = "\n".join(lines)
     write_results("collect_speed", res, md, res["rows"])
     print(md)
