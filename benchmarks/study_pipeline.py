@@ -29,6 +29,19 @@ ARCHIVE_ROOT = RESULTS / "study_archive"  # <preset>/: the stages' small files, 
 ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive this often
 
 
+# Settings added to CILRSConfig and TrainOptions after the lite run was archived (results/study_archive/lite): at
+# these values they change nothing, so a stage key leaves them out and the archived stages resume. A setting added
+# later joins this list with its default, or every stage key that holds its dataclass changes.
+KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32},
+               "train": {"balance_commands": 0.0, "speed_dropout": 0.0}}
+
+
+def key_fields(settings: Any, part: str) -> Dict[str, Any]:
+    """A dataclass's fields for a stage key: machine paths out (``portable``), KEY_NEUTRAL[part]'s values out."""
+    neutral = KEY_NEUTRAL[part]
+    return {k: v for k, v in portable(asdict(settings)).items() if not (k in neutral and v == neutral[k])}
+
+
 def _repo_path(path: Path) -> str:
     """``path`` as the repository-relative name a report cites (``results/leaderboard_autopilot.json``)."""
     return path.relative_to(ROOT).as_posix() if path.is_relative_to(ROOT) else str(path)
@@ -301,8 +314,9 @@ class Study(StageEngine):
 
         check_training_conditions(stage="DAgger collection", routes=routes)
         model = self.model_config(method, mode, enc)
-        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": portable(asdict(model)),
-                  "train": asdict(self.train_options(mode)), "options": asdict(self.dagger_options(rounds=p.rounds)),
+        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": key_fields(model, "model"),
+                  "train": key_fields(self.train_options(mode), "train"),
+                  "options": asdict(self.dagger_options(rounds=p.rounds)),
                   "frame_cap": p.frame_cap, "routes": routes, "expert": self.expert_id(), "device": p.device}
 
         def fn(d: Path):
@@ -341,7 +355,7 @@ class Study(StageEngine):
             raise ValueError(f"bc_baseline method {method!r} is not among this study's methods {self.methods()}")
         p = self.preset
         model = self.model_config(method, mode, enc)
-        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": portable(asdict(model)),
+        config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": key_fields(model, "model"),
                   "loss": "imitation BC log-likelihood", "epochs": p.bc_epochs, "batch_size": p.bc_batch_size,
                   "lr": p.bc_lr, "seed": p.seed, "amp": self.train_options(mode).amp, "expert": self.expert_id()}
 

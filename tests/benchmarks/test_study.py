@@ -401,3 +401,26 @@ def test_the_study_evaluates_through_the_leaderboard_runner_on_its_explicit_rout
     policy, extra = agent_policy(LeaderboardOptions(agent="cilrs:a.pt", precision="bf16"))
     assert extra == {"precision": "bf16"} and policy.keywords == {"path": "a.pt", "precision": "bf16", "device": "cpu"}
     assert agent_policy(LeaderboardOptions(agent="autopilot", precision="bf16")) == ("autopilot", {})
+
+
+def test_the_committed_lite_archive_resumes_every_stage(tmp_path, monkeypatch):
+    # a fresh clone's --preset lite and --preset lite-frozen, on a CPU with bf16 units as the archive's: every stage
+    # key must name an archived folder, or hours of training and evaluation run again (benchmarks/study_pipeline.py
+    # KEY_NEUTRAL keeps settings added since out of the keys)
+    import agents.hardware as hw
+
+    if not (study_mod.ARCHIVE_ROOT / "lite").is_dir():
+        pytest.skip("no committed lite archive")
+    monkeypatch.setattr(hw, "cpu_flags", lambda path="/proc/cpuinfo": frozenset({"avx512_bf16", "amx_bf16"}))
+    real = Study._run_stage_locked
+
+    def cached_only(self, name, config, fn, *, h, d, done):
+        assert done.is_file(), f"{d.name}: no such stage in the archive (its key changed)"
+        return real(self, name, config, fn, h=h, d=d, done=done)
+
+    monkeypatch.setattr(Study, "_run_stage_locked", cached_only)
+    for name in ("lite", "lite-frozen"):
+        s = Study(preset=PRESETS[name], out=tmp_path / "run", report_dir=tmp_path / name, log=lambda m: None, threads=1)
+        report = s.run()
+        assert s.stage_log and all(st["cached"] for st in s.stage_log)
+        assert {r["arithmetic"]["evaluation"] for r in report["runs"].values()} == {"bf16"}
