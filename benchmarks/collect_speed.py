@@ -1,6 +1,7 @@
-"""Coach demonstrations with the camera: env steps/s of one episode at a time (``DaggerTrainer``'s collection, as
-the study's demos stage runs it) against lockstep episodes in one process (agents/cilrs/collect.py) and over two
-processes, in the same run, on the same routes and episode lengths, frames stored at 64 x 114.
+"""Coach demonstrations with the camera: env steps/s of one episode at a time (``collect`` with n_envs=1:
+``DaggerTrainer``'s default, as the study's demos stage runs it) against lockstep episodes in one process
+(agents/cilrs/collect.py) and over two processes, in the same run, on the same jobs (routes, reset seeds and
+episode lengths), frames stored at 64 x 114.
 
     python -m benchmarks.collect_speed --episodes 16 --steps 600
 """
@@ -39,14 +40,11 @@ def worker_start_s(make) -> float:
 def run(episodes: int, steps: int, n_envs: int) -> dict:
     import carlalite_env
     from agents.cilrs.collect import collect, collect_parallel, plan_jobs
-    from agents.cilrs.dagger import DaggerOptions, DaggerTrainer
-    from agents.cilrs.data import shard_dir
-    from agents.cilrs.model import CILRSConfig
-    from agents.cilrs.train import TrainOptions
+    from agents.cilrs.model import image_size_for
     from benchmarks.cilrs_recipe import _Make
 
     routes = carlalite_env.list_routes("train")
-    size = (64, 114)
+    size = image_size_for(64)
     jobs = plan_jobs(routes, episodes, seed=0, round_index=0, max_steps=steps)
     noise = {"start_prob": 0.02, "burst_steps": 10, "steer_peak": (0.1, 0.3), "seed": 0}
     tmp = Path(tempfile.mkdtemp(prefix="collect_speed_"))
@@ -56,29 +54,17 @@ def run(episodes: int, steps: int, n_envs: int) -> dict:
         parts = make()
         parts["env_fn"]().close()  # numba's first compile is not part of any arm
 
-        # one at a time: DaggerTrainer's loop (one env, the coach at batch 1), the same jobs
-        trainer = DaggerTrainer(out_dir=tmp / "one", model_config=CILRSConfig(arch="resnet18", method="random"),
-                                train_options=TrainOptions(), options=DaggerOptions(rounds=0, demo_frames=episodes * steps,
-                                max_episode_steps=steps, store_size=size), expert=parts["expert"],
-                                env_fn=parts["env_fn"], routes=[j.route for j in jobs], log=_quiet)
-        t0 = time.perf_counter()
-        done = 0
-        for j in jobs:  # the trainer's own per-episode loop on this job's route (it draws its own reset seed)
-            trainer.routes = [j.route]
-            m = trainer._episode(0, j.index, agent=None, beta=1.0, max_steps=steps,
-                                 shard=shard_dir(tmp / "one" / "data", 0, j.index))
-            done += m["visited_steps"]
-        rows.append({"arm": "one episode at a time (DaggerTrainer)", "processes": 1, "episodes_at_once": 1,
-                     "steps": done, "seconds": round(time.perf_counter() - t0, 1)})
-        for label, fn, procs in (
+        for label, fn, procs, at_once in (  # one at a time: one env, the coach at batch 1, the same jobs
+                ("one episode at a time (n_envs=1, DaggerTrainer's default)", lambda: collect(
+                    jobs, data_dir=tmp / "one", round_index=0, n_envs=1, store_size=size, log=_quiet, **parts), 1, 1),
                 (f"lockstep, {n_envs} episodes in one process", lambda: collect(jobs, data_dir=tmp / "lock",
-                 round_index=0, n_envs=n_envs, store_size=size, log=_quiet, **make()), 1),
+                 round_index=0, n_envs=n_envs, store_size=size, log=_quiet, **make()), 1, n_envs),
                 (f"lockstep, {n_envs} episodes in each of 2 processes", lambda: collect_parallel(
                     jobs, make=make, workers=2, data_dir=tmp / "par", round_index=0, n_envs=n_envs, store_size=size,
-                    log=_quiet), 2)):
+                    log=_quiet), 2, 2 * n_envs)):
             t0 = time.perf_counter()
             metas = fn()
-            rows.append({"arm": label, "processes": procs, "episodes_at_once": n_envs * procs,
+            rows.append({"arm": label, "processes": procs, "episodes_at_once": at_once,
                          "steps": sum(m["visited_steps"] for m in metas),
                          "seconds": round(time.perf_counter() - t0, 1)})
         start = worker_start_s(make)  # the spawned arm pays it inside its seconds; the others before t0

@@ -257,7 +257,7 @@ class Study(StageEngine):
 
         def fn(d: Path):
             from agents.cilrs.dagger import DaggerTrainer
-            from agents.cilrs.data import read_shard_meta, round_summary
+            from agents.cilrs.data import read_shard_meta
             from agents.cilrs.model import OBS_KEYS, CILRSConfig
             from agents.cilrs.train import TrainOptions
 
@@ -268,12 +268,7 @@ class Study(StageEngine):
                                     train_options=TrainOptions(), options=opts, expert=self.expert,
                                     env_fn=self.make_env_fn(opts, obs_keys, noise=noise), routes=routes,
                                     check_conditions=True, log=self.log)
-            trainer._check_options()
-            try:
-                summary = round_summary(trainer.data_dir, 0) or trainer.collect_round(0, beta=1.0)
-            finally:
-                if trainer._env is not None:
-                    trainer._env.close()
+            summary = trainer.collect_demonstrations()
             metas = [read_shard_meta(s) for s in trainer.round_shards(0)]
             steps = sum(m["visited_steps"] for m in metas)
             return {"data": str((d / "data").relative_to(self.out)), "frames": summary["frames_kept"],

@@ -31,8 +31,9 @@ from typing import Dict, Optional, Sequence
 
 import torch
 
-from agents.cilrs.dagger import (EXPERT_CHOICES, RETRAIN_CHOICES, ConstantBeta, DaggerOptions, DaggerTrainer,
-                                 LinearBeta, make_expert)
+from agents.cilrs.collect import ConstantBeta, LinearBeta
+from agents.cilrs.dagger import RETRAIN_CHOICES, DaggerOptions, DaggerTrainer
+from agents.cilrs.experts import EXPERT_CHOICES, make_expert
 from agents.cilrs.model import CILRSConfig, image_size_for
 from agents.cilrs.train import TrainOptions
 from agents.encoders import ARCHS, ENCODER_METHODS

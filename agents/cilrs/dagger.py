@@ -13,16 +13,16 @@ Disagreement (Roach's "critical" frames): |acc_agent - acc_expert| > acc_thresho
 |steer_agent - steer_expert| > steer_threshold (0.1; our addition, since lateral mistakes are what make a
 camera agent leave its lane; ``steer_threshold=None`` gives Roach's acc-only rule).
 
-Experts: any object with ``label(env, obs) -> action`` (the env is passed so privileged experts can read its
-state); if it also has ``distill_targets(obs) -> {"coach_alpha", "coach_beta", "coach_value"}`` those are
-stored for later distillation; ``obs_keys`` lists the observation keys it reads. ``CoachExpert`` (the PPO
-coach, from bev + measurements) and ``AutopilotExpert`` (privileged rule-based driver) are provided;
-``make_expert("auto")`` takes the coach file when it exists, else the autopilot. The agent only ever sees
-``camera``, ``speed`` and ``command``.
+Experts (agents/cilrs/experts.py): any object with ``label(env, obs) -> action``; ``make_expert("auto")`` takes
+the coach file when it exists, else the autopilot; a coach's ``distill_targets`` are stored with every kept
+frame. The agent only ever sees ``camera``, ``speed`` and ``command``.
 
-Beta mixing (Ross et al. 2011): a schedule is a callable round -> probability that the expert drives a step
-(``ConstantBeta``, ``LinearBeta``); round 0 is always the expert's. Whoever drives, the kept frames are the
-disagreement frames.
+Collection (agents/cilrs/collect.py): each round is one ``collect`` call on the round's jobs (episode e draws its
+route and reset seed from (seed, r, e)) until the round's step budget is driven; beta mixing (Ross et al. 2011: a
+schedule is a callable round -> probability that the expert drives a step, ``ConstantBeta``, ``LinearBeta``;
+round 0 is always the expert's) and the disagreement rule live there. ``n_envs`` episodes run in lockstep (1: one
+at a time). ``collect_round`` and ``collect_demonstrations`` are public: the study collects its shared
+demonstrations through them.
 
 Layout and resume: OUT/options.json, OUT/data/round_RR/ep_EEEEE (see agents/cilrs/data.py),
 OUT/agents/round_RR/{train_state.pt (until agent.pt is written), train_log.csv, agent.pt}, OUT/dagger_log.csv. A killed run re-run with
@@ -38,128 +38,25 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Protocol, Sequence, Tuple, runtime_checkable
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
+from agents.cilrs.collect import ConstantBeta, LinearBeta, collect, disagreement_mask, iter_jobs
 from agents.cilrs.conditions import TrainConditionsGuard, check_training_conditions, check_training_shards
-from agents.cilrs.data import (FrameDataset, FrameRecord, FrameSubset, clean_partial, list_shards, mark_round_complete,
-                               read_shard_meta, round_dir, round_summary, shard_dir, write_shard)
-from agents.cilrs.model import CILRS, OBS_KEYS as AGENT_OBS_KEYS, CILRSConfig, load_cilrs, resize_frames
+from agents.cilrs.data import FrameDataset, FrameSubset, list_shards, mark_round_complete, read_shard_meta, round_dir, round_summary
+from agents.cilrs.experts import EXPERT_CHOICES, AutopilotExpert, CoachExpert, Expert, make_expert
+from agents.cilrs.model import CILRS, OBS_KEYS as AGENT_OBS_KEYS, CILRSConfig, image_size_for, load_cilrs
 from agents.cilrs.train import AGENT_NAME, TrainOptions, train_cilrs
 from carlalite_env.atomic import atomic_path, write_json
 from carlalite_env.config import DEFAULT_CONFIG
 
-EXPERT_CHOICES = ("auto", "coach", "autopilot")
+# the experts, beta schedules and disagreement rule live with the experts and the collector; importable from here
+__all__ = ["DaggerOptions", "DaggerTrainer", "default_env_fn", "RETRAIN_CHOICES", "EXPERT_CHOICES", "Expert",
+           "CoachExpert", "AutopilotExpert", "make_expert", "ConstantBeta", "LinearBeta", "disagreement_mask"]
+
 RETRAIN_CHOICES = ("scratch", "finetune")
-
-
-# ------------------------------------------------------------------------------------------------ experts
-
-@runtime_checkable
-class Expert(Protocol):
-    name: str
-    obs_keys: Tuple[str, ...]
-
-    def label(self, env: Any, obs: Mapping[str, np.ndarray]) -> np.ndarray: ...
-
-
-class CoachExpert:
-    """The Roach-like coach (``agents.load_coach``): deterministic Beta mode from bev + measurements."""
-
-    name = "coach"
-    obs_keys = ("bev", "measurements")
-
-    def __init__(self, coach: Any):
-        self.coach = coach
-
-    def label(self, env: Any, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        return np.asarray(self.coach.predict(obs, deterministic=True)[0], np.float32)
-
-    def label_batch(self, envs: Sequence[Any], obs_list: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
-        """(N, 2) labels of N episodes' observations in one forward (agents/cilrs/collect.py)."""
-        batch = {k: np.stack([np.asarray(o[k]) for o in obs_list]) for k in self.obs_keys}
-        return np.asarray(self.coach.predict(batch, deterministic=True)[0], np.float32).reshape(len(obs_list), 2)
-
-    def distill_targets(self, obs: Mapping[str, np.ndarray]) -> Dict[str, np.ndarray]:
-        dist = self.coach.action_distribution(obs)
-        if "alpha" not in dist:  # a Gaussian coach has no Beta parameters to distil
-            return {}
-        return {"coach_alpha": dist["alpha"], "coach_beta": dist["beta"],
-                "coach_value": np.float32(self.coach.value(obs))}
-
-
-class AutopilotExpert:
-    """The rule-based privileged autopilot (``agents.autopilot``); reads the world, not the observation."""
-
-    name = "autopilot"
-    obs_keys: Tuple[str, ...] = ()
-
-    def __init__(self, **autopilot_kwargs: Any):
-        self._kwargs = autopilot_kwargs
-        self._by_env: Dict[int, Any] = {}
-
-    def label(self, env: Any, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        from agents.autopilot import Autopilot
-
-        pilot = self._by_env.get(id(env))
-        if pilot is None or pilot.env is not env:
-            pilot = self._by_env[id(env)] = Autopilot(env, **self._kwargs)
-        return np.asarray(pilot.act(obs), np.float32)
-
-
-def make_expert(kind: str = "auto", coach_path: Optional[str] = None, *, log: Callable[[str], None] = print) -> Expert:
-    """``auto``: the coach file (``coach_path`` or agents/coach/checkpoints/coach.zip) if it exists, else the
-    autopilot (with a note); ``coach``: that file, or FileNotFoundError; ``autopilot``: the autopilot."""
-    if kind not in EXPERT_CHOICES:
-        raise ValueError(f"expert={kind!r}; valid: {list(EXPERT_CHOICES)}")
-    if kind == "autopilot":
-        return AutopilotExpert()
-    from agents.coach.coach import DEFAULT_COACH_PATH, load_coach
-
-    path = Path(coach_path) if coach_path else DEFAULT_COACH_PATH
-    if kind == "auto" and not path.is_file():
-        log(f"note: no coach file at {path}; the autopilot is the DAgger expert instead")
-        return AutopilotExpert()
-    return CoachExpert(load_coach(path))
-
-
-# ------------------------------------------------------------------------------------------ beta, disagree
-
-@dataclass(frozen=True)
-class ConstantBeta:
-    """The expert drives each step of DAgger round r >= 1 with probability ``beta`` (0: the agent always drives)."""
-
-    beta: float = 0.0
-
-    def __call__(self, round_index: int) -> float:
-        return 1.0 if round_index == 0 else float(self.beta)
-
-
-@dataclass(frozen=True)
-class LinearBeta:
-    """beta_r = max(0, 1 - r / rampdown_rounds), as imitation's LinearBetaSchedule."""
-
-    rampdown_rounds: int
-
-    def __call__(self, round_index: int) -> float:
-        if self.rampdown_rounds <= 0:
-            return 1.0 if round_index == 0 else 0.0
-        return float(min(1.0, max(0.0, 1.0 - round_index / self.rampdown_rounds)))
-
-
-def disagreement_mask(agent_actions: np.ndarray, expert_actions: np.ndarray, *, acc_threshold: float = 0.2,
-                      steer_threshold: Optional[float] = 0.1) -> np.ndarray:
-    """True where the frame is "critical": |acc_a - acc_e| > acc_threshold or |steer_a - steer_e| > steer_threshold.
-
-    Arrays (..., 2) = (acc, steer); returns (...) bool.
-    """
-    a, e = np.asarray(agent_actions, np.float64), np.asarray(expert_actions, np.float64)
-    mask = np.abs(a[..., 0] - e[..., 0]) > acc_threshold
-    if steer_threshold is not None:
-        mask |= np.abs(a[..., 1] - e[..., 1]) > steer_threshold
-    return mask
 
 
 # ---------------------------------------------------------------------------------------------- options
@@ -177,7 +74,8 @@ class DaggerOptions:
     retrain: str = "scratch"  # scratch: each round trains a fresh agent (paper); finetune: from the last agent
     traffic: str = DEFAULT_CONFIG["traffic"]  # traffic density of the collection episodes (the benchmark's)
     env_mode: str = "eval"  # eval: Leaderboard terminations; train: Roach's (collision, red light, deviation end it)
-    store_size: Optional[Tuple[int, int]] = None  # (h, w) [px] frames are stored at (None: full camera size)
+    store_size: Optional[Tuple[int, int]] = None  # (h, w) [px] frames are stored at, or an int shorter side
+    # (image_size_for of the env's default camera); None: the full camera size
     seed: int = 0  # episode e of round r draws its route and reset seed from default_rng([seed, r, e])
 
     def __post_init__(self):
@@ -186,7 +84,7 @@ class DaggerOptions:
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1:
             raise ValueError("rounds >= 0, demo_frames >= 1 and dagger_steps >= 1 are required")
         if self.store_size is not None:
-            object.__setattr__(self, "store_size", tuple(int(v) for v in self.store_size))
+            object.__setattr__(self, "store_size", image_size_for(self.store_size))
 
 
 def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str]) -> Callable[[], Any]:
@@ -217,16 +115,20 @@ class DaggerTrainer:
     of a round r >= 1's kept frames enter training, a subsample drawn from default_rng([seed, r]) (Roach adds
     about 20 % of the initial data per round); dagger_log.csv records frames_kept and frames_used.
     check_conditions: refuse test routes/towns/weathers (agents/cilrs/conditions.py) at construction, at every
-    collection reset and before fitting.
+    collection reset and before fitting. n_envs: collection episodes stepped in lockstep (1: one at a time, the
+    episodes a sequential loop drives; more: faster, and the round's last episodes end at other lengths).
     """
 
     def __init__(self, *, out_dir: str | os.PathLike, model_config: CILRSConfig, train_options: TrainOptions,
                  options: DaggerOptions, expert: Expert, beta_schedule: Callable[[int], float] = ConstantBeta(0.0),
                  env_fn: Optional[Callable[[], Any]] = None, routes: Optional[Sequence[str]] = None,
                  demos: Optional[str | os.PathLike] = None, frame_cap: Optional[int] = None,
-                 check_conditions: bool = False, log: Callable[[str], None] = print):
+                 check_conditions: bool = False, n_envs: int = 1, log: Callable[[str], None] = print):
         if frame_cap is not None and frame_cap < 1:
             raise ValueError(f"frame_cap must be >= 1 (or None: no cap), got {frame_cap}")
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        self.n_envs = n_envs
         self.demos = Path(demos) if demos is not None else None
         self.frame_cap = frame_cap
         self.out = Path(out_dir)
@@ -242,34 +144,22 @@ class DaggerTrainer:
         self.check_conditions = check_conditions
         if check_conditions:  # agents/cilrs/conditions.py: refuse test towns/routes/weathers before driving
             check_training_conditions(stage="DAgger collection", routes=self.routes)
-        self._env = None
         self.data_dir = self.out / "data"
 
     # -------------------------------------------------------------------------------------------- paths
     def agent_path(self, round_index: int) -> Path:
         return self.out / "agents" / f"round_{round_index:02d}" / AGENT_NAME
 
-    @property
-    def env(self):
-        if self._env is None:
-            self._env = self.env_fn()
-            if self.check_conditions:
-                self._env = TrainConditionsGuard(self._env, stage="DAgger collection")
-        return self._env
+    def make_env(self):
+        """One collection env (``env_fn``'s), guarded against test conditions when ``check_conditions``."""
+        env = self.env_fn()
+        return TrainConditionsGuard(env, stage="DAgger collection") if self.check_conditions else env
 
     # ---------------------------------------------------------------------------------------------- run
     def run(self) -> List[Path]:
         """All rounds; returns the agent files of rounds 0..rounds."""
-        self._check_options()
-        paths = []
-        try:
-            for r in range(self.options.rounds + 1):
-                paths.append(self.run_round(r))
-        finally:
-            if self._env is not None:
-                self._env.close()
-                self._env = None
-        return paths
+        self.check_options()
+        return [self.run_round(r) for r in range(self.options.rounds + 1)]
 
     def round_data_dir(self, r: int) -> Path:
         """The data folder holding round r (round 0 of shared demonstrations lives in ``demos``)."""
@@ -313,7 +203,7 @@ class DaggerTrainer:
         if agent_file.is_file() and summary is not None:
             self.log(f"round {r}: done already ({summary['frames_kept']} frames kept) -> {agent_file}")
             return agent_file
-        beta = 1.0 if r == 0 else float(self.beta_schedule(r))
+        beta = self.beta(r)
         t0 = time.time()
         if summary is None:
             if r == 0 and self.demos is not None:
@@ -340,96 +230,44 @@ class DaggerTrainer:
         return agent_file
 
     # ------------------------------------------------------------------------------------------ collect
-    def collect_round(self, r: int, *, beta: float) -> Dict[str, Any]:
-        """Drive round r's episodes until its step budget is met; one shard per episode; mark it complete."""
+    def beta(self, r: int) -> float:
+        """P(the expert drives a step) in round r: 1 in round 0, the schedule's after."""
+        return 1.0 if r == 0 else float(self.beta_schedule(r))
+
+    def collect_round(self, r: int, *, beta: Optional[float] = None, agent: Any = None) -> Dict[str, Any]:
+        """Drive round r's episodes (agents/cilrs/collect.py) until its step budget (``demo_frames`` in round 0,
+        ``dagger_steps`` after) is met, one shard per episode, skipping the shards written before; mark the round
+        complete and return its summary. ``beta``: default the schedule's; ``agent``: the driver of a round r >= 1
+        (default: agent_{r-1}, read from its file)."""
         opts = self.options
-        budget = opts.demo_frames if r == 0 else opts.dagger_steps
-        agent = None if r == 0 else load_cilrs(self.agent_path(r - 1))
-        clean_partial(round_dir(self.data_dir, r))
-        done = {p.name: read_shard_meta(p) for p in list_shards(round_dir(self.data_dir, r))}
-        visited = kept = expert_steps = episodes = 0
+        beta = self.beta(r) if beta is None else float(beta)
+        if r > 0 and agent is None:
+            agent = load_cilrs(self.agent_path(r - 1))
         t0 = time.time()
-        ep = 0
-        while visited < budget:
-            shard = shard_dir(self.data_dir, r, ep)
-            if shard.name in done:
-                meta = done[shard.name]
-            else:
-                cap = budget - visited
-                if opts.max_episode_steps is not None:
-                    cap = min(cap, opts.max_episode_steps)
-                meta = self._episode(r, ep, agent=agent, beta=beta, max_steps=cap, shard=shard)
-                self.log(f"round {r} ep {ep}: {meta['route']} {meta['weather']}: {meta['visited_steps']} steps, "
-                         f"kept {meta['frames']} ({meta['termination']}, RC {meta['route_completion']:.1f}), "
-                         f"{meta['steps_per_s']:.0f} steps/s")
-            visited += meta["visited_steps"]
-            kept += meta["frames"]
-            expert_steps += meta["expert_steps"]
-            episodes += 1
-            ep += 1
-        summary = {"round": r, "beta": beta, "episodes": episodes, "visited_steps": visited, "frames_kept": kept,
-                   "expert_steps": expert_steps, "expert": self.expert.name, "seconds": round(time.time() - t0, 1)}
+        jobs = iter_jobs(self.routes, seed=opts.seed, round_index=r, max_steps=opts.max_episode_steps, cover=False)
+        metas = collect(jobs, data_dir=self.data_dir, round_index=r, expert=self.expert, env_fn=self.make_env,
+                        agent=None if r == 0 else agent, beta=beta, keep="all" if r == 0 else "disagree",
+                        acc_threshold=opts.acc_threshold, steer_threshold=opts.steer_threshold, n_envs=self.n_envs,
+                        store_size=opts.store_size, log=self.log, distill=True,
+                        step_budget=opts.demo_frames if r == 0 else opts.dagger_steps)
+        visited = sum(int(m["visited_steps"]) for m in metas)
+        kept = sum(int(m["frames"]) for m in metas)
+        summary = {"round": r, "beta": beta, "episodes": len(metas), "visited_steps": visited, "frames_kept": kept,
+                   "expert_steps": sum(int(m["expert_steps"]) for m in metas), "expert": self.expert.name,
+                   "seconds": round(time.time() - t0, 1)}
         mark_round_complete(self.data_dir, r, summary)
-        self.log(f"round {r}: collected {visited} steps in {episodes} episodes, kept {kept} frames "
+        self.log(f"round {r}: collected {visited} steps in {len(metas)} episodes, kept {kept} frames "
                  f"({100.0 * kept / max(visited, 1):.1f} %), beta {beta:.2f}")
         return summary
 
-    def _episode(self, r: int, ep: int, *, agent: Optional[CILRS], beta: float, max_steps: int,
-                 shard: Path) -> Dict[str, Any]:
-        opts = self.options
-        rng = np.random.default_rng([opts.seed, r, ep])
-        route = self.routes[int(rng.integers(len(self.routes)))]
-        reset_seed = int(rng.integers(2**31 - 1))
-        env = self.env
-        obs, info = env.reset(seed=reset_seed, options={"route": route})
-        distill = getattr(self.expert, "distill_targets", None)
-        frames: List[Dict[str, Any]] = []
-        steps = expert_steps = noisy_steps = 0
-        t0 = time.perf_counter()
-        term = trunc = False
-        while steps < max_steps:
-            expert_action = np.asarray(self.expert.label(env, obs), np.float32)
-            if agent is None:
-                agent_action, keep, drive = np.full(2, np.nan, np.float32), True, expert_action
-                expert_steps += 1
-            else:
-                agent_action = agent.predict({k: obs[k] for k in AGENT_OBS_KEYS})[0]
-                keep = bool(disagreement_mask(agent_action, expert_action, acc_threshold=opts.acc_threshold,
-                                              steer_threshold=opts.steer_threshold))
-                expert_drives = beta > 0 and rng.random() < beta
-                expert_steps += int(expert_drives)
-                drive = expert_action if expert_drives else agent_action
-            if keep:
-                frame = {"camera": self._store_camera(obs["camera"]), "speed": float(np.asarray(obs["speed"]).reshape(-1)[0]),
-                         "command": int(obs["command"]), "action": np.clip(expert_action, -1.0, 1.0),
-                         "agent_action": agent_action}
-                if distill is not None:
-                    frame.update(distill(obs))
-                frames.append(frame)
-            obs, _, term, trunc, info = env.step(drive)
-            noisy_steps += int(bool(info.get("recovery_noise", False)))  # agents/cilrs/recovery.py perturbed it
-            steps += 1
-            if term or trunc:
-                break
-        camera_shape = opts.store_size + (3,) if opts.store_size else tuple(np.asarray(obs["camera"]).shape)
-        record = FrameRecord.from_frames(frames, camera_shape)
-        m = info.get("metrics", {})
-        meta = {"round": r, "episode": ep, "route": route, "weather": info.get("weather"), "reset_seed": reset_seed,
-                "visited_steps": steps, "expert_steps": expert_steps, "noisy_steps": noisy_steps, "beta": beta,
-                "termination": info.get("termination") if (term or trunc) else "step_budget",
-                "route_completion": float(m.get("route_completion", float("nan"))),
-                "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9)}
-        write_shard(record, shard, meta=meta)
-        return {**meta, "frames": len(record)}
-
-    def _store_camera(self, camera: np.ndarray) -> np.ndarray:
-        if self.options.store_size is None:
-            return np.array(camera, np.uint8, copy=True)
-        x = resize_frames(torch.as_tensor(np.ascontiguousarray(camera))[None], self.options.store_size)
-        return (x[0].permute(1, 2, 0) * 255.0).round().clamp(0, 255).to(torch.uint8).numpy()
+    def collect_demonstrations(self) -> Dict[str, Any]:
+        """Round 0 alone (the expert drives, every frame kept), as a set of demonstrations other runs share
+        (``demos``): checks options.json, collects unless the round is complete; returns its summary."""
+        self.check_options()
+        return round_summary(self.data_dir, 0) or self.collect_round(0)
 
     # ------------------------------------------------------------------------------------------ options
-    def _check_options(self) -> None:
+    def check_options(self) -> None:
         """options.json is written by the first run; a resume must use the same options (``rounds`` may grow)."""
         current = {"dagger": asdict(self.options), "train": asdict(self.train_options),
                    "model": asdict(self.model_config), "expert": self.expert.name}

@@ -10,6 +10,9 @@
                            meta.json    route, weather, seed, visited steps, frames kept, driver counts
     DATA/round_00/COMPLETE.json         written once the round's collection is finished
 
+Training reads any ``LabelledFrames`` (``FrameDataset`` and ``FrameSubset`` here, ``FeatureDataset`` in
+agents/cilrs/frozen.py): a length, ``gather(idx)``, ``commands()`` and the declared kind of its inputs.
+
 A shard is written into a temporary folder and renamed (``os.replace``), so a killed run leaves only whole
 shards; an episode that kept no frame still writes an empty shard, so resuming never re-drives it. Rounds are
 only ever appended: round r's shards are never touched by later rounds.
@@ -21,7 +24,7 @@ import os
 import shutil
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Sequence, Union, runtime_checkable
 
 import numpy as np
 import torch
@@ -32,6 +35,7 @@ from carlalite_env.atomic import atomic_path, is_temporary, write_json
 REQUIRED = ("camera", "speed", "command", "action", "agent_action")
 OPTIONAL = ("coach_alpha", "coach_beta", "coach_value")  # present only when the expert is the coach
 COMPLETE_NAME = "COMPLETE.json"
+INPUT_KINDS = ("camera", "feature")  # what a training batch holds in f_E's place (LabelledFrames.inputs)
 PathLike = Union[str, os.PathLike]
 
 
@@ -168,13 +172,44 @@ def clean_partial(round_path: PathLike) -> None:
 
 # ---------------------------------------------------------------------------------------------- dataset
 
+@runtime_checkable
+class LabelledFrames(Protocol):
+    """What training reads of a set of labelled frames (agents/cilrs/train.py's ``train_cilrs``).
+
+    inputs: what ``gather`` gives in f_E's place, one of INPUT_KINDS: "camera", uint8 (B, H, W, 3) frames that the
+        whole network reads; "feature", f_E's cached output (B, D) that only the head reads (a frozen encoder).
+    gather(idx): frames ``idx`` in that order, numpy arrays keyed ``inputs``, "speed" (B,) [m/s], "command" (B,)
+        and "action" (B, 2) (the expert's label).
+    commands(): every frame's command in index order (for command-balanced sampling).
+    """
+
+    inputs: str
+
+    def __len__(self) -> int: ...
+
+    def gather(self, idx: Sequence[int]) -> Dict[str, np.ndarray]: ...
+
+    def commands(self) -> np.ndarray: ...
+
+
+def input_kind(dataset: Any) -> str:
+    """The ``inputs`` a dataset declares; a dataset that declares none, or another kind, is refused by name."""
+    kind = getattr(dataset, "inputs", None)
+    if kind not in INPUT_KINDS:
+        raise TypeError(f"{type(dataset).__name__} declares inputs={kind!r}; a training set declares one of "
+                        f"{list(INPUT_KINDS)} (agents/cilrs/data.py: LabelledFrames)")
+    return kind
+
+
 class FrameDataset(Dataset):
     """All frames of some shards (e.g. the union of DAgger rounds 0..r), memory-mapped.
 
     ``ds[i]`` gives one frame as a dict of tensors; ``ds.gather(idx)`` a batch as numpy arrays, reading each
     shard's rows in one sorted fancy index (much cheaper than per-item reads on memmaps). The optional coach
-    targets are served only when every shard has them.
+    targets are served only when every shard has them. A ``LabelledFrames`` of camera frames.
     """
+
+    inputs = "camera"
 
     def __init__(self, shards: Iterable[PathLike]):
         all_shards = [Path(s) for s in shards]
@@ -232,11 +267,12 @@ class FrameDataset(Dataset):
 
 
 class FrameSubset:
-    """Some frames of a dataset (``index`` into it, in that order): what a capped DAgger round trains on.
-    Serves ``gather``/``__len__`` as FrameDataset, so ``train_cilrs`` takes it as it is."""
+    """Some frames of a ``LabelledFrames`` (``index`` into it, in that order): what a capped DAgger round trains
+    on; a ``LabelledFrames`` with its base's ``inputs``."""
 
-    def __init__(self, base, index: Sequence[int]):
+    def __init__(self, base: LabelledFrames, index: Sequence[int]):
         self.base = base
+        self.inputs = input_kind(base)
         self.index = np.asarray(index, dtype=np.int64)
         if len(self.index) and (self.index.min() < 0 or self.index.max() >= len(base)):
             raise IndexError(f"subset indices must lie in 0..{len(base) - 1}")

@@ -86,7 +86,10 @@ class FeatureCache:
 
 
 class FeatureDataset:
-    """Cached features and labels of ``shards``: ``gather(idx)`` -> {"feature", "speed", "command", "action"}."""
+    """Cached features and labels of ``shards``: ``gather(idx)`` -> {"feature", "speed", "command", "action"}, a
+    ``LabelledFrames`` (agents/cilrs/data.py) whose inputs are f_E's features."""
+
+    inputs = "feature"
 
     def __init__(self, shards: Sequence[Path], cache: FeatureCache):
         check_training_shards(list(shards), stage="fit (frozen encoder)")

@@ -62,6 +62,7 @@ from torch import nn
 
 from agents.encoders import (ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, dilate_last_stage, freeze_encoder,
                              make_encoder)
+from carlalite_env.config import DEFAULT_CONFIG
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
 HEAD_FORMAT = "leaderboardlite.cilrs-head/1"
@@ -129,9 +130,13 @@ class CILRSConfig:
         return cls(**data)
 
 
-def image_size_for(size: Union[int, Sequence[int]], camera_hw: Sequence[int] = (144, 256)) -> Tuple[int, int]:
-    """An int resizes the camera's shorter side to it (aspect kept, like torchvision's Resize); (h, w) is exact."""
+def image_size_for(size: Union[int, Sequence[int]], camera_hw: Optional[Sequence[int]] = None) -> Tuple[int, int]:
+    """The (h, w) [px] frames are resized to: an int is the camera's shorter side (aspect kept, like torchvision's
+    Resize), (h, w) is exact. ``camera_hw``: the camera's (h, w) (None: the env's default camera,
+    ``carlalite_env.config.DEFAULT_CONFIG["camera"]``). The one conversion the agent, its data and the study use."""
     if isinstance(size, (int, np.integer)):
+        if camera_hw is None:
+            camera_hw = (DEFAULT_CONFIG["camera"]["height"], DEFAULT_CONFIG["camera"]["width"])
         h, w = int(camera_hw[0]), int(camera_hw[1])
         s = int(size) / min(h, w)
         return (max(1, round(h * s)), max(1, round(w * s)))

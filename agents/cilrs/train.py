@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from agents.cilrs.data import FrameDataset
+from agents.cilrs.data import INPUT_KINDS, LabelledFrames, input_kind
 from agents.cilrs.model import CILRS, save_cilrs
 from agents.encoders import atomic_torch_save
 from carlalite_env.atomic import atomic_path
@@ -102,14 +102,17 @@ def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_s
 
 
 def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float,
-               speed_input: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
-    """The loss of one batch of frames (``camera``) or of cached f_E features (``feature``: a frozen encoder).
+               speed_input: Optional[torch.Tensor] = None, *, inputs: str = "camera") -> Dict[str, torch.Tensor]:
+    """The loss of one batch whose ``inputs`` (its dataset's declared kind, agents/cilrs/data.py) are frames
+    (``camera``: the whole network) or cached f_E features (``feature``: the head of a frozen encoder).
     ``speed_input``: what f_M reads instead of the measured speed (speed dropout); the target stays measured."""
+    if inputs not in INPUT_KINDS:
+        raise ValueError(f"inputs={inputs!r}; valid: {list(INPUT_KINDS)}")
     device = next(model.parameters()).device
     speed = torch.as_tensor(batch["speed"], device=device).float()
     command = torch.as_tensor(batch["command"], device=device)
     given = speed if speed_input is None else speed_input.to(device)
-    if "feature" in batch:
+    if inputs == "feature":
         out = model.head(torch.as_tensor(batch["feature"], device=device).float(), given, command)
     else:
         out = model(torch.as_tensor(batch["camera"], device=device), given, command)
@@ -117,7 +120,7 @@ def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float,
                       pred_speed=out["speed"], target_speed=speed / model.config.speed_scale, lambda_speed=lambda_speed)
 
 
-def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, out_dir: Union[str, Path],
+def train_cilrs(*, model: CILRS, dataset: LabelledFrames, options: TrainOptions, out_dir: Union[str, Path],
                 meta: Optional[Dict[str, Any]] = None, keep_state: bool = True,
                 log: Callable[[str], None] = print) -> List[Dict[str, float]]:
     """Train ``model`` in place on ``dataset``; checkpoint per epoch in ``out_dir``; resume from it.
@@ -129,6 +132,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    inputs = input_kind(dataset)
     if len(dataset) == 0:
         raise ValueError("no frames to train on (did the collection keep any?)")
     model.to(options.device)
@@ -165,7 +169,7 @@ def train_cilrs(*, model: CILRS, dataset: FrameDataset, options: TrainOptions, o
                 keep = np.random.default_rng([options.seed, epoch, start, 1]).random(len(idx)) >= options.speed_dropout
                 speed_input = torch.as_tensor(np.where(keep, batch["speed"], 0.0), dtype=torch.float32)
             with torch.autocast(device_type=options.device, dtype=torch.bfloat16, enabled=options.amp):
-                losses = batch_loss(model, batch, options.lambda_speed, speed_input)
+                losses = batch_loss(model, batch, options.lambda_speed, speed_input, inputs=inputs)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if options.grad_clip is not None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from agents.cilrs.collect import CollectJob, collect, plan_jobs
+from agents.cilrs.collect import CollectJob, collect, collect_parallel, iter_jobs, plan_jobs
 from agents.cilrs.data import FrameDataset, list_shards, round_dir
 from agents.cilrs.model import CILRS, CILRSConfig
 from agents.cilrs.train import TrainOptions, batch_loss, train_cilrs
@@ -113,6 +113,24 @@ def test_beta_one_lets_the_expert_drive_every_step(tmp_path):
     np.testing.assert_allclose(np.stack(env.executed)[:, 0], np.arange(20) / 100.0, atol=1e-6)
 
 
+def test_a_step_budget_ends_the_round_and_an_int_store_size_is_the_cameras_shorter_side(tmp_path):
+    class Distilling(Expert):
+        def distill_targets(self, obs):
+            return {"coach_alpha": np.ones(2), "coach_beta": np.full(2, 2.0), "coach_value": np.float32(0.5)}
+
+    metas = collect(iter_jobs(["r"], seed=0, round_index=0, max_steps=10), data_dir=tmp_path, round_index=0,
+                    expert=Distilling(), env_fn=lambda: FakeEnv(30), n_envs=1, store_size=8, step_budget=25,
+                    distill=True, log=lambda s: None)
+    assert [m["visited_steps"] for m in metas] == [10, 10, 5] and metas[-1]["termination"] == "step_budget"
+    data = FrameDataset(list_shards(round_dir(tmp_path, 0)))
+    assert data.camera_shape == (8, 13, 3) and "coach_alpha" in data.keys  # FakeEnv's camera is 12 x 20
+    again = collect(iter_jobs(["r"], seed=0, round_index=0, max_steps=10), data_dir=tmp_path, round_index=0,
+                    expert=Expert(), env_fn=lambda: FakeEnv(30), store_size=8, step_budget=25, log=lambda s: None)
+    assert again == metas  # a finished budget drives nothing more
+    with pytest.raises(ValueError, match="step budget"):
+        collect_parallel(jobs(2), make=dict, workers=2, step_budget=5)
+
+
 def tiny_config(**kw):
     return CILRSConfig(method="random", arch="resnet18", image_size=(32, 56), seed=0, join_dims=(32, 16),
                        measurement_dims=(8,), branch_dims=(8,), speed_dims=(8,), **kw)
@@ -145,6 +163,8 @@ def test_scripted_spatial_encoder_matches_the_eager_one():
 
 
 class Frames:
+    inputs = "camera"  # a LabelledFrames of camera frames (agents/cilrs/data.py)
+
     def __init__(self, n=64):
         rng = np.random.default_rng(0)
         self.data = {"camera": rng.integers(0, 255, (n, 32, 56, 3), dtype=np.uint8),
@@ -165,9 +185,9 @@ def test_speed_dropout_zeroes_the_speed_input_but_not_the_target(monkeypatch, tm
     seen = []
     real = train.batch_loss
 
-    def spy(model, batch, lam, speed_input=None):
+    def spy(model, batch, lam, speed_input=None, **kw):
         seen.append((batch["speed"].copy(), None if speed_input is None else speed_input.numpy().copy()))
-        return real(model, batch, lam, speed_input)
+        return real(model, batch, lam, speed_input, **kw)
 
     monkeypatch.setattr(train, "batch_loss", spy)
     model = CILRS(tiny_config())

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from agents.cilrs import CILRS, CILRSConfig
-from agents.cilrs.data import FrameDataset, FrameRecord, list_shards, shard_dir, write_shard
+from agents.cilrs.data import FrameDataset, FrameRecord, FrameSubset, LabelledFrames, list_shards, shard_dir, write_shard
 from agents.cilrs.model import read_cilrs_file
 from agents.cilrs.train import STATE_NAME, TrainOptions, cilrs_loss, lr_at, train_cilrs
 
@@ -37,6 +37,32 @@ def test_loss_equals_the_hand_computation():
 def test_lr_steps_down_from_the_15th_epoch():
     lrs = [lr_at(e, lr=1e-4, step_epoch=15, gamma=0.1) for e in range(20)]
     assert lrs[:14] == [1e-4] * 14 and lrs[14:] == pytest.approx([1e-5] * 6)
+
+
+def test_every_training_set_declares_its_inputs_and_the_loss_reads_the_declaration(tmp_path, rng):
+    from agents.cilrs.frozen import FeatureCache, FeatureDataset
+    from agents.cilrs.train import batch_loss
+
+    write_shard(record(rng, 6), shard_dir(tmp_path / "data", 0, 0),
+                meta={"route": "Town01-train-00", "weather": "ClearNoon"})
+    frames = FrameDataset(list_shards(tmp_path / "data" / "round_00"))
+    config = CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), freeze="all", seed=0)
+    features = FeatureDataset(frames.shards, FeatureCache(model=CILRS(config), cache_dir=tmp_path / "f", log=print))
+    for ds, kind in ((frames, "camera"), (FrameSubset(frames, [4, 1]), "camera"), (features, "feature"),
+                     (FrameSubset(features, [0, 2]), "feature")):
+        assert isinstance(ds, LabelledFrames) and ds.inputs == kind
+    model = CILRS(config).eval()
+    with torch.no_grad():  # the same frames through the whole network and through the head on cached features
+        live = batch_loss(model, frames.gather([0, 3]), 0.05, inputs="camera")["loss"]
+        cached = batch_loss(model, features.gather([0, 3]), 0.05, inputs="feature")["loss"]
+    torch.testing.assert_close(live, cached)
+
+    class Undeclared:  # a dataset that does not say what its batches hold is refused, by name
+        def __len__(self):
+            return 1
+
+    with pytest.raises(TypeError, match="Undeclared declares inputs=None"):
+        train_cilrs(model=model, dataset=Undeclared(), options=TrainOptions(epochs=1), out_dir=tmp_path / "x")
 
 
 def test_frame_record_validates(rng):

@@ -14,7 +14,7 @@ from agents.cilrs import CILRSConfig, load_cilrs
 from agents.cilrs.dagger import (AutopilotExpert, CoachExpert, ConstantBeta, DaggerOptions, DaggerTrainer,
                                  LinearBeta, disagreement_mask, make_expert)
 from agents.cilrs.data import FrameRecord
-from agents.cilrs.data import FrameDataset, list_shards, read_shard_meta, round_dir, round_summary, shard_dir
+from agents.cilrs.data import FrameDataset, list_shards, read_shard_meta, round_dir, round_summary
 from agents.cilrs.train import TrainOptions
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -100,23 +100,49 @@ def test_beta_schedules():
 
 def test_dagger_round_keeps_only_disagreement_frames_with_expert_labels(tmp_path):
     env = FakeEnv(length=40)
-    trainer = tiny_trainer(tmp_path, env=env)
+    trainer = tiny_trainer(tmp_path / "a", env=env, max_episode_steps=30)
     agent = FakeAgent()
-    meta = trainer._episode(1, 0, agent=agent, beta=0.0, max_steps=30, shard=shard_dir(tmp_path / "data", 1, 0))
-    ds = FrameDataset([shard_dir(tmp_path / "data", 1, 0)])
+    summary = trainer.collect_round(1, beta=0.0, agent=agent)  # the public call: one episode of 30 steps
+    ds = FrameDataset(list_shards(round_dir(tmp_path / "a" / "data", 1)))
     kept_steps = sorted(int(c) for c in ds.gather(range(len(ds)))["camera"][:, 0, 0, 0])
     assert kept_steps == [t for t in range(30) if t % 3 == 0 or t % 5 == 0]
     batch = ds.gather(range(len(ds)))
     np.testing.assert_array_equal(batch["action"], np.tile([0.5, 0.0], (len(ds), 1)))  # the expert's labels
     np.testing.assert_allclose(batch["agent_action"][:, 0], [0.8 if t % 3 == 0 else 0.6 for t in kept_steps])
-    assert meta["visited_steps"] == 30 and meta["frames"] == len(kept_steps) and meta["expert_steps"] == 0
+    assert summary["visited_steps"] == 30 and summary["frames_kept"] == len(kept_steps)
+    assert summary["expert_steps"] == 0 and summary["episodes"] == 1
     assert agent.seen_keys == {"camera", "speed", "command"}  # the agent never sees the privileged keys
     assert all(e[0] != 0.5 for e in env.executed)  # beta = 0: the agent drove every step
     # beta = 1: the expert drives; still only the disagreement frames are kept
     env.executed.clear()
-    meta = trainer._episode(1, 1, agent=FakeAgent(), beta=1.0, max_steps=30, shard=shard_dir(tmp_path / "data", 1, 1))
-    assert meta["expert_steps"] == 30 and meta["frames"] == len(kept_steps)
+    summary = tiny_trainer(tmp_path / "b", env=env, max_episode_steps=30).collect_round(1, beta=1.0, agent=FakeAgent())
+    assert summary["expert_steps"] == 30 and summary["frames_kept"] == len(kept_steps)
     np.testing.assert_array_equal(np.stack(env.executed), np.tile([0.5, 0.0], (30, 1)))
+
+
+def test_the_old_import_paths_still_reach_the_experts_and_the_collection_rules():
+    from agents.cilrs import collect, dagger, experts
+
+    assert dagger.make_expert is experts.make_expert and dagger.EXPERT_CHOICES is experts.EXPERT_CHOICES
+    assert dagger.CoachExpert is experts.CoachExpert and dagger.AutopilotExpert is experts.AutopilotExpert
+    assert dagger.disagreement_mask is collect.disagreement_mask and dagger.ConstantBeta is collect.ConstantBeta
+    assert dagger.LinearBeta is collect.LinearBeta
+
+
+def test_lockstep_rounds_spend_the_same_step_budget(tmp_path):
+    envs = iter([FakeEnv(length=40), FakeEnv(length=40)])
+    trainer = DaggerTrainer(out_dir=tmp_path, model_config=CILRSConfig(method="random", arch="resnet18",
+                                                                       image_size=(16, 24), seed=0),
+                            train_options=TrainOptions(epochs=1, batch_size=64, seed=0),
+                            options=DaggerOptions(rounds=0, demo_frames=50, max_episode_steps=20),
+                            expert=FakeExpert(), env_fn=lambda: next(envs), routes=["route-a", "route-b"],
+                            n_envs=2, log=lambda s: None)
+    summary = trainer.collect_round(0)
+    metas = [read_shard_meta(s) for s in list_shards(round_dir(tmp_path / "data", 0))]
+    # two episodes of 20 at once, then two more share the 10 steps left: the budget is met exactly
+    assert summary["visited_steps"] == 50 == sum(m["visited_steps"] for m in metas)
+    assert [m["visited_steps"] for m in metas] == [20, 20, 5, 5] and summary["episodes"] == 4
+    assert [m["termination"] for m in metas] == ["step_budget"] * 4
 
 
 def test_coach_expert_labels_and_distillation_targets(tmp_path, rng):
