@@ -51,6 +51,8 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         unpadded stack shrinks 96 -> 46 -> 21 -> 9 -> 4 -> 1 and the last 3x3 conv has nothing left;
         with "half" it gives 96 -> 48 -> 24 -> 12 -> 6 -> 3 -> 3 (256 x 3 x 3 = 2304 features).
         "none" is Roach's exact stack (valid convs, 192 px -> 2 x 2).
+    :param convs: the conv stack as (out_channels, kernel, stride) rows; default Roach's ``XTMA_CONVS``
+        (benchmarks/ppo_speed.py measures a stack sized for 96 px against it).
     :param ignored_measurements: indices of measurement fields zeroed before the MLP. A policy cloned
         from demonstrations that sees its own previous action (``last_acc``, ``last_steer``: fields 3, 4)
         learns to copy it (the "copycat" problem of behaviour cloning, Wen et al. 2020) and then never
@@ -65,6 +67,7 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         features_dim: int = 256,
         measurement_arch: Sequence[int] = (256, 256),
         padding: str = "half",
+        convs: Sequence[Sequence[int]] = XTMA_CONVS,
         ignored_measurements: Sequence[int] = (),
     ):
         _check_coach_space(observation_space)
@@ -73,8 +76,10 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim)
         bev_space = observation_space[BEV_KEY]
         n_channels = bev_space.shape[0]
+        if not convs or any(len(row) != 3 or min(int(v) for v in row) < 1 for row in convs):
+            raise ValueError(f"convs must be rows of 3 positive ints (out_channels, kernel, stride), got {convs!r}")
         layers: List[nn.Module] = []
-        for out_channels, kernel, stride in XTMA_CONVS:
+        for out_channels, kernel, stride in (tuple(int(v) for v in row) for row in convs):
             pad = kernel // 2 if padding == "half" else 0
             layers += [nn.Conv2d(n_channels, out_channels, kernel, stride=stride, padding=pad), nn.ReLU()]
             n_channels = out_channels
@@ -107,14 +112,26 @@ class BevMeasurementsExtractor(BaseFeaturesExtractor):
         # SB3 divides image spaces by 255 before we see them; otherwise we must (see the module doc).
         self.scale_bev = bev_space.dtype == np.uint8 and not is_image_space(bev_space)
         self.n_flatten = n_flatten
+        self.autocast_dtype: Optional[th.dtype] = None  # run-time settings (agents/coach/precision.py)
+        self.channels_last = False
+
+    def set_compute(self, *, autocast_dtype: Optional[th.dtype] = None, channels_last: bool = False) -> None:
+        """Autocast dtype (None: float32) and memory layout of the forward; the output is float32 either way."""
+        self.autocast_dtype, self.channels_last = autocast_dtype, bool(channels_last)
+        self.cnn.to(memory_format=th.channels_last if channels_last else th.contiguous_format)
 
     def forward(self, observations: Dict[str, th.Tensor]) -> th.Tensor:
         bev = observations[BEV_KEY].float()
         if self.scale_bev:
             bev = bev / 255.0
-        bev_features = self.cnn(bev)
-        measurement_features = self.measurement_mlp(observations[MEASUREMENTS_KEY].float() * self.measurement_keep)
-        return self.join(th.cat([bev_features, measurement_features], dim=1))
+        if self.channels_last:
+            bev = bev.contiguous(memory_format=th.channels_last)
+        with th.autocast(device_type=bev.device.type, dtype=self.autocast_dtype or th.bfloat16,
+                         enabled=self.autocast_dtype is not None):
+            bev_features = self.cnn(bev)
+            measurement_features = self.measurement_mlp(observations[MEASUREMENTS_KEY].float() * self.measurement_keep)
+            features = self.join(th.cat([bev_features, measurement_features], dim=1))
+        return features.float()
 
 
 def _check_coach_space(observation_space: spaces.Space) -> None:

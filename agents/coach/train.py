@@ -15,6 +15,12 @@ the budget here is ~1M):
 - unchanged: batch 256, gamma 0.99, GAE 0.9, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5,
   target KL 0.01. Roach's exploration loss is not implemented.
 
+Throughput (docs/coach.md; results/ppo_speed.md measures each lever against these defaults in one run):
+``vec_env="lockstep"`` steps many envs per process with one batched policy forward a step
+(agents/coach/vec_env.py); ``precision="auto"`` autocasts the BEV CNN to bfloat16 where the CPU has bf16 units
+and ``channels_last`` lays it out NHWC (agents/coach/precision.py); the update's cost per env step is
+``n_epochs`` gradient passes.
+
 Checkpoints are SB3 ``PPO.save`` zips (trusted, our own) written atomically to ``OUT/checkpoints``
 between updates, where weights, optimiser and ``num_timesteps`` agree; ``--resume`` continues from
 the newest with ``reset_num_timesteps=False``, so step counts and TensorBoard curves carry on.
@@ -43,6 +49,9 @@ from tqdm import tqdm
 
 from agents.coach.coach_file import check_state_dict, load_coach_file, save_coach_file
 from agents.coach.policy import DIST_TYPES, CoachPolicy
+from agents.coach.precision import set_compute
+from agents.coach.vec_env import LockstepVecEnv
+from agents.hardware import PRECISION_CHOICES, check_precision
 from carlalite_env.atomic import atomic_path, write_json
 from carlalite_env.cli import option, parse_config
 from carlalite_env.config import DEFAULT_CONFIG
@@ -50,7 +59,7 @@ from carlalite_env.config import DEFAULT_CONFIG
 # The coach only ever trains on the train towns/routes/weathers (docs/reference.md §1); test conditions stay unseen.
 TRAIN_ENV_KWARGS = dict(split="train", traffic=DEFAULT_CONFIG["traffic"], obs_keys=["bev", "measurements", "speed", "command"],
                         mode="train")
-VEC_ENVS = ("subproc", "dummy")
+VEC_ENVS = ("subproc", "dummy", "lockstep")
 CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")
 
 
@@ -73,15 +82,23 @@ class CoachTrainOptions:
     ent_coef: float = option(0.01, "entropy bonus (Roach); raise if the Beta collapses early")
     vf_coef: float = option(0.5, "value loss weight (Roach)")
     max_grad_norm: float = option(0.5, "gradient clipping (Roach)")
-    target_kl: float = option(0.01, "stop an update's epochs once approx_kl > 1.5 x this (Roach)")
+    target_kl: float = option(0.01, "stop an update's epochs once approx_kl > 1.5 x this (Roach); 0 turns it off")
     dist_type: str = option("beta", '"beta" (Roach) or "gaussian" (SB3 diagonal Gaussian, for '
                                     'comparison)', choices=DIST_TYPES)
     checkpoint_every: int = option(10_000, "env steps between checkpoints (taken at the next update boundary)")
     keep_checkpoints: int = option(3, "newest checkpoints kept on disk (~26 MB each)")
-    vec_env: str = option("subproc", '"subproc" (one process per env) or "dummy" (in-process, for '
-                                     'debugging)', choices=VEC_ENVS)
+    vec_env: str = option("subproc", '"subproc" (SB3: one process per env), "dummy" (SB3: in-process) or "lockstep" '
+                                     '(agents/coach/vec_env.py: n_envs over --workers processes, observations in '
+                                     'shared memory; use 8-16 envs)', choices=VEC_ENVS)
+    workers: int = option(0, "lockstep only: processes holding the envs (0: all in the training process; 2 spreads "
+                             "env stepping over 2 cores when they are idle)")
     env_id: str = option("LeaderboardLite-v0", "gymnasium id, made with the train-split kwargs above")
     device: str = option("cpu", 'torch device for PPO ("cpu", "cuda", "auto")')
+    precision: str = option("auto", '"fp32", "bf16" (autocast of the BEV extractor) or "auto": bf16 where the CPU has '
+                                    'bf16 units (cpuinfo amx_bf16/avx512_bf16), else fp32 (emulated bf16 is many '
+                                    'times slower); agents/coach/precision.py', choices=PRECISION_CHOICES)
+    channels_last: bool = option(True, "NHWC layout for the BEV CNN (same weights; faster oneDNN convolutions, "
+                                       "results/ppo_speed.md)")
     export: str = option("", "if set, write the safe coach file here when training ends")
     progress: bool = option(True, "tqdm progress bar")
     train_threads: int = option(1, "torch threads for the PPO update (collection always uses 1); 2 helps only on idle "
@@ -103,6 +120,14 @@ class CoachTrainOptions:
             raise ValueError(f"dist_type must be one of {DIST_TYPES}, got {self.dist_type!r}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
+        check_precision(self.precision)
+        if not 0 <= self.workers <= self.n_envs:
+            raise ValueError(f"workers must be in 0..n_envs={self.n_envs} (0: every env in the training process), "
+                             f"got {self.workers}")
+        if self.workers and self.vec_env != "lockstep":
+            raise ValueError(f"workers applies to vec_env='lockstep' only, got vec_env={self.vec_env!r}")
+        if self.target_kl < 0:
+            raise ValueError(f"target_kl must be > 0, or 0 to turn it off, got {self.target_kl}")
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "keep_checkpoints",
                      "train_threads", "bc_steps"):
             if getattr(self, name) < 1:
@@ -125,6 +150,8 @@ def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym
 
 def make_train_venv(options: CoachTrainOptions) -> VecEnv:
     fns = [make_env_fn(options.env_id, seed=options.seed + i, env_kwargs=TRAIN_ENV_KWARGS) for i in range(options.n_envs)]
+    if options.vec_env == "lockstep":
+        return LockstepVecEnv(fns, workers=options.workers)
     return SubprocVecEnv(fns) if options.vec_env == "subproc" else DummyVecEnv(fns)
 
 
@@ -233,6 +260,63 @@ class ProgressAndSpeed(BaseCallback):
         self.bar.close()
 
 
+class PhaseTimes(BaseCallback):
+    """Per PPO iteration: env steps, seconds of collection and of the update (wall clock and ``cpu_clock``), epochs
+    run (target_kl may stop them early) and the update's train/approx_kl. ``rows`` holds one dict an iteration.
+
+    :param cpu_clock: CPU seconds so far; the default counts this process only (the update and in-process envs),
+        benchmarks/ppo_speed.py's adds the env processes. On shared cores, CPU seconds measure the work and wall
+        seconds the wait as well.
+    """
+
+    def __init__(self, *, cpu_clock: Callable[[], float] = time.process_time):
+        super().__init__()
+        self.cpu_clock = cpu_clock
+        self.rows: List[Dict[str, float]] = []
+        self._t = self._cpu = 0.0
+        self._steps = self._n_updates = 0
+
+    def _now(self):
+        return time.perf_counter(), self.cpu_clock()
+
+    def _on_rollout_start(self) -> None:
+        self._close_update()
+        (self._t, self._cpu), self._steps = self._now(), self.model.num_timesteps
+
+    def _on_rollout_end(self) -> None:
+        t, cpu = self._now()
+        self.rows.append({"env_steps": self.model.num_timesteps - self._steps, "collect_s": t - self._t,
+                          "collect_cpu_s": cpu - self._cpu})
+        self._t, self._cpu, self._n_updates = t, cpu, self.model._n_updates
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        self._close_update()
+
+    def _close_update(self) -> None:
+        # The update ran between the last rollout's end and now (SB3's learn: collect, log, train, repeat).
+        if self.rows and "update_s" not in self.rows[-1]:
+            t, cpu = self._now()
+            logged = self.model.logger.name_to_value
+            self.rows[-1].update(update_s=t - self._t, update_cpu_s=cpu - self._cpu,
+                                 epochs=self.model._n_updates - self._n_updates,
+                                 approx_kl=float(logged.get("train/approx_kl", float("nan"))))
+
+    def rates(self, skip: int = 0) -> Dict[str, float]:
+        """Env steps per second of collection, of updating and overall, per wall second and per CPU second
+        (``*_per_cpu_s``), over the iterations after the first ``skip``."""
+        rows = [r for r in self.rows[skip:] if "update_s" in r]
+        out: Dict[str, float] = {"env_steps": sum(r["env_steps"] for r in rows)}
+        for suffix in ("s", "cpu_s"):
+            collect, update = (sum(r[f"{phase}_{suffix}"] for r in rows) for phase in ("collect", "update"))
+            out[f"collect_{suffix}"], out[f"update_{suffix}"] = collect, update
+            for name, seconds in (("collect", collect), ("update", update), ("overall", collect + update)):
+                out[f"{name}_steps_per_{suffix}"] = out["env_steps"] / max(seconds, 1e-9)
+        return out
+
+
 class PPOWithBC(PPO):
     """PPO whose every update is followed by behaviour-cloning steps on demonstrations (the autopilot's labels, as
     agents/coach/bc fits them): RL fine-tuning of a cloned coach drifts from the clone's stops and yields
@@ -299,7 +383,7 @@ def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
         ent_coef=options.ent_coef,
         vf_coef=options.vf_coef,
         max_grad_norm=options.max_grad_norm,
-        target_kl=options.target_kl,
+        target_kl=options.target_kl or None,
         policy_kwargs=dict(dist_type=options.dist_type, **init_policy_kwargs(options.init_from)),
         tensorboard_log=str(out / "tensorboard"),
         seed=options.seed,
@@ -308,10 +392,11 @@ def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
     )
 
 
-def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
+def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callbacks: Sequence[BaseCallback] = ()) -> PPO:
     """Train (or resume) the coach to ``options.total_steps`` env steps; returns the PPO model.
 
     :param venv: a ready VecEnv to train on instead of ``make_train_venv(options)`` (tests, custom envs).
+    :param callbacks: more SB3 callbacks for ``learn`` (e.g. a ``PhaseTimes`` to read the timings from).
     """
     out = Path(options.out)
     checkpoints = list_checkpoints(out)
@@ -334,6 +419,9 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
                 load_policy_weights(model.policy, options.init_from)
                 print(f"policy initialised from {options.init_from}")
             write_json(out / "options.json", dataclasses.asdict(options), indent=2)
+        precision = set_compute(model.policy, precision=options.precision, channels_last=options.channels_last)
+        print(f"policy computes in {precision}{', channels-last' if options.channels_last else ''} "
+              f"(precision={options.precision!r})")
         if options.bc_data:
             model.attach_demonstrations(options.bc_data, steps=options.bc_steps, standing=options.bc_standing,
                                         seed=options.seed + model.num_timesteps, layout_mirror=options.bc_layout_mirror,
@@ -343,16 +431,20 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None) -> PPO:
         remaining = options.total_steps - model.num_timesteps
         if remaining > 0:
             t0, s0 = time.perf_counter(), model.num_timesteps
-            callbacks = CallbackList([checkpoint, progress, TorchThreads(train_threads=options.train_threads)])
+            phases = PhaseTimes()
+            every = [checkpoint, progress, TorchThreads(train_threads=options.train_threads), phases, *callbacks]
             # reset_num_timesteps=False also on a fresh run, so resumed runs log into the same TensorBoard folder.
-            model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=False, tb_log_name="ppo")
+            model.learn(total_timesteps=remaining, callback=CallbackList(every), reset_num_timesteps=False,
+                        tb_log_name="ppo")
             checkpoint.save()
-            elapsed = time.perf_counter() - t0
+            elapsed, rates = time.perf_counter() - t0, phases.rates()
             print(f"trained {model.num_timesteps - s0} env steps in {elapsed:.1f} s: "
-                  f"{(model.num_timesteps - s0) / elapsed:.1f} env steps/s overall, "
-                  f"{progress.collect_sps:.1f} during collection (last rollout)")
+                  f"{(model.num_timesteps - s0) / elapsed:.1f} env steps/s overall; collection "
+                  f"{rates['collect_steps_per_s']:.1f}, update {rates['update_steps_per_s']:.1f} env steps/s")
         else:
             print(f"already at {model.num_timesteps} >= total_steps {options.total_steps}; nothing to train")
+        # The returned model computes as its checkpoints and coach file load anywhere: fp32, contiguous.
+        set_compute(model.policy, precision="fp32", channels_last=False)
         if options.export:
             print(f"coach exported to {save_coach_file(model.policy, options.export)}")
         return model

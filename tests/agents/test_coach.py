@@ -333,13 +333,15 @@ def test_train_options_reject_bad_values(tmp_path):
         tiny_options(tmp_path, n_steps=0)
 
 
-def test_example_script_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path, capsys):
-    # examples/train_coach.py on 2 subprocess envs, SIGKILLed once a checkpoint exists, then resumed.
+@pytest.mark.parametrize("vec_env_args", [[], ["--vec-env", "lockstep", "--workers", "1"]], ids=["subproc", "lockstep"])
+def test_example_script_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path, capsys, vec_env_args):
+    # examples/train_coach.py on 2 envs (2 subprocesses, or 1 lockstep worker holding both), SIGKILLed with its
+    # env processes once a checkpoint exists, then resumed in-process on one env.
     out, env_id = tmp_path / "run", f"test_coach_fakeenv:{FAKE_ENV_ID}"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), str(REPO)]))
     cmd = [sys.executable, str(REPO / "examples" / "train_coach.py"), "--env-id", env_id, "--n-envs", "2",
            "--n-steps", "32", "--batch-size", "64", "--n-epochs", "1", "--total-steps", "100000",
-           "--checkpoint-every", "64", "--out", str(out), "--no-progress"]
+           "--checkpoint-every", "64", "--out", str(out), "--no-progress", *vec_env_args]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
