@@ -30,9 +30,10 @@ def _sync(device: str) -> None:
 
 
 def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf16: bool = False,
-                        device: str = "cpu") -> float:
+                        device: str = "cpu", inputs: str = "camera") -> float:
     """Frames/s of ``steps`` optimiser steps of the paper's loss (lambda_S 0.05) on one fixed batch on the model's
-    ``device`` (``bf16``: under bfloat16 autocast, as TrainOptions(amp=True))."""
+    ``device`` (``bf16``: under bfloat16 autocast, as TrainOptions(amp=True); ``inputs``: what the batch holds,
+    "camera" frames or f_E "feature"s, as agents/cilrs/data.py's LabelledFrames declare it)."""
     import torch
 
     from agents.cilrs.train import batch_loss
@@ -41,7 +42,7 @@ def _train_frames_per_s(model, opt, batch: dict, *, steps: int, frames: int, bf1
     t = time.perf_counter()
     for _ in range(steps):
         with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=bf16):
-            loss = batch_loss(model, batch, 0.05)["loss"]
+            loss = batch_loss(model, batch, 0.05, inputs=inputs)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -106,7 +107,8 @@ def measure_rates(preset: StudyPreset, *, steps: int = 60, images: int = 64, thr
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     fb = {"feature": feat.cpu().numpy(), "speed": np.ones(images, np.float32), "command": np.full(images, 3),
           "action": np.zeros((images, 2), np.float32)}
-    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images, device=dev)
+    rates["head_frames_per_s"] = _train_frames_per_s(model, opt, fb, steps=20, frames=images, device=dev,
+                                                     inputs="feature")
     log(f"head training: {rates['head_frames_per_s']:.0f} frames/s")
     ft = CILRS(CILRSConfig(method="random", arch=preset.arch, image_size=size, seed=0,
                            freeze=preset.finetune_freeze)).to(dev)

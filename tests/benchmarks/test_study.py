@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-import agents.cilrs.dagger as dagger_mod
+import agents.cilrs.collect as collect_mod
 from agents.cilrs.conditions import TestConditionError
 from agents.encoders import make_encoder, save_encoder_checkpoint
 from benchmarks import study as study_mod
@@ -117,7 +117,7 @@ def test_a_changed_config_runs_into_a_new_folder():
 def test_killed_mid_stage_resumes_to_identical_results(tmp_path, smoke, dino_weights, monkeypatch):
     out0, _, report0 = smoke
     calls = {"n": 0}
-    real = dagger_mod.write_shard
+    real = collect_mod.write_shard
 
     def dying(*a, **k):  # the process dies right after the first demonstration shard is written
         calls["n"] += 1
@@ -125,11 +125,11 @@ def test_killed_mid_stage_resumes_to_identical_results(tmp_path, smoke, dino_wei
             raise KeyboardInterrupt("simulated kill")
         return real(*a, **k)
 
-    monkeypatch.setattr(dagger_mod, "write_shard", dying)
+    monkeypatch.setattr(collect_mod, "write_shard", dying)
     with pytest.raises(KeyboardInterrupt):
         run_smoke(tmp_path, dino_weights)
     assert not list((tmp_path / "run").glob("demos-*/DONE.json"))
-    monkeypatch.setattr(dagger_mod, "write_shard", real)
+    monkeypatch.setattr(collect_mod, "write_shard", real)
     s, report = run_smoke(tmp_path, dino_weights)
     assert report["rows"] == report0["rows"]
     for key, run in report["runs"].items():
