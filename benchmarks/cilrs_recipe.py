@@ -56,6 +56,7 @@ class Recipe:
     lr_step_epoch: int = 8  # lr x0.1 from this (1-based) epoch
     speed_dropout: float = 0.0  # P(the speed input is zeroed) per training frame (the inertia problem)
     balance_commands: float = 0.0  # command-balanced epochs (agents.cilrs.train.TrainOptions.balance_commands)
+    standstill_rule: bool = False  # the round's agents act with CIL's standstill rule: in DAgger collection, scoring
     traffic: str = DEFAULT_CONFIG["traffic"]
     n_envs: int = 8  # lockstep episodes per collection worker
     workers: int = 2  # collection processes
@@ -168,7 +169,7 @@ class RecipeRun:
 
         r = self.recipe
         return CILRSConfig(method=r.method, arch=r.arch, image_size=r.store_size, pool=r.pool, freeze=r.freeze,
-                           map_stride=r.map_stride,
+                           map_stride=r.map_stride, standstill_rule=r.standstill_rule,
                            seed=r.seed if r.method == "random" else None)
 
     def cache(self):
@@ -409,6 +410,9 @@ LADDER = (
          standstill_rule=True),
     Rung("dilated", "layer4 dilated, same weights: a 4 x 8 map instead of 2 x 4 (output stride 16)", "dilated",
          (("map_stride", 16), ("rounds", 0)), demos=".", on="standstill-rule", standstill_rule=True),
+    Rung("dilated-dagger-1", "1 DAgger round on the dilated agent, which drives it with the standstill rule",
+         "dilated_dagger", (("map_stride", 16), ("standstill_rule", True), ("rounds", 1)), demos=".", on="dilated",
+         standstill_rule=True),
 )
 
 
