@@ -23,6 +23,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from agents.cilrs.frozen import FeatureCache
 from carlalite_env.atomic import write_json
 from carlalite_env.cli import parse_settings, replace_checked
 from carlalite_env.config import DEFAULT_CONFIG
@@ -176,7 +177,6 @@ class RecipeRun:
         """f_E's features of every stored frame, computed by the fp32 TorchScript encoder the agent drives with."""
         import torch
 
-        from agents.cilrs.frozen import FeatureCache
         from agents.cilrs.model import CILRS
         from benchmarks.evaluation import CILRSPolicy
 
@@ -185,13 +185,17 @@ class RecipeRun:
                 fast = CILRSPolicy(model=CILRS(self.model_config())).model
             tag = f"{self.recipe.method}-{self.recipe.arch}-{{}}-{self.recipe.image_size}"
             root = (self.demos.parent if self.demos else self.out) / "features"  # shared with the demos' own run
+
+            def cache_of(model, name):
+                return RunFeatureCache(model=model, cache_dir=root / name, own_dir=self.out / "features" / name,
+                                       shared_data=self.demos, batch_size=64, log=self.log)
+
             if self.recipe.pool == "avg":  # the pooled feature is the mean of the cached map over its positions
                 spatial = CILRSPolicy(model=CILRS(replace(self.model_config(), pool="spatial"))).model
-                self._cache = PooledCache(FeatureCache(model=spatial, cache_dir=root / tag.format("spatial"),
-                                                       batch_size=64, log=self.log), fast)
+                self._cache = PooledCache(cache_of(spatial, tag.format("spatial")), fast)
             else:
                 pool = self.recipe.pool + ("" if self.recipe.map_stride == 32 else str(self.recipe.map_stride))
-                self._cache = FeatureCache(model=fast, cache_dir=root / tag.format(pool), batch_size=64, log=self.log)
+                self._cache = cache_of(fast, tag.format(pool))
         return self._cache
 
     def shards(self, k: int) -> List[Path]:
@@ -250,6 +254,22 @@ class RecipeRun:
             self.collect_round(k)
             head = self.fit_round(k)
         return head
+
+
+class RunFeatureCache(FeatureCache):
+    """The shared demonstrations' features live with the demonstrations' run, so every rung that shares them reads
+    one extraction; a rung's own DAgger rounds live in its own folder (two rungs' round-1 shards have the same
+    names, and other frames)."""
+
+    def __init__(self, *, own_dir: Path, shared_data: Optional[Path], **kw):
+        super().__init__(**kw)
+        self.own_dir, self.shared_data = Path(own_dir), (Path(shared_data).resolve() if shared_data else None)
+
+    def path_of(self, shard: Path) -> Path:
+        shard = Path(shard)
+        if self.shared_data is None or shard.resolve().is_relative_to(self.shared_data):
+            return super().path_of(shard)
+        return self.own_dir / shard.parent.name / f"{shard.name}.npy"
 
 
 class PooledCache:

@@ -64,3 +64,20 @@ def test_a_pooled_rung_reads_the_mean_of_the_spatial_cache(tmp_path):
     assert load_cilrs(head).config.pool == "avg"
     with pytest.raises(ValueError, match="another recipe"):
         RecipeRun(Recipe().with_overrides(**{**TINY, "rounds": 0, "epochs": 2}), tmp_path, log=lambda s: None).run()
+
+
+def test_rungs_sharing_demonstrations_share_their_features_but_not_their_dagger_rounds(tmp_path):
+    from agents.cilrs.model import CILRS, CILRSConfig
+    from benchmarks.cilrs_recipe import RunFeatureCache
+
+    model = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(32, 56), seed=0, pool="spatial",
+                              freeze="all"))
+    demos = tmp_path / "base" / "data"
+    caches = [RunFeatureCache(model=model, cache_dir=tmp_path / "base" / "features" / "tag",
+                              own_dir=tmp_path / rung / "features" / "tag", shared_data=demos, log=lambda s: None)
+              for rung in ("a", "b")]
+    demo_shard = demos / "round_00" / "ep_00003"
+    own = [tmp_path / rung / "data" / "round_01" / "ep_00000" for rung in ("a", "b")]
+    assert caches[0].path_of(demo_shard) == caches[1].path_of(demo_shard)  # one extraction of the demonstrations
+    assert caches[0].path_of(own[0]) != caches[1].path_of(own[1])  # same shard names, other frames
+    assert caches[0].path_of(own[0]) == tmp_path / "a" / "features" / "tag" / "round_01" / "ep_00000.npy"
