@@ -29,7 +29,10 @@ def main(argv=None):
     from benchmarks.cilrs_recipe import with_standstill_rule
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
+    from benchmarks import leaderboard
+
     W.SPLIT_WEATHERS[args.split] = W.SPLIT_WEATHERS[args.weathers_of]  # this process only (see above)
+    leaderboard.SPLIT_WEATHER_NOTE[args.split] = f"{args.split} routes, {args.weathers_of} weathers: a diagnostic"
     agent = str(with_standstill_rule(args.agent, out_dir=args.out)) if args.standstill_rule else args.agent
     opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=(args.split,), seeds=tuple(args.seeds), routes=args.routes,
                               workers=0, episodes_per_worker=32, out=args.out,
