@@ -433,6 +433,9 @@ LADDER = (
     Rung("dilated-dagger-1", "1 DAgger round on the dilated agent, which drives it with the standstill rule",
          "dilated_dagger", (("map_stride", 16), ("standstill_rule", True), ("rounds", 1)), demos=".", on="dilated",
          standstill_rule=True),
+    Rung("image-96", "frames stored and read at 96 x 171 instead of 64 x 114 (f_E's map 3 x 6); its own "
+         "demonstrations, same routes and seeds", "image96", (("image_size", 96), ("rounds", 0)), on="standstill-rule",
+         standstill_rule=True),
 )
 
 
