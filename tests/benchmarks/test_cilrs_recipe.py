@@ -41,7 +41,9 @@ def test_settings_are_checked_and_parsed():
         _parse_sets(["epoch=3"])
     assert _parse_sets(["epochs=3", "demo_max_steps=none", "noise=false", "lr=0.001"]) == \
         {"epochs": 3, "demo_max_steps": None, "noise": False, "lr": 0.001}
-    assert [r.round for r in LADDER][-1] == 1 and all(r.on in {x.name for x in LADDER} | {""} for r in LADDER)
+    rounds = {r.name: r.round for r in LADDER}
+    assert rounds["dagger-1"] == 1 and rounds["spatial"] == 0
+    assert all(r.on in {x.name for x in LADDER} | {""} for r in LADDER)  # every rung changes a rung that exists
 
 
 def test_a_pooled_rung_reads_the_mean_of_the_spatial_cache(tmp_path):
