@@ -436,6 +436,9 @@ LADDER = (
     Rung("image-96", "frames stored and read at 96 x 171 instead of 64 x 114 (f_E's map 3 x 6); its own "
          "demonstrations, same routes and seeds", "image96", (("image_size", 96), ("rounds", 0)), on="standstill-rule",
          standstill_rule=True),
+    Rung("image-96-dagger-1", "1 DAgger round on the image-96 agent, which drives it with the standstill rule",
+         "image96_dagger", (("image_size", 96), ("standstill_rule", True), ("rounds", 1)), demos="image96",
+         on="image-96", standstill_rule=True),
 )
 
 
