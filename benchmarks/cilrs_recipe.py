@@ -187,7 +187,7 @@ class RecipeRun:
             root = (self.demos.parent if self.demos else self.out) / "features"  # shared with the demos' own run
 
             def cache_of(model, name):
-                return RunFeatureCache(model=model, cache_dir=root / name, own_dir=self.out / "features" / name,
+                return FeatureCache(model=model, cache_dir=root / name, own_dir=self.out / "features" / name,
                                        shared_data=self.demos, batch_size=64, log=self.log)
 
             if self.recipe.pool == "avg":  # the pooled feature is the mean of the cached map over its positions
@@ -254,22 +254,6 @@ class RecipeRun:
             self.collect_round(k)
             head = self.fit_round(k)
         return head
-
-
-class RunFeatureCache(FeatureCache):
-    """The shared demonstrations' features live with the demonstrations' run, so every rung that shares them reads
-    one extraction; a rung's own DAgger rounds live in its own folder (two rungs' round-1 shards have the same
-    names, and other frames)."""
-
-    def __init__(self, *, own_dir: Path, shared_data: Optional[Path], **kw):
-        super().__init__(**kw)
-        self.own_dir, self.shared_data = Path(own_dir), (Path(shared_data).resolve() if shared_data else None)
-
-    def path_of(self, shard: Path) -> Path:
-        shard = Path(shard)
-        if self.shared_data is None or shard.resolve().is_relative_to(self.shared_data):
-            return super().path_of(shard)
-        return self.own_dir / shard.parent.name / f"{shard.name}.npy"
 
 
 class PooledCache:

@@ -38,10 +38,14 @@ FEATURE_KEYS = ("speed", "command", "action")
 
 class FeatureCache:
     """f_E features of shards, cached under ``cache_dir/<round>/<shard>.npy`` (keyed by the shard's round and
-    episode folders, so rounds of the shared demonstrations and a method's own rounds never collide)."""
+    episode folders). Runs that share demonstrations (``shared_data``) share their features there, but each run's
+    own DAgger rounds go under its ``own_dir``: two runs' ``round_01/ep_00000`` have the same names, not frames."""
 
     def __init__(self, *, model: CILRS, cache_dir: str | os.PathLike, batch_size: int = 64,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print, own_dir: Optional[str | os.PathLike] = None,
+                 shared_data: Optional[str | os.PathLike] = None):
+        self.own_dir = Path(own_dir) if own_dir is not None else Path(cache_dir)
+        self.shared_data = Path(shared_data).resolve() if shared_data is not None else None
         if model.config.freeze != "all":
             raise ValueError(f"a feature cache needs a frozen encoder (freeze='all'), got freeze={model.config.freeze!r}")
         self.model, self.cache_dir, self.batch_size, self.log = model, Path(cache_dir), int(batch_size), log
@@ -55,7 +59,8 @@ class FeatureCache:
 
     def path_of(self, shard: Path) -> Path:
         shard = Path(shard)
-        return self.cache_dir / shard.parent.name / f"{shard.name}.npy"
+        shared = self.shared_data is None or shard.resolve().is_relative_to(self.shared_data)
+        return (self.cache_dir if shared else self.own_dir) / shard.parent.name / f"{shard.name}.npy"
 
     def features(self, shard: Path) -> np.ndarray:
         path = self.path_of(shard)

@@ -70,12 +70,12 @@ def test_a_pooled_rung_reads_the_mean_of_the_spatial_cache(tmp_path):
 
 def test_rungs_sharing_demonstrations_share_their_features_but_not_their_dagger_rounds(tmp_path):
     from agents.cilrs.model import CILRS, CILRSConfig
-    from benchmarks.cilrs_recipe import RunFeatureCache
+    from agents.cilrs.frozen import FeatureCache
 
     model = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(32, 56), seed=0, pool="spatial",
                               freeze="all"))
     demos = tmp_path / "base" / "data"
-    caches = [RunFeatureCache(model=model, cache_dir=tmp_path / "base" / "features" / "tag",
+    caches = [FeatureCache(model=model, cache_dir=tmp_path / "base" / "features" / "tag",
                               own_dir=tmp_path / rung / "features" / "tag", shared_data=demos, log=lambda s: None)
               for rung in ("a", "b")]
     demo_shard = demos / "round_00" / "ep_00003"
