@@ -66,6 +66,7 @@ _IMAGENET_WEIGHTS = {  # the recipe torchvision recommends per arch (V2 only exi
     "resnet50": "ResNet50_Weights.IMAGENET1K_V2",
 }
 _STAGES = ("stem", "layer1", "layer2", "layer3", "layer4")
+STAGE_PREFIXES = (("conv1.", "bn1."), ("layer1.",), ("layer2.",), ("layer3.",), ("layer4.",))  # state-dict keys a stage owns
 
 
 class ResNetBackbone(nn.Module):
@@ -89,9 +90,20 @@ class ResNetBackbone(nn.Module):
         """The 5 stages in input order: stem (conv1+bn1), layer1..layer4."""
         return [nn.ModuleList([self.conv1, self.bn1]), self.layer1, self.layer2, self.layer3, self.layer4]
 
-    def forward_map(self, x: torch.Tensor) -> torch.Tensor:
+    def forward_map(self, x: torch.Tensor) -> torch.Tensor:  # written out: TorchScript compiles it (evaluation)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+
+    def forward_stages(self, x: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+        """Stages ``start..stop-1`` of 0..4 (stem incl. its ReLU and max-pool, layer1..layer4): a partly frozen
+        encoder caches the output of its frozen stages and runs the rest (agents/cilrs/frozen.py)."""
+        if not 0 <= start <= stop <= len(_STAGES):
+            raise ValueError(f"stages {start}..{stop} out of 0..{len(_STAGES)} ({list(_STAGES)})")
+        if start == 0 and stop > 0:
+            x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        for layer in (self.layer1, self.layer2, self.layer3, self.layer4)[max(start, 1) - 1:stop - 1]:
+            x = layer(x)
+        return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.flatten(self.avgpool(self.forward_map(x)), 1)

@@ -24,6 +24,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from agents.cilrs.frozen import FeatureCache
+from agents.hardware import resolve_precision
 from carlalite_env.atomic import write_json
 from carlalite_env.cli import parse_settings, replace_checked
 from carlalite_env.config import DEFAULT_CONFIG
@@ -38,7 +39,9 @@ class Recipe:
     image_size: int = 64  # [px] shorter side of the camera f_E sees (frames are stored at this size)
     pool: str = "spatial"  # avg: the paper's pooled f_E | spatial: a head on f_E's un-pooled layer4 map
     map_stride: int = 32  # spatial: f_E's output stride (16: layer4 dilated, a 4 x 8 map at 64 px; CILRSConfig)
-    freeze: str = "all"  # all: f_E fixed, its map cached once per frame
+    freeze: str = "all"  # all: f_E fixed, its map cached once per frame | "4": stem..layer3 fixed (their map cached),
+    # layer4 fine-tuned with the head (CILRSConfig.freeze)
+    train_precision: str = "fp32"  # fit's arithmetic: fp32 | bf16 (autocast) | auto (bf16 where the CPU has bf16 units)
     demo_episodes: int = 100  # round 0: coach episodes (route e % 50: each train route equally often)
     demo_max_steps: Optional[int] = None  # cap per demonstration episode (None: the whole route)
     demo_cover: bool = True  # True: episode e drives train route e % 50; False: a route drawn at random
@@ -51,6 +54,7 @@ class Recipe:
     dagger_max_steps: Optional[int] = 1200  # cap per DAgger episode
     keep: str = "disagree"  # DAgger frames kept: disagree (Roach's critical frames) | all
     retrain: str = "scratch"  # scratch | finetune (from the previous round's head)
+    init_from: str = ""  # round 0 starts from this agent or head file's weights (same architecture; freeze may differ)
     epochs: int = 10  # over the aggregated frames, each round
     batch_size: int = 256
     lr: float = 3e-4
@@ -62,6 +66,11 @@ class Recipe:
     n_envs: int = 8  # lockstep episodes per collection worker
     workers: int = 2  # collection processes
     seed: int = 0
+
+    def __post_init__(self):
+        from agents.hardware import check_precision
+
+        check_precision(self.train_precision, name="train_precision")
 
     def with_overrides(self, **kw) -> "Recipe":
         return replace_checked(self, **kw)
@@ -182,7 +191,9 @@ class RecipeRun:
 
         if self._cache is None:
             with torch.random.fork_rng(devices=[]):
-                fast = CILRSPolicy(model=CILRS(self.model_config())).model
+                fast = CILRS(self.model_config())
+                if fast.frozen_stages == 5:  # the TorchScript f_E the agent drives with; a partly frozen f_E's fixed
+                    fast = CILRSPolicy(model=fast).model  # stages run eager (~1e-6 from the scripted whole)
             tag = f"{self.recipe.method}-{self.recipe.arch}-{{}}-{self.recipe.image_size}"
             root = (self.demos.parent if self.demos else self.out) / "features"  # shared with the demos' own run
 
@@ -190,7 +201,9 @@ class RecipeRun:
                 return FeatureCache(model=model, cache_dir=root / name, own_dir=self.out / "features" / name,
                                        shared_data=self.demos, batch_size=64, log=self.log)
 
-            if self.recipe.pool == "avg":  # the pooled feature is the mean of the cached map over its positions
+            if fast.frozen_stages < 5:  # the fixed stages' map, whatever the pool and stride after them
+                self._cache = cache_of(fast, tag.format(f"stages{fast.frozen_stages}"))
+            elif self.recipe.pool == "avg":  # the pooled feature is the mean of the cached map over its positions
                 spatial = CILRSPolicy(model=CILRS(replace(self.model_config(), pool="spatial"))).model
                 self._cache = PooledCache(cache_of(spatial, tag.format("spatial")), fast)
             else:
@@ -226,8 +239,11 @@ class RecipeRun:
                                else self.agent_path(k - 1).with_name("agent_head.pt"))
         else:
             model = CILRS(self.model_config())
+        if r.init_from and k == 0:  # e.g. a frozen-f_E agent whose layer4 now fine-tunes: it starts as that agent
+            model.load_state_dict(load_cilrs(r.init_from).state_dict(), strict=True)
+        amp = resolve_precision(r.train_precision, name="train_precision") == "bf16"
         opts = TrainOptions(epochs=r.epochs, batch_size=r.batch_size, lr=r.lr, lr_step_epoch=r.lr_step_epoch,
-                            speed_dropout=r.speed_dropout, balance_commands=r.balance_commands, seed=r.seed + k)
+                            speed_dropout=r.speed_dropout, balance_commands=r.balance_commands, seed=r.seed + k, amp=amp)
         history = train_cilrs(model=model, dataset=data, options=opts, out_dir=path.parent, keep_state=False,
                               log=self.log, meta={"round": k, "frames": len(data), "recipe": dataclasses.asdict(r)})
         save_cilrs_head(model, head, meta={"round": k, "frames": len(data), "recipe": dataclasses.asdict(r),
@@ -364,7 +380,7 @@ def held_out_l1(run: "RecipeRun", *, val_every: int = 10, log=print) -> Dict[str
     model.eval()
     g = val_data.gather(np.arange(len(val_data)))
     with torch.no_grad():
-        pred = model.head(torch.as_tensor(g["feature"]).float(), torch.as_tensor(g["speed"]),
+        pred = model.from_frozen(torch.as_tensor(g["feature"]).float(), torch.as_tensor(g["speed"]),
                           torch.as_tensor(g["command"]))["action"].numpy()
     err = np.abs(pred - g["action"]).mean(axis=0)
     const = np.abs(g["action"] - train_data.gather(np.arange(len(train_data)))["action"].mean(axis=0)).mean(axis=0)
@@ -420,6 +436,11 @@ LADDER = (
     Rung("image-96", "frames stored and read at 96 x 171 instead of 64 x 114 (f_E's map 3 x 6); its own "
          "demonstrations, same routes and seeds", "image96", (("image_size", 96), ("rounds", 0)), on="standstill-rule",
          standstill_rule=True),
+    Rung("layer4", "layer4 fine-tuned with the head on cached layer3 maps (stem..layer3 fixed), starting from the "
+         "standstill-rule agent: 3 epochs, lr 1e-4 (x0.1 in the last), bf16 where the CPU has it", "layer4",
+         (("freeze", "4"), ("rounds", 0), ("init_from", "agents/cilrs/checkpoints/recipe_spatial_r0.pt"), ("epochs", 3),
+          ("lr", 1e-4), ("lr_step_epoch", 3), ("train_precision", "auto")), demos=".", on="standstill-rule",
+         standstill_rule=True),
     Rung("image-96-dagger-1", "1 DAgger round on the image-96 agent, which drives it with the standstill rule",
          "image96_dagger", (("image_size", 96), ("standstill_rule", True), ("rounds", 1)), demos="image96",
          on="image-96", standstill_rule=True),
@@ -454,9 +475,28 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
                          "route_dev_per_km": round(d["route_dev_per_km"]["mean"], 3),
                          "collisions_vehicle_per_km": round(d["collisions_vehicle_per_km"]["mean"], 3),
                          "episodes": int(d["routes"]["mean"]) * len(seeds), "agent": str(head)})
+    rows = merged_rows(rows, RESULTS / "cilrs_recipe" / "cilrs_ladder.json", routes=routes, seeds=seeds, base=base)
     md = ladder_markdown(rows, routes=routes, seeds=seeds)
     return write_results("cilrs_ladder", {"rows": rows, "routes": routes, "seeds": list(seeds), "base": base}, md, rows,
                          out_dir=RESULTS / "cilrs_recipe")
+
+
+def merged_rows(rows: List[Dict[str, Any]], committed: Path, *, routes, seeds, base) -> List[Dict[str, Any]]:
+    """This run's rows, each stamped with its command, beside the committed table's rows of the rungs it did not
+    run when both score the same routes and seeds (a rung's stages take hours on a fresh machine; its row stays
+    the command's that made it). Rows come out in the ladder's order."""
+    from benchmarks.results_io import command_line
+
+    for r in rows:
+        r["command"] = command_line()
+    ran = {r["rung"] for r in rows}
+    kept: List[Dict[str, Any]] = []
+    if committed.is_file():
+        old = json.loads(committed.read_text())
+        if (old.get("routes"), old.get("seeds"), old.get("base")) == (routes, list(seeds), base):
+            kept = [{**r, "command": r.get("command", old.get("command", ""))} for r in old["rows"] if r["rung"] not in ran]
+    order = {r.name: i for i, r in enumerate(LADDER)}
+    return sorted(kept + rows, key=lambda r: (order.get(r["rung"], len(order)), r["split"] != "eval"))
 
 
 def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], seeds: Sequence[int]) -> str:
@@ -480,6 +520,11 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
                      f"{e.get('route_completion', '-')} | {e.get('driving_score', '-')} | {e.get('blocked_episodes', '-')} | "
                      f"{t.get('success_rate', '-')} | {t.get('route_completion', '-')} | {t.get('driving_score', '-')} | "
                      f"{t.get('blocked_episodes', '-')} |")
+    commands = list(dict.fromkeys(r["command"] for r in rows if r.get("command")))
+    if len(commands) > 1:  # rows kept from earlier runs (merged_rows): say which command made which
+        lines += ["", "Rows by the command that made them:", ""]
+        lines += [f"- {', '.join(dict.fromkeys(r['rung'] for r in rows if r.get('command') == c))}: `{c}`"
+                  for c in commands]
     return "\n".join(lines)
 
 

@@ -46,15 +46,18 @@ class FeatureCache:
                  shared_data: Optional[str | os.PathLike] = None):
         self.own_dir = Path(own_dir) if own_dir is not None else Path(cache_dir)
         self.shared_data = Path(shared_data).resolve() if shared_data is not None else None
-        if model.config.freeze != "all":
-            raise ValueError(f"a feature cache needs a frozen encoder (freeze='all'), got freeze={model.config.freeze!r}")
+        if model.frozen_stages == 0:
+            raise ValueError(f"a feature cache needs a fixed encoder (freeze 'all', or '1'..'4': its first stages), "
+                             f"got freeze={model.config.freeze!r}")
         self.model, self.cache_dir, self.batch_size, self.log = model, Path(cache_dir), int(batch_size), log
         self.images = 0
         self.seconds = 0.0
-        spatial = model.config.pool == "spatial"
-        # a spatial map (4096 values a frame for resnet18 at 64 px) is kept in float16: half the RAM and disk,
-        # a relative error of ~5e-4, far below what the head resolves
-        self.dim = int(np.prod(model.map_shape)) if spatial else int(model.encoder.out_dim)
+        partial = model.frozen_stages < 5
+        spatial = model.config.pool == "spatial" or partial
+        # a map (4096 values a frame for resnet18's layer4 at 64 px, 8192 for its layer3) is kept in float16: half
+        # the RAM and disk, a relative error of ~5e-4, far below what the head resolves
+        shape = model.frozen_shape if partial else (model.map_shape if spatial else (model.encoder.out_dim,))
+        self.dim = int(np.prod(shape))
         self.dtype = np.float16 if spatial else np.float32
 
     def path_of(self, shard: Path) -> Path:
@@ -75,7 +78,7 @@ class FeatureCache:
             device = next(self.model.parameters()).device
             for i in range(0, len(camera), self.batch_size):
                 x = torch.as_tensor(np.array(camera[i:i + self.batch_size]), device=device)  # a copy: memmaps are read-only
-                out[i:i + len(x)] = self.model.encode(x).flatten(1).float().cpu().numpy()
+                out[i:i + len(x)] = self.model.encode_frozen(x).flatten(1).float().cpu().numpy()
         self.seconds += time.perf_counter() - t0
         self.images += len(camera)
         with atomic_path(path) as tmp:

@@ -41,6 +41,9 @@ half precision (3.5 MB for resnet18 instead of 52 MB), plus a digest of f_E's te
     {"format": "leaderboardlite.cilrs-head/1", "config": ..., "state_dict": {non-f_E tensors}, "meta": ...,
      "encoder_sha256": "<hex>"}
 
+With f_E partly frozen (``freeze="k"``: its first k stages fixed, the rest fine-tuned) the file also holds the
+trained stages (layer4 of resnet18: +17 MB in float16), and the digest covers the fixed stages only.
+
 ``load_cilrs`` reads both. For a head file it rebuilds f_E from the config (its weights file, else the method's
 shipped file, or the seeded random init) and refuses one whose digest differs. This is how the study commits
 its frozen-mode agents (benchmarks/study.py's stage archive).
@@ -60,8 +63,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agents.encoders import (ARCHS, ENCODER_METHODS, ImageNormalize, atomic_torch_save, dilate_last_stage, freeze_encoder,
-                             make_encoder)
+from agents.encoders import (ARCHS, ENCODER_METHODS, STAGE_PREFIXES, ImageNormalize, atomic_torch_save, dilate_last_stage,
+                             freeze_encoder, make_encoder)
 from carlalite_env.config import DEFAULT_CONFIG
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
@@ -71,6 +74,7 @@ N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOpti
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 POOL_CHOICES = ("avg", "spatial")
 MAP_STRIDES = (32, 16)  # f_E's output stride with pool="spatial": 16 dilates layer4
+FREEZE_CHOICES = ("none", "bn", "all", "1", "2", "3", "4")  # "k": f_E's first k stages (stem, layer1..) fixed
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,7 @@ class CILRSConfig:
     n_commands: int = N_COMMANDS
     speed_scale: float = 12.0  # [m/s] speed input and speed target are divided by this (keeps them O(1))
     freeze: str = "none"  # f_E fine-tuning: none (the paper: all trained) | bn (BatchNorm fixed, for small CPU batches) | all
+    # | "1".."4": the first k of f_E's 5 stages (stem, layer1..layer4) fixed, the rest trained ("4": layer4 only)
     seed: Optional[int] = None  # init seed of f_E for method="random"
     pool: str = "avg"  # avg: f_E's global average pool (the paper) | spatial: a neck on f_E's un-pooled map
     neck_channels: int = 64  # spatial: 1x1 conv channels on the map
@@ -108,8 +113,8 @@ class CILRSConfig:
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.speed_scale <= 0:
             raise ValueError("speed_scale must be > 0")
-        if self.freeze not in ("none", "bn", "all"):
-            raise ValueError(f"freeze={self.freeze!r}; valid: ['none', 'bn', 'all']")
+        if self.freeze not in FREEZE_CHOICES:
+            raise ValueError(f"freeze={self.freeze!r}; valid: {list(FREEZE_CHOICES)} ('k': f_E's first k stages fixed)")
         if self.pool not in POOL_CHOICES:
             raise ValueError(f"pool={self.pool!r}; valid: {list(POOL_CHOICES)}")
         if self.map_stride not in MAP_STRIDES:
@@ -198,6 +203,11 @@ class CILRS(nn.Module):
         )
         self.speed_head = mlp(feat, (*config.speed_dims, 1), last_activation=False)
         self._eval_modules = freeze_encoder(self.encoder, config.freeze) if hasattr(self.encoder, "stages") else []
+        k = self.frozen_stages
+        if 0 < k < 5:  # what a partly frozen f_E's fixed stages output: the cached input of its trained stages
+            with torch.no_grad():
+                self.frozen_shape = tuple(encoder.eval().forward_stages(torch.zeros(1, 3, *config.image_size), 0, k)
+                                          .shape[1:])
         self.train()  # a frozen f_E's BatchNorm is in eval mode from the start, not only after the first .train()
 
     def train(self, mode: bool = True) -> "CILRS":
@@ -221,6 +231,32 @@ class CILRS(nn.Module):
         (agents/cilrs/frozen.py)."""
         x = self.normalize(resize_frames(camera, self.config.image_size))
         return self.encoder.forward_map(x) if self.config.pool == "spatial" else self.encoder(x)
+
+    @property
+    def frozen_stages(self) -> int:
+        """How many of f_E's 5 stages are fixed functions of the frame (5: all; 0: f_E trains, or only its BN is
+        fixed, which still changes nothing a cache could hold)."""
+        f = self.config.freeze
+        return 5 if f == "all" else (int(f) if f.isdigit() else 0)
+
+    def encode_frozen(self, camera: torch.Tensor) -> torch.Tensor:
+        """The fixed part of the network on camera uint8 (B, H, W, 3): f_E(X) with ``freeze="all"`` (``encode``),
+        the output of the first k stages with ``freeze="k"``. It is computed once per frame and cached
+        (agents/cilrs/frozen.py); ``from_frozen`` runs the rest."""
+        k = self.frozen_stages
+        if k == 0:
+            raise ValueError(f"freeze={self.config.freeze!r} fixes no stage of f_E: nothing to cache")
+        if k == 5:
+            return self.encode(camera)
+        return self.encoder.forward_stages(self.normalize(resize_frames(camera, self.config.image_size)), 0, k)
+
+    def from_frozen(self, feat: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """``forward`` from ``encode_frozen``'s output (flattened or not): the trained stages of f_E, then ``head``."""
+        k = self.frozen_stages
+        if k in (0, 5):
+            return self.head(feat, speed, command)
+        fmap = self.encoder.forward_stages(feat.reshape(len(feat), *self.frozen_shape), k, 5)
+        return self.head(fmap if self.config.pool == "spatial" else fmap.mean(dim=(2, 3)), speed, command)
 
     def head(self, feat: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Everything after f_E (f_M, f_J, the branches, the speed head) on features (B, out_dim), or on f_E's
@@ -321,11 +357,24 @@ def save_cilrs(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Ma
     return atomic_torch_save(payload, path)
 
 
-def encoder_digest(encoder: nn.Module) -> str:
-    """sha256 of f_E's tensors (names, shapes and float32 values, sorted by name): the same number for the same
-    weights however they were loaded."""
+def frozen_prefixes(config: CILRSConfig) -> Tuple[str, ...]:
+    """f_E's state-dict prefixes that a head file leaves out and rebuilds: all of f_E with ``freeze="all"``, its
+    first k stages with ``freeze="k"``."""
+    if config.freeze == "all":
+        return ("",)
+    if config.freeze.isdigit():
+        return tuple(p for stage in STAGE_PREFIXES[:int(config.freeze)] for p in stage)
+    raise ValueError(f"a head file needs a fixed f_E (freeze 'all' or '1'..'4'), this agent has freeze={config.freeze!r}: "
+                     "use save_cilrs")
+
+
+def encoder_digest(encoder: nn.Module, prefixes: Sequence[str] = ("",)) -> str:
+    """sha256 of f_E's tensors whose names start with one of ``prefixes`` (default: all), names, shapes and float32
+    values, sorted by name: the same number for the same weights however they were loaded."""
     h = hashlib.sha256()
     for k, v in sorted(encoder.state_dict().items()):
+        if not k.startswith(tuple(prefixes)):
+            continue
         v = v.detach().cpu()
         v = v.float() if v.is_floating_point() else v
         h.update(f"{k}:{tuple(v.shape)}:{v.dtype}".encode())
@@ -334,14 +383,14 @@ def encoder_digest(encoder: nn.Module) -> str:
 
 
 def save_cilrs_head(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Mapping[str, Any]] = None) -> Path:
-    """Write a frozen-f_E agent as a head file (module docstring): f_E left out, the head in float16."""
-    if model.config.freeze != "all":
-        raise ValueError(f"a head file needs a frozen f_E (freeze='all'), this agent has freeze={model.config.freeze!r}: "
-                         "use save_cilrs")
-    state = {k: (v.detach().cpu().half() if k.startswith(HEAD_PREFIXES) and v.is_floating_point() else v.detach().cpu())
-             for k, v in model.state_dict().items() if not k.startswith("encoder.")}
+    """Write a frozen-f_E agent as a head file (module docstring): f_E's fixed stages left out (all of f_E with
+    ``freeze="all"``), the trained tensors in float16."""
+    fixed = tuple(f"encoder.{p}" for p in frozen_prefixes(model.config))
+    trained = (*HEAD_PREFIXES, "encoder.")  # in float16; the rest (the input normalisation) as it is
+    state = {k: (v.detach().cpu().half() if k.startswith(trained) and v.is_floating_point() else v.detach().cpu())
+             for k, v in model.state_dict().items() if not k.startswith(fixed)}
     payload = {"format": HEAD_FORMAT, "config": model.config.to_json(), "state_dict": state,
-               "encoder_sha256": encoder_digest(model.encoder),
+               "encoder_sha256": encoder_digest(model.encoder, frozen_prefixes(model.config)),
                "meta": json.dumps(dict(meta or getattr(model, "meta", {}) or {}), default=str, sort_keys=True)}
     return atomic_torch_save(payload, path)
 
@@ -382,7 +431,7 @@ def _rebuild_frozen_encoder(config: CILRSConfig, digest: str, path: Path) -> nn.
         except (FileNotFoundError, ValueError) as e:
             tried.append(f"{weights or 'default'} ({e})")
             continue
-        if encoder_digest(enc) == digest:
+        if encoder_digest(enc, frozen_prefixes(config)) == digest:
             return enc
         tried.append(f"{weights or 'the ' + config.method + ' default'} (other weights: digest differs)")
     raise ValueError(f"{path}: head file of a frozen {config.method}/{config.arch} agent, but no encoder here matches "
@@ -399,8 +448,8 @@ def load_cilrs(path: Union[str, os.PathLike], device: Union[str, torch.device] =
     if content["encoder_sha256"] is not None:
         encoder = _rebuild_frozen_encoder(config, content["encoder_sha256"], path)
         model = CILRS(config, encoder=encoder)
-        state.update({f"encoder.{k}": v for k, v in encoder.state_dict().items()})
-        state = {k: (v.float() if k.startswith(HEAD_PREFIXES) and v.is_floating_point() else v) for k, v in state.items()}
+        state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}  # float16 in the file
+        state.update({f"encoder.{k}": v for k, v in encoder.state_dict().items() if f"encoder.{k}" not in state})
     else:
         model = CILRS(config, load_encoder_weights=False)
     own = model.state_dict()

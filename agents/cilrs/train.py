@@ -104,7 +104,8 @@ def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_s
 def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float,
                speed_input: Optional[torch.Tensor] = None, *, inputs: str = "camera") -> Dict[str, torch.Tensor]:
     """The loss of one batch whose ``inputs`` (its dataset's declared kind, agents/cilrs/data.py) are frames
-    (``camera``: the whole network) or cached f_E features (``feature``: the head of a frozen encoder).
+    (``camera``: the whole network) or the cached output of f_E's fixed part (``feature``: ``CILRS.from_frozen``
+    runs the rest: the head of a frozen f_E, or f_E's trained stages and the head).
     ``speed_input``: what f_M reads instead of the measured speed (speed dropout); the target stays measured."""
     if inputs not in INPUT_KINDS:
         raise ValueError(f"inputs={inputs!r}; valid: {list(INPUT_KINDS)}")
@@ -113,7 +114,7 @@ def batch_loss(model: CILRS, batch: Dict[str, np.ndarray], lambda_speed: float,
     command = torch.as_tensor(batch["command"], device=device)
     given = speed if speed_input is None else speed_input.to(device)
     if inputs == "feature":
-        out = model.head(torch.as_tensor(batch["feature"], device=device).float(), given, command)
+        out = model.from_frozen(torch.as_tensor(batch["feature"], device=device).float(), given, command)
     else:
         out = model(torch.as_tensor(batch["camera"], device=device), given, command)
     return cilrs_loss(pred_action=out["action"], target_action=torch.as_tensor(batch["action"], device=device),

@@ -123,8 +123,39 @@ def test_a_head_file_rebuilds_its_frozen_encoder_and_refuses_another(tmp_path, r
     torch.save(obj, wrong)
     with pytest.raises(ValueError, match="no encoder here matches"):
         load_cilrs(wrong)
-    with pytest.raises(ValueError, match="freeze='all'"):
+    with pytest.raises(ValueError, match="needs a fixed f_E"):
         save_cilrs_head(tiny(), tmp_path / "x.pt")
+
+
+def test_a_partly_frozen_encoder_runs_from_its_cached_stages_and_ships_its_trained_ones(tmp_path, rng):
+    """freeze="4": stem..layer3 fixed (their map is what a feature cache holds), layer4 and the head train; the head
+    file holds layer4 in float16, and its digest covers only the fixed stages."""
+    from agents.cilrs.model import encoder_digest, frozen_prefixes, save_cilrs_head
+
+    m = tiny(freeze="4", pool="spatial")
+    assert m.frozen_stages == 4 and m.frozen_shape[0] == 256  # resnet18's layer3 map
+    assert not any(p.requires_grad for p in m.encoder.layer3.parameters())
+    assert all(p.requires_grad for p in m.encoder.layer4.parameters())
+    obs = obs_batch(rng)
+    cam = torch.as_tensor(obs["camera"])
+    speed, command = torch.as_tensor(obs["speed"]).reshape(-1), torch.as_tensor(obs["command"])
+    with torch.no_grad():
+        whole = m(cam, speed, command)["action"]
+        cached = m.from_frozen(m.encode_frozen(cam).flatten(1), speed, command)["action"]
+    torch.testing.assert_close(whole, cached)
+    with torch.no_grad():  # fine-tuned layer4: the file must carry it, since no rebuilt f_E has it
+        for p in m.encoder.layer4.parameters():
+            p.mul_(1.05)
+    head = save_cilrs_head(m, tmp_path / "head.pt")
+    keys = torch.load(head, weights_only=True)["state_dict"]
+    assert any(k.startswith("encoder.layer4.") for k in keys) and not any(k.startswith("encoder.layer3.") for k in keys)
+    back = load_cilrs(head)
+    assert encoder_digest(back.encoder, frozen_prefixes(back.config)) == encoder_digest(m.encoder, frozen_prefixes(m.config))
+    np.testing.assert_allclose(back.predict(obs)[0], m.predict(obs)[0], atol=5e-3)
+    with pytest.raises(ValueError, match="fixes no stage"):
+        tiny().encode_frozen(cam)
+    with pytest.raises(ValueError, match="valid"):
+        CILRSConfig(freeze="5")
 
 
 def test_bad_agent_files_give_clear_errors(tmp_path):

@@ -120,7 +120,7 @@ def test_frozen_features_equal_the_live_encoder_and_the_encoder_stays_fixed(tmp_
     pred = agent.predict({"camera": cam.numpy(), "speed": np.load(shard / "speed.npy"),
                           "command": np.load(shard / "command.npy")})[0]
     assert np.isfinite(pred).all()
-    with pytest.raises(ValueError, match="freeze='all'"):
+    with pytest.raises(ValueError, match="needs a fixed encoder"):
         FeatureCache(model=CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(16, 24))), cache_dir=tmp_path)
 
 

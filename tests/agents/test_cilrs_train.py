@@ -65,6 +65,32 @@ def test_every_training_set_declares_its_inputs_and_the_loss_reads_the_declarati
         train_cilrs(model=model, dataset=Undeclared(), options=TrainOptions(epochs=1), out_dir=tmp_path / "x")
 
 
+def test_a_partly_frozen_encoder_trains_on_its_cached_stages_as_on_frames(tmp_path, rng):
+    """freeze="4": the cache holds layer3's map; the loss on it equals the whole network's on the frames, and a fit
+    on the cache changes layer4 and leaves the fixed stages as they were."""
+    from agents.cilrs.frozen import FeatureCache, FeatureDataset
+    from agents.cilrs.train import batch_loss
+
+    write_shard(record(rng, 6, hw=(32, 48)), shard_dir(tmp_path / "data", 0, 0),
+                meta={"route": "Town01-train-00", "weather": "ClearNoon"})
+    frames = FrameDataset(list_shards(tmp_path / "data" / "round_00"))
+    config = CILRSConfig(method="random", arch="resnet18", image_size=(32, 48), freeze="4", pool="spatial", seed=0)
+    cache = FeatureCache(model=CILRS(config), cache_dir=tmp_path / "f", log=print)
+    features = FeatureDataset(frames.shards, cache)
+    model = CILRS(config)
+    assert cache.dim == int(np.prod(model.frozen_shape)) and features.arrays["feature"].dtype == np.float16
+    model.eval()
+    with torch.no_grad():
+        live = batch_loss(model, frames.gather([0, 3]), 0.05, inputs="camera")["loss"]
+        cached = batch_loss(model, features.gather([0, 3]), 0.05, inputs="feature")["loss"]
+    torch.testing.assert_close(live, cached, rtol=2e-3, atol=2e-3)  # the cache is float16
+    before = {k: v.clone() for k, v in model.encoder.state_dict().items()}
+    train_cilrs(model=model, dataset=features, options=TrainOptions(epochs=1, batch_size=3), out_dir=tmp_path / "fit")
+    after = model.encoder.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("layer4."))
+    assert not torch.equal(before["layer4.0.conv1.weight"], after["layer4.0.conv1.weight"])
+
+
 def test_frame_record_validates(rng):
     good = record(rng, 4)
     assert len(good) == 4 and not good.has_coach_targets

@@ -83,3 +83,34 @@ def test_rungs_sharing_demonstrations_share_their_features_but_not_their_dagger_
     assert caches[0].path_of(demo_shard) == caches[1].path_of(demo_shard)  # one extraction of the demonstrations
     assert caches[0].path_of(own[0]) != caches[1].path_of(own[1])  # same shard names, other frames
     assert caches[0].path_of(own[0]) == tmp_path / "a" / "features" / "tag" / "round_01" / "ep_00000.npy"
+
+
+def test_a_layer4_rung_starts_from_a_frozen_agent_and_fine_tunes_layer4_on_cached_layer3_maps(tmp_path):
+    import torch
+
+    base = RecipeRun(Recipe().with_overrides(**{**TINY, "rounds": 0}), tmp_path, log=lambda s: None)
+    start = base.run()
+    over = {**TINY, "rounds": 0, "freeze": "4", "init_from": str(start), "train_precision": "fp32"}
+    run = RecipeRun(Recipe().with_overrides(**over), tmp_path / "layer4", demos=tmp_path / "data", log=lambda s: None)
+    assert run.cache().cache_dir.name.endswith("-stages4-24")  # layer3's map, apart from the layer4 map's cache
+    agent, before = load_cilrs(run.run()), load_cilrs(start)
+    assert agent.config.freeze == "4"
+    assert all(torch.equal(a, b) for k, (a, b) in
+               ((k, (v, before.state_dict()[k])) for k, v in agent.state_dict().items()) if k.startswith("encoder.layer3."))
+    assert not torch.equal(agent.encoder.layer4[0].conv1.weight, before.encoder.layer4[0].conv1.weight)
+    with pytest.raises(ValueError, match="train_precision"):
+        Recipe().with_overrides(train_precision="fp16")
+
+
+def test_the_ladder_keeps_the_committed_rows_of_rungs_it_did_not_run(tmp_path):
+    from benchmarks.cilrs_recipe import merged_rows
+
+    committed = tmp_path / "cilrs_ladder.json"
+    old = [{"rung": n, "split": s, "success_rate": 1.0} for n in ("spatial", "dilated") for s in ("eval", "test")]
+    committed.write_text(json.dumps({"command": "python -m old", "routes": 12, "seeds": [0], "base": {}, "rows": old}))
+    new = [{"rung": "dilated", "split": s, "success_rate": 2.0} for s in ("eval", "test")]
+    rows = merged_rows([dict(r) for r in new], committed, routes=12, seeds=[0], base={})
+    assert [(r["rung"], r["success_rate"]) for r in rows] == [("spatial", 1.0)] * 2 + [("dilated", 2.0)] * 2
+    assert rows[0]["command"] == "python -m old" and rows[2]["command"] != "python -m old"
+    other = merged_rows([dict(r) for r in new], committed, routes=6, seeds=[0], base={})  # other routes: not mixed
+    assert {r["rung"] for r in other} == {"dilated"}
