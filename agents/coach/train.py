@@ -13,7 +13,13 @@ the budget here is ~1M):
   caps each update (SB3 stops the epochs once approx_kl > 1.5 target_kl), so a too-large rate shows
   as early-stopped updates in TensorBoard (train/approx_kl, train/n_updates) - lower it then.
 - unchanged: batch 256, gamma 0.99, GAE 0.9, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5,
-  target KL 0.01. Roach's exploration loss is not implemented.
+  target KL 0.01.
+
+Fine-tuning a cloned coach (``init_from``; docs/coach.md "Fine-tuning the cloned coach with PPO"): ``CoachPPO`` adds
+a critic warm-up with the actor frozen (``critic_warmup_steps``), a decaying KL anchor to the starting policy
+(``anchor_coef``, ``anchor_decay_steps``) and Roach's exploration term (``explore_coef``, ``explore_steps``); each is
+off by default, and with all off the update is SB3's own. ``eval_every`` draws the learning curve
+(agents/coach/curve.py: OUT/curve.csv, OUT/curve.png).
 
 Throughput (docs/coach.md; results/ppo_speed.md measures each lever against these defaults in one run):
 ``vec_env="lockstep"`` steps many envs per process with one batched policy forward a step
@@ -36,18 +42,23 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.buffers import DictRolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from torch.distributions import Beta, Normal, kl_divergence
+from torch.nn import functional as F
 from tqdm import tqdm
 
 from agents.coach.coach_file import check_state_dict, load_coach_file, save_coach_file
+from agents.coach.curve import EVAL_ROUTES, LearningCurve
 from agents.coach.policy import DIST_TYPES, CoachPolicy
 from agents.coach.precision import set_compute
 from agents.coach.vec_env import LockstepVecEnv
@@ -59,8 +70,22 @@ from carlalite_env.config import DEFAULT_CONFIG
 # The coach only ever trains on the train towns/routes/weathers (docs/reference.md §1); test conditions stay unseen.
 TRAIN_ENV_KWARGS = dict(split="train", traffic=DEFAULT_CONFIG["traffic"], obs_keys=["bev", "measurements", "speed", "command"],
                         mode="train")
+# The learning curve drives train routes under the Leaderboard's rules (mode "eval"), as benchmarks/leaderboard.py.
+EVAL_ENV_KWARGS = dict(TRAIN_ENV_KWARGS, mode="eval")
 VEC_ENVS = ("subproc", "dummy", "lockstep")
 CHECKPOINT_RE = re.compile(r"^step_(\d+)\.zip$")
+ANCHOR_FILE = "anchor_policy.pth"  # the starting policy's weights, written at a fresh run's start (anchor_coef > 0)
+# Roach's exploration targets (carla-roach agents/rl_birdview/models/distributions.py, the Beta's
+# acc_/steer_exploration_dist) as (action dim, alpha, beta) of a Beta on x = (a + 1) / 2; alpha pulls to a = +1.
+EXPLORE_TARGETS = {"go": (0, 2.5, 1.0), "stop": (0, 1.0, 1.5), "turn": (1, 1.0, 1.0)}
+# The target of the steps before an episode ends, by the train-mode env's info["termination"] (Roach's
+# carla_gym/.../terminal/valeo.py: blocked -> go, lateral distance -> turn, red light, collision, stop sign -> stop).
+# Completed, route_timeout and max_episode_steps ends suggest nothing.
+EXPLORE_SUGGEST = {"vehicle_blocked": "go", "lateral_deviation": "turn", "route_dev": "turn",
+                   "collisions_vehicle": "stop", "collisions_pedestrian": "stop", "collisions_layout": "stop",
+                   "red_light": "stop", "stop_infraction": "stop"}
+# Settings of the update that a resumed run takes from its checkpoint (as SB3's own hyper-parameters).
+FINE_TUNE_FIELDS = ("critic_warmup_steps", "anchor_coef", "anchor_decay_steps", "explore_coef", "explore_steps")
 
 
 @dataclass
@@ -114,6 +139,22 @@ class CoachTrainOptions:
                                           "frames whose road gains its mirror image)")
     bc_layout_mix: float = option(0.0, "with bc_data: agents.coach.bc fit's --layout-mix for the frames cloned (share of frames "
                                        "that gain another frame's road off their own)")
+    critic_warmup_steps: int = option(0, "env steps whose updates train the value head only (its MLP and output; the "
+                                         "shared BEV extractor and the actor stay frozen, nor do bc_data steps run): "
+                                         "every update whose rollout starts before this; 0: none")
+    anchor_coef: float = option(0.0, "weight of KL(pi_start || pi) to the policy the run started from (init_from), "
+                                     "on the rollout's observations; 0: off")
+    anchor_decay_steps: int = option(0, "the anchor's weight falls linearly to 0 over this many env steps after "
+                                        "the critic warm-up; 0: it stays anchor_coef")
+    explore_coef: float = option(0.0, "Roach's exploration term: KL(pi || a fixed Beta) on the last explore_steps "
+                                      "steps before an infraction ended an episode (Roach 0.05); 0: off")
+    explore_steps: int = option(100, "with explore_coef: steps before such an episode end that get the term (Roach 100)")
+    eval_every: int = option(0, "env steps between learning-curve points (at an update boundary; also at the start "
+                                "and end): OUT/curve.csv and OUT/curve.png; 0: off")
+    eval_routes: Tuple[str, ...] = option(EVAL_ROUTES, "train routes of the learning curve, one deterministic "
+                                                       "episode each (agents/coach/curve.py EVAL_ROUTES: every "
+                                                       "junction kind but straight without control)")
+    eval_seed: int = option(0, "route j of the curve resets with seed eval_seed + j, the same at every point")
 
     def __post_init__(self):
         if self.dist_type not in DIST_TYPES:
@@ -135,6 +176,30 @@ class CoachTrainOptions:
         for name in ("bc_layout_mirror", "bc_layout_mix"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} is a share of frames in [0, 1], got {getattr(self, name)}")
+        if not self.learning_rate >= 0:
+            raise ValueError(f"learning_rate must be >= 0 (0: the update leaves the weights), got {self.learning_rate}")
+        for name in ("critic_warmup_steps", "anchor_decay_steps", "eval_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: off), got {getattr(self, name)}")
+        for name in ("anchor_coef", "explore_coef"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 (0: off), got {getattr(self, name)}")
+        if self.explore_steps < 1:
+            raise ValueError(f"explore_steps must be >= 1, got {self.explore_steps}")
+        if self.explore_coef and self.dist_type != "beta":
+            raise ValueError(f"explore_coef needs dist_type='beta' (Roach's targets are Betas), got {self.dist_type!r}")
+        self.eval_routes = tuple(self.eval_routes)
+        if self.eval_every:
+            if not self.eval_routes:
+                raise ValueError("eval_every needs eval_routes (train route ids, e.g. "
+                                 f"{','.join(EVAL_ROUTES)})")
+            if self.env_id == "LeaderboardLite-v0":
+                from carlalite_env import list_routes
+
+                valid = list_routes("train")
+                bad = [r for r in self.eval_routes if r not in valid]
+                if bad:
+                    raise ValueError(f"eval_routes {bad} are not train routes; valid: {', '.join(valid)}")
 
 
 def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym.Env]:
@@ -220,8 +285,15 @@ class TorchThreads(BaseCallback):
         th.set_num_threads(self.initial)
 
 
+def training_clock(model) -> float:
+    """Wall seconds so far, less those the learning curve spent evaluating (``model.eval_seconds``), so that the
+    rates count training only."""
+    return time.perf_counter() - getattr(model, "eval_seconds", (0.0, 0.0))[0]
+
+
 class ProgressAndSpeed(BaseCallback):
-    """tqdm bar over env steps; logs env steps/s during collection and overall, and Roach's reward terms."""
+    """tqdm bar over env steps; logs env steps/s during collection and overall (learning-curve evaluations not
+    counted), and Roach's reward terms."""
 
     def __init__(self, *, total_steps: int, show_bar: bool):
         super().__init__()
@@ -232,12 +304,12 @@ class ProgressAndSpeed(BaseCallback):
         self.collect_sps = self.overall_sps = float("nan")
 
     def _on_training_start(self) -> None:
-        self.t_start, self.steps_start = time.perf_counter(), self.model.num_timesteps
+        self.t_start, self.steps_start = training_clock(self.model), self.model.num_timesteps
         self.bar = tqdm(total=self.total_steps, initial=self.model.num_timesteps, unit="step",
                         disable=not self.show_bar, dynamic_ncols=True)
 
     def _on_rollout_start(self) -> None:
-        self.t_rollout, self.steps_rollout = time.perf_counter(), self.model.num_timesteps
+        self.t_rollout, self.steps_rollout = training_clock(self.model), self.model.num_timesteps
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)
@@ -249,7 +321,7 @@ class ProgressAndSpeed(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        now = time.perf_counter()
+        now = training_clock(self.model)
         self.collect_sps = (self.model.num_timesteps - self.steps_rollout) / max(now - self.t_rollout, 1e-9)
         self.overall_sps = (self.model.num_timesteps - self.steps_start) / max(now - self.t_start, 1e-9)
         self.logger.record("time/collect_steps_per_s", self.collect_sps)
@@ -277,7 +349,8 @@ class PhaseTimes(BaseCallback):
         self._steps = self._n_updates = 0
 
     def _now(self):
-        return time.perf_counter(), self.cpu_clock()
+        cpu = getattr(self.model, "eval_seconds", (0.0, 0.0))[1]  # learning-curve evaluations: not training
+        return training_clock(self.model), self.cpu_clock() - cpu
 
     def _on_rollout_start(self) -> None:
         self._close_update()
@@ -353,6 +426,9 @@ class PPOWithBC(PPO):
 
     def train(self) -> None:
         super().train()
+        self._bc_update()
+
+    def _bc_update(self) -> None:
         if self.bc_data is None:
             return
         from agents.coach.bc import bc_losses
@@ -369,8 +445,299 @@ class PPOWithBC(PPO):
         self.logger.record("train/bc_nll", float(np.mean(nll)))
 
 
+class IndexedDictRolloutBuffer(DictRolloutBuffer):
+    """SB3's Dict rollout buffer that keeps the flat indices of the minibatch it handed out last, so an update can
+    add per-sample terms (the anchor's and the exploration targets, flattened with ``swap_and_flatten`` as the
+    buffer flattens its own arrays)."""
+
+    batch_inds: Optional[np.ndarray] = None
+
+    def _get_samples(self, batch_inds, env=None):
+        self.batch_inds = batch_inds
+        return super()._get_samples(batch_inds, env)
+
+
+class ExploreSuggestions(BaseCallback):
+    """Marks, per env, the last ``model.explore_steps`` transitions of an episode that an infraction ended (the
+    one that ended it included) with Roach's target for it (``EXPLORE_SUGGEST``). Roach marks them in its rollout
+    buffer as the episode ends (carla-roach ppo_buffer.py ``add``); as there, marking reaches back to the rollout's
+    start at most. ``CoachPPO`` adds this callback to ``learn`` when explore_coef > 0."""
+
+    def _on_rollout_start(self) -> None:
+        m = self.model
+        shape = (m.n_steps, m.n_envs, int(np.prod(m.action_space.shape)))
+        m._explore = dict(alpha=np.ones(shape, np.float32), beta=np.ones(shape, np.float32),
+                          mask=np.zeros(shape, np.float32))
+
+    def _on_step(self) -> bool:
+        m = self.model
+        pos = m.rollout_buffer.pos  # the index this step's transition is about to take
+        for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"])):
+            target = EXPLORE_SUGGEST.get(info.get("termination")) if done else None
+            if target is not None:
+                dim, alpha, beta = EXPLORE_TARGETS[target]
+                steps = slice(max(0, pos + 1 - m.explore_steps), pos + 1)
+                m._explore["alpha"][steps, i, dim], m._explore["beta"][steps, i, dim] = alpha, beta
+                m._explore["mask"][steps, i, dim] = 1.0
+        return True
+
+
+def evaluate_actions_and_distribution(policy, obs, actions: th.Tensor, *, freeze_actor: bool = False):
+    """SB3's ``ActorCriticPolicy.evaluate_actions`` (values, log_prob, entropy) plus the torch distribution, for the
+    update's KL terms. ``freeze_actor``: the features extractor and the actor run without autograd, so that only the
+    value head (``mlp_extractor.value_net``, ``value_net``) gets gradients (the critic warm-up)."""
+    with th.set_grad_enabled(th.is_grad_enabled() and not freeze_actor):
+        features = policy.extract_features(obs)
+        pi_features, vf_features = (features, features) if policy.share_features_extractor else features
+        distribution = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(pi_features))
+        log_prob, entropy = distribution.log_prob(actions), distribution.entropy()
+    values = policy.value_net(policy.mlp_extractor.forward_critic(vf_features))
+    return values, log_prob, entropy, distribution.distribution
+
+
+def value_head_parameters(policy) -> List[th.nn.Parameter]:
+    """What the critic warm-up trains: the value MLP and its output layer. The coach's features extractor is shared
+    with the actor (Roach's policy shares it too), so it stays frozen: the warm-up fits a value to the clone's features
+    without moving what the clone acts on. A separate critic extractor (share_features_extractor=False) stays frozen
+    as well."""
+    return [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
+
+
+def distribution_params(dist) -> th.Tensor:
+    """(batch, 2, action_dim): a Beta's (alpha, beta) or a Normal's (loc, scale)."""
+    if isinstance(dist, Beta):
+        return th.stack([dist.concentration1, dist.concentration0], dim=1)
+    return th.stack([dist.loc, dist.scale], dim=1)
+
+
+def distribution_from_params(kind: type, params: th.Tensor):
+    return kind(params[:, 0], params[:, 1])
+
+
+class CoachPPO(PPOWithBC):
+    """``PPOWithBC`` plus what fine-tuning a cloned coach with PPO takes (docs/coach.md "Fine-tuning the cloned coach
+    with PPO"). Each is off by default; with all off, ``train`` is SB3's own update.
+
+    - Critic warm-up (``critic_warmup_steps``): the clone comes with an untrained or BC-fitted critic, whose advantages
+      would push a good actor off course in the first updates. Every update whose rollout starts before
+      critic_warmup_steps env steps trains only ``value_head_parameters`` (with the value loss alone); the actor's
+      parameters get no gradient, so Adam leaves them bit for bit, and no behaviour-cloning steps run.
+    - Anchor (``anchor_coef``, ``anchor_decay_steps``): adds w(t) x KL(pi_start || pi_theta), summed over the action
+      dimensions and averaged over the minibatch, on the rollout's observations. pi_start is ``anchor_policy``, the
+      frozen starting policy (``set_anchor``). The forward KL is the kickstarting / policy-distillation loss (Schmitt
+      et al. 2018; Roach's own distillation is cross-entropy to its expert): it penalises pi_theta for dropping any
+      action the clone takes (braking at a red light), where the reverse KL would let it keep one of the clone's
+      modes. w(t) = anchor_coef x max(0, 1 - t / anchor_decay_steps), t = env steps past the critic warm-up
+      (anchor_decay_steps 0: w = anchor_coef throughout). The anchor's action distributions are computed once a
+      rollout (one forward of the frozen policy over it), not once a minibatch.
+    - Roach's exploration term (``explore_coef``, ``explore_steps``): explore_coef x mean over the minibatch and the
+      action dimensions of KL(pi_theta || target) on the steps that ``ExploreSuggestions`` marked, as Roach's
+      ``exploration_loss`` (carla-roach ppo_policy.py / distributions.py: unmarked dimensions count 0). Beta only.
+
+    Logged: train/critic_warmup (1 during the warm-up), train/anchor_kl, train/anchor_coef, train/explore_loss,
+    train/explore_share (share of the rollout's samples with a target). Checkpoints stay SB3 zips that
+    ``stable_baselines3.PPO.load`` reads; the anchor is not in them: ``train`` keeps it in OUT/anchor_policy.pth.
+    """
+
+    # Class defaults: checkpoints saved before these settings existed load with them off.
+    critic_warmup_steps = 0
+    anchor_coef = 0.0
+    anchor_decay_steps = 0
+    explore_coef = 0.0
+    explore_steps = 100
+    anchor_policy = None
+    _explore = None
+
+    def __init__(self, *args, critic_warmup_steps: int = 0, anchor_coef: float = 0.0, anchor_decay_steps: int = 0,
+                 explore_coef: float = 0.0, explore_steps: int = 100, **kwargs):
+        kwargs.setdefault("rollout_buffer_class", IndexedDictRolloutBuffer)
+        super().__init__(*args, **kwargs)
+        self.critic_warmup_steps, self.anchor_coef, self.anchor_decay_steps = critic_warmup_steps, anchor_coef, \
+            anchor_decay_steps
+        self.explore_coef, self.explore_steps = explore_coef, explore_steps
+
+    def _setup_model(self) -> None:
+        # A checkpoint saved with SB3's buffer (before IndexedDictRolloutBuffer) gets the indexed one.
+        if self.rollout_buffer_class in (None, DictRolloutBuffer):
+            self.rollout_buffer_class = IndexedDictRolloutBuffer
+        super()._setup_model()
+
+    def _excluded_save_params(self):
+        return [*super()._excluded_save_params(), "anchor_policy", "_explore", "eval_seconds"]
+
+    def _init_callback(self, callback, progress_bar: bool = False) -> BaseCallback:
+        if self.explore_coef > 0:
+            if callback is None:
+                callback = []
+            elif not isinstance(callback, list):
+                callback = [callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)]
+            callback = [*callback, ExploreSuggestions()]
+        return super()._init_callback(callback, progress_bar)
+
+    def set_anchor(self, state: Dict[str, th.Tensor]) -> None:
+        """Freeze a copy of the policy holding ``state`` (the starting policy's weights) as the anchor."""
+        with th.random.fork_rng(devices=[]):  # building it draws init weights: keep the run's RNG as it was
+            anchor = type(self.policy)(**self.policy._get_constructor_parameters()).to(self.device)
+        check_state_dict(anchor, state, "the anchor policy")
+        anchor.load_state_dict(state)
+        anchor.set_training_mode(False)
+        self.anchor_policy = anchor.requires_grad_(False)
+
+    def anchor_weight(self, num_timesteps: Optional[int] = None) -> float:
+        """w(t) of the anchor at ``num_timesteps`` (default: now); 0 without an anchor_coef."""
+        t = max(0, (self.num_timesteps if num_timesteps is None else num_timesteps) - self.critic_warmup_steps)
+        if self.anchor_decay_steps <= 0:
+            return float(self.anchor_coef)
+        return float(self.anchor_coef) * max(0.0, 1.0 - t / self.anchor_decay_steps)
+
+    def in_critic_warmup(self) -> bool:
+        """Whether the update of the rollout just collected is a warm-up one (its rollout began before the limit)."""
+        return self.num_timesteps - self.n_steps * self.n_envs < self.critic_warmup_steps
+
+    def anchor_kl(self, obs) -> th.Tensor:
+        """KL(pi_start || pi_theta) per observation of a batch (tensors, as the rollout buffer's); no gradient."""
+        with th.no_grad():
+            start = self.anchor_policy.get_distribution(obs).distribution
+            now = self.policy.get_distribution(obs).distribution
+            return kl_divergence(start, now).sum(dim=-1)
+
+    def _rollout_anchor_params(self) -> th.Tensor:
+        """The anchor's distribution parameters on every sample of the rollout, flattened as the buffer flattens."""
+        buf = self.rollout_buffer
+        if buf.generator_ready:
+            raise RuntimeError("the rollout buffer was flattened before the anchor saw it")
+        chunk, parts = max(1, self.batch_size // buf.n_envs), []
+        with th.no_grad():
+            for s in range(0, buf.buffer_size, chunk):
+                obs = {k: th.as_tensor(v[s:s + chunk].reshape(-1, *v.shape[2:]), device=self.device)
+                       for k, v in buf.observations.items()}
+                parts.append(distribution_params(self.anchor_policy.get_distribution(obs).distribution))
+        params = th.cat(parts).reshape(buf.buffer_size, buf.n_envs, *parts[0].shape[1:])
+        return params.transpose(0, 1).reshape(-1, *parts[0].shape[1:])
+
+    def train(self) -> None:
+        warmup = self.in_critic_warmup()
+        if warmup or self.anchor_policy is not None or self.explore_coef > 0:
+            self._fine_tune_update(warmup)
+        else:
+            PPO.train(self)
+        if self.critic_warmup_steps:
+            self.logger.record("train/critic_warmup", float(warmup))
+        if not warmup:
+            self._bc_update()
+
+    def _fine_tune_update(self, warmup: bool) -> None:
+        """SB3 2.2's ``PPO.train``, line for line, plus the terms of the class doc."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = self.clip_range(self._current_progress_remaining)
+        clip_range_vf = None if self.clip_range_vf is None else self.clip_range_vf(self._current_progress_remaining)
+        buf = self.rollout_buffer
+        anchor = self.anchor_policy is not None and not warmup
+        explore = self.explore_coef > 0 and self._explore is not None and not warmup
+        if self.anchor_policy is not None:
+            weight = self.anchor_weight()
+            self.logger.record("train/anchor_coef", weight)
+        if anchor:
+            anchor_params = self._rollout_anchor_params()
+            anchor_kind = Beta if self.policy.dist_type == "beta" else Normal
+        if explore:
+            targets = {k: th.as_tensor(buf.swap_and_flatten(v), device=self.device) for k, v in self._explore.items()}
+            self.logger.record("train/explore_share", float(targets["mask"].amax(dim=1).mean()))
+        critic = value_head_parameters(self.policy) if warmup else None
+        entropy_losses, pg_losses, value_losses, clip_fractions, anchor_kls, explore_losses = [], [], [], [], [], []
+        continue_training = True
+        for epoch in range(self.n_epochs):
+            approx_kl_divs = []
+            for rollout_data in buf.get(self.batch_size):
+                inds = th.as_tensor(buf.batch_inds, device=self.device)
+                values, log_prob, entropy, dist = evaluate_actions_and_distribution(
+                    self.policy, rollout_data.observations, rollout_data.actions, freeze_actor=warmup)
+                values = values.flatten()
+                advantages = rollout_data.advantages
+                if self.normalize_advantage and len(advantages) > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                ratio = th.exp(log_prob - rollout_data.old_log_prob)
+                policy_loss_1 = advantages * ratio
+                policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
+                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+                pg_losses.append(policy_loss.item())
+                clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
+                if clip_range_vf is None:
+                    values_pred = values
+                else:
+                    values_pred = rollout_data.old_values + th.clamp(values - rollout_data.old_values, -clip_range_vf,
+                                                                     clip_range_vf)
+                value_loss = F.mse_loss(rollout_data.returns, values_pred)
+                value_losses.append(value_loss.item())
+                entropy_loss = -th.mean(-log_prob) if entropy is None else -th.mean(entropy)
+                entropy_losses.append(entropy_loss.item())
+                if warmup:
+                    loss = self.vf_coef * value_loss
+                else:
+                    loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                if anchor:
+                    kl = kl_divergence(distribution_from_params(anchor_kind, anchor_params[inds]), dist).sum(-1).mean()
+                    anchor_kls.append(kl.item())
+                    loss = loss + weight * kl
+                if explore:
+                    mask = targets["mask"][inds]
+                    kl = kl_divergence(dist, Beta(targets["alpha"][inds], targets["beta"][inds]))
+                    explore_loss = (kl * mask).mean()
+                    explore_losses.append(explore_loss.item())
+                    loss = loss + self.explore_coef * explore_loss
+                with th.no_grad():
+                    log_ratio = log_prob - rollout_data.old_log_prob
+                    approx_kl_div = th.mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
+                    approx_kl_divs.append(approx_kl_div)
+                if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:
+                    continue_training = False
+                    break
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(critic if warmup else self.policy.parameters(), self.max_grad_norm)
+                self.policy.optimizer.step()
+            self._n_updates += 1
+            if not continue_training:
+                break
+        explained_var = explained_variance(buf.values.flatten(), buf.returns.flatten())
+        self.logger.record("train/entropy_loss", np.mean(entropy_losses))
+        self.logger.record("train/policy_gradient_loss", np.mean(pg_losses))
+        self.logger.record("train/value_loss", np.mean(value_losses))
+        self.logger.record("train/approx_kl", np.mean(approx_kl_divs))
+        self.logger.record("train/clip_fraction", np.mean(clip_fractions))
+        self.logger.record("train/loss", loss.item())
+        self.logger.record("train/explained_variance", explained_var)
+        if anchor_kls:
+            self.logger.record("train/anchor_kl", np.mean(anchor_kls))
+        if explore_losses:
+            self.logger.record("train/explore_loss", np.mean(explore_losses))
+        if hasattr(self.policy, "log_std"):
+            self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        if clip_range_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_range_vf)
+
+
+def save_anchor(policy, path: Path) -> Path:
+    """The starting policy's float32 weights, atomically (read back with ``load_anchor``)."""
+    state = {k: v.detach().cpu().contiguous().clone() for k, v in policy.state_dict().items()}
+    with atomic_path(path) as tmp:
+        th.save(state, tmp)
+    return path
+
+
+def load_anchor(path: Path, device) -> Dict[str, th.Tensor]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: a run with anchor_coef > 0 writes the starting policy there at "
+                                "its start and rebuilds its anchor from it on --resume; restore it, or start a fresh "
+                                "run (another --out)")
+    return th.load(path, map_location=device, weights_only=True)
+
+
 def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
-    return PPOWithBC(
+    return CoachPPO(
         CoachPolicy,
         venv,
         learning_rate=options.learning_rate,
@@ -389,6 +756,7 @@ def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
         seed=options.seed,
         device=options.device,
         verbose=0,
+        **{name: getattr(options, name) for name in FINE_TUNE_FIELDS},
     )
 
 
@@ -406,11 +774,14 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
     try:
         if checkpoints:
             # Our own checkpoint: PPO.load unpickles, which is acceptable here and only here.
-            model = PPOWithBC.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
+            model = CoachPPO.load(checkpoints[-1], env=venv, device=options.device, tensorboard_log=str(out / "tensorboard"))
             # New env seeds, so a resumed run does not replay the episodes it started with.
             model.set_random_seed(options.seed + model.num_timesteps)
             print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps "
                   f"(PPO hyper-parameters come from the checkpoint; {out / 'options.json'} keeps the first run's)")
+            differ = {f: getattr(model, f) for f in FINE_TUNE_FIELDS if getattr(model, f) != getattr(options, f)}
+            if differ:
+                print(f"note: the checkpoint's {differ} hold, not the options' values")
         else:
             if options.resume:
                 print(f"no checkpoint in {out / 'checkpoints'}; starting fresh")
@@ -418,8 +789,16 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             if options.init_from:
                 load_policy_weights(model.policy, options.init_from)
                 print(f"policy initialised from {options.init_from}")
+            if model.anchor_coef > 0:  # the starting policy, before any update: what every resume anchors to
+                save_anchor(model.policy, out / ANCHOR_FILE)
             write_json(out / "options.json", dataclasses.asdict(options), indent=2)
+        if model.anchor_coef > 0:
+            model.set_anchor(load_anchor(out / ANCHOR_FILE, model.device))  # fresh or resumed: the same weights
+            print(f"anchored to {out / ANCHOR_FILE}: weight {model.anchor_weight(0):g} falling to "
+                  f"{model.anchor_weight(options.total_steps):g} at {options.total_steps} env steps")
         precision = set_compute(model.policy, precision=options.precision, channels_last=options.channels_last)
+        if model.anchor_policy is not None:
+            set_compute(model.anchor_policy, precision=options.precision, channels_last=options.channels_last)
         print(f"policy computes in {precision}{', channels-last' if options.channels_last else ''} "
               f"(precision={options.precision!r})")
         if options.bc_data:
@@ -433,12 +812,18 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             t0, s0 = time.perf_counter(), model.num_timesteps
             phases = PhaseTimes()
             every = [checkpoint, progress, TorchThreads(train_threads=options.train_threads), phases, *callbacks]
+            if options.eval_every:  # last: it dumps the logger, after the others have read the update's values
+                every.append(LearningCurve(out=out, every=options.eval_every, routes=options.eval_routes,
+                                           seed=options.eval_seed, make_env=make_env_fn(
+                                               options.env_id, seed=options.eval_seed, env_kwargs=EVAL_ENV_KWARGS)))
             # reset_num_timesteps=False also on a fresh run, so resumed runs log into the same TensorBoard folder.
             model.learn(total_timesteps=remaining, callback=CallbackList(every), reset_num_timesteps=False,
                         tb_log_name="ppo")
             checkpoint.save()
-            elapsed, rates = time.perf_counter() - t0, phases.rates()
-            print(f"trained {model.num_timesteps - s0} env steps in {elapsed:.1f} s: "
+            eval_s = getattr(model, "eval_seconds", (0.0, 0.0))[0]
+            elapsed, rates = time.perf_counter() - t0 - eval_s, phases.rates()
+            print(f"trained {model.num_timesteps - s0} env steps in {elapsed:.1f} s"
+                  f"{f' (and {eval_s:.1f} s of learning-curve evaluation)' if eval_s else ''}: "
                   f"{(model.num_timesteps - s0) / elapsed:.1f} env steps/s overall; collection "
                   f"{rates['collect_steps_per_s']:.1f}, update {rates['update_steps_per_s']:.1f} env steps/s")
         else:
