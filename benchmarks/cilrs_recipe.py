@@ -41,6 +41,7 @@ class Recipe:
     map_stride: int = 32  # spatial: f_E's output stride (16: layer4 dilated, a 4 x 8 map at 64 px; CILRSConfig)
     freeze: str = "all"  # all: f_E fixed, its map cached once per frame | "4": stem..layer3 fixed (their map cached),
     # layer4 fine-tuned with the head (CILRSConfig.freeze)
+    fixed_bn: bool = False  # f_E's BatchNorm statistics stay the pre-trained ones while layer4 trains (CILRSConfig)
     train_precision: str = "fp32"  # fit's arithmetic: fp32 | bf16 (autocast) | auto (bf16 where the CPU has bf16 units)
     demo_episodes: int = 100  # round 0: coach episodes (route e % 50: each train route equally often)
     demo_max_steps: Optional[int] = None  # cap per demonstration episode (None: the whole route)
@@ -179,7 +180,7 @@ class RecipeRun:
 
         r = self.recipe
         return CILRSConfig(method=r.method, arch=r.arch, image_size=r.store_size, pool=r.pool, freeze=r.freeze,
-                           map_stride=r.map_stride, standstill_rule=r.standstill_rule,
+                           map_stride=r.map_stride, standstill_rule=r.standstill_rule, fixed_bn=r.fixed_bn,
                            seed=r.seed if r.method == "random" else None)
 
     def cache(self):
@@ -404,6 +405,7 @@ class Rung:
     demos: Optional[str] = None
     on: str = ""
     standstill_rule: bool = False  # the agent acts with CIL's standstill rule (no retraining)
+    agent: str = ""  # a committed agent file scored as it is (no stages): the same agent on another machine
 
     @property
     def round(self) -> int:
@@ -437,10 +439,18 @@ LADDER = (
          "demonstrations, same routes and seeds", "image96", (("image_size", 96), ("rounds", 0)), on="standstill-rule",
          standstill_rule=True),
     Rung("layer4", "layer4 fine-tuned with the head on cached layer3 maps (stem..layer3 fixed), starting from the "
-         "standstill-rule agent: 3 epochs, lr 1e-4 (x0.1 in the last), bf16 where the CPU has it", "layer4",
-         (("freeze", "4"), ("rounds", 0), ("init_from", "agents/cilrs/checkpoints/recipe_spatial_r0.pt"), ("epochs", 3),
-          ("lr", 1e-4), ("lr_step_epoch", 3), ("train_precision", "auto")), demos=".", on="standstill-rule",
+         "standstill-rule agent: 2 epochs, lr 1e-4 (x0.1 in the second), bf16 where the CPU has it", "layer4",
+         (("freeze", "4"), ("rounds", 0), ("init_from", "agents/cilrs/checkpoints/recipe_spatial_r0.pt"), ("epochs", 2),
+          ("lr", 1e-4), ("lr_step_epoch", 2), ("train_precision", "auto")), demos=".", on="standstill-rule",
          standstill_rule=True),
+    Rung("layer4-fixed-bn", "as layer4, with layer4's BatchNorm statistics kept (eval mode), so the fit starts from "
+         "the standstill-rule agent's own features", "layer4_bn",
+         (("freeze", "4"), ("fixed_bn", True), ("rounds", 0), ("init_from", "agents/cilrs/checkpoints/recipe_spatial_r0.pt"),
+          ("epochs", 2), ("lr", 1e-4), ("lr_step_epoch", 2), ("train_precision", "auto")), demos=".", on="layer4",
+         standstill_rule=True),
+    Rung("shipped-standstill", "the committed agents/cilrs/checkpoints/recipe_spatial_r0.pt (the standstill-rule "
+         "rung's agent) scored again as it is: the same agent on this run's machine", "", on="standstill-rule",
+         standstill_rule=True, agent="agents/cilrs/checkpoints/recipe_spatial_r0.pt"),
     Rung("image-96-dagger-1", "1 DAgger round on the image-96 agent, which drives it with the standstill rule",
          "image96_dagger", (("image_size", 96), ("standstill_rule", True), ("rounds", 1)), demos="image96",
          on="image-96", standstill_rule=True),
@@ -460,9 +470,12 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
         raise ValueError(f"unknown rungs {bad}; valid: {names}")
     rows = []
     for rung in (r for r in LADDER if r.name in rungs):
-        recipe = Recipe().with_overrides(**{**base, **dict(rung.overrides)})
-        run = RecipeRun(recipe, root / rung.out, demos=(root / rung.demos / "data") if rung.demos else None, log=log)
-        head = run.run()
+        if rung.agent:
+            head = Path(rung.agent)
+        else:
+            recipe = Recipe().with_overrides(**{**base, **dict(rung.overrides)})
+            run = RecipeRun(recipe, root / rung.out, demos=(root / rung.demos / "data") if rung.demos else None, log=log)
+            head = run.run()
         res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
                        out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule)
         meta = read_cilrs_file(head)["meta"]
@@ -485,16 +498,17 @@ def merged_rows(rows: List[Dict[str, Any]], committed: Path, *, routes, seeds, b
     """This run's rows, each stamped with its command, beside the committed table's rows of the rungs it did not
     run when both score the same routes and seeds (a rung's stages take hours on a fresh machine; its row stays
     the command's that made it). Rows come out in the ladder's order."""
-    from benchmarks.results_io import command_line
+    from benchmarks.results_io import command_line, cpu_model
 
     for r in rows:
-        r["command"] = command_line()
+        r["command"], r["cpu"] = command_line(), cpu_model()
     ran = {r["rung"] for r in rows}
     kept: List[Dict[str, Any]] = []
     if committed.is_file():
         old = json.loads(committed.read_text())
         if (old.get("routes"), old.get("seeds"), old.get("base")) == (routes, list(seeds), base):
-            kept = [{**r, "command": r.get("command", old.get("command", ""))} for r in old["rows"] if r["rung"] not in ran]
+            kept = [{**r, "command": r.get("command", old.get("command", "")),
+                     "cpu": r.get("cpu", old.get("machine", {}).get("cpu", ""))} for r in old["rows"] if r["rung"] not in ran]
     order = {r.name: i for i, r in enumerate(LADDER)}
     return sorted(kept + rows, key=lambda r: (order.get(r["rung"], len(order)), r["split"] != "eval"))
 
@@ -523,19 +537,24 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
     commands = list(dict.fromkeys(r["command"] for r in rows if r.get("command")))
     if len(commands) > 1:  # rows kept from earlier runs (merged_rows): say which command made which
         lines += ["", "Rows by the command that made them:", ""]
+        cpu = {r["command"]: r.get("cpu", "") for r in rows}
         lines += [f"- {', '.join(dict.fromkeys(r['rung'] for r in rows if r.get('command') == c))}: `{c}`"
-                  for c in commands]
+                  + (f" ({cpu[c]})" if cpu.get(c) else "") for c in commands]
     return "\n".join(lines)
 
 
 def with_standstill_rule(head: str | Path, out_dir: Optional[str | Path] = None) -> Path:
     """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``); the
-    weights are the same, so no training: ``<stem>_standstill.pt`` in ``out_dir`` (None: beside it)."""
+    weights are the same, so no training: ``<stem>_<digest of its path>_standstill.pt`` in ``out_dir`` (None:
+    beside it), made again when the head is newer than the copy."""
+    import hashlib
+
     from agents.cilrs.model import load_cilrs, save_cilrs_head
 
     head = Path(head)
-    out = (Path(out_dir) if out_dir is not None else head.parent) / (head.stem + "_standstill.pt")
-    if not out.is_file():
+    tag = hashlib.sha1(str(head.resolve()).encode()).hexdigest()[:8]  # two rungs' agent_head.pt: two copies
+    out = (Path(out_dir) if out_dir is not None else head.parent) / f"{head.stem}_{tag}_standstill.pt"
+    if not out.is_file() or out.stat().st_mtime < head.stat().st_mtime:
         model = load_cilrs(head)
         model.config = replace(model.config, standstill_rule=True)
         save_cilrs_head(model, out, meta={**model.meta, "standstill_rule_on": str(head)})
@@ -547,8 +566,8 @@ def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: s
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
-    if standstill_rule:
-        agent = str(with_standstill_rule(agent))
+    if standstill_rule:  # the copy goes with the run's outputs, never beside a committed agent
+        agent = str(with_standstill_rule(agent, out_dir=Path(out) / "standstill_agents"))
 
     opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=("eval", "test"), seeds=tuple(seeds), routes=routes,
                               workers=workers, episodes_per_worker=episodes_per_worker, name=name, out=out)

@@ -98,6 +98,8 @@ class CILRSConfig:
     neck_channels: int = 64  # spatial: 1x1 conv channels on the map
     neck_dim: int = 512  # spatial: the neck's output, f_E's feature for f_J and the speed head
     map_stride: int = 32  # spatial: f_E's output stride; 16 runs layer4 dilated (agents.encoders.dilate_last_stage)
+    fixed_bn: bool = False  # f_E's BatchNorm keeps its pre-trained statistics (eval mode) while its stages train: a
+    # head fitted on the frozen f_E then starts from the same features (freeze="k" from a freeze="all" agent)
     standstill_rule: bool = False  # CIL's inertia rule when acting (``CILRS._act``); training never sees it
 
     def __post_init__(self):
@@ -203,6 +205,8 @@ class CILRS(nn.Module):
         )
         self.speed_head = mlp(feat, (*config.speed_dims, 1), last_activation=False)
         self._eval_modules = freeze_encoder(self.encoder, config.freeze) if hasattr(self.encoder, "stages") else []
+        if config.fixed_bn:
+            self._eval_modules += [m for m in self.encoder.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
         k = self.frozen_stages
         if 0 < k < 5:  # what a partly frozen f_E's fixed stages output: the cached input of its trained stages
             with torch.no_grad():

@@ -152,6 +152,9 @@ def test_a_partly_frozen_encoder_runs_from_its_cached_stages_and_ships_its_train
     back = load_cilrs(head)
     assert encoder_digest(back.encoder, frozen_prefixes(back.config)) == encoder_digest(m.encoder, frozen_prefixes(m.config))
     np.testing.assert_allclose(back.predict(obs)[0], m.predict(obs)[0], atol=5e-3)
+    fixed = tiny(freeze="4", pool="spatial", fixed_bn=True).train()  # training keeps the pre-trained BN statistics,
+    with torch.no_grad():  # so it starts from the frozen agent's own features
+        torch.testing.assert_close(fixed.from_frozen(fixed.encode_frozen(cam), speed, command)["action"], whole)
     with pytest.raises(ValueError, match="fixes no stage"):
         tiny().encode_frozen(cam)
     with pytest.raises(ValueError, match="valid"):
