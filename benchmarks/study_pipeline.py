@@ -32,7 +32,8 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 # Settings added to CILRSConfig and TrainOptions after the lite run was archived (results/study_archive/lite): at
 # these values they change nothing, so a stage key leaves them out and the archived stages resume. A setting added
 # later joins this list with its default, or every stage key that holds its dataclass changes.
-KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32},
+KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
+                         "fixed_bn": False},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0}}
 
 
