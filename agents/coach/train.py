@@ -728,10 +728,26 @@ def save_anchor(policy, path: Path) -> Path:
     return path
 
 
+def rebuild_anchor(policy, out: Path) -> Optional[Path]:
+    """Write OUT/anchor_policy.pth again from the first run's ``init_from`` (OUT/options.json), which is what the fresh
+    run saved there; None when that file is not here either (``load_anchor`` then says what is missing)."""
+    import copy
+
+    first = json.loads((out / "options.json").read_text()) if (out / "options.json").is_file() else {}
+    source = first.get("init_from") or ""
+    if not source or not Path(source).is_file():
+        return None
+    start = copy.deepcopy(policy)
+    load_policy_weights(start, source)
+    print(f"{out / ANCHOR_FILE} was missing: rebuilt from the first run's init_from {source}")
+    return save_anchor(start, out / ANCHOR_FILE)
+
+
 def load_anchor(path: Path, device) -> Dict[str, th.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: a run with anchor_coef > 0 writes the starting policy there at "
-                                "its start and rebuilds its anchor from it on --resume; restore it, or start a fresh "
+                                "its start and rebuilds its anchor from it on --resume (or from the first run's "
+                                "init_from in options.json, which is not here either); restore one, or start a fresh "
                                 "run (another --out)")
     return th.load(path, map_location=device, weights_only=True)
 
@@ -793,6 +809,8 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
                 save_anchor(model.policy, out / ANCHOR_FILE)
             write_json(out / "options.json", dataclasses.asdict(options), indent=2)
         if model.anchor_coef > 0:
+            if not (out / ANCHOR_FILE).is_file():  # e.g. a fresh clone given only a checkpoint: the first run's init_from
+                rebuild_anchor(model.policy, out)  # is the starting policy, bit for bit
             model.set_anchor(load_anchor(out / ANCHOR_FILE, model.device))  # fresh or resumed: the same weights
             print(f"anchored to {out / ANCHOR_FILE}: weight {model.anchor_weight(0):g} falling to "
                   f"{model.anchor_weight(options.total_steps):g} at {options.total_steps} env steps")

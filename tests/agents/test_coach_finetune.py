@@ -2,12 +2,14 @@
 warm-up, the decaying anchor to the starting policy and its rebuild on resume, Roach's exploration term, the learning
 curve, and the options' errors. Tiny runs on the fake env (64-step rollouts, 2 epochs)."""
 
+import json
 import math
 import runpy
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
@@ -136,9 +138,16 @@ def test_anchor_starts_at_zero_kl_decays_and_resume_rebuilds_it_from_the_start(t
     assert (out / ANCHOR_FILE).read_bytes() == bytes_before
     for key, value in start.items():
         assert th.equal(resumed.anchor_policy.state_dict()[key], value), key
+    (out / ANCHOR_FILE).unlink()  # a fresh clone given only the checkpoints: rebuilt from the first run's init_from
+    again = train(options(out, total_steps=256, resume=True))
+    for key, value in start.items():
+        assert th.equal(again.anchor_policy.state_dict()[key], value), key
     (out / ANCHOR_FILE).unlink()
+    first = json.loads((out / "options.json").read_text())
+    (out / "options.json").write_text(json.dumps({**first, "init_from": str(tmp_path / "gone.pth")}))
+    # and without the first run's init_from either: a clear error
     with pytest.raises(FileNotFoundError, match="anchor_policy.pth is missing"):
-        train(options(out, total_steps=256, resume=True))
+        train(options(out, total_steps=320, resume=True))
 
 
 def test_anchor_at_weight_zero_is_sb3s_own_update(tmp_path, start_weights):
