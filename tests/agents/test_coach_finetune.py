@@ -1,4 +1,4 @@
-"""Fine-tuning the cloned coach with PPO (agents/coach/train.py CoachPPO, agents/coach/curve.py): the critic
+"""Fine-tuning the cloned coach with PPO (agents/coach/ppo.py CoachPPO, agents/coach/curve.py): the critic
 warm-up, the decaying anchor to the starting policy and its rebuild on resume, Roach's exploration term, the learning
 curve, and the options' errors. Tiny runs on the fake env (64-step rollouts, 2 epochs)."""
 
