@@ -257,7 +257,9 @@ class CILRS(nn.Module):
     def from_frozen(self, feat: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> Dict[str, torch.Tensor]:
         """``forward`` from ``encode_frozen``'s output (flattened or not): the trained stages of f_E, then ``head``."""
         k = self.frozen_stages
-        if k in (0, 5):
+        if k == 0:
+            raise ValueError(f"freeze={self.config.freeze!r} fixes no stage of f_E: there are no cached features to run from")
+        if k == 5:
             return self.head(feat, speed, command)
         fmap = self.encoder.forward_stages(feat.reshape(len(feat), *self.frozen_shape), k, 5)
         return self.head(fmap if self.config.pool == "spatial" else fmap.mean(dim=(2, 3)), speed, command)
