@@ -34,7 +34,8 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 # later joins this list with its default, or every stage key that holds its dataclass changes.
 KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
                          "fixed_bn": False},
-               "train": {"balance_commands": 0.0, "speed_dropout": 0.0}}
+               "train": {"balance_commands": 0.0, "speed_dropout": 0.0},
+               "dagger": {"demo_cover": False, "demo_noise": False}}
 
 
 def key_fields(settings: Any, part: str) -> Dict[str, Any]:
@@ -253,7 +254,7 @@ class Study(StageEngine):
         check_training_conditions(stage="demonstrations", routes=routes)  # before anything is driven
         p = self.preset
         noise = self.noise()
-        config = {"expert": self.expert_id(), "routes": routes, "options": asdict(self.dagger_options(rounds=0)),
+        config = {"expert": self.expert_id(), "routes": routes, "options": key_fields(self.dagger_options(rounds=0), "dagger"),
                   "noise": asdict(noise)}
 
         def fn(d: Path):
@@ -312,7 +313,7 @@ class Study(StageEngine):
         model = self.model_config(method, mode, enc)
         config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": key_fields(model, "model"),
                   "train": key_fields(self.train_options(mode), "train"),
-                  "options": asdict(self.dagger_options(rounds=p.rounds)),
+                  "options": key_fields(self.dagger_options(rounds=p.rounds), "dagger"),
                   "frame_cap": p.frame_cap, "routes": routes, "expert": self.expert_id(), "device": p.device}
 
         def fn(d: Path):

@@ -1,11 +1,17 @@
 """Train the paper's CILRS camera agent with DAgger on LeaderboardLite's train split (agents/cilrs).
 
+    python examples/train_cilrs_dagger.py --out runs/cilrs_drive                      # the drive preset: see below
     python examples/train_cilrs_dagger.py --preset smoke --out runs/cilrs_smoke      # minutes on 2 CPU cores
     python examples/train_cilrs_dagger.py --preset cpu --method dino --weights runs/dino/encoder.pt --out runs/cilrs_dino
     python examples/train_cilrs_dagger.py --preset cpu ... --out runs/cilrs_dino     # same command after a kill: resumes
     python -m benchmarks.leaderboard --agent cilrs:runs/cilrs_dino/agents/round_05/agent.pt --splits train test
 
 Presets (explicit flags override them):
+  drive  (the default) the recipe of docs/cilrs.md, which makes agents that complete routes on a CPU: the shipped
+         supervised resnet18 frozen at 64 px, its un-pooled map read by a spatial head; round 0 drives every train
+         route whole (~100 episodes, 208k frames) with recovery noise, in 8 lockstep episodes; 2 DAgger rounds of
+         54k agent steps (episodes capped at 1200 steps); 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256;
+         the agents act with CIL's standstill rule. Its measured time and driving are in docs/cilrs.md.
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
@@ -45,9 +51,13 @@ PRESETS: Dict[str, Dict[str, object]] = {
                   dagger_steps=200, max_episode_steps=150, epochs=2, batch_size=32, lr_step_epoch=2),
     "cpu": dict(arch="resnet18", image_size=96, store_size=96, rounds=5, demo_frames=20_000, dagger_steps=20_000,
                 max_episode_steps=1000, epochs=10, batch_size=64, lr_step_epoch=8),
+    "drive": dict(method="supervised", arch="resnet18", image_size=64, store_size=64, mode="frozen", pool="spatial",
+                  standstill_rule=True, rounds=2, demo_frames=208_000, demo_cover=True, demo_noise=True,
+                  dagger_steps=54_000, max_episode_steps=1200, epochs=10, batch_size=256, lr=3e-4, lr_step_epoch=8,
+                  n_envs=8),
     "paper": {},
 }
-CHOICES = {"preset": tuple(PRESETS), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
+CHOICES = {"preset": tuple(PRESETS), "pool": ("avg", "spatial"), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
            "retrain": RETRAIN_CHOICES, "freeze": ("none", "bn", "all"), "traffic": tuple(TRAFFIC), "env_mode": ("eval", "train")}
 
 
@@ -55,7 +65,7 @@ CHOICES = {"preset": tuple(PRESETS), "mode": ("finetune", "frozen"), "method": E
 class Options:
     """Options of examples/train_cilrs_dagger.py (defaults: the paper preset)."""
 
-    preset: str = option("paper", "smoke | cpu | paper: base values, overridden by any flag given",
+    preset: str = option("drive", "drive | smoke | cpu | paper: base values, overridden by any flag given",
                          choices=CHOICES["preset"])
     out: str = option("runs/cilrs_dagger", "run folder (re-run the same command to resume)")
     method: str = option("imagenet", "encoder pre-training: imagenet | supervised | dino | vpr | random",
@@ -67,6 +77,11 @@ class Options:
     freeze: str = option("none", "encoder: none (all trained, as the paper) | bn (BatchNorm fixed: small batches) | "
                                  "all",
                          choices=CHOICES["freeze"])
+    pool: str = option("avg", "avg: f_E's pooled vector (the paper) | spatial: a head on f_E's un-pooled map "
+                              "(docs/cilrs.md: what makes a frozen f_E's agent drive)", choices=CHOICES["pool"])
+    standstill_rule: bool = option(False, "CIL's standstill rule when the agents act (DAgger rounds and the file "
+                                          "the Leaderboard loads): below 2 m/s, when the speed head predicts over "
+                                          "3 m/s, acc >= 0.4")
     image_size: int = option(128, "[px] shorter side of the resized camera (the camera is 144x256); smaller is faster")
     store_size: int = option(0, "[px] shorter side frames are stored at (0: full camera size); = image_size saves disk")
     expert: str = option("auto", "auto (coach if its file exists, else autopilot) | coach | autopilot",
@@ -76,6 +91,12 @@ class Options:
     demo_frames: int = option(100_000, "round 0: expert-driven frames, all kept")
     dagger_steps: int = option(100_000, "each later round: agent-driven steps (only disagreement frames are kept)")
     max_episode_steps: int = option(0, "cap per episode [steps at 10 Hz] (0: none); spreads a round over more routes")
+    demo_cover: bool = option(False, "round 0 drives the train routes in turn, each whole (the cap applies to later "
+                                     "rounds only); else random routes")
+    demo_noise: bool = option(False, "round 0: recovery noise in the executed steering, the coach's clean label "
+                                     "(agents/cilrs/recovery.py)")
+    n_envs: int = option(1, "collection episodes stepped in lockstep in one process (one batched expert/agent "
+                            "forward a step; 8 is ~2.8x one at a time)")
     acc_threshold: float = option(0.2, "keep a frame if |acc_agent - acc_expert| > this (Roach: 0.2)")
     steer_threshold: float = option(0.1, "... or |steer_agent - steer_expert| > this (negative: acc only, as Roach)")
     beta: float = option(0.0, "probability the expert drives a step in rounds >= 1 (0: pure DAgger as the paper)")
@@ -110,7 +131,8 @@ def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
 def build_trainer(o: Options, **overrides) -> DaggerTrainer:
     """The library objects these options describe (``overrides`` go to DaggerTrainer, e.g. env_fn in tests)."""
     size = image_size_for(o.image_size)
-    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size,
+    model = CILRSConfig(method=o.method, arch=o.arch, weights=o.weights or None, image_size=size, pool=o.pool,
+                        standstill_rule=o.standstill_rule,
                         freeze="all" if o.mode == "frozen" else o.freeze, seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
                          lambda_speed=o.lambda_speed, seed=o.seed)
@@ -118,14 +140,15 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                            max_episode_steps=o.max_episode_steps or None, acc_threshold=o.acc_threshold,
                            steer_threshold=o.steer_threshold if o.steer_threshold >= 0 else None,
                            retrain=o.retrain, traffic=o.traffic, env_mode=o.env_mode,
-                           store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed)
+                           store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed,
+                           demo_cover=o.demo_cover, demo_noise=o.demo_noise)
     beta = LinearBeta(o.beta_rampdown_rounds) if o.beta_rampdown_rounds > 0 else ConstantBeta(o.beta)
     expert = overrides.pop("expert", None) or make_expert(o.expert, o.coach_path or None)
     cls = DaggerTrainer
     if o.mode == "frozen":  # agents/cilrs/frozen.py: the head trains on cached features
         from agents.cilrs.frozen import FrozenDaggerTrainer as cls
     return cls(out_dir=o.out, model_config=model, train_options=train, options=dagger, expert=expert,
-               beta_schedule=beta, frame_cap=o.frame_cap or None, **overrides)
+               beta_schedule=beta, frame_cap=o.frame_cap or None, n_envs=o.n_envs, **overrides)
 
 
 def main(argv: Optional[Sequence[str]] = None):

@@ -130,6 +130,17 @@ def store_camera(cameras: np.ndarray, store_size: StoreSize) -> np.ndarray:
     return (x.permute(0, 2, 3, 1) * 255.0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def distill_targets(expert: Any, obs_list: Sequence[Dict[str, np.ndarray]]) -> Optional[List[Dict[str, Any]]]:
+    """The expert's distillation targets of each observation (one batched forward when the expert has
+    ``distill_batch``); None when it gives none."""
+    if hasattr(expert, "distill_batch"):
+        batch = expert.distill_batch(obs_list)
+        return [{k: v[j] for k, v in batch.items()} for j in range(len(obs_list))]
+    if hasattr(expert, "distill_targets"):
+        return [expert.distill_targets(o) for o in obs_list]
+    return None
+
+
 def expert_labels(expert: Any, envs: Sequence[Any], obs_list: Sequence[Dict[str, np.ndarray]]) -> np.ndarray:
     """(N, 2) expert actions, in one call when the expert labels batches."""
     if hasattr(expert, "label_batch"):
@@ -241,13 +252,14 @@ def collect(jobs: Iterable[CollectJob], *, data_dir: str | os.PathLike, round_in
             keep_idx = np.flatnonzero(keep_mask)
             if len(keep_idx):
                 cams = store_camera(np.stack([obs_list[i]["camera"] for i in keep_idx]), store_size)
-                for c, i in zip(cams, keep_idx):
+                targets = distill_targets(expert, [obs_list[i] for i in keep_idx]) if distill else None
+                for j, (c, i) in enumerate(zip(cams, keep_idx)):
                     o = obs_list[i]
                     frame = {"camera": c, "speed": float(np.asarray(o["speed"]).reshape(-1)[0]),
                              "command": int(o["command"]), "action": np.clip(labels[i], -1.0, 1.0),
                              "agent_action": acted[i]}
-                    if distill and hasattr(expert, "distill_targets"):
-                        frame.update(expert.distill_targets(o))
+                    if targets is not None:
+                        frame.update(targets[j])
                     active[i].frames.append(frame)
             still = []
             for i, s in enumerate(active):

@@ -33,6 +33,7 @@ resumes at its first unfinished epoch; a round whose agent.pt exists is done.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import time
@@ -77,6 +78,10 @@ class DaggerOptions:
     store_size: Optional[Tuple[int, int]] = None  # (h, w) [px] frames are stored at, or an int shorter side
     # (image_size_for of the env's default camera); None: the full camera size
     seed: int = 0  # episode e of round r draws its route and reset seed from default_rng([seed, r, e])
+    demo_cover: bool = False  # round 0: episode e drives train route e % n, the whole route (max_episode_steps
+    # applies to rounds >= 1 only); False: routes drawn at random, capped as every round
+    demo_noise: bool = False  # round 0: recovery noise in the executed steering, clean labels (agents/cilrs/recovery.py,
+    # RecoveryNoise's defaults: CIL's triangular bursts on ~17 % of the steps)
 
     def __post_init__(self):
         if self.retrain not in RETRAIN_CHOICES:
@@ -87,16 +92,22 @@ class DaggerOptions:
             object.__setattr__(self, "store_size", image_size_for(self.store_size))
 
 
-def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str]) -> Callable[[], Any]:
-    """LeaderboardLite-v0 on the TRAIN split (train towns, routes and weathers) with the keys agent + expert read."""
+def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str], *, noise: bool = False) -> Callable[[], Any]:
+    """LeaderboardLite-v0 on the TRAIN split (train towns, routes and weathers) with the keys agent + expert read;
+    ``noise``: wrapped in recovery noise (agents/cilrs/recovery.py, seeded by options.seed)."""
 
     def make():
         import gymnasium as gym
 
         import carlalite_env  # noqa: F401  (registers the id)
 
-        return gym.make("LeaderboardLite-v0", split="train", traffic=options.traffic, mode=options.env_mode,
-                        obs_keys=list(obs_keys))
+        env = gym.make("LeaderboardLite-v0", split="train", traffic=options.traffic, mode=options.env_mode,
+                       obs_keys=list(obs_keys))
+        if noise:
+            from agents.cilrs.recovery import RecoveryNoise, RecoveryNoiseWrapper
+
+            env = RecoveryNoiseWrapper(env, noise=RecoveryNoise(seed=options.seed))
+        return env
 
     return make
 
@@ -136,6 +147,8 @@ class DaggerTrainer:
         self.expert, self.beta_schedule, self.log = expert, beta_schedule, log
         self.obs_keys = tuple(dict.fromkeys((*AGENT_OBS_KEYS, *getattr(expert, "obs_keys", ()))))
         self.env_fn = env_fn or default_env_fn(options, self.obs_keys)
+        # round 0's env: the same, with recovery noise when options.demo_noise (a given env_fn is used as it is)
+        self.demo_env_fn = env_fn or default_env_fn(options, self.obs_keys, noise=options.demo_noise)
         if routes is None:
             import carlalite_env
 
@@ -150,9 +163,10 @@ class DaggerTrainer:
     def agent_path(self, round_index: int) -> Path:
         return self.out / "agents" / f"round_{round_index:02d}" / AGENT_NAME
 
-    def make_env(self):
-        """One collection env (``env_fn``'s), guarded against test conditions when ``check_conditions``."""
-        env = self.env_fn()
+    def make_env(self, round_index: int = 1):
+        """One collection env of round ``round_index`` (``env_fn``'s; round 0: ``demo_env_fn``'s), guarded against
+        test conditions when ``check_conditions``."""
+        env = (self.demo_env_fn if round_index == 0 else self.env_fn)()
         return TrainConditionsGuard(env, stage="DAgger collection") if self.check_conditions else env
 
     # ---------------------------------------------------------------------------------------------- run
@@ -244,8 +258,11 @@ class DaggerTrainer:
         if r > 0 and agent is None:
             agent = load_cilrs(self.agent_path(r - 1))
         t0 = time.time()
-        jobs = iter_jobs(self.routes, seed=opts.seed, round_index=r, max_steps=opts.max_episode_steps, cover=False)
-        metas = collect(jobs, data_dir=self.data_dir, round_index=r, expert=self.expert, env_fn=self.make_env,
+        cover = r == 0 and opts.demo_cover
+        jobs = iter_jobs(self.routes, seed=opts.seed, round_index=r, max_steps=None if cover else opts.max_episode_steps,
+                         cover=cover)
+        metas = collect(jobs, data_dir=self.data_dir, round_index=r, expert=self.expert,
+                        env_fn=functools.partial(self.make_env, r),
                         agent=None if r == 0 else agent, beta=beta, keep="all" if r == 0 else "disagree",
                         acc_threshold=opts.acc_threshold, steer_threshold=opts.steer_threshold, n_envs=self.n_envs,
                         store_size=opts.store_size, log=self.log, distill=True,

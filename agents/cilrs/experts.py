@@ -47,11 +47,16 @@ class CoachExpert:
         return np.asarray(self.coach.predict(batch, deterministic=True)[0], np.float32).reshape(len(obs_list), 2)
 
     def distill_targets(self, obs: Mapping[str, np.ndarray]) -> Dict[str, np.ndarray]:
-        dist = self.coach.action_distribution(obs)
-        if "alpha" not in dist:  # a Gaussian coach has no Beta parameters to distil
+        return {k: v[0] for k, v in self.distill_batch([obs]).items()}
+
+    def distill_batch(self, obs_list: Sequence[Mapping[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+        """Beta parameters (N, 2) and value (N,) of N observations, from one forward of the coach."""
+        batch = {k: np.stack([np.asarray(o[k]) for o in obs_list]) for k in self.obs_keys}
+        out = self.coach.distribution_and_value(batch)
+        if "alpha" not in out:  # a Gaussian coach has no Beta parameters to distil
             return {}
-        return {"coach_alpha": dist["alpha"], "coach_beta": dist["beta"],
-                "coach_value": np.float32(self.coach.value(obs))}
+        return {"coach_alpha": out["alpha"], "coach_beta": out["beta"],
+                "coach_value": np.asarray(out["value"], np.float32)}
 
 
 class AutopilotExpert:

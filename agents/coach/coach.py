@@ -63,6 +63,26 @@ class Coach:
                 params = {"mean": dist.distribution.mean, "std": dist.distribution.stddev}
         return {k: v.cpu().numpy() if batched else v.cpu().numpy()[0] for k, v in params.items()}
 
+    def distribution_and_value(self, obs: Obs) -> Dict[str, np.ndarray]:
+        """``action_distribution`` and ``value`` of the same observations from one pass of the extractor
+        (shared by actor and critic, as SB3's ``ActorCriticPolicy.forward``)."""
+        tensors, batched = self._tensors(obs)
+        policy = self.policy
+        with th.no_grad():
+            features = policy.extract_features(tensors)
+            if policy.share_features_extractor:
+                latent_pi, latent_vf = policy.mlp_extractor(features)
+            else:
+                latent_pi = policy.mlp_extractor.forward_actor(features[0])
+                latent_vf = policy.mlp_extractor.forward_critic(features[1])
+            dist = policy._get_action_dist_from_latent(latent_pi)
+            if self.dist_type == "beta":
+                params = {"alpha": dist.alpha, "beta": dist.beta}
+            else:
+                params = {"mean": dist.distribution.mean, "std": dist.distribution.stddev}
+            params["value"] = policy.value_net(latent_vf).flatten()
+        return {k: v.cpu().numpy() if batched else v.cpu().numpy()[0] for k, v in params.items()}
+
     def value(self, obs: Obs) -> Union[np.ndarray, float]:
         """The critic's state value: a float for one obs, (batch,) for a batch."""
         tensors, batched = self._tensors(obs)

@@ -114,6 +114,9 @@ class CoachTrainOptions:
     progress: bool = option(True, "tqdm progress bar")
     train_threads: int = option(1, "torch threads for the PPO update (collection always uses 1); 2 helps only on idle "
                                    "cores")
+    from_stage: str = option("", "fresh run folders only: go on from this stage (agents/coach/stage.py: a committed "
+                                 "policy, step count, options and curve; Adam restarts); the other options must be "
+                                 "the stage's")
     init_from: str = option("", "fresh runs only: start from these weights (a coach file, e.g. agents/coach/bc's, "
                                 "or a state-dict .pth)")
     bc_data: str = option("", "demonstrations folder (agents/coach/bc's OUT/data): after each PPO update, clone "
@@ -434,6 +437,8 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             model.set_random_seed(options.seed + model.num_timesteps)
             print(f"resuming from {checkpoints[-1]} at {model.num_timesteps} env steps "
                   f"(PPO hyper-parameters come from the checkpoint; {out / 'options.json'} keeps the first run's)")
+            if options.from_stage:
+                print(f"note: {out} holds checkpoints, so the newest goes on and --from-stage is not read")
             differ = {f: getattr(model, f) for f in FINE_TUNE_FIELDS if getattr(model, f) != getattr(options, f)}
             if differ:
                 print(f"note: the checkpoint's {differ} hold, not the options' values")
@@ -441,12 +446,20 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             if options.resume:
                 print(f"no checkpoint in {out / 'checkpoints'}; starting fresh")
             model = new_model(options, venv, out)
-            if options.init_from:
-                load_policy_weights(model.policy, options.init_from)
-                print(f"policy initialised from {options.init_from}")
-            if model.anchor_coef > 0:  # the starting policy, before any update: what every resume anchors to
-                save_anchor(model.policy, out / ANCHOR_FILE)
-            write_json(out / "options.json", dataclasses.asdict(options), indent=2)
+            if options.from_stage:  # agents/coach/stage.py: the run goes on where its committed stage ends
+                from agents.coach.stage import check_stage_options, start_from_stage
+
+                check_stage_options(options.from_stage, options)
+                steps = start_from_stage(model, options.from_stage, out)
+                model.set_random_seed(options.seed + steps)
+                print(f"going on from the stage {options.from_stage} at {steps} env steps (Adam's moments restart)")
+            else:
+                if options.init_from:
+                    load_policy_weights(model.policy, options.init_from)
+                    print(f"policy initialised from {options.init_from}")
+                if model.anchor_coef > 0:  # the starting policy, before any update: what every resume anchors to
+                    save_anchor(model.policy, out / ANCHOR_FILE)
+                write_json(out / "options.json", dataclasses.asdict(options), indent=2)
         if model.anchor_coef > 0:
             if not (out / ANCHOR_FILE).is_file():  # e.g. a fresh clone given only a checkpoint: the first run's init_from
                 rebuild_anchor(model.policy, out)  # is the starting policy, bit for bit

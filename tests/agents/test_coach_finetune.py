@@ -5,6 +5,7 @@ curve, and the options' errors. Tiny runs on the fake env (64-step rollouts, 2 e
 import json
 import math
 import runpy
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -238,3 +239,41 @@ def test_fine_tune_options_reject_bad_values_naming_the_valid_ones(tmp_path):
         "--explore-coef", "0.05", "--eval-every", "50000", "--eval-routes", "Town01-train-01", "Town04-train-06"])
     assert (parsed.critic_warmup_steps, parsed.anchor_coef, parsed.explore_coef) == (40960, 0.1, 0.05)
     assert parsed.eval_routes == ("Town01-train-01", "Town04-train-06")
+
+
+def test_a_stage_carries_a_run_to_a_fresh_folder_with_its_weights_steps_anchor_and_curve(tmp_path, start_weights):
+    from agents.coach.coach_file import load_coach_file
+    from agents.coach.stage import main as stage_main
+    from agents.coach.stage import read_stage
+
+    path, start = start_weights
+    run = options(tmp_path / "run", total_steps=128, init_from=str(path), anchor_coef=0.5, anchor_decay_steps=256,
+                  eval_every=64, eval_routes=("a", "b"))
+    model = train(run)
+    stage = stage_main(["export", str(tmp_path / "run"), str(tmp_path / "stage")])
+    assert read_stage(stage)["num_timesteps"] == 128 and (stage / "tensorboard").is_dir()
+    exported = load_coach_file(stage / "policy.zip").state_dict()
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(exported[key], value), key
+
+    class FirstRollout(BaseCallback):  # the weights and step count the continued run starts from
+        def _on_training_start(self):
+            self.steps = self.model.num_timesteps
+            self.state = {k: v.clone() for k, v in self.model.policy.state_dict().items()}
+
+        def _on_step(self):
+            return True
+
+    first = FirstRollout()
+    fresh = tmp_path / "fresh"  # a fresh clone: no checkpoint, no anchor file, only the committed stage
+    again = train(dataclasses_replace(run, out=str(fresh), total_steps=192, from_stage=str(stage)), callbacks=[first])
+    assert first.steps == 128 and again.num_timesteps == 192
+    for key, value in exported.items():
+        assert th.equal(first.state[key], value), key
+    for key, value in start.items():  # the anchor is still the first run's starting policy (its init_from)
+        assert th.equal(again.anchor_policy.state_dict()[key], value), key
+    assert [r["num_timesteps"] for r in read_curve(fresh / "curve.csv")] == [0, 64, 128, 192]
+    with pytest.raises(ValueError, match="learning_rate"):  # other training options than the stage's: refused
+        train(dataclasses_replace(run, out=str(tmp_path / "other"), from_stage=str(stage), learning_rate=3e-4))
+    with pytest.raises(FileNotFoundError, match="not a coach PPO stage"):
+        train(dataclasses_replace(run, out=str(tmp_path / "none"), from_stage=str(tmp_path / "run")))

@@ -158,6 +158,13 @@ def test_coach_expert_labels_and_distillation_targets(tmp_path, rng):
     assert action.shape == (2,) and np.all(np.abs(action) <= 1)
     targets = expert.distill_targets(obs)
     assert targets["coach_alpha"].shape == (2,) and np.all(targets["coach_alpha"] > 0) and np.isfinite(targets["coach_value"])
+    other = env.step(np.array([0.5, 0.1], np.float32))[0]
+    batch = expert.distill_batch([obs, other])  # one forward for both: the two separate ones' values
+    for j, o in enumerate((obs, other)):
+        dist = coach.action_distribution(o)
+        np.testing.assert_allclose(batch["coach_alpha"][j], dist["alpha"], rtol=1e-5)
+        np.testing.assert_allclose(batch["coach_beta"][j], dist["beta"], rtol=1e-5)
+        np.testing.assert_allclose(batch["coach_value"][j], coach.value(o), rtol=1e-5, atol=1e-6)
     frame = {"camera": obs["camera"], "speed": 1.0, "command": 2, "action": action, "agent_action": action, **targets}
     assert FrameRecord.from_frames([frame, frame], (144, 256, 3)).has_coach_targets
     assert isinstance(make_expert("auto", str(tmp_path / "none.zip"), log=lambda s: None), AutopilotExpert)
@@ -225,3 +232,26 @@ def test_example_smoke_on_the_real_env(tmp_path):
     obs, _ = env.reset(seed=0, options={"route": route})
     action, _ = load_cilrs(agents[1]).predict(obs)
     assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+
+
+def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_keeps_the_rule(tmp_path):
+    """The default preset (docs/cilrs.md's recipe) at tiny size: round 0 drives the routes in turn with recovery
+    noise, later rounds without; its agent reads f_E's un-pooled map and acts with the standstill rule."""
+    from agents.cilrs.data import list_shards, read_shard_meta, round_dir
+    from agents.cilrs.recovery import RecoveryNoiseWrapper
+
+    mod = runpy.run_path(str(EXAMPLES / "train_cilrs_dagger.py"))
+    o = mod["parse_options"](["--out", str(tmp_path), "--method", "random", "--rounds", "0", "--demo-frames", "16",
+                              "--n-envs", "2", "--epochs", "1", "--batch-size", "8", "--image-size", "32",
+                              "--store-size", "32", "--expert", "autopilot"])
+    assert o.preset == "drive" and o.mode == "frozen" and o.pool == "spatial" and o.demo_cover and o.demo_noise
+    routes = ["Town01-train-00", "Town01-train-01"]
+    trainer = mod["build_trainer"](o, log=lambda s: None, routes=routes)
+    demo_env, later_env = trainer.make_env(0), trainer.make_env(1)
+    assert isinstance(demo_env, RecoveryNoiseWrapper) and not isinstance(later_env, RecoveryNoiseWrapper)
+    demo_env.close(), later_env.close()
+    (agent,) = trainer.run()
+    metas = [read_shard_meta(s) for s in list_shards(round_dir(tmp_path / "data", 0))]
+    assert sorted(m["route"] for m in metas) == routes  # episode e drives routes[e % 2], not a random draw
+    model = load_cilrs(agent)
+    assert model.config.pool == "spatial" and model.config.standstill_rule
