@@ -9,7 +9,7 @@
 Presets (explicit flags override them):
   drive  (the default) the recipe of docs/cilrs.md, which makes agents that complete routes on a CPU: the shipped
          supervised resnet18 frozen at 64 px, its un-pooled map read by a spatial head; round 0 drives every train
-         route whole (~100 episodes, 208k frames) with recovery noise, in 8 lockstep episodes; 2 DAgger rounds of
+         route whole (~100 episodes, 208k frames) with recovery noise, in 8 lockstep episodes; 1 DAgger round of
          54k agent steps (episodes capped at 1200 steps); 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256;
          the agents act with CIL's standstill rule. Its measured time and driving are in docs/cilrs.md.
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
@@ -52,7 +52,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "cpu": dict(arch="resnet18", image_size=96, store_size=96, rounds=5, demo_frames=20_000, dagger_steps=20_000,
                 max_episode_steps=1000, epochs=10, batch_size=64, lr_step_epoch=8),
     "drive": dict(method="supervised", arch="resnet18", image_size=64, store_size=64, mode="frozen", pool="spatial",
-                  standstill_rule=True, rounds=2, demo_frames=208_000, demo_cover=True, demo_noise=True,
+                  standstill_rule=True, rounds=1, demo_frames=208_000, demo_cover=True, demo_noise=True,
                   dagger_steps=54_000, max_episode_steps=1200, epochs=10, batch_size=256, lr=3e-4, lr_step_epoch=8,
                   n_envs=8),
     "paper": {},
