@@ -54,18 +54,14 @@ class Coach:
 
     def action_distribution(self, obs: Obs) -> Dict[str, np.ndarray]:
         """Beta: {"alpha", "beta"}; Gaussian: {"mean", "std"}; each (action_dim,) or (batch, action_dim)."""
-        tensors, batched = self._tensors(obs)
-        with th.no_grad():
-            dist = self.policy.get_distribution(tensors)
-            if self.dist_type == "beta":
-                params = {"alpha": dist.alpha, "beta": dist.beta}
-            else:
-                params = {"mean": dist.distribution.mean, "std": dist.distribution.stddev}
-        return {k: v.cpu().numpy() if batched else v.cpu().numpy()[0] for k, v in params.items()}
+        return self._outputs(obs, value=False)
 
     def distribution_and_value(self, obs: Obs) -> Dict[str, np.ndarray]:
         """``action_distribution`` and ``value`` of the same observations from one pass of the extractor
         (shared by actor and critic, as SB3's ``ActorCriticPolicy.forward``)."""
+        return self._outputs(obs, value=True)
+
+    def _outputs(self, obs: Obs, *, value: bool) -> Dict[str, np.ndarray]:
         tensors, batched = self._tensors(obs)
         policy = self.policy
         with th.no_grad():
@@ -80,7 +76,8 @@ class Coach:
                 params = {"alpha": dist.alpha, "beta": dist.beta}
             else:
                 params = {"mean": dist.distribution.mean, "std": dist.distribution.stddev}
-            params["value"] = policy.value_net(latent_vf).flatten()
+            if value:
+                params["value"] = policy.value_net(latent_vf).flatten()
         return {k: v.cpu().numpy() if batched else v.cpu().numpy()[0] for k, v in params.items()}
 
     def value(self, obs: Obs) -> Union[np.ndarray, float]:
