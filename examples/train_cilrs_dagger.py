@@ -108,6 +108,10 @@ class Options:
                        choices=CHOICES["mode"])
     frame_cap: int = option(0, "at most this many kept frames of each round >= 1 train (0: all; Roach adds ~20 % of "
                                "demo_frames)")
+    brake_share: float = option(0.0, "at most this share of each round >= 1's training frames carry a braking label "
+                                     "(acc < 0; 0: no limit); docs/cilrs.md, DAgger rounds")
+    finetune_epochs: int = option(0, "with --retrain finetune: epochs of a round >= 1 (0: --epochs)")
+    finetune_lr: float = option(0.0, "with --retrain finetune: its Adam learning rate, constant (0: --lr and its step)")
     epochs: int = option(20, "training epochs per round")
     batch_size: int = option(256, "training batch size")
     lr: float = option(1e-4, "Adam learning rate")
@@ -136,6 +140,8 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                         freeze="all" if o.mode == "frozen" else o.freeze, seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
                          lambda_speed=o.lambda_speed, seed=o.seed)
+    finetune = replace(train, epochs=o.finetune_epochs or train.epochs,
+                       **(dict(lr=o.finetune_lr, lr_gamma=1.0) if o.finetune_lr > 0 else {}))
     dagger = DaggerOptions(rounds=o.rounds, demo_frames=o.demo_frames, dagger_steps=o.dagger_steps,
                            max_episode_steps=o.max_episode_steps or None, acc_threshold=o.acc_threshold,
                            steer_threshold=o.steer_threshold if o.steer_threshold >= 0 else None,
@@ -148,7 +154,8 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
     if o.mode == "frozen":  # agents/cilrs/frozen.py: the head trains on cached features
         from agents.cilrs.frozen import FrozenDaggerTrainer as cls
     return cls(out_dir=o.out, model_config=model, train_options=train, options=dagger, expert=expert,
-               beta_schedule=beta, frame_cap=o.frame_cap or None, n_envs=o.n_envs, **overrides)
+               beta_schedule=beta, frame_cap=o.frame_cap or None, brake_share=o.brake_share or None,
+               finetune_options=finetune, n_envs=o.n_envs, **overrides)
 
 
 def main(argv: Optional[Sequence[str]] = None):

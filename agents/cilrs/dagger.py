@@ -125,6 +125,12 @@ class DaggerTrainer:
     shares one set of demonstrations between methods: a controlled comparison). frame_cap: at most this many
     of a round r >= 1's kept frames enter training, a subsample drawn from default_rng([seed, r]) (Roach adds
     about 20 % of the initial data per round); dagger_log.csv records frames_kept and frames_used.
+    brake_share: at most this share (0 < brake_share < 1) of a round r >= 1's frames that train carry a braking
+    label (acc < 0); the braking frames beyond it are left out, a subsample from default_rng([seed, r, 1]), before
+    frame_cap applies. An agent's own drive is mostly "it goes where the expert brakes": without the limit those
+    frames teach a retrained agent to brake where it should go (docs/cilrs.md, "DAgger rounds").
+    finetune_options: the training of a round r >= 1 when ``options.retrain == "finetune"`` (it starts from
+    agent_{r-1}: fewer epochs at a lower learning rate than from scratch); default ``train_options``.
     check_conditions: refuse test routes/towns/weathers (agents/cilrs/conditions.py) at construction, at every
     collection reset and before fitting. n_envs: collection episodes stepped in lockstep (1: one at a time, the
     episodes a sequential loop drives; more: faster, and the round's last episodes end at other lengths).
@@ -134,9 +140,14 @@ class DaggerTrainer:
                  options: DaggerOptions, expert: Expert, beta_schedule: Callable[[int], float] = ConstantBeta(0.0),
                  env_fn: Optional[Callable[[], Any]] = None, routes: Optional[Sequence[str]] = None,
                  demos: Optional[str | os.PathLike] = None, frame_cap: Optional[int] = None,
+                 brake_share: Optional[float] = None, finetune_options: Optional[TrainOptions] = None,
                  check_conditions: bool = False, n_envs: int = 1, log: Callable[[str], None] = print):
         if frame_cap is not None and frame_cap < 1:
             raise ValueError(f"frame_cap must be >= 1 (or None: no cap), got {frame_cap}")
+        if brake_share is not None and not 0.0 < brake_share < 1.0:
+            raise ValueError(f"brake_share must lie in (0, 1) (or None: no limit), got {brake_share}")
+        self.brake_share = brake_share
+        self.finetune_options = finetune_options or train_options
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         self.n_envs = n_envs
@@ -184,19 +195,40 @@ class DaggerTrainer:
 
     def training_selection(self, r: int) -> Tuple[List[Path], np.ndarray, List[int]]:
         """Shards of rounds 0..r, the frame indices (into FrameDataset(shards)) that train agent_r, and the
-        frames used per round (all of round 0; at most ``frame_cap`` of each later round)."""
+        frames used per round (all of round 0; of each later round, at most ``brake_share`` braking, then at most
+        ``frame_cap``)."""
         shards, index, used, offset = [], [], [], 0
         for k in range(r + 1):
             ks = self.round_shards(k)
             n = sum(int(read_shard_meta(s)["frames"]) for s in ks)
             take = np.arange(n)
+            if k > 0 and self.brake_share is not None:
+                take = self.limit_braking(ks, take, k)
+                n = len(take)
             if k > 0 and self.frame_cap is not None and n > self.frame_cap:
-                take = np.sort(np.random.default_rng([self.options.seed, k]).choice(n, self.frame_cap, replace=False))
+                take = np.sort(np.random.default_rng([self.options.seed, k]).choice(take, self.frame_cap,
+                                                                                    replace=False))
             shards += ks
             index.append(offset + take)
             used.append(len(take))
             offset += n
         return shards, np.concatenate(index).astype(np.int64), used
+
+    def limit_braking(self, shards: Sequence[Path], take: np.ndarray, k: int) -> np.ndarray:
+        """``take`` (frame indices into round k's ``shards``) with its braking frames (label acc < 0) cut down to
+        ``brake_share`` of the result; every other frame stays."""
+        acc = np.concatenate([np.load(Path(s) / "action.npy", mmap_mode="r")[:, 0] for s in shards]
+                             or [np.zeros(0, np.float32)])
+        braking = acc[take] < 0
+        go, brake = take[~braking], take[braking]
+        most = int(self.brake_share / (1.0 - self.brake_share) * len(go))  # brake / (brake + go) <= brake_share
+        if len(brake) > most:
+            brake = np.random.default_rng([self.options.seed, k, 1]).choice(brake, most, replace=False)
+        return np.sort(np.concatenate([go, brake]))
+
+    def training_options(self, r: int) -> TrainOptions:
+        """The supervised training of agent_r: ``finetune_options`` when it starts from agent_{r-1}."""
+        return self.finetune_options if (self.options.retrain == "finetune" and r > 0) else self.train_options
 
     def train_round(self, r: int, *, shards: List[Path], index: np.ndarray, agent_file: Path,
                     meta: Dict[str, Any]) -> List[Dict[str, float]]:
@@ -208,7 +240,7 @@ class DaggerTrainer:
             model = load_cilrs(self.agent_path(r - 1))
         else:
             model = CILRS(self.model_config)
-        return train_cilrs(model=model, dataset=dataset, options=self.train_options, out_dir=agent_file.parent,
+        return train_cilrs(model=model, dataset=dataset, options=self.training_options(r), out_dir=agent_file.parent,
                            log=self.log, keep_state=False, meta=meta)
 
     def run_round(self, r: int) -> Path:
@@ -228,7 +260,7 @@ class DaggerTrainer:
         t1 = time.time()
         shards, index, used = self.training_selection(r)
         self.log(f"round {r}: training on {len(index)} frames (rounds 0..{r}: {used})")
-        torch.manual_seed(self.train_options.seed + 1000 * r)
+        torch.manual_seed(self.training_options(r).seed + 1000 * r)
         history = self.train_round(r, shards=shards, index=index, agent_file=agent_file,
                                    meta={"round": r, "frames": len(index), "frames_per_round": used,
                                          "expert": self.expert.name, "collection": summary})

@@ -11,7 +11,7 @@ from agents.cilrs import CILRSConfig, load_cilrs
 from agents.cilrs.conditions import (TestConditionError, TrainConditionsGuard, check_training_conditions,
                                      check_training_shards)
 from agents.cilrs.dagger import DaggerOptions, DaggerTrainer
-from agents.cilrs.data import FrameRecord, list_shards, read_shard_meta, round_dir, write_shard
+from agents.cilrs.data import FrameRecord, list_shards, mark_round_complete, read_shard_meta, round_dir, write_shard
 from agents.cilrs.frozen import FeatureCache, FeatureDataset, FrozenDaggerTrainer
 from agents.cilrs.model import CILRS
 from agents.cilrs.recovery import RecoveryNoise, RecoveryNoiseWrapper
@@ -99,6 +99,39 @@ def test_shared_demos_and_the_per_round_frame_cap(tmp_path):
     with pytest.raises(FileNotFoundError, match="shared demonstrations"):
         trainer(tmp_path / "n", env=RouteEnv(), demos=tmp_path / "nowhere").run()
 
+
+def labelled_shard(path, acc):
+    """A round's shard whose expert labels have the given acc values (steer 0)."""
+    n = len(acc)
+    rec = FrameRecord(camera=np.zeros((n, 12, 20, 3), np.uint8), speed=np.zeros(n), command=np.zeros(n, np.int64),
+                      action=np.stack([acc, np.zeros(n)], 1), agent_action=np.zeros((n, 2)))
+    return write_shard(rec, path, meta={"route": ROUTE, "weather": WEATHER})
+
+
+def test_brake_share_limits_a_dagger_rounds_braking_frames_and_a_frozen_finetune_starts_from_the_last_head(tmp_path):
+    t = trainer(tmp_path / "m", env=RouteEnv(), cls=FrozenDaggerTrainer, freeze="all", rounds=1, brake_share=0.25,
+                dagger={"retrain": "finetune"}, finetune_options=TrainOptions(epochs=2, batch_size=32, lr=1e-5, seed=0))
+    t.run_round(0)
+    # round 1: 30 braking and 9 going frames over two shards; at most 25 % braking -> the 9 go + 3 brake
+    labelled_shard(round_dir(t.data_dir, 1) / "ep_00000", np.r_[-np.ones(20), 0.5 * np.ones(4)])
+    labelled_shard(round_dir(t.data_dir, 1) / "ep_00001", np.r_[0.5 * np.ones(5), -0.3 * np.ones(10)])
+    shards, index, used = t.training_selection(1)
+    assert used == [60, 12]
+    acc = np.concatenate([np.load(s / "action.npy")[:, 0] for s in shards])[index[60:]]
+    assert (acc > 0).sum() == 9 and (acc < 0).sum() == 3  # every going frame stays
+    assert np.array_equal(index, t.training_selection(1)[1])  # the subsample is a function of (seed, round)
+    capped = trainer(tmp_path / "m", env=RouteEnv(), rounds=1, brake_share=0.25, frame_cap=5)
+    assert capped.training_selection(1)[2] == [60, 5]  # the cap applies after the braking limit
+    with pytest.raises(ValueError, match="brake_share"):
+        trainer(tmp_path / "x", env=RouteEnv(), brake_share=1.0)
+    # finetune: agent_1 starts from agent_0's head, trained with finetune_options (2 epochs)
+    mark_round_complete(t.data_dir, 1, {"episodes": 2, "visited_steps": 39, "frames_kept": 39, "expert_steps": 0})
+    agent_1 = t.run_round(1)
+    log = list(__import__("csv").DictReader(open(agent_1.parent / "train_log.csv")))
+    assert len(log) == 2 and float(log[0]["lr"]) == 1e-5
+    a0, a1 = load_cilrs(t.agent_path(0)).state_dict(), load_cilrs(agent_1).state_dict()
+    moved = max((a1[k].float() - a0[k].float()).abs().max().item() for k in a0 if not k.startswith("encoder."))
+    assert 0 < moved < 1e-3  # a few Adam steps at lr 1e-5 from agent_0, not a fresh init
 
 def test_frozen_features_equal_the_live_encoder_and_the_encoder_stays_fixed(tmp_path):
     demos = trainer(tmp_path / "demos", env=RouteEnv())

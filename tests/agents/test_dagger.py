@@ -255,3 +255,23 @@ def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_
     assert sorted(m["route"] for m in metas) == routes  # episode e drives routes[e % 2], not a random draw
     model = load_cilrs(agent)
     assert model.config.pool == "spatial" and model.config.standstill_rule
+
+
+def test_a_branch_shares_the_collected_rounds_and_trains_them_again_without_driving(tmp_path):
+    """tools/dagger_branch.py: rounds 0..K of a finished run shared, agents 0..K-1 copied; the branch retrains
+    agent K (here: fine-tuned from agent 0) and collects nothing."""
+    branch = runpy.run_path(str(EXAMPLES.parent / "tools" / "dagger_branch.py"))["branch"]
+    tiny_trainer(tmp_path / "a").run()
+    with pytest.raises(FileNotFoundError, match="round 2"):
+        branch(tmp_path / "a", 2, tmp_path / "x")
+    out = branch(tmp_path / "a", 1, tmp_path / "b")
+    assert (out / "data" / "round_01").is_symlink() and not (out / "agents" / "round_01").exists()
+    with pytest.raises(FileExistsError):
+        branch(tmp_path / "a", 1, out)
+    expert = FakeExpert()
+    paths = tiny_trainer(out, expert=expert, retrain="finetune").run()
+    assert expert.calls == 0 and all(p.is_file() for p in paths)
+    assert [p.parent.name for p in paths] == ["round_00", "round_01"] and paths[0].read_bytes() == \
+        (tmp_path / "a" / "agents" / "round_00" / "agent.pt").read_bytes()
+    rows = list(csv.DictReader(open(out / "dagger_log.csv")))
+    assert [int(r["round"]) for r in rows] == [0, 1]
