@@ -10,8 +10,10 @@ Presets (explicit flags override them):
   drive  (the default) the recipe of docs/cilrs.md, which makes agents that complete routes on a CPU: the shipped
          supervised resnet18 frozen at 64 px, its un-pooled map read by a spatial head; round 0 drives every train
          route whole (~100 episodes, 208k frames) with recovery noise, in 8 lockstep episodes; 1 DAgger round of
-         54k agent steps (episodes capped at 1200 steps); 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256;
-         the agents act with CIL's standstill rule. Its measured time and driving are in docs/cilrs.md.
+         54k agent steps (episodes capped at 1200 steps), at most 32 % of its frames braking (as many as in the
+         demonstrations); round 0 trains 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256, and a DAgger round
+         fine-tunes the last agent for 3 epochs at lr 3e-5; the agents act with CIL's standstill rule. Its
+         measured time and driving are in docs/cilrs.md.
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
@@ -54,7 +56,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "drive": dict(method="supervised", arch="resnet18", image_size=64, store_size=64, mode="frozen", pool="spatial",
                   standstill_rule=True, rounds=1, demo_frames=208_000, demo_cover=True, demo_noise=True,
                   dagger_steps=54_000, max_episode_steps=1200, epochs=10, batch_size=256, lr=3e-4, lr_step_epoch=8,
-                  n_envs=8),
+                  retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, brake_share=0.32, n_envs=8),
     "paper": {},
 }
 CHOICES = {"preset": tuple(PRESETS), "pool": ("avg", "spatial"), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,

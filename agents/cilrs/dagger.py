@@ -319,11 +319,15 @@ class DaggerTrainer:
     def check_options(self) -> None:
         """options.json is written by the first run; a resume must use the same options (``rounds`` may grow)."""
         current = {"dagger": asdict(self.options), "train": asdict(self.train_options),
-                   "model": asdict(self.model_config), "expert": self.expert.name}
+                   "model": asdict(self.model_config), "expert": self.expert.name,
+                   "selection": {"frame_cap": self.frame_cap, "brake_share": self.brake_share},
+                   "finetune": asdict(self.finetune_options) if self.options.retrain == "finetune" else None}
         current = json.loads(json.dumps(current))  # tuples -> lists, as read back
         path = self.out / "options.json"
         if path.is_file():
             saved = json.loads(path.read_text())
+            for section in ("selection", "finetune"):  # not recorded by runs started before these existed
+                saved.setdefault(section, current[section])
             # a field added to an options class since that run started counts as its default value then
             for section, cls in (("dagger", DaggerOptions), ("train", TrainOptions), ("model", CILRSConfig)):
                 saved[section] = {**json.loads(json.dumps(asdict(cls()))), **saved.get(section, {})}

@@ -77,13 +77,13 @@ class FakeAgent:
         return np.array([0.5 + (0.3 if t % 3 == 0 else 0.1), 0.2 if t % 5 == 0 else 0.05], np.float32), None
 
 
-def tiny_trainer(out, *, expert=None, rounds=1, env=None, **dagger):
+def tiny_trainer(out, *, expert=None, rounds=1, env=None, trainer=None, **dagger):
     env = env or FakeEnv()
     opts = dict(rounds=rounds, demo_frames=30, dagger_steps=30, max_episode_steps=20) | dagger
     return DaggerTrainer(out_dir=out, model_config=CILRSConfig(method="random", arch="resnet18", image_size=(16, 24), seed=0),
                          train_options=TrainOptions(epochs=1, batch_size=64, seed=0),
                          options=DaggerOptions(**opts), expert=expert or FakeExpert(), env_fn=lambda: env,
-                         routes=["route-a", "route-b"], log=lambda s: None)
+                         routes=["route-a", "route-b"], log=lambda s: None, **(trainer or {}))
 
 
 def test_disagreement_rule():
@@ -245,8 +245,11 @@ def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_
                               "--n-envs", "2", "--epochs", "1", "--batch-size", "8", "--image-size", "32",
                               "--store-size", "32", "--expert", "autopilot"])
     assert o.preset == "drive" and o.mode == "frozen" and o.pool == "spatial" and o.demo_cover and o.demo_noise
+    assert o.retrain == "finetune" and o.brake_share == 0.32
     routes = ["Town01-train-00", "Town01-train-01"]
     trainer = mod["build_trainer"](o, log=lambda s: None, routes=routes)
+    assert trainer.brake_share == 0.32 and trainer.training_options(1).epochs == 3 and \
+        trainer.training_options(1).lr == 3e-5 and trainer.training_options(0).epochs == 1
     demo_env, later_env = trainer.make_env(0), trainer.make_env(1)
     assert isinstance(demo_env, RecoveryNoiseWrapper) and not isinstance(later_env, RecoveryNoiseWrapper)
     demo_env.close(), later_env.close()
@@ -275,3 +278,8 @@ def test_a_branch_shares_the_collected_rounds_and_trains_them_again_without_driv
         (tmp_path / "a" / "agents" / "round_00" / "agent.pt").read_bytes()
     rows = list(csv.DictReader(open(out / "dagger_log.csv")))
     assert [int(r["round"]) for r in rows] == [0, 1]
+    # the frame selection and the fine-tune's training are options of the run: a resume with others is refused
+    with pytest.raises(ValueError, match="brake_share"):
+        tiny_trainer(out, retrain="finetune", trainer={"brake_share": 0.3}).run()
+    with pytest.raises(ValueError, match="finetune.epochs"):
+        tiny_trainer(out, retrain="finetune", trainer={"finetune_options": TrainOptions(epochs=2)}).run()
