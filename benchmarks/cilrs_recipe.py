@@ -4,7 +4,7 @@ DAgger rounds with the coach correcting the agent; each rung of the ablation lad
 
     python -m benchmarks.cilrs_recipe run --out runs/recipe                        # all stages (resumes)
     python -m benchmarks.cilrs_recipe run --out runs/recipe --set rounds=0         # a rung: overrides
-    python -m benchmarks.cilrs_recipe eval --agent runs/recipe/agents/round_03/agent.pt --routes all --seeds 0 1 2
+    python -m benchmarks.cilrs_recipe eval --agent runs/recipe/agents/round_03/agent.pt --seeds 0 1 2   # all 76 routes
 
 Stages, each skipped when its output exists: demos (round 0: ``demo_episodes`` coach episodes, lockstep,
 agents/cilrs/collect.py) -> features (f_E's map per frame, agents/cilrs/frozen.py's cache) -> fit round 0 ->
