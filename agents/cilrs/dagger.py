@@ -204,8 +204,7 @@ class DaggerTrainer:
             take = np.arange(n)
             if k > 0 and self.brake_share is not None:
                 take = self.limit_braking(ks, take, k)
-                n = len(take)
-            if k > 0 and self.frame_cap is not None and n > self.frame_cap:
+            if k > 0 and self.frame_cap is not None and len(take) > self.frame_cap:
                 take = np.sort(np.random.default_rng([self.options.seed, k]).choice(take, self.frame_cap,
                                                                                     replace=False))
             shards += ks

@@ -120,6 +120,12 @@ def test_brake_share_limits_a_dagger_rounds_braking_frames_and_a_frozen_finetune
     acc = np.concatenate([np.load(s / "action.npy")[:, 0] for s in shards])[index[60:]]
     assert (acc > 0).sum() == 9 and (acc < 0).sum() == 3  # every going frame stays
     assert np.array_equal(index, t.training_selection(1)[1])  # the subsample is a function of (seed, round)
+    # a later round's indices start after every frame of the rounds before it, kept or not
+    labelled_shard(round_dir(t.data_dir, 2) / "ep_00000", np.r_[0.9 * np.ones(4), -0.9 * np.ones(8)])
+    shards2, index2, used2 = t.training_selection(2)
+    acc2 = np.concatenate([np.load(s / "action.npy")[:, 0] for s in shards2])[index2]
+    assert used2 == [60, 12, 5]
+    np.testing.assert_allclose(np.sort(acc2[72:]), [-0.9] + [0.9] * 4, rtol=1e-6)
     capped = trainer(tmp_path / "m", env=RouteEnv(), rounds=1, brake_share=0.25, frame_cap=5)
     assert capped.training_selection(1)[2] == [60, 5]  # the cap applies after the braking limit
     with pytest.raises(ValueError, match="brake_share"):
