@@ -229,17 +229,19 @@ class DaggerTrainer:
         """The supervised training of agent_r: ``finetune_options`` when it starts from agent_{r-1}."""
         return self.finetune_options if (self.options.retrain == "finetune" and r > 0) else self.train_options
 
+    def start_model(self, r: int) -> CILRS:
+        """What agent_r's training starts from: agent_{r-1} when fine-tuning a round r >= 1, else a fresh CILRS."""
+        if self.options.retrain == "finetune" and r > 0:
+            return load_cilrs(self.agent_path(r - 1))
+        return CILRS(self.model_config)
+
     def train_round(self, r: int, *, shards: List[Path], index: np.ndarray, agent_file: Path,
                     meta: Dict[str, Any]) -> List[Dict[str, float]]:
         """Fit agent_r on the selected frames (a subclass may fit otherwise: agents/cilrs/frozen.py)."""
         if self.check_conditions:
             check_training_shards(shards, stage="fit")
         dataset = FrameSubset(FrameDataset(shards), index)
-        if self.options.retrain == "finetune" and r > 0:
-            model = load_cilrs(self.agent_path(r - 1))
-        else:
-            model = CILRS(self.model_config)
-        return train_cilrs(model=model, dataset=dataset, options=self.training_options(r), out_dir=agent_file.parent,
+        return train_cilrs(model=self.start_model(r), dataset=dataset, options=self.training_options(r), out_dir=agent_file.parent,
                            log=self.log, keep_state=False, meta=meta)
 
     def run_round(self, r: int) -> Path:

@@ -28,7 +28,7 @@ import torch
 from agents.cilrs.conditions import check_training_shards
 from agents.cilrs.dagger import DaggerTrainer
 from agents.cilrs.data import FrameSubset
-from agents.cilrs.model import CILRS, load_cilrs
+from agents.cilrs.model import CILRS
 from agents.cilrs.train import train_cilrs
 from carlalite_env.atomic import atomic_path
 from carlalite_env.progress import progress_bar
@@ -150,11 +150,8 @@ class FrozenDaggerTrainer(DaggerTrainer):
 
     def train_round(self, r, *, shards, index, agent_file, meta):
         dataset = FrameSubset(FeatureDataset(shards, self.cache), index)
-        if self.options.retrain == "finetune" and r > 0:  # the head of agent_{r-1}; its f_E is the cache's
-            model = load_cilrs(self.agent_path(r - 1))
-        else:  # a fresh head (the paper retrains)
-            model = CILRS(self.model_config)
-        return train_cilrs(model=model, dataset=dataset, options=self.training_options(r), out_dir=agent_file.parent,
+        # agent_{r-1}'s head when fine-tuning, else a fresh one (the paper retrains); f_E is the cache's either way
+        return train_cilrs(model=self.start_model(r), dataset=dataset, options=self.training_options(r), out_dir=agent_file.parent,
                            log=self.log, keep_state=False, meta={**meta, "mode": "frozen"})
 
 
