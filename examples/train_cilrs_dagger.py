@@ -112,6 +112,8 @@ class Options:
                                "demo_frames)")
     brake_share: float = option(0.0, "at most this share of each round >= 1's training frames carry a braking label "
                                      "(acc < 0; 0: no limit); docs/cilrs.md, DAgger rounds")
+    restart_share: float = option(0.0, "each epoch draws the standing frames (< 0.5 m/s) so that this share of them "
+                                       "carry a go label (0: as stored); against standing still at a stop")
     finetune_epochs: int = option(0, "with --retrain finetune: epochs of a round >= 1 (0: --epochs)")
     finetune_lr: float = option(0.0, "with --retrain finetune: its Adam learning rate, constant (0: --lr and its step)")
     epochs: int = option(20, "training epochs per round")
@@ -141,7 +143,7 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                         standstill_rule=o.standstill_rule,
                         freeze="all" if o.mode == "frozen" else o.freeze, seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
-                         lambda_speed=o.lambda_speed, seed=o.seed)
+                         lambda_speed=o.lambda_speed, restart_share=o.restart_share, seed=o.seed)
     finetune = replace(train, epochs=o.finetune_epochs or train.epochs,
                        **(dict(lr=o.finetune_lr, lr_gamma=1.0) if o.finetune_lr > 0 else {}))
     dagger = DaggerOptions(rounds=o.rounds, demo_frames=o.demo_frames, dagger_steps=o.dagger_steps,

@@ -34,6 +34,7 @@ from carlalite_env.atomic import atomic_path, is_temporary, write_json
 
 REQUIRED = ("camera", "speed", "command", "action", "agent_action")
 OPTIONAL = ("coach_alpha", "coach_beta", "coach_value")  # present only when the expert is the coach
+LABEL_KEYS = ("speed", "command", "action")  # what LabelledFrames.labels serves whole
 COMPLETE_NAME = "COMPLETE.json"
 INPUT_KINDS = ("camera", "feature")  # what a training batch holds in f_E's place (LabelledFrames.inputs)
 PathLike = Union[str, os.PathLike]
@@ -180,7 +181,7 @@ class LabelledFrames(Protocol):
         whole network reads; "feature", f_E's cached output (B, D) that only the head reads (a frozen encoder).
     gather(idx): frames ``idx`` in that order, numpy arrays keyed ``inputs``, "speed" (B,) [m/s], "command" (B,)
         and "action" (B, 2) (the expert's label).
-    commands(): every frame's command in index order (for command-balanced sampling).
+    labels(key): every frame's ``key`` (one of LABEL_KEYS) in index order (for weighted epochs).
     """
 
     inputs: str
@@ -189,7 +190,7 @@ class LabelledFrames(Protocol):
 
     def gather(self, idx: Sequence[int]) -> Dict[str, np.ndarray]: ...
 
-    def commands(self) -> np.ndarray: ...
+    def labels(self, key: str) -> np.ndarray: ...
 
 
 def input_kind(dataset: Any) -> str:
@@ -255,11 +256,13 @@ class FrameDataset(Dataset):
         inverse[order] = np.arange(len(order))
         return {k: v[inverse] for k, v in out.items()}
 
-    def commands(self) -> np.ndarray:
-        """Every frame's command, in index order (for command-balanced sampling)."""
+    def labels(self, key: str) -> np.ndarray:
+        """Every frame's ``key`` (command, speed, action), in index order (for weighted epochs)."""
+        if key not in LABEL_KEYS:
+            raise ValueError(f"key={key!r}; valid: {list(LABEL_KEYS)}")
         if not self.arrays:
-            return np.zeros(0, np.int64)
-        return np.concatenate([np.asarray(a["command"]) for a in self.arrays])
+            return np.zeros((0, 2) if key == "action" else 0, np.int64 if key == "command" else np.float32)
+        return np.concatenate([np.asarray(a[key]) for a in self.arrays])
 
     def __getitem__(self, i: int) -> Dict[str, torch.Tensor]:
         s, r = self.shard_of[i], self.row_of[i]
@@ -285,5 +288,5 @@ class FrameSubset:
     def gather(self, idx: Sequence[int]) -> Dict[str, np.ndarray]:
         return self.base.gather(self.index[np.asarray(idx, dtype=np.int64)])
 
-    def commands(self) -> np.ndarray:
-        return np.asarray(self.base.commands())[self.index]
+    def labels(self, key: str) -> np.ndarray:
+        return np.asarray(self.base.labels(key))[self.index]

@@ -27,13 +27,13 @@ import torch
 
 from agents.cilrs.conditions import check_training_shards
 from agents.cilrs.dagger import DaggerTrainer
-from agents.cilrs.data import FrameSubset
+from agents.cilrs.data import LABEL_KEYS, FrameSubset
 from agents.cilrs.model import CILRS
 from agents.cilrs.train import train_cilrs
 from carlalite_env.atomic import atomic_path
 from carlalite_env.progress import progress_bar
 
-FEATURE_KEYS = ("speed", "command", "action")
+FEATURE_KEYS = LABEL_KEYS
 
 
 class FeatureCache:
@@ -121,8 +121,10 @@ class FeatureDataset:
         idx = np.asarray(idx, dtype=np.int64)
         return {k: v[idx] for k, v in self.arrays.items()}
 
-    def commands(self) -> np.ndarray:
-        return self.arrays["command"]
+    def labels(self, key: str) -> np.ndarray:
+        if key not in LABEL_KEYS:
+            raise ValueError(f"key={key!r}; valid: {list(LABEL_KEYS)}")
+        return self.arrays[key]
 
 
 class FrozenDaggerTrainer(DaggerTrainer):

@@ -40,6 +40,7 @@ STATE_FORMAT = "leaderboardlite.cilrs-train/1"
 STATE_NAME = "train_state.pt"
 AGENT_NAME = "agent.pt"
 LOG_NAME = "train_log.csv"
+STANDING_SPEED = 0.5  # [m/s] a frame below this stands (restart_share)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,9 @@ class TrainOptions:
     balance_commands: float = 0.0  # an epoch draws its frames with P(frame) ~ count(its command)^-this, with
     # replacement (0: every frame once, in a shuffled order; 1: an equal share per command, CILRS's BALANCE_DATA):
     # the lane-change commands are ~1 % of the frames, so their branches see few of them otherwise
+    restart_share: float = 0.0  # > 0: an epoch draws its standing frames (speed < STANDING_SPEED) so that this share
+    # of them carry a go label (acc > 0), with replacement (0: as stored, ~31 % in the coach's demonstrations). Against
+    # the inertia problem at a stop: L1 fits the median, so an agent unsure whether the light is green stays put
     amp: bool = False  # mixed precision: bf16 autocast of the forward (no loss scaling needed for bf16); on CUDA, or a
     # CPU with bf16 units (AMX / AVX512-BF16: ~1.9x the fp32 frames/s of resnet18 at 64x114 on an Intel Xeon with AMX, results/study_rates_lite.json)
 
@@ -71,6 +75,8 @@ class TrainOptions:
             raise ValueError(f"device={self.device!r}; valid: ['cpu', 'cuda']")
         if not 0.0 <= self.balance_commands <= 1.0:
             raise ValueError(f"balance_commands must lie in [0, 1], got {self.balance_commands}")
+        if not 0.0 <= self.restart_share < 1.0:
+            raise ValueError(f"restart_share must lie in [0, 1) (0: off), got {self.restart_share}")
         if not 0.0 <= self.speed_dropout <= 1.0:
             raise ValueError(f"speed_dropout must lie in [0, 1], got {self.speed_dropout}")
 
@@ -81,16 +87,35 @@ def lr_at(epoch: int, *, lr: float, step_epoch: int, gamma: float) -> float:
 
 
 def epoch_order(dataset, options: TrainOptions, epoch: int) -> np.ndarray:
-    """The frames of an epoch, a pure function of (seed, epoch): a permutation, or with ``balance_commands`` n draws
-    weighted by their command's count (``dataset.commands()``: every frame's command)."""
+    """The frames of an epoch, a pure function of (seed, epoch): a permutation, or with ``balance_commands`` or
+    ``restart_share`` n draws weighted by ``frame_weights``."""
     n = len(dataset)
     rng = np.random.default_rng([options.seed, epoch])
-    if options.balance_commands <= 0:
+    weights = frame_weights(dataset, options)
+    if weights is None:
         return rng.permutation(n)
-    commands = np.asarray(dataset.commands())
-    counts = np.bincount(commands, minlength=int(commands.max()) + 1).astype(np.float64)
-    p = counts[commands] ** -options.balance_commands
-    return rng.choice(n, size=n, replace=True, p=p / p.sum())
+    return rng.choice(n, size=n, replace=True, p=weights / weights.sum())
+
+
+def frame_weights(dataset, options: TrainOptions) -> Optional[np.ndarray]:
+    """Every frame's draw weight (None: each frame once). ``balance_commands``: ~ count(its command)^-b.
+    ``restart_share``: the standing frames keep their total weight, split so that go-labelled ones get this share."""
+    if options.balance_commands <= 0 and options.restart_share <= 0:
+        return None
+    weights = np.ones(len(dataset))
+    if options.balance_commands > 0:
+        commands = np.asarray(dataset.labels("command"))
+        counts = np.bincount(commands, minlength=int(commands.max()) + 1).astype(np.float64)
+        weights = counts[commands] ** -options.balance_commands
+    if options.restart_share > 0:
+        standing = np.asarray(dataset.labels("speed")) < STANDING_SPEED
+        go = standing & (np.asarray(dataset.labels("action"))[:, 0] > 0)
+        stay = standing & ~go
+        if go.any() and stay.any():
+            mass = weights[standing].sum()
+            weights[go] *= options.restart_share * mass / weights[go].sum()
+            weights[stay] *= (1.0 - options.restart_share) * mass / weights[stay].sum()
+    return weights
 
 
 def cilrs_loss(*, pred_action: torch.Tensor, target_action: torch.Tensor, pred_speed: torch.Tensor,

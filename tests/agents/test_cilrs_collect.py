@@ -235,7 +235,7 @@ def test_command_balanced_epochs_draw_rare_commands_more_often():
         def __len__(self):
             return len(self.c)
 
-        def commands(self):
+        def labels(self, key):
             return self.c
 
     data = Commands()
@@ -249,6 +249,33 @@ def test_command_balanced_epochs_draw_rare_commands_more_often():
     np.testing.assert_array_equal(half, epoch_order(data, TrainOptions(balance_commands=0.5), 0))  # (seed, epoch)
     with pytest.raises(ValueError, match="balance_commands"):
         TrainOptions(balance_commands=2.0)
+
+
+def test_restart_share_draws_a_stops_go_frames_that_often_and_leaves_moving_frames_alone():
+    from agents.cilrs.data import FrameSubset
+    from agents.cilrs.train import epoch_order
+
+    class Labels:  # 600 moving frames; 400 standing, 80 of them labelled go (20 %)
+        inputs = "feature"
+        arrays = {"speed": np.r_[np.full(600, 8.0), np.zeros(400)].astype(np.float32),
+                  "action": np.c_[np.r_[np.full(600, 0.3), np.full(80, 0.6), np.full(320, -1.0)], np.zeros(1000)]}
+
+        def __len__(self):
+            return 1000
+
+        def labels(self, key):
+            return self.arrays[key]
+
+    data = Labels()
+    idx = epoch_order(data, TrainOptions(restart_share=0.5), 0)
+    standing = data.arrays["speed"][idx] < 0.5
+    go = data.arrays["action"][idx, 0] > 0
+    assert 0.34 < standing.mean() < 0.46  # the standing frames keep their share of the epoch (0.4)
+    assert 0.42 < go[standing].mean() < 0.58  # and half of them now say go
+    sub = FrameSubset(data, np.arange(600, 1000))  # a subset serves its frames' labels
+    assert np.all(sub.labels("speed") == 0.0) and len(epoch_order(sub, TrainOptions(restart_share=0.5), 1)) == 400
+    with pytest.raises(ValueError, match="restart_share"):
+        TrainOptions(restart_share=1.0)
 
 
 def test_a_dilated_map_has_twice_the_rows_and_columns_from_the_same_weights(tmp_path):
