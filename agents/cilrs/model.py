@@ -388,11 +388,13 @@ def encoder_digest(encoder: nn.Module, prefixes: Sequence[str] = ("",)) -> str:
     return h.hexdigest()
 
 
-def save_cilrs_head(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Mapping[str, Any]] = None) -> Path:
+def save_cilrs_head(model: CILRS, path: Union[str, os.PathLike], *, meta: Optional[Mapping[str, Any]] = None,
+                    half: bool = True) -> Path:
     """Write a frozen-f_E agent as a head file (module docstring): f_E's fixed stages left out (all of f_E with
-    ``freeze="all"``), the trained tensors in float16."""
+    ``freeze="all"``), the trained tensors in float16 (``half=False``: as trained, float32, twice the size; the
+    rounding moves a closed-loop score by a route or two, docs/cilrs.md)."""
     fixed = tuple(f"encoder.{p}" for p in frozen_prefixes(model.config))
-    trained = (*HEAD_PREFIXES, "encoder.")  # in float16; the rest (the input normalisation) as it is
+    trained = (*HEAD_PREFIXES, "encoder.") if half else ()  # in float16; the rest (the input normalisation) as it is
     state = {k: (v.detach().cpu().half() if k.startswith(trained) and v.is_floating_point() else v.detach().cpu())
              for k, v in model.state_dict().items() if not k.startswith(fixed)}
     payload = {"format": HEAD_FORMAT, "config": model.config.to_json(), "state_dict": state,

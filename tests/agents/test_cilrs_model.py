@@ -116,6 +116,8 @@ def test_a_head_file_rebuilds_its_frozen_encoder_and_refuses_another(tmp_path, r
     for a, b in zip(back.encoder.state_dict().values(), m.encoder.state_dict().values()):
         assert torch.equal(a, b)  # the seeded random f_E, rebuilt exactly
     np.testing.assert_allclose(back.predict(obs)[0], m.predict(obs)[0], atol=5e-3)
+    exact = load_cilrs(save_cilrs_head(m, tmp_path / "head32.pt", half=False))  # as trained: the same actions
+    np.testing.assert_array_equal(exact.predict(obs)[0], m.predict(obs)[0])
     other = CILRS(CILRSConfig(method="random", arch="resnet18", image_size=(32, 48), seed=1, freeze="all"))
     wrong = save_cilrs_head(other, tmp_path / "wrong.pt")
     obj = torch.load(wrong, weights_only=True)
