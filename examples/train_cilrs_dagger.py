@@ -56,7 +56,8 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "drive": dict(method="supervised", arch="resnet18", image_size=64, store_size=64, mode="frozen", pool="spatial",
                   standstill_rule=True, rounds=1, demo_frames=208_000, demo_cover=True, demo_noise=True,
                   dagger_steps=54_000, max_episode_steps=1200, epochs=10, batch_size=256, lr=3e-4, lr_step_epoch=8,
-                  retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, brake_share=0.32, n_envs=8),
+                  retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, finetune_restart_share=0.5,
+                  brake_share=0.32, n_envs=8),
     "paper": {},
 }
 CHOICES = {"preset": tuple(PRESETS), "pool": ("avg", "spatial"), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
@@ -112,10 +113,10 @@ class Options:
                                "demo_frames)")
     brake_share: float = option(0.0, "at most this share of each round >= 1's training frames carry a braking label "
                                      "(acc < 0; 0: no limit); docs/cilrs.md, DAgger rounds")
-    restart_share: float = option(0.0, "each epoch draws the standing frames (< 0.5 m/s) so that this share of them "
-                                       "carry a go label (0: as stored); against standing still at a stop")
     finetune_epochs: int = option(0, "with --retrain finetune: epochs of a round >= 1 (0: --epochs)")
     finetune_lr: float = option(0.0, "with --retrain finetune: its Adam learning rate, constant (0: --lr and its step)")
+    finetune_restart_share: float = option(0.0, "with --retrain finetune: its epochs draw the standing frames (< 0.5 "
+                                                "m/s) so that this share of them say go (0: as stored); docs/cilrs.md")
     epochs: int = option(20, "training epochs per round")
     batch_size: int = option(256, "training batch size")
     lr: float = option(1e-4, "Adam learning rate")
@@ -143,8 +144,8 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                         standstill_rule=o.standstill_rule,
                         freeze="all" if o.mode == "frozen" else o.freeze, seed=o.seed if o.method == "random" else None)
     train = TrainOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr, lr_step_epoch=o.lr_step_epoch,
-                         lambda_speed=o.lambda_speed, restart_share=o.restart_share, seed=o.seed)
-    finetune = replace(train, epochs=o.finetune_epochs or train.epochs,
+                         lambda_speed=o.lambda_speed, seed=o.seed)
+    finetune = replace(train, epochs=o.finetune_epochs or train.epochs, restart_share=o.finetune_restart_share,
                        **(dict(lr=o.finetune_lr, lr_gamma=1.0) if o.finetune_lr > 0 else {}))
     dagger = DaggerOptions(rounds=o.rounds, demo_frames=o.demo_frames, dagger_steps=o.dagger_steps,
                            max_episode_steps=o.max_episode_steps or None, acc_threshold=o.acc_threshold,

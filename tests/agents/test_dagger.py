@@ -249,7 +249,8 @@ def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_
     routes = ["Town01-train-00", "Town01-train-01"]
     trainer = mod["build_trainer"](o, log=lambda s: None, routes=routes)
     assert trainer.brake_share == 0.32 and trainer.training_options(1).epochs == 3 and \
-        trainer.training_options(1).lr == 3e-5 and trainer.training_options(0).epochs == 1
+        trainer.training_options(1).lr == 3e-5 and trainer.training_options(0).epochs == 1 and \
+        trainer.training_options(1).restart_share == 0.5 and trainer.training_options(0).restart_share == 0
     demo_env, later_env = trainer.make_env(0), trainer.make_env(1)
     assert isinstance(demo_env, RecoveryNoiseWrapper) and not isinstance(later_env, RecoveryNoiseWrapper)
     demo_env.close(), later_env.close()
