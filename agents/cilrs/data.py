@@ -11,7 +11,7 @@
     DATA/round_00/COMPLETE.json         written once the round's collection is finished
 
 Training reads any ``LabelledFrames`` (``FrameDataset`` and ``FrameSubset`` here, ``FeatureDataset`` in
-agents/cilrs/frozen.py): a length, ``gather(idx)``, ``commands()`` and the declared kind of its inputs.
+agents/cilrs/frozen.py): a length, ``gather(idx)``, ``labels(key)`` and the declared kind of its inputs.
 
 A shard is written into a temporary folder and renamed (``os.replace``), so a killed run leaves only whole
 shards; an episode that kept no frame still writes an empty shard, so resuming never re-drives it. Rounds are
