@@ -193,6 +193,12 @@ class LabelledFrames(Protocol):
     def labels(self, key: str) -> np.ndarray: ...
 
 
+def check_label_key(key: str) -> None:
+    """``LabelledFrames.labels`` serves LABEL_KEYS only; another key is refused by name."""
+    if key not in LABEL_KEYS:
+        raise ValueError(f"key={key!r}; valid: {list(LABEL_KEYS)}")
+
+
 def input_kind(dataset: Any) -> str:
     """The ``inputs`` a dataset declares; a dataset that declares none, or another kind, is refused by name."""
     kind = getattr(dataset, "inputs", None)
@@ -258,8 +264,7 @@ class FrameDataset(Dataset):
 
     def labels(self, key: str) -> np.ndarray:
         """Every frame's ``key`` (command, speed, action), in index order (for weighted epochs)."""
-        if key not in LABEL_KEYS:
-            raise ValueError(f"key={key!r}; valid: {list(LABEL_KEYS)}")
+        check_label_key(key)
         if not self.arrays:
             return np.zeros((0, 2) if key == "action" else 0, np.int64 if key == "command" else np.float32)
         return np.concatenate([np.asarray(a[key]) for a in self.arrays])

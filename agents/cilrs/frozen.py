@@ -27,13 +27,11 @@ import torch
 
 from agents.cilrs.conditions import check_training_shards
 from agents.cilrs.dagger import DaggerTrainer
-from agents.cilrs.data import LABEL_KEYS, FrameSubset
+from agents.cilrs.data import LABEL_KEYS, FrameSubset, check_label_key
 from agents.cilrs.model import CILRS
 from agents.cilrs.train import train_cilrs
 from carlalite_env.atomic import atomic_path
 from carlalite_env.progress import progress_bar
-
-FEATURE_KEYS = LABEL_KEYS
 
 
 class FeatureCache:
@@ -101,13 +99,13 @@ class FeatureDataset:
 
     def __init__(self, shards: Sequence[Path], cache: FeatureCache):
         check_training_shards(list(shards), stage="fit (frozen encoder)")
-        parts: Dict[str, List[np.ndarray]] = {k: [] for k in ("feature", *FEATURE_KEYS)}
+        parts: Dict[str, List[np.ndarray]] = {k: [] for k in ("feature", *LABEL_KEYS)}
         for s in shards:
             n = len(np.load(Path(s) / "action.npy", mmap_mode="r"))
             if n == 0:
                 continue
             parts["feature"].append(np.asarray(cache.features(s)))
-            for k in FEATURE_KEYS:
+            for k in LABEL_KEYS:
                 parts[k].append(np.load(Path(s) / f"{k}.npy"))
         empty = {"feature": np.zeros((0, cache.dim), cache.dtype), "speed": np.zeros(0, np.float32),
                  "command": np.zeros(0, np.int64), "action": np.zeros((0, 2), np.float32)}
@@ -122,8 +120,7 @@ class FeatureDataset:
         return {k: v[idx] for k, v in self.arrays.items()}
 
     def labels(self, key: str) -> np.ndarray:
-        if key not in LABEL_KEYS:
-            raise ValueError(f"key={key!r}; valid: {list(LABEL_KEYS)}")
+        check_label_key(key)
         return self.arrays[key]
 
 
