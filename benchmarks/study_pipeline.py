@@ -35,7 +35,7 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
                          "fixed_bn": False},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0, "restart_share": 0.0},
-               "dagger": {"demo_cover": False, "demo_noise": False}}
+               "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None}}
 
 
 def key_fields(settings: Any, part: str) -> Dict[str, Any]:

@@ -98,6 +98,9 @@ class Options:
                                      "rounds only); else random routes")
     demo_noise: bool = option(False, "round 0: recovery noise in the executed steering, the coach's clean label "
                                      "(agents/cilrs/recovery.py)")
+    dagger_noise_peak: tuple[float, ...] = option((), "rounds >= 1: recovery noise bursts of peak |steer offset| in "
+                                                     "[LO, HI] on the agent's executed steering (none given: none); "
+                                                     "docs/cilrs.md")
     n_envs: int = option(1, "collection episodes stepped in lockstep in one process (one batched expert/agent "
                             "forward a step; 8 is ~2.8x one at a time)")
     acc_threshold: float = option(0.2, "keep a frame if |acc_agent - acc_expert| > this (Roach: 0.2)")
@@ -137,6 +140,12 @@ def parse_options(argv: Optional[Sequence[str]] = None) -> Options:
     return replace(Options(), **{**PRESETS[given.get("preset", Options.preset)], **given})
 
 
+def _pair(flag: str, values: Sequence[float]) -> Optional[tuple]:
+    if len(values) not in (0, 2):
+        raise ValueError(f"{flag} takes two values, LO HI (or none), got {list(values)}")
+    return tuple(values) or None
+
+
 def build_trainer(o: Options, **overrides) -> DaggerTrainer:
     """The library objects these options describe (``overrides`` go to DaggerTrainer, e.g. env_fn in tests)."""
     size = image_size_for(o.image_size)
@@ -152,7 +161,8 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                            steer_threshold=o.steer_threshold if o.steer_threshold >= 0 else None,
                            retrain=o.retrain, traffic=o.traffic, env_mode=o.env_mode,
                            store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed,
-                           demo_cover=o.demo_cover, demo_noise=o.demo_noise)
+                           demo_cover=o.demo_cover, demo_noise=o.demo_noise,
+                           dagger_noise_peak=_pair("--dagger-noise-peak", o.dagger_noise_peak))
     beta = LinearBeta(o.beta_rampdown_rounds) if o.beta_rampdown_rounds > 0 else ConstantBeta(o.beta)
     expert = overrides.pop("expert", None) or make_expert(o.expert, o.coach_path or None)
     cls = DaggerTrainer

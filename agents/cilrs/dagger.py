@@ -82,6 +82,10 @@ class DaggerOptions:
     # applies to rounds >= 1 only); False: routes drawn at random, capped as every round
     demo_noise: bool = False  # round 0: recovery noise in the executed steering, clean labels (agents/cilrs/recovery.py,
     # RecoveryNoise's defaults: CIL's triangular bursts on ~17 % of the steps)
+    dagger_noise_peak: Optional[Tuple[float, float]] = None  # rounds >= 1: recovery noise bursts with this peak
+    # |steer offset| on the AGENT's executed steering (None: none). A frame is kept and labelled by the agent's and the
+    # expert's clean actions, so the round holds states further off the agent's own path with the expert's way back
+    # (docs/cilrs.md, "Noise in the agent's rounds")
 
     def __post_init__(self):
         if self.retrain not in RETRAIN_CHOICES:
@@ -90,11 +94,25 @@ class DaggerOptions:
             raise ValueError("rounds >= 0, demo_frames >= 1 and dagger_steps >= 1 are required")
         if self.store_size is not None:
             object.__setattr__(self, "store_size", image_size_for(self.store_size))
+        if self.dagger_noise_peak is not None:  # checked by RecoveryNoise; kept a tuple
+            object.__setattr__(self, "dagger_noise_peak", self.recovery_noise(1).steer_peak)
+
+    def recovery_noise(self, round_index: int):
+        """The recovery noise of round ``round_index``'s episodes (agents/cilrs/recovery.py), or None: round 0's is
+        RecoveryNoise's defaults when demo_noise, a later round's has the peak dagger_noise_peak."""
+        from agents.cilrs.recovery import RecoveryNoise
+
+        if round_index == 0:
+            return RecoveryNoise(seed=self.seed) if self.demo_noise else None
+        if self.dagger_noise_peak is None:
+            return None
+        return RecoveryNoise(steer_peak=tuple(self.dagger_noise_peak), seed=self.seed)
 
 
-def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str], *, noise: bool = False) -> Callable[[], Any]:
-    """LeaderboardLite-v0 on the TRAIN split (train towns, routes and weathers) with the keys agent + expert read;
-    ``noise``: wrapped in recovery noise (agents/cilrs/recovery.py, seeded by options.seed)."""
+def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str], *, round_index: int = 1) -> Callable[[], Any]:
+    """LeaderboardLite-v0 on the TRAIN split (train towns, routes and weathers) with the keys agent + expert read,
+    wrapped in the round's recovery noise when it has one (``DaggerOptions.recovery_noise``)."""
+    noise = options.recovery_noise(round_index)
 
     def make():
         import gymnasium as gym
@@ -103,10 +121,10 @@ def default_env_fn(options: DaggerOptions, obs_keys: Sequence[str], *, noise: bo
 
         env = gym.make("LeaderboardLite-v0", split="train", traffic=options.traffic, mode=options.env_mode,
                        obs_keys=list(obs_keys))
-        if noise:
-            from agents.cilrs.recovery import RecoveryNoise, RecoveryNoiseWrapper
+        if noise is not None:
+            from agents.cilrs.recovery import RecoveryNoiseWrapper
 
-            env = RecoveryNoiseWrapper(env, noise=RecoveryNoise(seed=options.seed))
+            env = RecoveryNoiseWrapper(env, noise=noise)
         return env
 
     return make
@@ -157,9 +175,9 @@ class DaggerTrainer:
         self.model_config, self.train_options, self.options = model_config, train_options, options
         self.expert, self.beta_schedule, self.log = expert, beta_schedule, log
         self.obs_keys = tuple(dict.fromkeys((*AGENT_OBS_KEYS, *getattr(expert, "obs_keys", ()))))
-        self.env_fn = env_fn or default_env_fn(options, self.obs_keys)
-        # round 0's env: the same, with recovery noise when options.demo_noise (a given env_fn is used as it is)
-        self.demo_env_fn = env_fn or default_env_fn(options, self.obs_keys, noise=options.demo_noise)
+        # each with its round's recovery noise, if any (a given env_fn is used as it is)
+        self.env_fn = env_fn or default_env_fn(options, self.obs_keys, round_index=1)
+        self.demo_env_fn = env_fn or default_env_fn(options, self.obs_keys, round_index=0)
         if routes is None:
             import carlalite_env
 

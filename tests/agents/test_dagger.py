@@ -261,6 +261,27 @@ def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_
     assert model.config.pool == "spatial" and model.config.standstill_rule
 
 
+def test_noise_in_the_agents_rounds_is_an_option_with_its_own_peak_and_round_zero_keeps_its_own(tmp_path):
+    """--dagger-noise-peak LO HI: rounds >= 1 drive with recovery noise of that peak; round 0's noise (demo_noise)
+    keeps RecoveryNoise's defaults; one value, or LO > HI, is refused with the valid form."""
+    from agents.cilrs.recovery import RecoveryNoise, RecoveryNoiseWrapper
+
+    mod = runpy.run_path(str(EXAMPLES / "train_cilrs_dagger.py"))
+    o = mod["parse_options"](["--out", str(tmp_path), "--method", "random", "--dagger-noise-peak", "0.2", "0.5",
+                              "--image-size", "32", "--store-size", "32", "--expert", "autopilot"])
+    trainer = mod["build_trainer"](o, log=lambda s: None, routes=["Town01-train-00"])
+    assert trainer.options.dagger_noise_peak == (0.2, 0.5)
+    demo_env, later_env = trainer.make_env(0), trainer.make_env(1)
+    assert isinstance(demo_env, RecoveryNoiseWrapper) and isinstance(later_env, RecoveryNoiseWrapper)
+    assert demo_env.noise == RecoveryNoise(seed=0) and later_env.noise.steer_peak == (0.2, 0.5)
+    demo_env.close(), later_env.close()
+    assert DaggerOptions().recovery_noise(1) is None and DaggerOptions().recovery_noise(0) is None
+    with pytest.raises(ValueError, match="LO HI"):
+        mod["build_trainer"](mod["parse_options"](["--out", str(tmp_path), "--dagger-noise-peak", "0.2"]))
+    with pytest.raises(ValueError, match="steer_peak"):
+        DaggerOptions(dagger_noise_peak=(0.5, 0.2))
+
+
 def test_a_branch_shares_the_collected_rounds_and_trains_them_again_without_driving(tmp_path):
     """tools/dagger_branch.py: rounds 0..K of a finished run shared, agents 0..K-1 copied; the branch retrains
     agent K (here: fine-tuned from agent 0) and collects nothing."""
