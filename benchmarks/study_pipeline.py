@@ -17,7 +17,7 @@ import numpy as np
 
 from agents.hardware import bf16_units, default_threads, resolve_precision
 from benchmarks.results_io import RESULTS
-from benchmarks.study_engine import StageEngine, portable
+from benchmarks.study_engine import StageEngine, config_hash, portable
 from benchmarks.study_presets import EVAL_SPLITS, MODES, StudyPreset
 from benchmarks.study_report import BC_LABEL, BC_SUFFIX, write_curves_report, write_report
 from carlalite_env.atomic import write_text
@@ -130,7 +130,7 @@ class Study(StageEngine):
         if p.archive:
             self.restore()
         methods = self.methods()
-        n_stages = 3 + 2 * (len(methods) + len(p.bc_baseline)) * len(p.modes)
+        n_stages = 3 + 2 * (len(methods) * len(p.train_seeds) + len(p.bc_baseline)) * len(p.modes)
         bar = progress_bar(total=n_stages, unit="stage", desc=f"study {p.name}", smoothing=0.0)
 
         def step(name: str) -> None:
@@ -143,26 +143,28 @@ class Study(StageEngine):
         step("demos")
         # Every method's DAgger and per-round curves come first, so the curves of all methods are there (and can
         # be looked at) before the long final evaluations start.
-        curves: Dict[str, Any] = {}
+        curves: Dict[str, Any] = {}  # run key -> (method, mode, training seed, DAgger record, curves record)
         for m in methods:
             for mode in p.modes:
-                dag = self.stage_dagger(m, mode, enc, demos)
-                step(f"dagger {m} {mode}")
-                curves[f"{m}/{mode}"] = (dag, self.stage_curves(m, mode, dag))
+                for seed in p.train_seeds:
+                    dag = self.stage_dagger(m, mode, enc, demos, seed)
+                    step(f"dagger {self.run_tag(m, mode, seed)}")
+                    curves[run_key(m, mode, seed, p.seed)] = (m, mode, seed, dag, self.stage_curves(m, mode, dag, seed))
         for m in p.bc_baseline:  # the "imitation BC (log-likelihood)" rows: round 0 only, BC's own loss
             for mode in p.modes:
                 bc = self.stage_bc_baseline(m, mode, enc, demos)
                 step(f"bc {m} {mode}")
-                curves[f"{m}/{mode}{BC_SUFFIX}"] = (bc, self.stage_curves(m, mode + BC_SUFFIX, bc))
-        write_curves_report(preset=p, curves={k: (d["result"], c["result"]) for k, (d, c) in curves.items()},
+                curves[f"{m}/{mode}{BC_SUFFIX}"] = (m, mode + BC_SUFFIX, p.seed, bc,
+                                                    self.stage_curves(m, mode + BC_SUFFIX, bc))
+        write_curves_report(preset=p, curves={k: (m, mode, s, d["result"], c["result"])
+                                              for k, (m, mode, s, d, c) in curves.items()},
                             out_dir=self.report_dir, command=self.command)
         runs: Dict[str, Dict[str, Any]] = {}
-        for key, (dag, cur) in curves.items():
-            m, mode = key.split("/")
-            ev = self.stage_finals(m, mode, dag, cur)
+        for key, (m, mode, seed, dag, cur) in curves.items():
+            ev = self.stage_finals(m, mode, dag, cur, seed)
             mode = mode.replace(BC_SUFFIX, BC_LABEL)
-            step(f"eval {m} {mode}")
-            runs[key] = {"method": m, "mode": mode, "dagger": dag["result"], "eval": ev["result"],
+            step(f"eval {key}")
+            runs[key] = {"method": m, "mode": mode, "train_seed": seed, "dagger": dag["result"], "eval": ev["result"],
                          "dagger_folder": dag["folder"], "eval_folder": ev["folder"], "arithmetic": arithmetic(dag, cur)}
         ceil = self.stage_ceilings()
         step("ceilings")
@@ -229,14 +231,20 @@ class Study(StageEngine):
         return RecoveryNoise(start_prob=p.noise_start_prob, burst_steps=p.noise_burst_steps,
                              steer_peak=p.noise_steer_peak, seed=p.seed)
 
-    def dagger_options(self, *, rounds: int):
+    def dagger_options(self, *, rounds: int, seed: Optional[int] = None):
+        """Collection options; ``seed``: a training seed's DAgger episodes (None: the preset's, as the demos)."""
         from agents.cilrs.dagger import DaggerOptions
         from agents.cilrs.model import image_size_for
 
         p = self.preset
         return DaggerOptions(rounds=rounds, demo_frames=p.demo_frames, dagger_steps=p.dagger_steps,
                              max_episode_steps=p.collect_max_episode_steps, traffic=p.traffic,
-                             store_size=image_size_for(p.image_size), seed=p.seed)
+                             store_size=image_size_for(p.image_size), seed=p.seed if seed is None else seed,
+                             demo_cover=p.demo_cover, retrain=p.retrain)
+
+    def collect_key(self) -> Dict[str, Any]:
+        """Stage-key entries of lockstep collection, only where it is on (stages made without it keep their keys)."""
+        return {"collect_envs": self.preset.collect_envs} if self.preset.collect_envs != 1 else {}
 
     def make_env_fn(self, options, obs_keys, *, noise=None):
         from agents.cilrs.dagger import default_env_fn
@@ -255,7 +263,7 @@ class Study(StageEngine):
         p = self.preset
         noise = self.noise()
         config = {"expert": self.expert_id(), "routes": routes, "options": key_fields(self.dagger_options(rounds=0), "dagger"),
-                  "noise": asdict(noise)}
+                  "noise": asdict(noise), **self.collect_key()}
 
         def fn(d: Path):
             from agents.cilrs.dagger import DaggerTrainer
@@ -269,7 +277,7 @@ class Study(StageEngine):
             trainer = DaggerTrainer(out_dir=d, model_config=CILRSConfig(method="random", arch=p.arch, seed=p.seed),
                                     train_options=TrainOptions(), options=opts, expert=self.expert,
                                     env_fn=self.make_env_fn(opts, obs_keys, noise=noise), routes=routes,
-                                    check_conditions=True, log=self.log)
+                                    check_conditions=True, n_envs=p.collect_envs, log=self.log)
             summary = trainer.collect_demonstrations()
             metas = [read_shard_meta(s) for s in trainer.round_shards(0)]
             steps = sum(m["visited_steps"] for m in metas)
@@ -281,28 +289,47 @@ class Study(StageEngine):
         return self.run_stage("demos", config, fn)
 
     # ------------------------------------------------------------------------------------- c. DAgger
-    def model_config(self, method: str, mode: str, enc: Mapping[str, Any]):
+    def model_config(self, method: str, mode: str, enc: Mapping[str, Any], seed: Optional[int] = None):
         from agents.cilrs.model import CILRSConfig, image_size_for
 
         p = self.preset
         e = enc[method]
         return CILRSConfig(method=method, arch=p.arch, weights=e.get("weights"), image_size=image_size_for(p.image_size),
-                           freeze="all" if mode == "frozen" else p.finetune_freeze,
-                           seed=p.seed if method == "random" else None)
+                           freeze="all" if mode == "frozen" else p.finetune_freeze, pool=p.pool,
+                           standstill_rule=p.standstill_rule,
+                           seed=(p.seed if seed is None else seed) if method == "random" else None)
 
-    def train_options(self, mode: str):
+    def finetune_options(self, mode: str, seed: Optional[int] = None):
+        """The training of a round r >= 1 when the preset fine-tunes (retrain="finetune"): from agent r-1, a few
+        epochs at a constant small lr, a stop's frames drawn half go (docs/cilrs.md); None when it retrains."""
+        from dataclasses import replace
+
+        p = self.preset
+        if p.retrain != "finetune":
+            return None
+        return replace(self.train_options(mode, seed), epochs=p.finetune_epochs, lr=p.finetune_lr, lr_gamma=1.0,
+                       restart_share=p.restart_share)
+
+    def train_options(self, mode: str, seed: Optional[int] = None):
         from agents.cilrs.train import TrainOptions
 
         p = self.preset
+        seed = p.seed if seed is None else seed
         # bf16 mixed precision: the full preset's CUDA path, and CPU fine-tuning where train_precision resolves to bf16
         dev = {"device": p.device, "amp": p.device == "cuda" or (mode == "finetune" and self.train_precision() == "bf16")}
         if mode == "frozen":
             return TrainOptions(epochs=p.head_epochs, batch_size=p.head_batch_size, lr=p.head_lr,
-                                lr_step_epoch=p.head_lr_step_epoch, seed=p.seed, **dev)
+                                lr_step_epoch=p.head_lr_step_epoch, seed=seed, **dev)
         return TrainOptions(epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, lr_step_epoch=p.lr_step_epoch,
-                            seed=p.seed, **dev)
+                            seed=seed, **dev)
 
-    def stage_dagger(self, method: str, mode: str, enc: Mapping[str, Any], demos: Mapping[str, Any]) -> Dict[str, Any]:
+    def run_tag(self, method: str, mode: str, seed: Optional[int] = None) -> str:
+        """A run's stage-name part: "<method>-<mode>", plus "-s<seed>" for a training seed other than the preset's."""
+        return f"{method}-{mode}" + ("" if seed is None or seed == self.preset.seed else f"-s{seed}")
+
+    def stage_dagger(self, method: str, mode: str, enc: Mapping[str, Any], demos: Mapping[str, Any],
+                     seed: Optional[int] = None) -> Dict[str, Any]:
+        """One training run (``seed``: a training seed, None: the preset's) of ``method`` in ``mode``."""
         if mode not in MODES:
             raise ValueError(f"mode={mode!r}; valid: {list(MODES)}")
         p = self.preset
@@ -310,11 +337,18 @@ class Study(StageEngine):
         from agents.cilrs.conditions import check_training_conditions
 
         check_training_conditions(stage="DAgger collection", routes=routes)
-        model = self.model_config(method, mode, enc)
+        model = self.model_config(method, mode, enc, seed)
+        finetune = self.finetune_options(mode, seed)
         config = {"demos": demos["hash"], "encoder": portable(enc[method]), "mode": mode, "model": key_fields(model, "model"),
-                  "train": key_fields(self.train_options(mode), "train"),
-                  "options": key_fields(self.dagger_options(rounds=p.rounds), "dagger"),
-                  "frame_cap": p.frame_cap, "routes": routes, "expert": self.expert_id(), "device": p.device}
+                  "train": key_fields(self.train_options(mode, seed), "train"),
+                  "options": key_fields(self.dagger_options(rounds=p.rounds, seed=seed), "dagger"),
+                  "frame_cap": p.frame_cap, "routes": routes, "expert": self.expert_id(), "device": p.device,
+                  **self.collect_key()}
+        # set only where the preset uses them, so the stages made before they existed keep their keys
+        if finetune is not None:
+            config["finetune"] = key_fields(finetune, "train")
+        if p.brake_share is not None:
+            config["brake_share"] = p.brake_share
 
         def fn(d: Path):
             from agents.cilrs.dagger import DaggerTrainer
@@ -323,13 +357,18 @@ class Study(StageEngine):
 
             self.ensure_demos(demos)
             threads = self.use_threads()
-            opts = self.dagger_options(rounds=p.rounds)
+            opts = self.dagger_options(rounds=p.rounds, seed=seed)
             obs_keys = tuple(dict.fromkeys((*OBS_KEYS, *getattr(self.expert, "obs_keys", ()))))
+            kw: Dict[str, Any] = {}
+            if mode == "frozen" and len(p.train_seeds) > 1:  # the seeds' runs encode the shared demos once
+                kw["shared_features"] = self.out / "features" / config_hash(
+                    {"demos": demos["hash"], "encoder": portable(enc[method]), "model": key_fields(model, "model")})
             cls = FrozenDaggerTrainer if mode == "frozen" else DaggerTrainer
-            trainer = cls(out_dir=d, model_config=model, train_options=self.train_options(mode), options=opts,
+            trainer = cls(out_dir=d, model_config=model, train_options=self.train_options(mode, seed), options=opts,
                           expert=self.expert, env_fn=self.make_env_fn(opts, obs_keys), routes=routes,
                           demos=self.out / demos["result"]["data"], frame_cap=p.frame_cap, check_conditions=True,
-                          log=self.log)
+                          finetune_options=finetune, brake_share=p.brake_share, n_envs=p.collect_envs,
+                          log=self.log, **kw)
             agents = trainer.run()
             if mode == "frozen":  # the agents evaluated (and archived) are head files: f_E is the shipped one
                 from agents.cilrs.model import load_cilrs, save_cilrs_head
@@ -342,7 +381,7 @@ class Study(StageEngine):
             return {"agents": [str(Path(a).relative_to(self.out)) for a in agents], "log": rows,
                     "precision": "bf16" if config["train"]["amp"] else "fp32", "threads": threads}
 
-        return self.run_stage(f"dagger-{method}-{mode}", config, fn)
+        return self.run_stage(f"dagger-{self.run_tag(method, mode, seed)}", config, fn)
 
     def stage_bc_baseline(self, method: str, mode: str, enc: Mapping[str, Any], demos: Mapping[str, Any]) -> Dict[str, Any]:
         """imitation's BC with its own loss (Gaussian log-likelihood; agents/cilrs/imitation_data.py) on the round-0
@@ -432,7 +471,7 @@ class Study(StageEngine):
                 "max_episode_steps": p.eval_max_episode_steps, "precision": self.eval_precision()}
         return base if p.device == "cpu" else {**base, "device": p.device}  # CPU stages keep their hashes
 
-    def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any]) -> Dict[str, Any]:
+    def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any], seed: Optional[int] = None) -> Dict[str, Any]:
         """Every round's agent on ``curve_routes`` routes x ``curve_seeds`` (one stage): Figs 1-2 and the choice
         of the best round."""
         p = self.preset
@@ -443,10 +482,11 @@ class Study(StageEngine):
             return {r: self.leaderboard(agent=f"cilrs:{self.out / a}", routes=p.curve_routes, seeds=curve_seeds,
                                         name=f"round_{r:02d}_curve", out=d) for r, a in enumerate(agents)}
 
-        return self.run_stage(f"eval-{method}-{mode}", {**self._eval_base(dag), "routes": p.curve_routes,
+        return self.run_stage(f"eval-{self.run_tag(method, mode, seed)}", {**self._eval_base(dag), "routes": p.curve_routes,
                                                         "seeds": curve_seeds}, curves)
 
-    def stage_finals(self, method: str, mode: str, dag: Mapping[str, Any], rec: Mapping[str, Any]) -> Dict[str, Any]:
+    def stage_finals(self, method: str, mode: str, dag: Mapping[str, Any], rec: Mapping[str, Any],
+                     seed: Optional[int] = None) -> Dict[str, Any]:
         """The last and the best round on the final routes (one stage each, so no stage holds more than one
         agent's full Leaderboard), after ``stage_curves``' record ``rec``. Returns {"folder", "result"}."""
         p = self.preset
@@ -461,7 +501,7 @@ class Study(StageEngine):
             final = {r: curve[r] for r in sorted(curve)}
         else:
             def one(r: int, wait: bool) -> Dict[str, Any] | None:
-                return self.run_stage(f"final-{method}-{mode}-r{r:02d}", {**base, "routes": p.final_routes, "round": r},
+                return self.run_stage(f"final-{self.run_tag(method, mode, seed)}-r{r:02d}", {**base, "routes": p.final_routes, "round": r},
                                       lambda d: self.leaderboard(agent=f"cilrs:{self.out / agents[r]}",
                                                                  routes=p.final_routes, name=f"round_{r:02d}_final",
                                                                  out=d), wait=wait)
@@ -493,6 +533,11 @@ class Study(StageEngine):
                     for a in ("autopilot", "coach")}
 
         return self.run_stage("ceilings", config, fn)
+
+
+def run_key(method: str, mode: str, seed: int, preset_seed: int) -> str:
+    """"<method>/<mode>", plus "/s<seed>" for a training seed other than the preset's (the report's run keys)."""
+    return f"{method}/{mode}" + ("" if seed == preset_seed else f"/s{seed}")
 
 
 def arithmetic(dag: Mapping[str, Any], curves: Mapping[str, Any]) -> Dict[str, Any]:

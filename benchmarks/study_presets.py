@@ -1,10 +1,12 @@
-"""The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | lite-frozen | full), and the paper's numbers.
+"""The study's settings: one frozen ``StudyPreset`` per scale (smoke | lite | lite-frozen | lite-drive | full), and the paper's numbers.
 
     smoke        every stage on its real code path at tiny sizes (a test runs it end to end on 2 CPU cores)
     lite         a table worth reading from a 2-core CPU machine: resnet18 at 64 px, 4 methods fine-tuned (the
                  paper's protocol), 2 DAgger rounds; final and best rounds on all 76 routes x 3 seeds, per-round
                  curves on 4 town-stratified routes of each split, seed 0; estimate with ``--dry-run``
     lite-frozen  the same with f_E frozen (the representation probe), in lite's run folder
+    lite-drive   lite on the CILRS recipe that drives (docs/cilrs.md): frozen f_E with a spatial head, 208k frames of
+                 whole routes, one fine-tuned DAgger round, 2 training seeds; finals on 12 + 12 routes x 3 seeds
     full   the paper's scale for one GPU: resnet50 at 128 px (shorter side), 20 epochs (x0.1 from 15), batch
            256, 5 DAgger rounds, every round on every route x 3 seeds; CUDA in mixed precision
 
@@ -54,11 +56,23 @@ class StudyPreset:
     noise_start_prob: float = 0.02  # recovery noise: P(a burst starts) per step (agents/cilrs/recovery.py)
     noise_burst_steps: int = 10  # [steps] burst length
     noise_steer_peak: Tuple[float, float] = (0.1, 0.3)  # peak |steer offset| of a burst
+    demo_cover: bool = False  # drive the train routes in turn, each whole (collect_max_episode_steps then caps the
+    # DAgger rounds only); False: random routes, capped (docs/cilrs.md, the recipe's demonstrations)
+    collect_envs: int = 1  # collection episodes stepped in lockstep in one process (one batched coach/agent forward)
     # c. DAgger
     modes: Tuple[str, ...] = MODES  # frozen (f_E fixed, features cached) | finetune (the paper)
     rounds: int = 3  # DAgger rounds after round 0 (agents 0..rounds; paper: 5)
     dagger_steps: int = 10_000  # agent-driven steps per round r >= 1
     frame_cap_fraction: float = 0.2  # a round's kept frames that train: at most this x demo_frames (Roach ~20 %)
+    train_seeds: Tuple[int, ...] = (0,)  # training runs per method and mode (init, minibatches, DAgger episodes);
+    # the demonstrations are shared (seed); a seed other than ``seed`` names its stages "-s<seed>"
+    pool: str = "avg"  # f_E's map to f_M: avg (the paper) | spatial (a head on the un-pooled map; docs/cilrs.md)
+    standstill_rule: bool = False  # CIL's standstill rule when the agents act (DAgger rounds and evaluation)
+    retrain: str = "scratch"  # a round r >= 1: scratch (the paper) | finetune (from agent r-1, the options below)
+    finetune_epochs: int = 3  # retrain="finetune": epochs of a round r >= 1, at a constant finetune_lr
+    finetune_lr: float = 3e-5
+    restart_share: float = 0.0  # retrain="finetune": a stop's frames drawn so this share says go (TrainOptions)
+    brake_share: Optional[float] = None  # at most this share of a round r >= 1's frames brake (None: no limit)
     epochs: int = 10  # finetune: epochs per round
     batch_size: int = 64
     lr: float = 1e-4
@@ -95,9 +109,11 @@ class StudyPreset:
     device: str = "cpu"  # cpu | cuda (cuda: mixed precision)
 
     def __post_init__(self):
+        from agents.cilrs.dagger import RETRAIN_CHOICES
+        from agents.cilrs.model import POOL_CHOICES
         from agents.encoders import ARCHS, ENCODER_METHODS
 
-        for k in ("methods", "extra_methods", "modes", "eval_seeds", "noise_steer_peak", "bc_baseline"):
+        for k in ("methods", "extra_methods", "modes", "eval_seeds", "noise_steer_peak", "bc_baseline", "train_seeds"):
             object.__setattr__(self, k, tuple(getattr(self, k)))
         for k in ("train_routes", "eval_routes", "curve_seeds"):
             if getattr(self, k) is not None:
@@ -122,6 +138,16 @@ class StudyPreset:
             raise ValueError(f"finetune_freeze={self.finetune_freeze!r}; valid: ['none', 'bn']")
         if self.bc_epochs < 1 or self.bc_batch_size < 1:
             raise ValueError("bc_epochs >= 1 and bc_batch_size >= 1 are required")
+        if self.pool not in POOL_CHOICES:
+            raise ValueError(f"pool={self.pool!r}; valid: {list(POOL_CHOICES)}")
+        if self.retrain not in RETRAIN_CHOICES:
+            raise ValueError(f"retrain={self.retrain!r}; valid: {list(RETRAIN_CHOICES)}")
+        if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError(f"train_seeds must be one or more distinct seeds, got {list(self.train_seeds)}")
+        if self.brake_share is not None and not 0.0 < self.brake_share < 1.0:
+            raise ValueError(f"brake_share must lie in (0, 1) or be None, got {self.brake_share}")
+        if self.collect_envs < 1 or self.finetune_epochs < 1 or self.finetune_lr <= 0:
+            raise ValueError("collect_envs >= 1, finetune_epochs >= 1 and finetune_lr > 0 are required")
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1 or not self.eval_seeds:
             raise ValueError("rounds >= 0, demo_frames >= 1, dagger_steps >= 1 and one eval seed at least are required")
 
@@ -165,6 +191,16 @@ PRESETS = {
                         epochs=20, batch_size=256, lr_step_epoch=15, finetune_freeze="none", head_epochs=30,
                         curve_routes=None, final_routes=None, workers=4, episodes_per_worker=16, device="cuda"),
 }
+# The lite study on the recipe that drives (docs/cilrs.md; examples/train_cilrs_dagger.py's drive preset): f_E
+# frozen, its un-pooled map cached, a spatial head; whole train routes twice with recovery noise (208k frames,
+# 8 episodes in lockstep); one DAgger round fine-tuned from agent 0 with the braking share of the demonstrations and
+# a stop's frames half go; the standstill rule; two training seeds per method. Its own run folder and archive.
+PRESETS["lite-drive"] = StudyPreset(
+    name="lite-drive", modes=("frozen",), extra_methods=(), demo_frames=208_000, demo_cover=True, collect_envs=8,
+    collect_max_episode_steps=1200, rounds=1, dagger_steps=54_000, frame_cap_fraction=1.0, pool="spatial",
+    standstill_rule=True, head_epochs=10, head_batch_size=256, head_lr=3e-4, head_lr_step_epoch=8,
+    retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, restart_share=0.5, brake_share=0.32,
+    train_seeds=(0, 1), curve_routes=4, curve_seeds=(0,), final_routes=12, episodes_per_worker=16, archive=True)
 # The frozen-encoder rows at lite's scale (f_E fixed, features cached, the head trained in minutes): they share
 # lite's demonstrations, encoders, run folder and archive.
 PRESETS["lite-frozen"] = replace(PRESETS["lite"], name="lite-frozen", home="lite", modes=("frozen",))

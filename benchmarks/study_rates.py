@@ -167,6 +167,7 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
 
     p = preset
     n_methods = n_methods or len(p.methods)
+    n_runs = n_methods * len(p.train_seeds)  # a per-method stage runs once per training seed
     ep_steps = episode_steps_estimate()
     workers = max(1, p.workers)
     eval_rate = rates["eval_steps_per_s_per_worker"] * workers  # one worker per core
@@ -195,28 +196,36 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
     for mode in p.modes:
         frames = [p.demo_frames + r * p.frame_cap for r in range(p.rounds + 1)]
         collect = p.rounds * (p.dagger_steps / rates["dagger_steps_per_s"] + math.ceil(p.dagger_steps / cap) * reset)
+        # a fine-tuned round r >= 1 trains finetune_epochs instead of the round-0 epochs
+        later = p.finetune_epochs if p.retrain == "finetune" else None
         if mode == "frozen":
-            fit = p.demo_frames / rates["feature_img_per_s"] + sum(
-                p.head_epochs * f / rates["head_frames_per_s"] for f in frames)
+            demo_features = p.demo_frames / rates["feature_img_per_s"]
+            if len(p.train_seeds) > 1:  # the seeds share the demos' features: once per encoder
+                rows.append({"stage": f"features of the demos, frozen (each of {n_methods} encoders)",
+                             "hours": demo_features / 3600, "per_encoder": True,
+                             "how": f"{p.demo_frames} frames at {rates['feature_img_per_s']:.0f} img/s"})
+                demo_features = 0.0
+            fit = demo_features + sum((later if (r and later) else p.head_epochs) * f / rates["head_frames_per_s"]
+                                      for r, f in enumerate(frames))
             fit += p.rounds * p.dagger_steps * 0.5 / rates["feature_img_per_s"]  # kept frames (<= all visited) encoded
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; features at "
                    f"{rates['feature_img_per_s']:.0f} img/s; head {p.head_epochs} epochs at {rates['head_frames_per_s']:.0f} frames/s")
         else:
             rate = ft_rate
-            fit = sum(p.epochs * f / rate for f in frames)
+            fit = sum((later if (r and later) else p.epochs) * f / rate for r, f in enumerate(frames))
             how = (f"{p.rounds} x {p.dagger_steps} DAgger steps at {rates['dagger_steps_per_s']:.1f}/s; {p.epochs} epochs "
                    f"over {frames[0]}..{frames[-1]} frames at {rate:.1f} frames/s"
                    + (" (bf16 autocast)" if key != "finetune_frames_per_s" and key in rates else ""))
-        rows.append({"stage": f"dagger-<method>-{mode} (each of {n_methods})", "hours": (collect + fit) / 3600,
+        rows.append({"stage": f"dagger-<method>-{mode} (each of {n_runs})", "hours": (collect + fit) / 3600,
                      "per_method": True, "how": how})
-        rows.append({"stage": f"eval-<method>-{mode} (each of {n_methods})",
+        rows.append({"stage": f"eval-<method>-{mode} (each of {n_runs})",
                      "hours": (curve_steps / eval_rate + (p.rounds + 1) * build) / 3600, "per_method": True,
                      "how": f"curves: {curve_steps:.0f} env steps at {eval_rate:.1f} steps/s ({workers} workers) + "
                             f"{p.rounds + 1} x {build:.0f} s of town builds; episode lengths from the autopilot's rows"})
         if not every:
-            rows.append({"stage": f"final-<method>-{mode}-rRR (each of {n_methods}, x2: best and last)",
+            rows.append({"stage": f"final-<method>-{mode}-rRR (each of {n_runs}, x2: best and last)",
                          "hours": (final_steps / eval_rate + build) / 3600, "per_method": True, "times": 2,
-                         "how": f"{final_steps:.0f} env steps (all routes x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
+                         "how": f"{final_steps:.0f} env steps ({p.final_routes or 'all'} routes a split x {len(p.eval_seeds)} seeds) at {eval_rate:.1f} steps/s"})
         if p.bc_baseline:  # BC's loop runs f_E on every batch (no feature cache); round 0 only
             rate = rates["feature_img_per_s"] if mode == "frozen" else ft_rate
             n_bc = len(p.bc_baseline)
@@ -228,8 +237,10 @@ def estimate(preset: StudyPreset, rates: Mapping[str, Any], *, n_methods: Option
     if p.ceilings == "rerun":
         rows.append({"stage": "ceilings", "hours": 2 * final_steps / (rates["demo_steps_per_s"] * workers) / 3600,
                      "how": "autopilot + coach at coach-step speed"})
-    total = sum(r["hours"] * (n_methods if r.get("per_method") else 1) * r.get("times", 1) for r in rows)
-    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods x {len(p.modes)} mode{'s' if len(p.modes) > 1 else ''} ({', '.join(p.modes)})"})
+    total = sum(r["hours"] * (n_runs if r.get("per_method") else n_methods if r.get("per_encoder") else 1)
+                * r.get("times", 1) for r in rows)
+    seeds = f" x {len(p.train_seeds)} training seeds" if len(p.train_seeds) > 1 else ""
+    rows.append({"stage": "total", "hours": total, "how": f"{n_methods} methods{seeds} x {len(p.modes)} mode{'s' if len(p.modes) > 1 else ''} ({', '.join(p.modes)})"})
     return rows
 
 

@@ -16,6 +16,13 @@ SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 BC_SUFFIX, BC_LABEL = "-bcll", " + imitation BC (log-likelihood)"  # the BC baseline's stage/row names
 
 
+def row_label(run: Mapping[str, Any], preset: StudyPreset) -> str:
+    """A row's method column: the method, and its training seed where the preset trains more than one."""
+    seed = run.get("train_seed", preset.seed)
+    return run["method"] + (f" (train seed {seed})" if len(preset.train_seeds) > 1 and BC_LABEL not in run["mode"]
+                            else "")
+
+
 def _ms(d: Optional[Mapping[str, Any]], key: str, p: int = 1) -> str:
     if not d or key not in d:
         return "-"
@@ -94,10 +101,11 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
             last = last_round_summary(res)
             pc = paper_cols(run["method"], pk) if run["mode"] in MODES else None  # the paper has no BC row
             paper = (f"{pc[0][0]} +- {pc[0][1]} ({PAPER_ROW_OF[run['method']]})", f"{pc[1][0]} +- {pc[1][1]}") if pc else ("-", "-")
-            L.append(f"| {run['method']} | {run['mode']} | {b['eval']['mean']:.1f} +- {b['eval']['std']:.1f} | "
+            L.append(f"| {row_label(run, preset)} | {run['mode']} | {b['eval']['mean']:.1f} +- {b['eval']['std']:.1f} | "
                      f"{b['test']['mean']:.1f} +- {b['test']['std']:.1f} | {b['eval']['round']}/{b['test']['round']} | "
                      f"{_ms(last['eval'], metric)} | {_ms(last['test'], metric)} | {paper[0]} | {paper[1]} |")
             payload_rows.append({"table": pk, "method": run["method"], "mode": run["mode"],
+                                 "train_seed": run.get("train_seed", preset.seed),
                                  "best": {s: b[s] for s in EVAL_SPLITS},
                                  "last": {s: last[s][metric] for s in EVAL_SPLITS}})
         for cname, c in ceilings.items():
@@ -114,7 +122,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
     L += ["## Driving score and infractions per km (last round)", "",
           "| method | mode | split | DS | penalty | coll. ped/km | coll. veh/km | coll. layout/km | red light/km | "
           "stop/km | route dev/km | blocked eps |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    rows_ds = [(f"{r['method']}", r["mode"], last_round_summary(r["eval"])) for r in runs.values()]
+    rows_ds = [(row_label(r, preset), r["mode"], last_round_summary(r["eval"])) for r in runs.values()]
     rows_ds += [(f"{k} (ceiling)", "-", {s: _ceiling_split(c["summary"], s) for s in EVAL_SPLITS}) for k, c in ceilings.items()]
     for m, mode, summ in rows_ds:
         for s in EVAL_SPLITS:
@@ -132,7 +140,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
           "|---|---|---|---|---|---|---|"]
     for run in runs.values():
         for row in run["dagger"]["log"]:
-            L.append(f"| {run['method']} | {run['mode']} | {row['round']} | {row['visited_steps']} | {row['frames_kept']} | "
+            L.append(f"| {row_label(run, preset)} | {run['mode']} | {row['round']} | {row['visited_steps']} | {row['frames_kept']} | "
                      f"{row.get('frames_used', '-')} | {row['train_frames']} |")
     L.append("")
 
@@ -140,7 +148,7 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
           "|---|---|---|---|---|"]
     for run in runs.values():
         a = run.get("arithmetic", {})
-        L.append(f"| {run['method']} | {run['mode']} | {a.get('training', '-')} | {a.get('threads') or '-'} | "
+        L.append(f"| {row_label(run, preset)} | {run['mode']} | {a.get('training', '-')} | {a.get('threads') or '-'} | "
                  f"{a.get('evaluation', '-')} |")
     L += ["", f"Preset `{preset.name}`: train_precision={preset.train_precision}, eval_precision={preset.eval_precision}; auto is "
           "bf16 where the CPU has bf16 units (amx_bf16 or avx512_bf16 in its flags) and fp32 elsewhere "
@@ -174,9 +182,8 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = {}
-    for key, (dag, cur) in curves.items():
-        m, mode = key.split("/")
-        runs[key] = {"method": m, "mode": mode.replace(BC_SUFFIX, BC_LABEL), "dagger": dag,
+    for key, (m, mode, seed, dag, cur) in curves.items():
+        runs[key] = {"method": m, "mode": mode.replace(BC_SUFFIX, BC_LABEL), "train_seed": seed, "dagger": dag,
                      "eval": {"curve": {int(r): v for r, v in cur.items()}}}
     L = [f"<!-- made by: {command} -->", "", f"Command: `{command}`", "",
          f"# The study ({preset.name}), interim: every round on the curve routes", ""]
@@ -195,7 +202,7 @@ def write_curves_report(*, preset: StudyPreset, curves: Mapping[str, Any], out_d
                 d = res["summary"][split]
                 one = len(d["seeds"]) == 1  # no spread to show over one seed
                 cell = (lambda k: f"{d[k]['mean']:.1f}") if one else (lambda k: _ms(d, k))  # noqa: E731
-                L.append(f"| {run['method']} | {run['mode']} | {r} | {frames.get(r, '-')} | {SPLIT_TITLE[split]} | "
+                L.append(f"| {row_label(run, preset)} | {run['mode']} | {r} | {frames.get(r, '-')} | {SPLIT_TITLE[split]} | "
                          f"{cell('success_rate')} | {cell('route_completion')} | {cell('driving_score')} | "
                          f"{d['routes']['mean']:.0f} x {len(d['seeds'])} |")
     figs = write_figures(preset=preset, runs=runs, out_dir=out_dir, command=command)
@@ -233,7 +240,7 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
                 ls = "-" if run["mode"].startswith("finetune") else "--"
                 colour = colours.setdefault(run["method"], f"C{len(colours)}")
                 ax.errorbar(rs, m, yerr=s, ls=ls, color=colour, marker="s" if BC_LABEL in run["mode"] else "o",
-                            capsize=3, label=f"{run['method']} ({run['mode']})")
+                            capsize=3, label=f"{row_label(run, preset)} ({run['mode']})")
                 final = _all_route_finals(run)
                 for r, res in sorted(final.items()):  # the best and last rounds on all routes: hollow, beside
                     d = res["summary"][split][metric]
@@ -262,41 +269,63 @@ def write_figures(*, preset: StudyPreset, runs: Mapping[str, Any], out_dir: Path
     return names
 
 
+def seed_mean(group: Sequence[Mapping[str, Any]], split: str, metric: str) -> Dict[str, Any]:
+    """One method's best-round score over its training runs: the mean of their means, "std" the mean eval-seed std,
+    "train_std" the std over the training runs (0 for one), "seeds" each run's mean."""
+    import numpy as np
+
+    bs = [best_over_rounds(r["eval"], split, metric) for r in group]
+    means = [float(b["mean"]) for b in bs]
+    return {"mean": float(np.mean(means)), "std": float(np.mean([b["std"] for b in bs])),
+            "train_std": float(np.std(means)), "seeds": means}
+
+
 def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
-    """Sentences computed from the results: the paper's ordering, the seed spread, a success step's worth."""
+    """Sentences computed from the results: the paper's ordering, the seed spread, a success step's worth. A method
+    with several training seeds is scored by the mean of their best rounds."""
     out = []
     for mode in preset.modes:
-        rs = {r["method"]: r for r in runs.values() if r["mode"] == mode}
+        rs: Dict[str, List[Mapping[str, Any]]] = {}
+        for r in runs.values():
+            if r["mode"] == mode:
+                rs.setdefault(r["method"], []).append(r)
         if not rs:
             continue
-        for metric, label in (("success_rate", "best success %"), ("route_completion", "best RC %")):
+        for metric, what in (("success_rate", "best success %"), ("route_completion", "best RC %")):
             for split in EVAL_SPLITS:
-                score = {m: best_over_rounds(r["eval"], split, metric) for m, r in rs.items()}
+                score = {m: seed_mean(g, split, metric) for m, g in rs.items()}
                 order = sorted(score, key=lambda m: -score[m]["mean"])
                 text = f"{order[0]} {score[order[0]]['mean']:.1f} +- {score[order[0]]['std']:.1f}"
                 for prev, m in zip(order, order[1:]):
                     sign = ">" if score[prev]["mean"] > score[m]["mean"] else "="
                     text += f" {sign} {m} {score[m]['mean']:.1f} +- {score[m]['std']:.1f}"
-                out.append(f"{mode}, {SPLIT_TITLE[split]}, {label}: {text}")
+                out.append(f"{mode}, {SPLIT_TITLE[split]}, {what}: {text}")
+                several = {m: sc for m, sc in score.items() if len(sc["seeds"]) > 1}
+                if several:  # the spread between trainings of one recipe, beside the eval seeds' std
+                    out.append(f"{mode}, {SPLIT_TITLE[split]}, {what} per training seed (std over training seeds | "
+                               "mean std over eval seeds): " + "; ".join(
+                                   f"{m} " + " / ".join(f"{v:.1f}" for v in sc["seeds"])
+                                   + f" ({sc['train_std']:.1f} | {sc['std']:.1f})" for m, sc in several.items()))
         if "random" in rs and len(rs) > 1:  # the control every pre-trained row is read against
             for split in EVAL_SPLITS:
-                ctrl = best_over_rounds(rs["random"]["eval"], split, "route_completion")
+                ctrl = seed_mean(rs["random"], split, "route_completion")
                 parts = []
-                for m, r in rs.items():
+                for m, g in rs.items():
                     if m == "random":
                         continue
-                    b = best_over_rounds(r["eval"], split, "route_completion")
+                    b = seed_mean(g, split, "route_completion")
                     gap, spread = _gap(b, ctrl)
                     parts.append(f"{m} {gap:+.1f}" + (" (within the seed spread)" if abs(gap) <= spread else ""))
                 out.append(f"{mode}, {SPLIT_TITLE[split]}: best RC against the random-encoder control ("
                            f"{ctrl['mean']:.1f}; a gap within the two rows' summed std is marked): " + ", ".join(parts))
-        if not any(r["eval"]["every_round_final"] for r in rs.values()) and len(rs) > 1:
+        if not any(r["eval"]["every_round_final"] for g in rs.values() for r in g) and len(rs) > 1:
             # +- is over eval seeds of one trained agent: training noise is not in it. The change between one
             # method's own rounds (same encoder, a little more data) bounds what a between-method gap can mean.
             for split in EVAL_SPLITS:
-                best = {m: best_over_rounds(r["eval"], split, "route_completion")["mean"] for m, r in rs.items()}
-                own = {m: abs(best[m] - last_round_summary(r["eval"])[split]["route_completion"]["mean"])
-                       for m, r in rs.items()}
+                best = {m: seed_mean(g, split, "route_completion")["mean"] for m, g in rs.items()}
+                own = {m: max(abs(best_over_rounds(r["eval"], split, "route_completion")["mean"]
+                                  - last_round_summary(r["eval"])[split]["route_completion"]["mean"]) for r in g)
+                       for m, g in rs.items()}
                 widest = max(own, key=own.get)
                 out.append(f"{mode}, {SPLIT_TITLE[split]}: the methods' best RC spans {max(best.values()) - min(best.values()):.1f}"
                            f" points; one method's own best and last rounds differ by up to {own[widest]:.1f} ({widest}). "
@@ -304,8 +333,8 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                            "than the round-to-round change ranks nothing")
         if "dino" in rs and any(b in rs for b in ("supervised", "imagenet")):
             base = "imagenet" if "imagenet" in rs else "supervised"
-            d = best_over_rounds(rs["dino"]["eval"], "test", "success_rate")
-            b = best_over_rounds(rs[base]["eval"], "test", "success_rate")
+            d = seed_mean(rs["dino"], "test", "success_rate")
+            b = seed_mean(rs[base], "test", "success_rate")
             gap, spread = _gap(d, b)
             pd, pb = PAPER_TABLES["success"]["DINO"][1][0], PAPER_TABLES["success"]["ImageNet baseline"][1][0]
             if abs(gap) <= spread:  # a gap inside the seed spread (0 = 0 included) settles nothing either way
@@ -317,7 +346,7 @@ def make_verdict(*, runs: Mapping[str, Any], preset: StudyPreset) -> List[str]:
                 why = f", against a seed spread (summed std) of {spread:.1f}"
             out.append(f"{mode}: the paper's headline (DINO above the supervised baseline in new towns & weathers: "
                        f"{pd} vs {pb}) {answer} here: dino - {base} = {gap:+.1f} points{why}")
-    by = {(r["method"], r["mode"]): r for r in runs.values()}
+    by = {(r["method"], r["mode"]): r for r in runs.values() if r.get("train_seed", preset.seed) == preset.seed}
     for (m, mode), r in by.items():
         if mode == "finetune" and (m, "frozen") in by:  # what fine-tuning adds to the same encoder
             parts = []

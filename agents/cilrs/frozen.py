@@ -126,10 +126,15 @@ class FeatureDataset:
 
 class FrozenDaggerTrainer(DaggerTrainer):
     """DaggerTrainer with a frozen f_E: each round fits the head on cached features (module docstring).
-    Features live in OUT/features (``feature_batch`` images per encoder forward)."""
+    Features live in OUT/features (``feature_batch`` images per encoder forward). ``shared_features``: where the
+    features of the shared demonstrations (``demos``) go instead, so that runs with the same encoder (training
+    seeds) encode them once; the caller names it per encoder. The run's own rounds stay in OUT/features."""
 
-    def __init__(self, *, feature_batch: int = 64, **kw):
+    def __init__(self, *, feature_batch: int = 64, shared_features: Optional[str | os.PathLike] = None, **kw):
         super().__init__(**kw)
+        if shared_features is not None and self.demos is None:
+            raise ValueError("shared_features holds the shared demonstrations' features: it needs demos")
+        self.shared_features = Path(shared_features) if shared_features is not None else None
         if self.model_config.freeze != "all":
             raise ValueError(f"FrozenDaggerTrainer needs model_config.freeze='all', got {self.model_config.freeze!r}")
         if self.model_config.method == "random" and self.model_config.seed is None:
@@ -143,8 +148,10 @@ class FrozenDaggerTrainer(DaggerTrainer):
         if self._cache is None:
             with torch.random.fork_rng(devices=[]):  # the encoder only: the head's init draws stay the same
                 model = CILRS(self.model_config)
-            self._cache = FeatureCache(model=model, cache_dir=self.out / "features", batch_size=self.feature_batch,
-                                       log=self.log)
+            own = self.out / "features"
+            self._cache = FeatureCache(model=model, cache_dir=self.shared_features or own, own_dir=own,
+                                       shared_data=self.demos if self.shared_features else None,
+                                       batch_size=self.feature_batch, log=self.log)
         return self._cache
 
     def train_round(self, r, *, shards, index, agent_file, meta):

@@ -108,6 +108,41 @@ def test_the_archive_lets_a_fresh_run_folder_skip_every_stage(tmp_path, dino_wei
     assert report_c["rows"] == report["rows"]
 
 
+def test_training_seeds_and_the_drive_recipes_knobs(tmp_path, dino_weights):
+    """train_seeds: one DAgger run per seed (stages "-s<seed>"), the demos and their frozen features shared, a row
+    per seed and the training-seed spread in the verdict; the recipe's knobs reach the trainer (docs/cilrs.md)."""
+    from agents.cilrs.model import load_cilrs
+
+    preset = PRESETS["smoke"].with_overrides(methods=("dino",), modes=("frozen",), bc_baseline=(), train_seeds=(0, 1),
+                                             pool="spatial", standstill_rule=True, demo_cover=True, collect_envs=2,
+                                             retrain="finetune", finetune_epochs=1, restart_share=0.5, brake_share=0.5,
+                                             ceilings="none")
+    s = Study(preset=preset, out=tmp_path / "run", weights={"dino": dino_weights}, report_dir=tmp_path / "report",
+              log=lambda m: None, threads=1, command="python -m benchmarks.study (test)")
+    report = s.run()
+    names = [st["stage"] for st in s.stage_log]
+    for stage in ("dagger-dino-frozen", "dagger-dino-frozen-s1", "eval-dino-frozen", "eval-dino-frozen-s1"):
+        assert stage in names
+    assert sorted(report["runs"]) == ["dino/frozen", "dino/frozen/s1"]
+    assert [r["train_seed"] for r in report["runs"].values()] == [0, 1]
+    md = (tmp_path / "report" / "study_smoke.md").read_text()
+    assert "| dino (train seed 1) | frozen |" in md and "per training seed" in md
+    # the two seeds encode the shared demonstrations once (one f_E), into one folder outside their stages (a random
+    # f_E would differ per seed, and so would its folder)
+    (shared,) = (tmp_path / "run" / "features").iterdir()
+    assert any((shared / "round_00").iterdir())
+    for run in report["runs"].values():
+        folder = tmp_path / "run" / run["dagger_folder"]
+        assert not (folder / "features" / "round_00").exists()
+        record = json.loads((folder / "DONE.json").read_text())
+        assert record["config"]["finetune"]["restart_share"] == 0.5 and record["config"]["brake_share"] == 0.5
+        assert record["config"]["collect_envs"] == 2
+        model = load_cilrs(tmp_path / "run" / run["dagger"]["agents"][-1])
+        assert model.config.pool == "spatial" and model.config.standstill_rule
+    heads = [load_cilrs(tmp_path / "run" / r["dagger"]["agents"][0]).state_dict() for r in report["runs"].values()]
+    assert any(not torch.equal(heads[0][k], heads[1][k]) for k in heads[0])  # two trainings, not one twice
+
+
 def test_a_changed_config_runs_into_a_new_folder():
     a = PRESETS["smoke"]
     assert config_hash({"x": 1, "p": list(a.eval_seeds)}) == config_hash({"p": [0], "x": 1})
