@@ -12,8 +12,8 @@ Presets (explicit flags override them):
          route whole (~100 episodes, 208k frames) with recovery noise, in 8 lockstep episodes; 1 DAgger round of
          54k agent steps (episodes capped at 1200 steps), at most 32 % of its frames braking (as many as in the
          demonstrations); round 0 trains 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256, and a DAgger round
-         fine-tunes the last agent for 3 epochs at lr 3e-5; the agents act with CIL's standstill rule. Its
-         measured time and driving are in docs/cilrs.md.
+         fine-tunes the last agent for 3 epochs at lr 3e-5, its epochs drawing a stop's frames half "go"; the
+         agents act with CIL's standstill rule. Its measured time and driving are in docs/cilrs.md.
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
@@ -25,7 +25,8 @@ Presets (explicit flags override them):
          guess. A GPU job (10-25 h per round in the paper).
 
 --mode frozen keeps f_E fixed and trains only the rest on its cached features (minutes per round on a CPU);
-the study runs either mode for every pre-training method: python -m benchmarks.study --preset smoke|lite|lite-frozen|full.
+the study runs either mode for every pre-training method: python -m benchmarks.study --preset
+smoke|lite|lite-frozen|lite-drive|full (lite-drive: this drive preset's recipe, 2 training seeds per method).
 
 Outputs in --out: options.json, data/round_RR/ (shards), agents/round_RR/agent.pt (agents 0..rounds),
 agents/round_RR/train_log.csv, dagger_log.csv. All options: --help.
