@@ -319,6 +319,9 @@ def main(argv: Optional[Sequence[str]] = None):
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--standstill-rule", action="store_true",
                    help="act with CIL's standstill rule (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)")
+    e.add_argument("--overspeed-margin", type=float, default=None, metavar="M",
+                   help="act with the overspeed rule: faster than the speed head's reading + M m/s, acc <= -0.5")
+    e.add_argument("--splits", nargs="+", default=["eval", "test"], choices=["eval", "test"])
     h = sub.add_parser("held-out", help="round 0's head on all but every 10th demonstration episode: L1 on those")
     h.add_argument("--out", required=True)
     h.add_argument("--demos", default=None)
@@ -343,7 +346,7 @@ def main(argv: Optional[Sequence[str]] = None):
         return
     if args.cmd == "eval":
         evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers,
-                 standstill_rule=args.standstill_rule)
+                 standstill_rule=args.standstill_rule, overspeed_margin=args.overspeed_margin, splits=args.splits)
         return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
     run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
@@ -544,32 +547,41 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
 
 
 def with_standstill_rule(head: str | Path, out_dir: Optional[str | Path] = None) -> Path:
-    """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``); the
-    weights are the same, so no training: ``<stem>_<digest of its path>_standstill.pt`` in ``out_dir`` (None:
-    beside it), made again when the head is newer than the copy."""
+    """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``)."""
+    return with_acting_rules(head, out_dir, standstill_rule=True)
+
+
+def with_acting_rules(head: str | Path, out_dir: Optional[str | Path] = None, **rules) -> Path:
+    """A copy of a head file whose agent acts with other acting rules (``CILRSConfig`` fields: standstill_rule,
+    overspeed_margin); the weights are the same, so no training: ``<stem>_<digest of its path>_<rules>.pt`` in
+    ``out_dir`` (None: beside it), made again when the head is newer than the copy."""
     import hashlib
 
     from agents.cilrs.model import load_cilrs, save_cilrs_head
 
     head = Path(head)
     tag = hashlib.sha1(str(head.resolve()).encode()).hexdigest()[:8]  # two rungs' agent_head.pt: two copies
-    out = (Path(out_dir) if out_dir is not None else head.parent) / f"{head.stem}_{tag}_standstill.pt"
+    what = "_".join("standstill" if k == "standstill_rule" else f"{k}{v}" for k, v in sorted(rules.items()))
+    out = (Path(out_dir) if out_dir is not None else head.parent) / f"{head.stem}_{tag}_{what}.pt"
     if not out.is_file() or out.stat().st_mtime < head.stat().st_mtime:
         model = load_cilrs(head)
-        model.config = replace(model.config, standstill_rule=True)
-        save_cilrs_head(model, out, meta={**model.meta, "standstill_rule_on": str(head)})
+        model.config = replace(model.config, **rules)
+        save_cilrs_head(model, out, meta={**model.meta, "acting_rules_on": str(head), "acting_rules": json.dumps(rules)})
     return out
 
 
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
-             episodes_per_worker: int = 16, standstill_rule: bool = False) -> Optional[Dict[str, Any]]:
+             episodes_per_worker: int = 16, standstill_rule: bool = False, overspeed_margin: Optional[float] = None,
+             splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
-    if standstill_rule:  # the copy goes with the run's outputs, never beside a committed agent
-        agent = str(with_standstill_rule(agent, out_dir=Path(out) / "standstill_agents"))
+    rules = {**({"standstill_rule": True} if standstill_rule else {}),
+             **({"overspeed_margin": overspeed_margin} if overspeed_margin is not None else {})}
+    if rules:  # the copy goes with the run's outputs, never beside a committed agent
+        agent = str(with_acting_rules(agent, out_dir=Path(out) / "standstill_agents", **rules))
 
-    opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=("eval", "test"), seeds=tuple(seeds), routes=routes,
+    opts = LeaderboardOptions(agent=f"cilrs:{agent}", splits=tuple(splits), seeds=tuple(seeds), routes=routes,
                               workers=workers, episodes_per_worker=episodes_per_worker, name=name, out=out)
     return run_leaderboard(opts)
 

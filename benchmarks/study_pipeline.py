@@ -33,7 +33,7 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 # these values they change nothing, so a stage key leaves them out and the archived stages resume. A setting added
 # later joins this list with its default, or every stage key that holds its dataclass changes.
 KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
-                         "fixed_bn": False},
+                         "fixed_bn": False, "overspeed_margin": None, "overspeed_brake": 0.5},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0, "restart_share": 0.0},
                "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None}}
 

@@ -1,7 +1,8 @@
 """Trace a CILRS agent against the coach on one Leaderboard episode: per step, the agent's action, the action the
 coach would take in the same state (it reads the privileged BEV; it does not drive), the speed, the command and
-the lateral offset from the route. Writes a CSV and a PNG of the four curves, so where the agent first parts from
-the coach (a brake it misses, a curve it does not take) can be read off.
+the lateral offset from the route, and the speed the agent's speed head reads off the image (pred_speed: whether the
+image tells it to slow down). Writes a CSV and a PNG of the four curves, so where the agent first parts from the
+coach (a brake it misses, a curve it does not take) can be read off.
 
     python tools/cilrs_trace.py --agent agents/cilrs/checkpoints/recipe_spatial_r0.pt --standstill-rule \
         --split eval --route Town03-train-11 --seed 0 --out docs/cilrs_trace_Town03-train-11.png
@@ -18,10 +19,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
 
-FIELDS = ("step", "command", "speed", "acc", "steer", "coach_acc", "coach_steer", "lateral_offset")
+FIELDS = ("step", "command", "speed", "pred_speed", "acc", "steer", "coach_acc", "coach_steer", "lateral_offset")
 
 
 def trace(agent_path: str, split: str, route: str, seed: int, *, standstill_rule: bool = False):
+    import torch
+
     import carlalite_env  # noqa: F401
     from agents import load_coach
     from agents.cilrs import load_cilrs
@@ -39,8 +42,13 @@ def trace(agent_path: str, split: str, route: str, seed: int, *, standstill_rule
     rows, t = [], 0
     while True:
         a = policy.act_batch([obs])[0]
+        with torch.inference_mode():  # the speed head's reading (CILRS's auxiliary target, m/s)
+            out = model(torch.as_tensor(np.asarray(obs["camera"])[None]), torch.as_tensor(np.asarray(obs["speed"],
+                        np.float32).reshape(1)), torch.as_tensor(np.asarray(obs["command"], np.int64).reshape(1)))
+        pred = float(out["speed"].float().reshape(-1)[0]) * model.config.speed_scale
         c = np.asarray(coach.predict({k: obs[k] for k in ("bev", "measurements")}, deterministic=True)[0]).ravel()
         rows.append({"step": t, "command": COMMAND_NAMES[int(obs["command"])], "speed": float(obs["speed"][0]),
+                     "pred_speed": pred,
                      "acc": float(a[0]), "steer": float(a[1]), "coach_acc": float(c[0]), "coach_steer": float(c[1]),
                      "lateral_offset": float(env.unwrapped.world.lateral_offset)})
         obs, _, term, trunc, info = env.step(a)
@@ -58,8 +66,10 @@ def plot(rows, info, title: str, out: Path):
     s = np.array([r["step"] for r in rows]) / 10.0
     col = {k: np.array([r[k] for r in rows]) for k in FIELDS if k not in ("step", "command")}
     fig, ax = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(s, col["speed"], "k")
+    ax[0].plot(s, col["speed"], "k", label="speed")
+    ax[0].plot(s, col["pred_speed"], "C2--", label="speed head (from the image)")
     ax[0].set_ylabel("speed [m/s]")
+    ax[0].legend(loc="upper right", fontsize=8)
     for i, k in ((1, "acc"), (2, "steer")):
         ax[i].plot(s, col[k], label="agent")
         ax[i].plot(s, col["coach_" + k], label="coach (same state)", alpha=0.8)

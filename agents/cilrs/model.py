@@ -101,6 +101,9 @@ class CILRSConfig:
     fixed_bn: bool = False  # f_E's BatchNorm keeps its pre-trained statistics (eval mode) while its stages train: a
     # head fitted on the frozen f_E then starts from the same features (freeze="k" from a freeze="all" agent)
     standstill_rule: bool = False  # CIL's inertia rule when acting (``CILRS._act``); training never sees it
+    overspeed_margin: Optional[float] = None  # [m/s] when acting: faster than the speed head's reading + this, acc is
+    # at most -overspeed_brake (the image says slow down where the action branch goes on: docs/cilrs.md); None: off
+    overspeed_brake: float = 0.5
 
     def __post_init__(self):
         if self.method not in ENCODER_METHODS:
@@ -121,6 +124,9 @@ class CILRSConfig:
             raise ValueError(f"pool={self.pool!r}; valid: {list(POOL_CHOICES)}")
         if self.map_stride not in MAP_STRIDES:
             raise ValueError(f"map_stride={self.map_stride!r}; valid: {list(MAP_STRIDES)}")
+        if self.overspeed_margin is not None and (self.overspeed_margin < 0 or not 0 <= self.overspeed_brake <= 1):
+            raise ValueError(f"overspeed_margin must be >= 0 (or None: off) and 0 <= overspeed_brake <= 1, got "
+                             f"{self.overspeed_margin}, {self.overspeed_brake}")
         if self.map_stride != 32 and self.pool != "spatial":
             raise ValueError(f"map_stride={self.map_stride} needs pool='spatial' (the paper's pooled f_E keeps 32)")
 
@@ -341,12 +347,19 @@ class CILRS(nn.Module):
     def _act(self, out: Dict[str, torch.Tensor], speed: np.ndarray) -> np.ndarray:
         """The branch's action clipped to the box; with ``standstill_rule``, CIL's inertia rule on top (the CARLA
         imitation agent's: below 2 m/s, when the speed head predicts over 3 m/s, acc is at least 0.4): the image
-        says go where the speed input says stay (docs/cilrs.md)."""
+        says go where the speed input says stay (docs/cilrs.md). With ``overspeed_margin``, its mirror: faster than
+        the speed head's reading plus the margin, acc is at most -overspeed_brake."""
         action = np.clip(out["action"].float().cpu().numpy().astype(np.float32), -1.0, 1.0)
-        if self.config.standstill_rule:
-            predicted = out["speed"].float().cpu().numpy().reshape(-1) * self.config.speed_scale
-            go = (np.asarray(speed, np.float32).reshape(-1) < 2.0) & (predicted > 3.0)
-            action[go, 0] = np.maximum(action[go, 0], 0.4)
+        c = self.config
+        if c.standstill_rule or c.overspeed_margin is not None:
+            predicted = out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale
+            speed = np.asarray(speed, np.float32).reshape(-1)
+            if c.standstill_rule:
+                go = (speed < 2.0) & (predicted > 3.0)
+                action[go, 0] = np.maximum(action[go, 0], 0.4)
+            if c.overspeed_margin is not None:  # the mirror image: the image says slower than the speed input
+                slow = speed > predicted + c.overspeed_margin
+                action[slow, 0] = np.minimum(action[slow, 0], -c.overspeed_brake)
         return action
 
 

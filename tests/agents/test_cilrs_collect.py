@@ -225,6 +225,17 @@ def test_the_standstill_rule_lifts_acc_only_when_slow_and_the_image_says_go():
     np.testing.assert_allclose(plain._act(out, np.array([0.5] * 4, np.float32))[:, 0], [-0.5, -0.5, -0.5, 0.7])
 
 
+def test_the_overspeed_rule_caps_acc_only_when_faster_than_the_speed_head_reads_plus_the_margin():
+    model = CILRS(tiny_config(overspeed_margin=2.0)).eval()
+    out = {"action": torch.tensor([[0.3, 0.1], [0.3, 0.1], [-0.9, 0.1]]),
+           "speed": torch.tensor([5.0, 5.0, 5.0]) / model.config.speed_scale}  # predicted [m/s] / scale
+    act = model._act(out, np.array([8.0, 6.5, 8.0], np.float32))  # measured speed [m/s]
+    np.testing.assert_allclose(act[:, 0], [-0.5, 0.3, -0.9])  # over 5 + 2 only; a harder brake stays
+    np.testing.assert_allclose(act[:, 1], [0.1, 0.1, 0.1])
+    with pytest.raises(ValueError, match="overspeed_margin"):
+        tiny_config(overspeed_margin=-1.0)
+
+
 def test_command_balanced_epochs_draw_rare_commands_more_often():
     from agents.cilrs.train import epoch_order
 
