@@ -28,7 +28,6 @@ def trace(agent_path: str, split: str, route: str, seed: int, *, standstill_rule
     import carlalite_env  # noqa: F401
     from agents import load_coach
     from agents.cilrs import load_cilrs
-    from benchmarks.evaluation import CILRSPolicy
     from benchmarks.leaderboard import benchmark_weather
     from carlalite_env import COMMAND_NAMES
     from carlalite_env.env import LeaderboardLiteEnv
@@ -36,15 +35,17 @@ def trace(agent_path: str, split: str, route: str, seed: int, *, standstill_rule
     model = load_cilrs(agent_path)
     if standstill_rule:
         model.config = replace(model.config, standstill_rule=True)
-    policy, coach = CILRSPolicy(model=model), load_coach()
+    model.eval()
+    coach = load_coach()
     env = LeaderboardLiteEnv(split=split, obs_keys=["camera", "speed", "command", "bev", "measurements"])
     obs, _ = env.reset(seed=seed, options={"route": route, "weather": benchmark_weather(split, route, seed)})
     rows, t = [], 0
     while True:
-        a = policy.act_batch([obs])[0]
-        with torch.inference_mode():  # the speed head's reading (CILRS's auxiliary target, m/s)
-            out = model(torch.as_tensor(np.asarray(obs["camera"])[None]), torch.as_tensor(np.asarray(obs["speed"],
-                        np.float32).reshape(1)), torch.as_tensor(np.asarray(obs["command"], np.int64).reshape(1)))
+        speed = np.asarray(obs["speed"], np.float32).reshape(1)
+        with torch.inference_mode():  # one forward: the action (with the acting rules) and the speed head's reading
+            out = model(torch.as_tensor(np.asarray(obs["camera"])[None]), torch.as_tensor(speed),
+                        torch.as_tensor(np.asarray(obs["command"], np.int64).reshape(1)))
+        a = model._act(out, speed)[0]
         pred = float(out["speed"].float().reshape(-1)[0]) * model.config.speed_scale
         c = np.asarray(coach.predict({k: obs[k] for k in ("bev", "measurements")}, deterministic=True)[0]).ravel()
         rows.append({"step": t, "command": COMMAND_NAMES[int(obs["command"])], "speed": float(obs["speed"][0]),
