@@ -451,6 +451,11 @@ class Study(StageEngine):
         if stage and not Path(agent.partition(":")[2]).is_file():
             self.rebuild_stage(stage)
         self._set_aside_stale_rows(out / f"{name}.episodes.jsonl", name=name, agent=agent)
+        if p.overspeed_margin is not None and agent.startswith("cilrs:"):  # a copy that acts with it, same weights
+            from benchmarks.cilrs_recipe import with_acting_rules
+
+            agent = "cilrs:" + str(with_acting_rules(agent.partition(":")[2], out_dir=out / "acting_rules",
+                                                     overspeed_margin=p.overspeed_margin))
         opts = LeaderboardOptions(agent=agent, splits=tuple(splits), seeds=tuple(seeds or p.eval_seeds),
                                   traffic=p.traffic, routes=None if p.eval_routes else routes,
                                   route_ids=p.eval_routes or None, workers=p.workers,
@@ -469,6 +474,8 @@ class Study(StageEngine):
         p = self.preset
         base = {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
                 "max_episode_steps": p.eval_max_episode_steps, "precision": self.eval_precision()}
+        if p.overspeed_margin is not None:  # set only where used: the stages made before it keep their keys
+            base["overspeed_margin"] = p.overspeed_margin
         return base if p.device == "cpu" else {**base, "device": p.device}  # CPU stages keep their hashes
 
     def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any], seed: Optional[int] = None) -> Dict[str, Any]:
