@@ -408,6 +408,7 @@ class Rung:
     demos: Optional[str] = None
     on: str = ""
     standstill_rule: bool = False  # the agent acts with CIL's standstill rule (no retraining)
+    overspeed_margin: Optional[float] = None  # ... and with the overspeed rule at this margin [m/s]
     agent: str = ""  # a committed agent file scored as it is (no stages): the same agent on another machine
 
     @property
@@ -457,6 +458,17 @@ LADDER = (
     Rung("image-96-dagger-1", "1 DAgger round on the image-96 agent, which drives it with the standstill rule",
          "image96_dagger", (("image_size", 96), ("standstill_rule", True), ("rounds", 1)), demos="image96",
          on="image-96", standstill_rule=True),
+    # the drive preset's DAgger (examples/train_cilrs_dagger.py): its round changes several factors of dagger-1 at
+    # once; docs/cilrs.md measures each on its own (fine-tuning, brake share, a stop's frames half go)
+    Rung("drive-dagger-1", "the drive preset's round 1 (agents/cilrs/checkpoints/drive_dagger_r1.pt): 54k steps driven "
+         "by agent 0 with the standstill rule, fine-tuned from it (3 epochs, 3e-5), braking frames <= 32 %, a stop's "
+         "frames drawn half go", "", on="dagger-1-standstill", standstill_rule=True,
+         agent="agents/cilrs/checkpoints/drive_dagger_r1.pt"),
+    Rung("drive-dagger-2", "one more such round (agents/cilrs/checkpoints/drive_dagger_r2.pt): 54k steps driven by "
+         "agent 1", "", on="drive-dagger-1", standstill_rule=True, agent="agents/cilrs/checkpoints/drive_dagger_r2.pt"),
+    Rung("overspeed", "the overspeed rule on drive-dagger-1 (faster than the speed head reads + 2 m/s: acc <= -0.5)",
+         "", on="drive-dagger-1", standstill_rule=True, overspeed_margin=2.0,
+         agent="agents/cilrs/checkpoints/drive_dagger_r1.pt"),
 )
 
 
@@ -480,7 +492,8 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
             run = RecipeRun(recipe, root / rung.out, demos=(root / rung.demos / "data") if rung.demos else None, log=log)
             head = run.run()
         res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
-                       out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule)
+                       out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule,
+                       overspeed_margin=rung.overspeed_margin)
         meta = read_cilrs_file(head)["meta"]
         for split, d in res["summary"].items():
             rows.append({"rung": rung.name, "on": rung.on, "what": rung.what, "split": split, "frames": meta["frames"],
