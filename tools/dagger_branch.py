@@ -9,7 +9,7 @@ made, without paying the collection again.
 
 The shared rounds are symbolic links (the source's shards are append-only and a finished round is never written
 again); agents 0..K-1 and their dagger_log.csv rows are copied. options.json is not: the branch's first run writes
-its own.
+its own. The branch reads its shared rounds through the links, so it needs the source folder kept where it is.
 """
 from __future__ import annotations
 
