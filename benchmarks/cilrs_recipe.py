@@ -321,6 +321,8 @@ def main(argv: Optional[Sequence[str]] = None):
                    help="act with CIL's standstill rule (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)")
     e.add_argument("--overspeed-margin", type=float, default=None, metavar="M",
                    help="act with the overspeed rule: faster than the speed head's reading + M m/s, acc <= -0.5")
+    e.add_argument("--restart-after", type=float, default=None, metavar="S",
+                   help="act with the restart rule: standing (< 0.5 m/s) S seconds, acc >= 0.4 until over 2 m/s")
     e.add_argument("--splits", nargs="+", default=["eval", "test"], choices=["eval", "test"])
     h = sub.add_parser("held-out", help="round 0's head on all but every 10th demonstration episode: L1 on those")
     h.add_argument("--out", required=True)
@@ -346,7 +348,8 @@ def main(argv: Optional[Sequence[str]] = None):
         return
     if args.cmd == "eval":
         evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers,
-                 standstill_rule=args.standstill_rule, overspeed_margin=args.overspeed_margin, splits=args.splits)
+                 standstill_rule=args.standstill_rule, overspeed_margin=args.overspeed_margin,
+                 restart_after_s=args.restart_after, splits=args.splits)
         return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
     run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
@@ -409,6 +412,7 @@ class Rung:
     on: str = ""
     standstill_rule: bool = False  # the agent acts with CIL's standstill rule (no retraining)
     overspeed_margin: Optional[float] = None  # ... and with the overspeed rule at this margin [m/s]
+    restart_after_s: Optional[float] = None  # ... and with the restart rule after standing this long [s]
     agent: str = ""  # a committed agent file scored as it is (no stages): the same agent on another machine
 
     @property
@@ -469,6 +473,9 @@ LADDER = (
     Rung("overspeed", "the overspeed rule on drive-dagger-1 (faster than the speed head reads + 2 m/s: acc <= -0.5)",
          "", on="drive-dagger-1", standstill_rule=True, overspeed_margin=2.0,
          agent="agents/cilrs/checkpoints/drive_dagger_r1.pt"),
+    Rung("restart", "the restart rule on overspeed (standing 20 s: acc >= 0.4 until over 2 m/s)", "", on="overspeed",
+         standstill_rule=True, overspeed_margin=2.0, restart_after_s=20.0,
+         agent="agents/cilrs/checkpoints/drive_dagger_r1.pt"),
 )
 
 
@@ -493,7 +500,7 @@ def run_ladder(root: str | Path, *, base: Dict[str, Any], rungs: Sequence[str], 
             head = run.run()
         res = evaluate(str(head), routes=routes, seeds=seeds, name=f"ladder_{rung.name}",
                        out=str(root / "eval"), workers=workers, standstill_rule=rung.standstill_rule,
-                       overspeed_margin=rung.overspeed_margin)
+                       overspeed_margin=rung.overspeed_margin, restart_after_s=rung.restart_after_s)
         meta = read_cilrs_file(head)["meta"]
         for split, d in res["summary"].items():
             rows.append({"rung": rung.name, "on": rung.on, "what": rung.what, "split": split, "frames": meta["frames"],
@@ -566,7 +573,7 @@ def with_standstill_rule(head: str | Path, out_dir: Optional[str | Path] = None)
 
 def with_acting_rules(head: str | Path, out_dir: Optional[str | Path] = None, **rules) -> Path:
     """A copy of a head file whose agent acts with other acting rules (``CILRSConfig`` fields: standstill_rule,
-    overspeed_margin); the weights are the same, so no training: ``<stem>_<digest of its path>_<rules>.pt`` in
+    overspeed_margin, restart_after_s); the weights are the same, so no training: ``<stem>_<digest of its path>_<rules>.pt`` in
     ``out_dir`` (None: beside it), made again when the head is newer than the copy."""
     import hashlib
 
@@ -585,12 +592,14 @@ def with_acting_rules(head: str | Path, out_dir: Optional[str | Path] = None, **
 
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
              episodes_per_worker: int = 16, standstill_rule: bool = False, overspeed_margin: Optional[float] = None,
+             restart_after_s: Optional[float] = None,
              splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
     rules = {**({"standstill_rule": True} if standstill_rule else {}),
-             **({"overspeed_margin": overspeed_margin} if overspeed_margin is not None else {})}
+             **({"overspeed_margin": overspeed_margin} if overspeed_margin is not None else {}),
+             **({"restart_after_s": restart_after_s} if restart_after_s is not None else {})}
     if rules:  # the copy goes with the run's outputs, never beside a committed agent
         agent = str(with_acting_rules(agent, out_dir=Path(out) / "standstill_agents", **rules))
 

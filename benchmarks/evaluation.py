@@ -13,7 +13,8 @@ Policies without ``act_batch`` (autopilot, coach) drive one episode at a time pe
 
 Agents: ``autopilot`` | ``coach[:path]`` (agents.load_coach) | ``cilrs:path`` (agents.cilrs.load_cilrs), or a
 zero-argument callable returning a policy (picklable, i.e. a module-level function, when workers > 0).
-A policy has ``obs_keys`` and ``episode_actor(env) -> act(obs)``; ``act_batch`` is optional.
+A policy has ``obs_keys`` and ``episode_actor(env) -> act(obs)``; ``act_batch`` is optional, and a policy whose
+``episode_memory`` is True gets ``act_batch(obs_list, memory=[dict per episode])``: its state between steps.
 Workers: 0 = this process; else spawned processes on one job queue (``backend="processes"``), or Ray actors
 (``backend="ray"``, the optional extra ``pip install -e '.[ray]'``).
 """
@@ -187,11 +188,14 @@ class CILRSPolicy:
                                                   spatial=getattr(self.model.config, "pool", "avg") == "spatial")
         self.obs_keys = tuple(OBS_KEYS)
 
-    def episode_actor(self, env):
-        return lambda obs: self.model.predict(obs, deterministic=True)[0]
+    episode_memory = True  # act_batch takes each episode's memory (drive keeps one dict per episode)
 
-    def act_batch(self, obs_list):
-        return self.model.act_batch(obs_list)
+    def episode_actor(self, env):
+        memory: dict = {}
+        return lambda obs: self.model.act_batch([obs], memory=[memory])[0]
+
+    def act_batch(self, obs_list, memory=None):
+        return self.model.act_batch(obs_list, memory=memory)
 
 
 def make_policy(agent: Union[str, Callable[[], Any]]):
@@ -240,6 +244,7 @@ class _Episode:
         self.env = LeaderboardLiteEnv(split=job.split, traffic=job.traffic, obs_keys=list(policy.obs_keys),
                                       max_episode_steps=job.max_episode_steps, routes_file=job.routes_file)
         self.act = policy.episode_actor(self.env)
+        self.memory: dict = {}  # what a policy with ``episode_memory`` keeps of this episode between steps
         self.obs, _ = self.env.reset(seed=job.seed, options={"route": job.route, "weather": job.weather})
         self.steps = 0
         self.t0 = time.perf_counter()
@@ -268,7 +273,9 @@ def drive(policy, next_job: Callable[[], Optional[EpisodeJob]], *, episodes_per_
         if not active:
             return
         if batched:
-            actions = np.asarray(policy.act_batch([e.obs for e in active]))
+            obs = [e.obs for e in active]
+            actions = np.asarray(policy.act_batch(obs, memory=[e.memory for e in active])
+                                 if getattr(policy, "episode_memory", False) else policy.act_batch(obs))
             if actions.shape != (len(active), 2):
                 raise ValueError(f"act_batch returned shape {actions.shape}, expected ({len(active)}, 2)")
         else:

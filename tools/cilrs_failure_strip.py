@@ -27,9 +27,9 @@ def drive(agent_path: str, split: str, route: str, seed: int, *, seconds: float 
     env = LeaderboardLiteEnv(split=split, obs_keys=["camera", "speed", "command"])
     obs, _ = env.reset(seed=seed, options={"route": route, "weather": benchmark_weather(split, route, seed)})
     keep = deque(maxlen=int(seconds * 10))
-    t = 0
+    t, memory = 0, {}  # the episode's memory (the restart rule's clock)
     while True:
-        a = policy.act_batch([obs])[0]
+        a = policy.act_batch([obs], memory=[memory])[0]
         keep.append((t, obs["camera"].copy(), float(obs["speed"][0]), COMMAND_NAMES[int(obs["command"])], a))
         obs, _, term, trunc, info = env.step(a)
         t += 1

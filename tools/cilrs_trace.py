@@ -39,13 +39,13 @@ def trace(agent_path: str, split: str, route: str, seed: int, *, standstill_rule
     coach = load_coach()
     env = LeaderboardLiteEnv(split=split, obs_keys=["camera", "speed", "command", "bev", "measurements"])
     obs, _ = env.reset(seed=seed, options={"route": route, "weather": benchmark_weather(split, route, seed)})
-    rows, t = [], 0
+    rows, t, memory = [], 0, [{}]  # memory: the episode's, for the restart rule's clock
     while True:
         speed = np.asarray(obs["speed"], np.float32).reshape(1)
         with torch.inference_mode():  # one forward: the action (with the acting rules) and the speed head's reading
             out = model(torch.as_tensor(np.asarray(obs["camera"])[None]), torch.as_tensor(speed),
                         torch.as_tensor(np.asarray(obs["command"], np.int64).reshape(1)))
-        a = model._act(out, speed)[0]
+        a = model._act(out, speed, memory)[0]
         pred = float(out["speed"].float().reshape(-1)[0]) * model.config.speed_scale
         c = np.asarray(coach.predict({k: obs[k] for k in ("bev", "measurements")}, deterministic=True)[0]).ravel()
         rows.append({"step": t, "command": COMMAND_NAMES[int(obs["command"])], "speed": float(obs["speed"][0]),

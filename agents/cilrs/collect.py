@@ -148,12 +148,16 @@ def expert_labels(expert: Any, envs: Sequence[Any], obs_list: Sequence[Dict[str,
     return np.stack([np.asarray(expert.label(env, obs), np.float32) for env, obs in zip(envs, obs_list)])
 
 
-def agent_actions(agent: Any, obs_list: Sequence[Dict[str, np.ndarray]]) -> np.ndarray:
+def agent_actions(agent: Any, obs_list: Sequence[Dict[str, np.ndarray]],
+                  memory: Optional[Sequence[Dict[str, Any]]] = None) -> np.ndarray:
     """(N, 2) actions of the agent on the camera, speed and command only (never the expert's privileged keys):
-    ``act_batch`` in one forward (a CILRS), else ``predict`` per observation."""
+    ``act_batch`` in one forward (a CILRS; ``memory``: each episode's dict it keeps between steps), else
+    ``predict`` per observation."""
     seen = [{k: o[k] for k in AGENT_OBS_KEYS} for o in obs_list]
     if hasattr(agent, "act_batch"):
-        return np.asarray(agent.act_batch(seen), np.float32).reshape(len(seen), 2)
+        wants = memory is not None and getattr(agent, "episode_memory", False)
+        acted = agent.act_batch(seen, memory=memory) if wants else agent.act_batch(seen)
+        return np.asarray(acted, np.float32).reshape(len(seen), 2)
     return np.stack([np.asarray(agent.predict(o)[0], np.float32) for o in seen])
 
 
@@ -165,6 +169,7 @@ class _Slot:
         self.obs, self.info = env.reset(seed=job.reset_seed, options={"route": job.route})
         self.rng = np.random.default_rng([job.reset_seed, 7])  # beta draws
         self.frames: List[Dict[str, Any]] = []
+        self.memory: Dict[str, Any] = {}  # the agent's own state between steps (CILRS.act_batch's memory)
         self.steps = self.expert_steps = self.noisy_steps = 0
         self.beta = beta
         self.t0 = time.perf_counter()
@@ -243,7 +248,7 @@ def collect(jobs: Iterable[CollectJob], *, data_dir: str | os.PathLike, round_in
                 keep_mask = np.ones(len(active), bool)
                 expert_drives = np.ones(len(active), bool)
             else:
-                acted = agent_actions(agent, obs_list)
+                acted = agent_actions(agent, obs_list, [s.memory for s in active])
                 keep_mask = (np.ones(len(active), bool) if keep == "all" else
                              disagreement_mask(acted, labels, acc_threshold=acc_threshold,
                                                steer_threshold=steer_threshold))

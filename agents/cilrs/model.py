@@ -74,6 +74,8 @@ N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOpti
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 POOL_CHOICES = ("avg", "spatial")
 MAP_STRIDES = (32, 16)  # f_E's output stride with pool="spatial": 16 dilates layer4
+# the acting rules (CILRS._act), in m/s and the env's control step (carlalite_env/env.py: 10 Hz)
+STAND_SPEED, GO_SPEED, RESTART_ACC, STEP_S = 0.5, 2.0, 0.4, 0.1
 FREEZE_CHOICES = ("none", "bn", "all", "1", "2", "3", "4")  # "k": f_E's first k stages (stem, layer1..) fixed
 
 
@@ -104,6 +106,9 @@ class CILRSConfig:
     overspeed_margin: Optional[float] = None  # [m/s] when acting: faster than the speed head's reading + this, acc is
     # at most -overspeed_brake (the image says slow down where the action branch goes on: docs/cilrs.md); None: off
     overspeed_brake: float = 0.5
+    restart_after_s: Optional[float] = None  # [s] when acting: standing (< STAND_SPEED) this long, acc is at least
+    # RESTART_ACC until the car passes GO_SPEED: a stop that the camera does not settle (a light a few pixels wide at
+    # 64 px) ends (docs/cilrs.md, "The restart rule"). Needs each episode's memory (act_batch); None: off
 
     def __post_init__(self):
         if self.method not in ENCODER_METHODS:
@@ -127,6 +132,8 @@ class CILRSConfig:
         if self.overspeed_margin is not None and (self.overspeed_margin < 0 or not 0 <= self.overspeed_brake <= 1):
             raise ValueError(f"overspeed_margin must be >= 0 (or None: off) and 0 <= overspeed_brake <= 1, got "
                              f"{self.overspeed_margin}, {self.overspeed_brake}")
+        if self.restart_after_s is not None and not self.restart_after_s > 0:
+            raise ValueError(f"restart_after_s must be > 0 (or None: off), got {self.restart_after_s}")
         if self.map_stride != 32 and self.pool != "spatial":
             raise ValueError(f"map_stride={self.map_stride} needs pool='spatial' (the paper's pooled f_E keeps 32)")
 
@@ -180,6 +187,8 @@ def mlp(in_dim: int, dims: Sequence[int], *, last_activation: bool) -> nn.Sequen
 class CILRS(nn.Module):
     """The CILRS network and its SB3-style ``predict``. Build with ``CILRS(config)``; ``encoder`` overrides
     f_E (e.g. a freshly pre-trained backbone) instead of ``make_encoder(config.method, ...)``."""
+
+    episode_memory = True  # act_batch takes one dict per episode that it keeps between steps (the restart rule)
 
     def __init__(self, config: CILRSConfig, *, encoder: Optional[nn.Module] = None, load_encoder_weights: bool = True):
         super().__init__()
@@ -288,8 +297,10 @@ class CILRS(nn.Module):
 
     # ------------------------------------------------------------------------------------------- predict
     def predict(self, observation: Mapping[str, Any], state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> Tuple[np.ndarray, None]:
-        """SB3-style: (action(s) in [-1, 1]^2, None) for one Dict obs or a batch (leading axis).
+                deterministic: bool = True) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """SB3-style: (action(s) in [-1, 1]^2, state) for one Dict obs or a batch (leading axis). The state is None
+        unless the restart rule is on; then it is each episode's standing steps, to pass back with the next
+        observation (and ``episode_start`` True where an episode begins), as SB3's recurrent policies take it.
 
         Reads ``camera`` (H, W, 3) uint8, ``speed`` (1,) and ``command`` (int); other keys are ignored.
         The agent is deterministic, so ``deterministic`` has no effect (kept for the SB3 signature).
@@ -314,13 +325,22 @@ class CILRS(nn.Module):
                            torch.as_tensor(speed, device=device), torch.as_tensor(command, device=device))
         finally:
             self.train(was_training)
-        action = self._act(out, speed)
-        return (action if batched else action[0]), None
+        memory = None
+        if self.config.restart_after_s is not None:  # SB3's recurrent contract: state in, state out
+            standing = np.zeros(n, np.int64) if state is None else np.asarray(state, np.int64).reshape(n).copy()
+            if episode_start is not None:
+                standing[np.asarray(episode_start, bool).reshape(n)] = 0
+            memory = [{"standing_steps": int(v)} for v in standing]
+        action = self._act(out, speed, memory)
+        state = None if memory is None else np.array([m["standing_steps"] for m in memory], np.int64)
+        return (action if batched else action[0]), state
 
-    def act_batch(self, obs_list: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    def act_batch(self, obs_list: Sequence[Mapping[str, Any]],
+                  memory: Optional[Sequence[Dict[str, Any]]] = None) -> np.ndarray:
         """Actions (N, 2) in [-1, 1]^2 for N Dict observations of N episodes, in one forward (eval mode, no
         autograd): the batched evaluation of benchmarks.evaluation. Row i equals ``predict(obs_list[i])`` up to
-        float rounding (a batch of N runs other conv kernels than a batch of 1: ~1e-8 apart)."""
+        float rounding (a batch of N runs other conv kernels than a batch of 1: ~1e-8 apart). ``memory``: one dict
+        per episode, empty at its start, that the agent keeps between steps (the restart rule's clock)."""
         if not len(obs_list):
             return np.zeros((0, 2), np.float32)
         missing = [k for k in OBS_KEYS if k not in obs_list[0]]
@@ -342,21 +362,36 @@ class CILRS(nn.Module):
         finally:
             if was_training:
                 self.train(True)
-        return self._act(out, speed)
+        return self._act(out, speed, memory)
 
-    def _act(self, out: Dict[str, torch.Tensor], speed: np.ndarray) -> np.ndarray:
+    def _act(self, out: Dict[str, torch.Tensor], speed: np.ndarray,
+             memory: Optional[Sequence[Dict[str, Any]]] = None) -> np.ndarray:
         """The branch's action clipped to the box; with ``standstill_rule``, CIL's inertia rule on top (the CARLA
         imitation agent's: below 2 m/s, when the speed head predicts over 3 m/s, acc is at least 0.4): the image
         says go where the speed input says stay (docs/cilrs.md). With ``overspeed_margin``, its mirror: faster than
-        the speed head's reading plus the margin, acc is at most -overspeed_brake."""
+        the speed head's reading plus the margin, acc is at most -overspeed_brake. With ``restart_after_s``: after
+        standing that long, acc is at least RESTART_ACC until the car passes GO_SPEED (``memory`` keeps each
+        episode's standing steps; the count holds between the two speeds, so a restart goes on until it moves)."""
         action = np.clip(out["action"].float().cpu().numpy().astype(np.float32), -1.0, 1.0)
         c = self.config
+        if c.restart_after_s is not None:
+            if memory is None or len(memory) != len(action):
+                raise ValueError(f"restart_after_s={c.restart_after_s} needs one memory dict per episode "
+                                 f"(act_batch(obs_list, memory=[{{}}, ...]) or predict's state), got "
+                                 f"{'none' if memory is None else len(memory)} for {len(action)} episodes")
+            wait = int(round(c.restart_after_s / STEP_S))  # steps (a count: no float drift over a long stop)
+            for i, (m, v) in enumerate(zip(memory, np.asarray(speed, np.float32).reshape(-1))):
+                n = m.get("standing_steps", 0)
+                n = n + 1 if v < STAND_SPEED else (0 if v > GO_SPEED else n)
+                m["standing_steps"] = n
+                if n >= wait:
+                    action[i, 0] = max(action[i, 0], RESTART_ACC)
         if c.standstill_rule or c.overspeed_margin is not None:
             predicted = out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale
             speed = np.asarray(speed, np.float32).reshape(-1)
             if c.standstill_rule:
-                go = (speed < 2.0) & (predicted > 3.0)
-                action[go, 0] = np.maximum(action[go, 0], 0.4)
+                go = (speed < GO_SPEED) & (predicted > 3.0)
+                action[go, 0] = np.maximum(action[go, 0], RESTART_ACC)
             if c.overspeed_margin is not None:  # the mirror image: the image says slower than the speed input
                 slow = speed > predicted + c.overspeed_margin
                 action[slow, 0] = np.minimum(action[slow, 0], -c.overspeed_brake)

@@ -236,6 +236,33 @@ def test_the_overspeed_rule_caps_acc_only_when_faster_than_the_speed_head_reads_
         tiny_config(overspeed_margin=-1.0)
 
 
+def test_the_restart_rule_goes_after_standing_its_time_and_keeps_going_until_moving():
+    model = CILRS(tiny_config(restart_after_s=0.3)).eval()  # 3 control steps at 10 Hz
+    out = {"action": torch.tensor([[-0.8, 0.2], [-0.8, 0.2]]), "speed": torch.zeros(2)}
+    memory = [{}, {}]
+    accs = []
+    for v in (0.0, 0.0, 0.0, 1.0, 2.5, 0.0):  # episode 0 stands 3 steps, creeps, moves off, stops again
+        accs.append(model._act(out, np.array([v, 0.0], np.float32), memory)[:, 0].tolist())
+    assert [a[0] for a in accs] == pytest.approx([-0.8, -0.8, 0.4, 0.4, -0.8, -0.8])  # held at 1 m/s, reset at 2.5
+    assert [a[1] for a in accs] == pytest.approx([-0.8, -0.8, 0.4, 0.4, 0.4, 0.4])  # episode 1 stands on
+    np.testing.assert_allclose(model._act(out, np.zeros(2, np.float32), memory)[:, 1], [0.2, 0.2])  # steer kept
+    with pytest.raises(ValueError, match="memory"):
+        model._act(out, np.zeros(2, np.float32))  # the rule's clock has nowhere to live
+    with pytest.raises(ValueError, match="restart_after_s"):
+        tiny_config(restart_after_s=0.0)
+
+
+def test_the_restart_rule_through_predict_keeps_its_count_in_the_sb3_state():
+    model = CILRS(tiny_config(restart_after_s=0.2)).eval()
+    obs = {"camera": np.zeros((32, 48, 3), np.uint8), "speed": np.zeros(1, np.float32), "command": 0}
+    _, state = model.predict(obs)
+    _, state = model.predict(obs, state=state)
+    assert state.tolist() == [2]
+    _, state = model.predict(obs, state=state, episode_start=np.array([True]))
+    assert state.tolist() == [1]  # a new episode counts from its first step
+    assert CILRS(tiny_config()).eval().predict(obs)[1] is None  # no rule, no state
+
+
 def test_command_balanced_epochs_draw_rare_commands_more_often():
     from agents.cilrs.train import epoch_order
 

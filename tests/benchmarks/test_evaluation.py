@@ -55,6 +55,27 @@ def test_lockstep_batches_give_the_rows_of_episodes_run_alone():
     assert any(r["route_completion"] > 2.0 for r in rows)  # the lane keeper drives: a real trajectory is compared
 
 
+class Counter(LaneKeeper):
+    """A policy with ``episode_memory``: counts its steps in each episode's memory and stops at the 5th, so an
+    episode's memory that leaked into another, or outlived its episode, would change that episode's row."""
+
+    episode_memory = True
+
+    def act_batch(self, obs_list, memory=None):
+        acts = super().act_batch(obs_list)
+        for a, m in zip(acts, memory):
+            m["n"] = m.get("n", 0) + 1
+            if m["n"] >= 5:
+                a[0] = -1.0
+        return acts
+
+
+def test_each_episode_gets_its_own_memory_in_the_lockstep_batch():
+    rows = list(run_episodes(Counter, JOBS, workers=0, episodes_per_worker=2, torch_threads=None))
+    alone = [list(run_episodes(Counter, [j], workers=0, episodes_per_worker=1, torch_threads=None))[0] for j in JOBS]
+    assert sorted(map(comparable, rows), key=str) == sorted(map(comparable, alone), key=str)
+
+
 def test_worker_processes_give_the_same_rows():
     jobs = [EpisodeJob(split="train", route="Town01-train-01", seed=0, weather="WetNoon", max_episode_steps=30),
             EpisodeJob(split="test", route="Town02-test-00", seed=0, weather="WetSunset", max_episode_steps=30)]
