@@ -566,35 +566,12 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
     return "\n".join(lines)
 
 
-def with_standstill_rule(head: str | Path, out_dir: Optional[str | Path] = None) -> Path:
-    """A copy of a head file whose agent acts with CIL's standstill rule (``CILRSConfig.standstill_rule``)."""
-    return with_acting_rules(head, out_dir, standstill_rule=True)
-
-
-def with_acting_rules(head: str | Path, out_dir: Optional[str | Path] = None, **rules) -> Path:
-    """A copy of a head file whose agent acts with other acting rules (``CILRSConfig`` fields: standstill_rule,
-    overspeed_margin, restart_after_s); the weights are the same, so no training: ``<stem>_<digest of its path>_<rules>.pt`` in
-    ``out_dir`` (None: beside it), made again when the head is newer than the copy."""
-    import hashlib
-
-    from agents.cilrs.model import load_cilrs, save_cilrs_head
-
-    head = Path(head)
-    tag = hashlib.sha1(str(head.resolve()).encode()).hexdigest()[:8]  # two rungs' agent_head.pt: two copies
-    what = "_".join("standstill" if k == "standstill_rule" else f"{k}{v}" for k, v in sorted(rules.items()))
-    out = (Path(out_dir) if out_dir is not None else head.parent) / f"{head.stem}_{tag}_{what}.pt"
-    if not out.is_file() or out.stat().st_mtime < head.stat().st_mtime:
-        model = load_cilrs(head)
-        model.config = replace(model.config, **rules)
-        save_cilrs_head(model, out, meta={**model.meta, "acting_rules_on": str(head), "acting_rules": json.dumps(rules)})
-    return out
-
-
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
              episodes_per_worker: int = 16, standstill_rule: bool = False, overspeed_margin: Optional[float] = None,
              restart_after_s: Optional[float] = None,
              splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
+    from agents.cilrs.rules import with_acting_rules
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
     rules = {**({"standstill_rule": True} if standstill_rule else {}),

@@ -33,7 +33,8 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 # these values they change nothing, so a stage key leaves them out and the archived stages resume. A setting added
 # later joins this list with its default, or every stage key that holds its dataclass changes.
 KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
-                         "fixed_bn": False, "overspeed_margin": None, "overspeed_brake": 0.5},
+                         "fixed_bn": False, "overspeed_margin": None, "overspeed_brake": 0.5,
+                         "restart_after_s": None},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0, "restart_share": 0.0},
                "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None}}
 
@@ -452,7 +453,7 @@ class Study(StageEngine):
             self.rebuild_stage(stage)
         self._set_aside_stale_rows(out / f"{name}.episodes.jsonl", name=name, agent=agent)
         if p.overspeed_margin is not None and agent.startswith("cilrs:"):  # a copy that acts with it, same weights
-            from benchmarks.cilrs_recipe import with_acting_rules
+            from agents.cilrs.rules import with_acting_rules
 
             agent = "cilrs:" + str(with_acting_rules(agent.partition(":")[2], out_dir=out / "acting_rules",
                                                      overspeed_margin=p.overspeed_margin))

@@ -26,7 +26,7 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/weather_swap")
     args = ap.parse_args(argv)
 
-    from benchmarks.cilrs_recipe import with_standstill_rule
+    from agents.cilrs.rules import with_standstill_rule
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
     from benchmarks import leaderboard

@@ -4,6 +4,8 @@
                    image_size_for (the one size resolver, from the env's camera size)
     data.py        on-disk DAgger data: FrameRecord, append-only round/episode shards, FrameDataset; the
                    LabelledFrames protocol every training set declares
+    rules.py       the acting rules on top of the network's action (standstill, overspeed, restart),
+                   with_acting_rules (a copy of an agent file with other rules)
     experts.py     the labelling experts (coach, autopilot), make_expert
     collect.py     the collector: lockstep episodes, beta schedules, the disagreement rule, one shard per episode
     train.py       supervised training (L1 action + lambda_S L1 speed), per-epoch checkpoint and resume

@@ -65,6 +65,7 @@ from torch import nn
 
 from agents.encoders import (ARCHS, ENCODER_METHODS, STAGE_PREFIXES, ImageNormalize, atomic_torch_save, dilate_last_stage,
                              freeze_encoder, make_encoder)
+from agents.cilrs.rules import apply_acting_rules, needs_speed_head
 from carlalite_env.config import DEFAULT_CONFIG
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
@@ -74,8 +75,6 @@ N_COMMANDS = 6  # carlalite_env.COMMAND_NAMES (Roach's remap of CARLA's RoadOpti
 OBS_KEYS = ("camera", "speed", "command")  # all the agent ever reads
 POOL_CHOICES = ("avg", "spatial")
 MAP_STRIDES = (32, 16)  # f_E's output stride with pool="spatial": 16 dilates layer4
-# the acting rules (CILRS._act), in m/s and the env's control step (carlalite_env/env.py: 10 Hz)
-STAND_SPEED, GO_SPEED, RESTART_ACC, STEP_S = 0.5, 2.0, 0.4, 0.1
 FREEZE_CHOICES = ("none", "bn", "all", "1", "2", "3", "4")  # "k": f_E's first k stages (stem, layer1..) fixed
 
 
@@ -102,13 +101,12 @@ class CILRSConfig:
     map_stride: int = 32  # spatial: f_E's output stride; 16 runs layer4 dilated (agents.encoders.dilate_last_stage)
     fixed_bn: bool = False  # f_E's BatchNorm keeps its pre-trained statistics (eval mode) while its stages train: a
     # head fitted on the frozen f_E then starts from the same features (freeze="k" from a freeze="all" agent)
-    standstill_rule: bool = False  # CIL's inertia rule when acting (``CILRS._act``); training never sees it
+    standstill_rule: bool = False  # CIL's inertia rule when acting (agents/cilrs/rules.py); training never sees it
     overspeed_margin: Optional[float] = None  # [m/s] when acting: faster than the speed head's reading + this, acc is
     # at most -overspeed_brake (the image says slow down where the action branch goes on: docs/cilrs.md); None: off
     overspeed_brake: float = 0.5
     restart_after_s: Optional[float] = None  # [s] when acting: standing (< STAND_SPEED) this long, acc is at least
-    # RESTART_ACC until the car passes GO_SPEED: a stop that the camera does not settle (a light a few pixels wide at
-    # 64 px) ends (docs/cilrs.md, "The restart rule"). Needs each episode's memory (act_batch); None: off
+    # RESTART_ACC until the car passes GO_SPEED (agents/cilrs/rules.py). Needs each episode's memory; None: off
 
     def __post_init__(self):
         if self.method not in ENCODER_METHODS:
@@ -366,36 +364,13 @@ class CILRS(nn.Module):
 
     def _act(self, out: Dict[str, torch.Tensor], speed: np.ndarray,
              memory: Optional[Sequence[Dict[str, Any]]] = None) -> np.ndarray:
-        """The branch's action clipped to the box; with ``standstill_rule``, CIL's inertia rule on top (the CARLA
-        imitation agent's: below 2 m/s, when the speed head predicts over 3 m/s, acc is at least 0.4): the image
-        says go where the speed input says stay (docs/cilrs.md). With ``overspeed_margin``, its mirror: faster than
-        the speed head's reading plus the margin, acc is at most -overspeed_brake. With ``restart_after_s``: after
-        standing that long, acc is at least RESTART_ACC until the car passes GO_SPEED (``memory`` keeps each
-        episode's standing steps; the count holds between the two speeds, so a restart goes on until it moves)."""
+        """The branch's action clipped to the box, with the config's acting rules on top (agents/cilrs/rules.py:
+        standstill, overspeed, restart; ``memory`` is each episode's, for the restart rule)."""
         action = np.clip(out["action"].float().cpu().numpy().astype(np.float32), -1.0, 1.0)
         c = self.config
-        if c.restart_after_s is not None:
-            if memory is None or len(memory) != len(action):
-                raise ValueError(f"restart_after_s={c.restart_after_s} needs one memory dict per episode "
-                                 f"(act_batch(obs_list, memory=[{{}}, ...]) or predict's state), got "
-                                 f"{'none' if memory is None else len(memory)} for {len(action)} episodes")
-            wait = int(round(c.restart_after_s / STEP_S))  # steps (a count: no float drift over a long stop)
-            for i, (m, v) in enumerate(zip(memory, np.asarray(speed, np.float32).reshape(-1))):
-                n = m.get("standing_steps", 0)
-                n = n + 1 if v < STAND_SPEED else (0 if v > GO_SPEED else n)
-                m["standing_steps"] = n
-                if n >= wait:
-                    action[i, 0] = max(action[i, 0], RESTART_ACC)
-        if c.standstill_rule or c.overspeed_margin is not None:
-            predicted = out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale
-            speed = np.asarray(speed, np.float32).reshape(-1)
-            if c.standstill_rule:
-                go = (speed < GO_SPEED) & (predicted > 3.0)
-                action[go, 0] = np.maximum(action[go, 0], RESTART_ACC)
-            if c.overspeed_margin is not None:  # the mirror image: the image says slower than the speed input
-                slow = speed > predicted + c.overspeed_margin
-                action[slow, 0] = np.minimum(action[slow, 0], -c.overspeed_brake)
-        return action
+        predicted = (out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale if needs_speed_head(c)
+                     else np.zeros(len(action), np.float32))
+        return apply_acting_rules(c, action, predicted, speed, memory)
 
 
 # ----------------------------------------------------------------------------------------------- files

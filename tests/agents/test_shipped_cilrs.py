@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.cilrs import load_cilrs
-from benchmarks.cilrs_recipe import with_standstill_rule
+from agents.cilrs.rules import with_standstill_rule
 
 SHIPPED = Path(__file__).resolve().parents[2] / "agents" / "cilrs" / "checkpoints" / "recipe_spatial_r0.pt"
 
