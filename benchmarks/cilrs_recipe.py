@@ -321,6 +321,8 @@ def main(argv: Optional[Sequence[str]] = None):
                    help="act with CIL's standstill rule (below 2 m/s, predicted speed over 3 m/s: acc >= 0.4)")
     e.add_argument("--overspeed-margin", type=float, default=None, metavar="M",
                    help="act with the overspeed rule: faster than the speed head's reading + M m/s, acc <= -0.5")
+    e.add_argument("--overspeed-brake", type=float, default=None, metavar="B",
+                   help="the overspeed rule's brake: acc <= -B (default 0.5)")
     e.add_argument("--restart-after", type=float, default=None, metavar="S",
                    help="act with the restart rule: standing (< 0.5 m/s) S seconds, acc >= 0.4 until over 2 m/s")
     e.add_argument("--splits", nargs="+", default=["eval", "test"], choices=["eval", "test"])
@@ -349,7 +351,7 @@ def main(argv: Optional[Sequence[str]] = None):
     if args.cmd == "eval":
         evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers,
                  standstill_rule=args.standstill_rule, overspeed_margin=args.overspeed_margin,
-                 restart_after_s=args.restart_after, splits=args.splits)
+                 overspeed_brake=args.overspeed_brake, restart_after_s=args.restart_after, splits=args.splits)
         return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
     run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
@@ -568,7 +570,7 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
 
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
              episodes_per_worker: int = 16, standstill_rule: bool = False, overspeed_margin: Optional[float] = None,
-             restart_after_s: Optional[float] = None,
+             overspeed_brake: Optional[float] = None, restart_after_s: Optional[float] = None,
              splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from agents.cilrs.rules import with_acting_rules
@@ -576,6 +578,7 @@ def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: s
 
     rules = {**({"standstill_rule": True} if standstill_rule else {}),
              **({"overspeed_margin": overspeed_margin} if overspeed_margin is not None else {}),
+             **({"overspeed_brake": overspeed_brake} if overspeed_brake is not None else {}),
              **({"restart_after_s": restart_after_s} if restart_after_s is not None else {})}
     if rules:  # the copy goes with the run's outputs, never beside a committed agent
         agent = str(with_acting_rules(agent, out_dir=Path(out) / "standstill_agents", **rules))
