@@ -452,11 +452,11 @@ class Study(StageEngine):
         if stage and not Path(agent.partition(":")[2]).is_file():
             self.rebuild_stage(stage)
         self._set_aside_stale_rows(out / f"{name}.episodes.jsonl", name=name, agent=agent)
-        if p.overspeed_margin is not None and agent.startswith("cilrs:"):  # a copy that acts with it, same weights
+        rules = self.scoring_rules()
+        if rules and agent.startswith("cilrs:"):  # a copy that acts with them, same weights
             from agents.cilrs.rules import with_acting_rules
 
-            agent = "cilrs:" + str(with_acting_rules(agent.partition(":")[2], out_dir=out / "acting_rules",
-                                                     overspeed_margin=p.overspeed_margin))
+            agent = "cilrs:" + str(with_acting_rules(agent.partition(":")[2], out_dir=out / "acting_rules", **rules))
         opts = LeaderboardOptions(agent=agent, splits=tuple(splits), seeds=tuple(seeds or p.eval_seeds),
                                   traffic=p.traffic, routes=None if p.eval_routes else routes,
                                   route_ids=p.eval_routes or None, workers=p.workers,
@@ -471,12 +471,18 @@ class Study(StageEngine):
         payload = run_leaderboard(opts, log=self.log, on_episode=on_episode)
         return {"summary": payload["summary"], "routes_note": payload["routes_note"], "file": f"{name}.json"}
 
+    def scoring_rules(self) -> Dict[str, Any]:
+        """The acting rules the preset's agents are scored with beyond those they drive their rounds with
+        (agents/cilrs/rules.py): only those it sets."""
+        p = self.preset
+        return {k: v for k, v in (("overspeed_margin", p.overspeed_margin), ("restart_after_s", p.restart_after_s))
+                if v is not None}
+
     def _eval_base(self, dag: Mapping[str, Any]) -> Dict[str, Any]:
         p = self.preset
         base = {"dagger": dag["hash"], "seeds": p.eval_seeds, "traffic": p.traffic, "eval_routes": p.eval_routes,
-                "max_episode_steps": p.eval_max_episode_steps, "precision": self.eval_precision()}
-        if p.overspeed_margin is not None:  # set only where used: the stages made before it keep their keys
-            base["overspeed_margin"] = p.overspeed_margin
+                "max_episode_steps": p.eval_max_episode_steps, "precision": self.eval_precision(),
+                **self.scoring_rules()}  # set only where used: the stages made before a rule keep their keys
         return base if p.device == "cpu" else {**base, "device": p.device}  # CPU stages keep their hashes
 
     def stage_curves(self, method: str, mode: str, dag: Mapping[str, Any], seed: Optional[int] = None) -> Dict[str, Any]:

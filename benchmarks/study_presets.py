@@ -70,6 +70,7 @@ class StudyPreset:
     standstill_rule: bool = False  # CIL's standstill rule when the agents act (DAgger rounds and evaluation)
     overspeed_margin: Optional[float] = None  # [m/s] the overspeed rule (CILRSConfig.overspeed_margin) when the
     # agents are scored (curves, finals); the DAgger rounds drive without it, as the measured recipe did
+    restart_after_s: Optional[float] = None  # [s] the restart rule (CILRSConfig.restart_after_s), as overspeed_margin
     retrain: str = "scratch"  # a round r >= 1: scratch (the paper) | finetune (from agent r-1, the options below)
     finetune_epochs: int = 3  # retrain="finetune": epochs of a round r >= 1, at a constant finetune_lr
     finetune_lr: float = 3e-5
@@ -196,11 +197,12 @@ PRESETS = {
 # The lite study on the recipe that drives (docs/cilrs.md; examples/train_cilrs_dagger.py's drive preset): f_E
 # frozen, its un-pooled map cached, a spatial head; whole train routes twice with recovery noise (208k frames,
 # 8 episodes in lockstep); one DAgger round fine-tuned from agent 0 with the braking share of the demonstrations and
-# a stop's frames half go; the standstill rule; scored with the overspeed rule (2 m/s); two training seeds per method. Its own run folder and archive.
+# a stop's frames half go; the standstill rule; scored with the overspeed rule (2 m/s) and the restart rule (20 s);
+# two training seeds per method. Its own run folder and archive.
 PRESETS["lite-drive"] = StudyPreset(
     name="lite-drive", modes=("frozen",), extra_methods=(), demo_frames=208_000, demo_cover=True, collect_envs=8,
     collect_max_episode_steps=1200, rounds=1, dagger_steps=54_000, frame_cap_fraction=1.0, pool="spatial",
-    standstill_rule=True, overspeed_margin=2.0, head_epochs=10, head_batch_size=256, head_lr=3e-4,
+    standstill_rule=True, overspeed_margin=2.0, restart_after_s=20.0, head_epochs=10, head_batch_size=256, head_lr=3e-4,
     head_lr_step_epoch=8, retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, restart_share=0.5, brake_share=0.32,
     train_seeds=(0, 1), curve_routes=4, curve_seeds=(0,), final_routes=12, episodes_per_worker=16, archive=True)
 # The frozen-encoder rows at lite's scale (f_E fixed, features cached, the head trained in minutes): they share

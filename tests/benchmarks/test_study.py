@@ -116,7 +116,7 @@ def test_training_seeds_and_the_drive_recipes_knobs(tmp_path, dino_weights):
     preset = PRESETS["smoke"].with_overrides(methods=("dino",), modes=("frozen",), bc_baseline=(), train_seeds=(0, 1),
                                              pool="spatial", standstill_rule=True, demo_cover=True, collect_envs=2,
                                              retrain="finetune", finetune_epochs=1, restart_share=0.5, brake_share=0.5,
-                                             overspeed_margin=2.0, ceilings="none")
+                                             overspeed_margin=2.0, restart_after_s=20.0, ceilings="none")
     s = Study(preset=preset, out=tmp_path / "run", weights={"dino": dino_weights}, report_dir=tmp_path / "report",
               log=lambda m: None, threads=1, command="python -m benchmarks.study (test)")
     report = s.run()
@@ -140,11 +140,14 @@ def test_training_seeds_and_the_drive_recipes_knobs(tmp_path, dino_weights):
         model = load_cilrs(tmp_path / "run" / run["dagger"]["agents"][-1])
         assert model.config.pool == "spatial" and model.config.standstill_rule
         assert model.config.overspeed_margin is None  # the DAgger rounds drive without the overspeed rule
-    # ... and the agents are scored with it: a copy of each file, the stage key says so
+        assert model.config.restart_after_s is None  # ... and without the restart rule
+    # ... and the agents are scored with them: a copy of each file, the stage key says so
     for ev in (tmp_path / "run").glob("eval-dino-frozen*"):
-        assert json.loads((ev / "DONE.json").read_text())["config"]["overspeed_margin"] == 2.0
+        key = json.loads((ev / "DONE.json").read_text())["config"]
+        assert key["overspeed_margin"] == 2.0 and key["restart_after_s"] == 20.0
         copies = sorted((ev / "acting_rules").glob("*.pt"))
-        assert copies and all(load_cilrs(c).config.overspeed_margin == 2.0 for c in copies)
+        assert copies and all((load_cilrs(c).config.overspeed_margin, load_cilrs(c).config.restart_after_s) == (2.0, 20.0)
+                              for c in copies)
     heads = [load_cilrs(tmp_path / "run" / r["dagger"]["agents"][0]).state_dict() for r in report["runs"].values()]
     assert any(not torch.equal(heads[0][k], heads[1][k]) for k in heads[0])  # two trainings, not one twice
 
