@@ -13,7 +13,9 @@ Presets (explicit flags override them):
          54k agent steps (episodes capped at 1200 steps), at most 32 % of its frames braking (as many as in the
          demonstrations); round 0 trains 10 epochs at lr 3e-4 (x0.1 from epoch 8), batch 256, and a DAgger round
          fine-tunes the last agent for 3 epochs at lr 3e-5, its epochs drawing a stop's frames half "go"; the
-         agents act with CIL's standstill rule. Its measured time and driving are in docs/cilrs.md.
+         agents act with CIL's standstill rule, and beside each agent.pt an agent_scored.pt acts with the overspeed
+         (2 m/s) and restart (20 s) rules as well (the rounds drive without them). Its measured time and driving
+         are in docs/cilrs.md.
   smoke  random resnet18 at 64 px, 300 demo frames, 2 DAgger rounds of 200 steps, 2 epochs, batch 32: checks
          the whole pipeline runs (its agents are far too undertrained to drive well).
   cpu    resnet18 at 96 px, 20k demo frames, 5 rounds of 20k steps, 10 epochs (x0.1 from epoch 8), batch 64.
@@ -36,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Dict, Optional, Sequence
 
 import torch
@@ -58,7 +61,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
                   standstill_rule=True, rounds=1, demo_frames=208_000, demo_cover=True, demo_noise=True,
                   dagger_steps=54_000, max_episode_steps=1200, epochs=10, batch_size=256, lr=3e-4, lr_step_epoch=8,
                   retrain="finetune", finetune_epochs=3, finetune_lr=3e-5, finetune_restart_share=0.5,
-                  brake_share=0.32, n_envs=8),
+                  brake_share=0.32, n_envs=8, overspeed_margin=2.0, restart_after=20.0),
     "paper": {},
 }
 CHOICES = {"preset": tuple(PRESETS), "pool": ("avg", "spatial"), "mode": ("finetune", "frozen"), "method": ENCODER_METHODS, "arch": ARCHS, "expert": EXPERT_CHOICES,
@@ -86,6 +89,9 @@ class Options:
     standstill_rule: bool = option(False, "CIL's standstill rule when the agents act (DAgger rounds and the file "
                                           "the Leaderboard loads): below 2 m/s, when the speed head predicts over "
                                           "3 m/s, acc >= 0.4")
+    overspeed_margin: float = option(0.0, "> 0: also write each agent's copy that acts with the overspeed rule at "
+                                          "this margin [m/s] (agents/cilrs/rules.py); the rounds drive without it")
+    restart_after: float = option(0.0, "> 0: ... and with the restart rule after standing this long [s]")
     image_size: int = option(128, "[px] shorter side of the resized camera (the camera is 144x256); smaller is faster")
     store_size: int = option(0, "[px] shorter side frames are stored at (0: full camera size); = image_size saves disk")
     expert: str = option("auto", "auto (coach if its file exists, else autopilot) | coach | autopilot",
@@ -181,7 +187,28 @@ def main(argv: Optional[Sequence[str]] = None):
     t0 = time.time()
     agents = build_trainer(o).run()
     print(f"done in {time.time() - t0:.0f} s; agents:", *map(str, agents), sep="\n  ")
+    scored = scoring_copies(o, agents)
+    if scored:
+        print("each acting with the scoring rules (docs/cilrs.md, \"The restart rule\"):", *map(str, scored), sep="\n  ")
+        print(f"score the last: python -m benchmarks.leaderboard --agent cilrs:{scored[-1]} --splits eval test "
+              f"--seeds 0 1 2")
     return agents
+
+
+def scoring_copies(o: Options, agents: Sequence[Path]) -> list:
+    """Beside each agent file, a copy acting with the overspeed and restart rules the options set (same weights;
+    the rounds were driven without them, as docs/cilrs.md measured): ``agent_scored.pt``. None set: none."""
+    from agents.cilrs.rules import with_acting_rules
+
+    rules = {**({"overspeed_margin": o.overspeed_margin} if o.overspeed_margin > 0 else {}),
+             **({"restart_after_s": o.restart_after} if o.restart_after > 0 else {})}
+    if not rules:
+        return []
+    out = []
+    for a in agents:
+        copy = with_acting_rules(a, **rules)
+        out.append(copy.replace(Path(a).with_name("agent_scored.pt")))
+    return out
 
 
 if __name__ == "__main__":

@@ -66,8 +66,9 @@ def with_acting_rules(agent: Union[str, os.PathLike], out_dir: Optional[Union[st
                       **rules) -> Path:
     """A copy of an agent file whose agent acts with other acting rules (RULE_FIELDS of ``CILRSConfig``); the
     weights are the same, so no training: ``<stem>_<digest of its path>_<rules>.pt`` in ``out_dir`` (None: beside
-    it), made again when the agent file is newer than the copy."""
-    from agents.cilrs.model import load_cilrs, save_cilrs_head
+    it), made again when the agent file is newer than the copy. The copy keeps the file's kind and precision: an
+    agent file stays one, a head file stays a head file, in float16 only where the source is."""
+    from agents.cilrs.model import load_cilrs, read_cilrs_file, save_cilrs, save_cilrs_head
 
     bad = sorted(set(rules) - set(RULE_FIELDS))
     if bad:
@@ -79,7 +80,13 @@ def with_acting_rules(agent: Union[str, os.PathLike], out_dir: Optional[Union[st
     if not out.is_file() or out.stat().st_mtime < agent.stat().st_mtime:
         model = load_cilrs(agent)
         model.config = replace(model.config, **rules)
-        save_cilrs_head(model, out, meta={**model.meta, "acting_rules_on": str(agent), "acting_rules": json.dumps(rules)})
+        meta = {**model.meta, "acting_rules_on": str(agent), "acting_rules": json.dumps(rules)}
+        source = read_cilrs_file(agent)
+        if source["encoder_sha256"] is not None:  # a head file (only those carry f_E's digest)
+            half = any(str(v.dtype) == "torch.float16" for v in source["state_dict"].values())
+            save_cilrs_head(model, out, meta=meta, half=half)
+        else:
+            save_cilrs(model, out, meta=meta)
     return out
 
 

@@ -252,6 +252,26 @@ def test_the_restart_rule_goes_after_standing_its_time_and_keeps_going_until_mov
         tiny_config(restart_after_s=0.0)
 
 
+def test_a_copy_with_other_acting_rules_keeps_the_weights_bit_for_bit_and_the_file_kind(tmp_path):
+    from agents.cilrs.model import load_cilrs, read_cilrs_file, save_cilrs, save_cilrs_head
+    from agents.cilrs.rules import with_acting_rules
+
+    model = CILRS(tiny_config(pool="spatial", freeze="all", neck_channels=4, neck_dim=16)).eval()
+    files = {"full": save_cilrs(model, tmp_path / "full.pt"),
+             "head32": save_cilrs_head(model, tmp_path / "head32.pt", half=False),
+             "head16": save_cilrs_head(model, tmp_path / "head16.pt")}
+    for name, f in files.items():
+        copy = with_acting_rules(f, tmp_path / "rules", overspeed_margin=2.0, restart_after_s=20.0)
+        a, b = read_cilrs_file(f), read_cilrs_file(copy)
+        assert (a["encoder_sha256"] is None) == (b["encoder_sha256"] is None), name  # a head file stays one
+        assert a["state_dict"].keys() == b["state_dict"].keys()
+        assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"]), name
+        cfg = load_cilrs(copy).config
+        assert (cfg.overspeed_margin, cfg.restart_after_s) == (2.0, 20.0)
+    with pytest.raises(ValueError, match="valid"):
+        with_acting_rules(files["full"], tmp_path, overspeed=2.0)
+
+
 def test_the_restart_rule_through_predict_keeps_its_count_in_the_sb3_state():
     model = CILRS(tiny_config(restart_after_s=0.2)).eval()
     obs = {"camera": np.zeros((32, 48, 3), np.uint8), "speed": np.zeros(1, np.float32), "command": 0}

@@ -259,6 +259,10 @@ def test_example_drive_preset_covers_routes_with_noise_and_a_spatial_agent_that_
     assert sorted(m["route"] for m in metas) == routes  # episode e drives routes[e % 2], not a random draw
     model = load_cilrs(agent)
     assert model.config.pool == "spatial" and model.config.standstill_rule
+    assert model.config.overspeed_margin is None and model.config.restart_after_s is None  # the rounds drive without
+    (scored,) = mod["scoring_copies"](o, [agent])  # ... and the agent is scored with them: agent_scored.pt beside it
+    assert scored == agent.with_name("agent_scored.pt")
+    assert (load_cilrs(scored).config.overspeed_margin, load_cilrs(scored).config.restart_after_s) == (2.0, 20.0)
 
 
 def test_noise_in_the_agents_rounds_is_an_option_with_its_own_peak_and_round_zero_keeps_its_own(tmp_path):
