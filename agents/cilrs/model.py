@@ -65,7 +65,7 @@ from torch import nn
 
 from agents.encoders import (ARCHS, ENCODER_METHODS, STAGE_PREFIXES, ImageNormalize, atomic_torch_save, dilate_last_stage,
                              freeze_encoder, make_encoder)
-from agents.cilrs.rules import apply_acting_rules, needs_speed_head
+from agents.cilrs.rules import apply_acting_rules
 from carlalite_env.config import DEFAULT_CONFIG
 
 AGENT_FORMAT = "leaderboardlite.cilrs/1"
@@ -368,8 +368,7 @@ class CILRS(nn.Module):
         standstill, overspeed, restart; ``memory`` is each episode's, for the restart rule)."""
         action = np.clip(out["action"].float().cpu().numpy().astype(np.float32), -1.0, 1.0)
         c = self.config
-        predicted = (out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale if needs_speed_head(c)
-                     else np.zeros(len(action), np.float32))
+        predicted = out["speed"].float().cpu().numpy().reshape(-1) * c.speed_scale  # [m/s], the speed head's reading
         return apply_acting_rules(c, action, predicted, speed, memory)
 
 

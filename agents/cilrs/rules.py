@@ -57,11 +57,6 @@ def apply_acting_rules(config: Any, action: np.ndarray, predicted: np.ndarray, s
     return action
 
 
-def needs_speed_head(config: Any) -> bool:
-    """Whether a rule of ``config`` reads the speed head (the caller then converts it to m/s)."""
-    return bool(config.standstill_rule or config.overspeed_margin is not None)
-
-
 def with_acting_rules(agent: Union[str, os.PathLike], out_dir: Optional[Union[str, os.PathLike]] = None,
                       **rules) -> Path:
     """A copy of an agent file whose agent acts with other acting rules (RULE_FIELDS of ``CILRSConfig``); the
