@@ -36,7 +36,7 @@ KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "s
                          "fixed_bn": False, "overspeed_margin": None, "overspeed_brake": 0.5,
                          "restart_after_s": None},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0, "restart_share": 0.0},
-               "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None}}
+               "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None, "random_share": 0.0}}
 
 
 def key_fields(settings: Any, part: str) -> Dict[str, Any]:

@@ -103,6 +103,8 @@ class Options:
     max_episode_steps: int = option(0, "cap per episode [steps at 10 Hz] (0: none); spreads a round over more routes")
     demo_cover: bool = option(False, "round 0 drives the train routes in turn, each whole (the cap applies to later "
                                      "rounds only); else random routes")
+    random_share: float = option(0.0, "every round: this share of the episodes drive a fresh route of the train "
+                                      "towns (route 'random') instead of a benchmark route")
     demo_noise: bool = option(False, "round 0: recovery noise in the executed steering, the coach's clean label "
                                      "(agents/cilrs/recovery.py)")
     dagger_noise_peak: tuple[float, ...] = option((), "rounds >= 1: recovery noise bursts of peak |steer offset| in "
@@ -168,7 +170,7 @@ def build_trainer(o: Options, **overrides) -> DaggerTrainer:
                            steer_threshold=o.steer_threshold if o.steer_threshold >= 0 else None,
                            retrain=o.retrain, traffic=o.traffic, env_mode=o.env_mode,
                            store_size=image_size_for(o.store_size) if o.store_size else None, seed=o.seed,
-                           demo_cover=o.demo_cover, demo_noise=o.demo_noise,
+                           demo_cover=o.demo_cover, demo_noise=o.demo_noise, random_share=o.random_share,
                            dagger_noise_peak=_pair("--dagger-noise-peak", o.dagger_noise_peak))
     beta = LinearBeta(o.beta_rampdown_rounds) if o.beta_rampdown_rounds > 0 else ConstantBeta(o.beta)
     expert = overrides.pop("expert", None) or make_expert(o.expert, o.coach_path or None)

@@ -39,6 +39,7 @@ import torch
 from agents.cilrs.data import FrameRecord, clean_partial, list_shards, read_shard_meta, round_dir, shard_dir, write_shard
 from agents.cilrs.model import OBS_KEYS as AGENT_OBS_KEYS
 from agents.cilrs.model import image_size_for, resize_frames
+from carlalite_env.world.routes import RANDOM_ROUTE
 
 KEEP_CHOICES = ("all", "disagree")
 StoreSize = Union[int, Tuple[int, int], None]
@@ -95,27 +96,35 @@ class CollectJob:
 
 
 def iter_jobs(routes: Sequence[str], *, seed: int, round_index: int, max_steps: Optional[int] = None,
-              cover: bool = True) -> Iterator[CollectJob]:
-    """Jobs 0, 1, ... without end (``plan_jobs`` takes the first n): ``cover``: episode e drives
-    routes[e % len(routes)] (every route equally often: the demonstrations' coverage); else a route drawn at
-    random. The reset seed (traffic, weather, noise) is drawn from default_rng([seed, round_index, e]) either way."""
+              cover: bool = True, random_share: float = 0.0) -> Iterator[CollectJob]:
+    """Jobs 0, 1, ... without end (``plan_jobs`` takes the first n): ``cover``: the k-th episode on a benchmark
+    route drives routes[k % len(routes)] (every route equally often: the demonstrations' coverage); else a route
+    drawn at random. ``random_share``: about this share of the episodes drive a fresh route of the split's towns
+    instead (route "random", drawn by the env from the reset seed: more bends and junctions than the benchmark's
+    routes show). The reset seed (traffic, weather, noise) is drawn from default_rng([seed, round_index, e])."""
     if not routes:
         raise ValueError("need at least one route")
+    if not 0.0 <= random_share <= 1.0:
+        raise ValueError(f"random_share={random_share}; valid: a share in [0, 1]")
     routes = list(routes)
+    k = 0  # episodes on benchmark routes so far
     for e in itertools.count():
         rng = np.random.default_rng([seed, round_index, e])
         pick = int(rng.integers(len(routes)))
-        route = routes[e % len(routes)] if cover else routes[pick]
+        # its own stream, so that random_share=0 keeps every job of the runs made before it
+        fresh = random_share > 0 and np.random.default_rng([seed, round_index, e, 1]).random() < random_share
+        route = RANDOM_ROUTE if fresh else (routes[k % len(routes)] if cover else routes[pick])
+        k += not fresh
         yield CollectJob(index=e, route=route, reset_seed=int(rng.integers(2**31 - 1)), max_steps=max_steps)
 
 
 def plan_jobs(routes: Sequence[str], episodes: int, *, seed: int, round_index: int,
-              max_steps: Optional[int] = None, cover: bool = True) -> List[CollectJob]:
+              max_steps: Optional[int] = None, cover: bool = True, random_share: float = 0.0) -> List[CollectJob]:
     """The first ``episodes`` jobs of ``iter_jobs``."""
     if episodes < 0 or not routes:
         raise ValueError(f"need episodes >= 0 and at least one route, got {episodes} and {list(routes)}")
     return list(itertools.islice(iter_jobs(routes, seed=seed, round_index=round_index, max_steps=max_steps,
-                                           cover=cover), episodes))
+                                           cover=cover, random_share=random_share), episodes))
 
 
 # ---------------------------------------------------------------------------------------------- one step
@@ -299,6 +308,7 @@ def _end(s: _Slot, metas: Dict[int, Dict[str, Any]], data_dir, round_index: int,
     record = FrameRecord.from_frames(s.frames, shape)
     m = s.info.get("metrics", {})
     meta = {"round": round_index, "episode": s.job.index, "route": s.job.route, "weather": s.info.get("weather"),
+            **({"route_id": s.info.get("route")} if s.job.route == RANDOM_ROUTE else {}),  # the fresh route drawn
             "reset_seed": s.job.reset_seed, "visited_steps": s.steps, "expert_steps": s.expert_steps,
             "noisy_steps": s.noisy_steps, "beta": s.beta, "termination": termination,
             "route_completion": float(m.get("route_completion", float("nan"))),

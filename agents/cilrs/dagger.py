@@ -80,6 +80,8 @@ class DaggerOptions:
     seed: int = 0  # episode e of round r draws its route and reset seed from default_rng([seed, r, e])
     demo_cover: bool = False  # round 0: episode e drives train route e % n, the whole route (max_episode_steps
     # applies to rounds >= 1 only); False: routes drawn at random, capped as every round
+    random_share: float = 0.0  # every round: about this share of the episodes drive a fresh route of the train
+    # towns (route "random", collect.iter_jobs) instead of a benchmark route; the rest as demo_cover says
     demo_noise: bool = False  # round 0: recovery noise in the executed steering, clean labels (agents/cilrs/recovery.py,
     # RecoveryNoise's defaults: CIL's triangular bursts on ~17 % of the steps)
     dagger_noise_peak: Optional[Tuple[float, float]] = None  # rounds >= 1: recovery noise bursts with this peak
@@ -92,6 +94,8 @@ class DaggerOptions:
             raise ValueError(f"retrain={self.retrain!r}; valid: {list(RETRAIN_CHOICES)}")
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1:
             raise ValueError("rounds >= 0, demo_frames >= 1 and dagger_steps >= 1 are required")
+        if not 0.0 <= self.random_share <= 1.0:
+            raise ValueError(f"random_share={self.random_share}; valid: a share in [0, 1]")
         if self.store_size is not None:
             object.__setattr__(self, "store_size", image_size_for(self.store_size))
         if self.dagger_noise_peak is not None:  # checked by RecoveryNoise; kept a tuple
@@ -311,7 +315,7 @@ class DaggerTrainer:
         t0 = time.time()
         cover = r == 0 and opts.demo_cover
         jobs = iter_jobs(self.routes, seed=opts.seed, round_index=r, max_steps=None if cover else opts.max_episode_steps,
-                         cover=cover)
+                         cover=cover, random_share=opts.random_share)
         metas = collect(jobs, data_dir=self.data_dir, round_index=r, expert=self.expert,
                         env_fn=functools.partial(self.make_env, r),
                         agent=None if r == 0 else agent, beta=beta, keep="all" if r == 0 else "disagree",

@@ -52,6 +52,20 @@ def test_plan_jobs_is_a_pure_function_and_covers_every_route():
         plan_jobs([], 3, seed=0, round_index=0)
 
 
+def test_a_random_share_drives_fresh_routes_and_covers_the_benchmark_routes_with_the_rest():
+    routes = [f"R{i}" for i in range(4)]
+    plain = plan_jobs(routes, 200, seed=3, round_index=0)
+    assert plan_jobs(routes, 200, seed=3, round_index=0, random_share=0.0) == plain  # earlier runs' jobs
+    mixed = plan_jobs(routes, 200, seed=3, round_index=0, random_share=0.5)
+    fresh = [j for j in mixed if j.route == "random"]
+    assert 60 <= len(fresh) <= 140  # binomial(200, 0.5): far inside
+    rest = [j.route for j in mixed if j.route != "random"]
+    assert rest == (routes * 200)[:len(rest)]  # the benchmark routes still in turn
+    assert [j.reset_seed for j in mixed] == [j.reset_seed for j in plain]
+    with pytest.raises(ValueError, match=r"valid: a share in \[0, 1\]"):
+        plan_jobs(routes, 3, seed=0, round_index=0, random_share=1.5)
+
+
 def test_lockstep_gives_the_shards_of_one_episode_at_a_time(tmp_path):
     expert = Expert()
     together = collect(jobs(), data_dir=tmp_path / "a", round_index=0, expert=expert, env_fn=lambda: FakeEnv(30),
