@@ -573,13 +573,11 @@ def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: s
              overspeed_brake: Optional[float] = None, restart_after_s: Optional[float] = None,
              splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
-    from agents.cilrs.rules import with_acting_rules
+    from agents.cilrs.rules import rules_on, with_acting_rules
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
-    rules = {**({"standstill_rule": True} if standstill_rule else {}),
-             **({"overspeed_margin": overspeed_margin} if overspeed_margin is not None else {}),
-             **({"overspeed_brake": overspeed_brake} if overspeed_brake is not None else {}),
-             **({"restart_after_s": restart_after_s} if restart_after_s is not None else {})}
+    rules = rules_on(standstill_rule=standstill_rule, overspeed_margin=overspeed_margin,
+                     overspeed_brake=overspeed_brake, restart_after_s=restart_after_s)
     if rules:  # the copy goes with the run's outputs, never beside a committed agent
         agent = str(with_acting_rules(agent, out_dir=Path(out) / "standstill_agents", **rules))
 

@@ -474,9 +474,9 @@ class Study(StageEngine):
     def scoring_rules(self) -> Dict[str, Any]:
         """The acting rules the preset's agents are scored with beyond those they drive their rounds with
         (agents/cilrs/rules.py): only those it sets."""
-        p = self.preset
-        return {k: v for k, v in (("overspeed_margin", p.overspeed_margin), ("restart_after_s", p.restart_after_s))
-                if v is not None}
+        from agents.cilrs.rules import rules_on
+
+        return rules_on(overspeed_margin=self.preset.overspeed_margin, restart_after_s=self.preset.restart_after_s)
 
     def _eval_base(self, dag: Mapping[str, Any]) -> Dict[str, Any]:
         p = self.preset

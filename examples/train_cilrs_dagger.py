@@ -200,10 +200,10 @@ def main(argv: Optional[Sequence[str]] = None):
 def scoring_copies(o: Options, agents: Sequence[Path]) -> list:
     """Beside each agent file, a copy acting with the overspeed and restart rules the options set (same weights;
     the rounds were driven without them, as docs/cilrs.md measured): ``agent_scored.pt``. None set: none."""
-    from agents.cilrs.rules import with_acting_rules
+    from agents.cilrs.rules import rules_on, with_acting_rules
 
-    rules = {**({"overspeed_margin": o.overspeed_margin} if o.overspeed_margin > 0 else {}),
-             **({"restart_after_s": o.restart_after} if o.restart_after > 0 else {})}
+    rules = rules_on(overspeed_margin=o.overspeed_margin if o.overspeed_margin > 0 else None,  # 0: off
+                     restart_after_s=o.restart_after if o.restart_after > 0 else None)
     if not rules:
         return []
     out = []

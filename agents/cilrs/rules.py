@@ -57,6 +57,15 @@ def apply_acting_rules(config: Any, action: np.ndarray, predicted: np.ndarray, s
     return action
 
 
+def rules_on(**settings) -> Dict[str, Any]:
+    """The acting rules among ``settings`` (RULE_FIELDS of ``CILRSConfig``) that are on: None or False is off.
+    Raises on a name that is not a rule."""
+    bad = sorted(set(settings) - set(RULE_FIELDS))
+    if bad:
+        raise ValueError(f"unknown acting rules {bad}; valid: {list(RULE_FIELDS)}")
+    return {k: v for k, v in settings.items() if v is not None and v is not False}
+
+
 def with_acting_rules(agent: Union[str, os.PathLike], out_dir: Optional[Union[str, os.PathLike]] = None,
                       **rules) -> Path:
     """A copy of an agent file whose agent acts with other acting rules (RULE_FIELDS of ``CILRSConfig``); the
@@ -65,9 +74,7 @@ def with_acting_rules(agent: Union[str, os.PathLike], out_dir: Optional[Union[st
     agent file stays one, a head file stays a head file, in float16 only where the source is."""
     from agents.cilrs.model import load_cilrs, read_cilrs_file, save_cilrs, save_cilrs_head
 
-    bad = sorted(set(rules) - set(RULE_FIELDS))
-    if bad:
-        raise ValueError(f"unknown acting rules {bad}; valid: {list(RULE_FIELDS)}")
+    rules_on(**rules)  # the names checked
     agent = Path(agent)
     tag = hashlib.sha1(str(agent.resolve()).encode()).hexdigest()[:8]  # two runs' agent_head.pt: two copies
     what = "_".join("standstill" if k == "standstill_rule" else f"{k}{v}" for k, v in sorted(rules.items()))

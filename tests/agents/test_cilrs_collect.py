@@ -286,6 +286,15 @@ def test_a_copy_with_other_acting_rules_keeps_the_weights_bit_for_bit_and_the_fi
         with_acting_rules(files["full"], tmp_path, overspeed=2.0)
 
 
+def test_rules_on_keeps_the_rules_that_are_on_and_names_the_valid_ones():
+    from agents.cilrs.rules import rules_on
+
+    assert rules_on(standstill_rule=False, overspeed_margin=None, restart_after_s=20.0) == {"restart_after_s": 20.0}
+    assert rules_on(standstill_rule=True, overspeed_margin=0.0) == {"standstill_rule": True, "overspeed_margin": 0.0}
+    with pytest.raises(ValueError, match="valid: .*restart_after_s"):
+        rules_on(restart=20.0)
+
+
 def test_the_restart_rule_through_predict_keeps_its_count_in_the_sb3_state():
     model = CILRS(tiny_config(restart_after_s=0.2)).eval()
     obs = {"camera": np.zeros((32, 48, 3), np.uint8), "speed": np.zeros(1, np.float32), "command": 0}
