@@ -26,6 +26,7 @@ labels all lockstep episodes in one forward; ``distill=True`` stores its ``disti
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import multiprocessing as mp
 import os
@@ -170,6 +171,15 @@ def agent_actions(agent: Any, obs_list: Sequence[Dict[str, np.ndarray]],
     return np.stack([np.asarray(agent.predict(o)[0], np.float32) for o in seen])
 
 
+def route_spec_record(env: Any) -> Dict[str, Any]:
+    """The RouteSpec an env drives this episode, as a shard's meta.json keeps it: a fresh route ("random") has no
+    benchmark id, so check_training_shards checks it by its lanes (agents/cilrs/conditions.py)."""
+    spec = getattr(env.unwrapped, "route_spec", None)
+    if spec is None:
+        raise ValueError("the collection env has no route_spec to record for its fresh route")
+    return {**dataclasses.asdict(spec), "lanes": list(spec.lanes)}
+
+
 class _Slot:
     """A running episode: its env, last observation, and the frames it keeps."""
 
@@ -308,7 +318,7 @@ def _end(s: _Slot, metas: Dict[int, Dict[str, Any]], data_dir, round_index: int,
     record = FrameRecord.from_frames(s.frames, shape)
     m = s.info.get("metrics", {})
     meta = {"round": round_index, "episode": s.job.index, "route": s.job.route, "weather": s.info.get("weather"),
-            **({"route_id": s.info.get("route")} if s.job.route == RANDOM_ROUTE else {}),  # the fresh route drawn
+            **({"route_spec": route_spec_record(s.env)} if s.job.route == RANDOM_ROUTE else {}),  # the fresh route
             "reset_seed": s.job.reset_seed, "visited_steps": s.steps, "expert_steps": s.expert_steps,
             "noisy_steps": s.noisy_steps, "beta": s.beta, "termination": termination,
             "route_completion": float(m.get("route_completion", float("nan"))),

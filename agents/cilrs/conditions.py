@@ -76,14 +76,22 @@ def check_training_conditions(*, stage: str, routes: Iterable[str] = (), weather
 
 def check_training_shards(shards: Sequence[Path], *, stage: str) -> None:
     """Check the route and weather every shard's meta.json records (agents/cilrs/data.py) before using it."""
-    routes, weathers = [], []
+    from carlalite_env.world.routes import RANDOM_ROUTE, RouteSpec
+
+    routes, weathers, missing = [], [], []
     for s in shards:
         meta = json.loads((Path(s) / "meta.json").read_text())
-        routes.append(meta.get("route"))
+        route = meta.get("route")
+        if route == RANDOM_ROUTE:  # a fresh route: checked by the lanes its meta records (collect.route_spec_record)
+            spec = meta.get("route_spec")
+            route = None if spec is None else RouteSpec(**{**spec, "lanes": tuple(spec["lanes"])})
+        if route is None:
+            missing.append(str(s))
+        routes.append(route)
         weathers.append(meta.get("weather"))
-    missing = [str(s) for s, r in zip(shards, routes) if r is None]
     if missing:
-        raise TestConditionError(f"{stage}: shards {missing[:4]} record no route; cannot prove they are train conditions")
+        raise TestConditionError(f"{stage}: shards {missing[:4]} record no route (a fresh route: no route_spec); "
+                                 f"cannot prove they are train conditions")
     check_training_conditions(stage=stage, routes=routes, weathers=weathers)
 
 

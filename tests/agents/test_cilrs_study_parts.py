@@ -1,6 +1,8 @@
 """The study's pieces of agents/cilrs: recovery noise (executed action perturbed, label clean), shared demos and
 the per-round frame cap, the frozen-encoder feature cache, and the no-test-leakage guard of every training stage."""
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -169,6 +171,28 @@ def write_fake_shard(path, *, route, weather):
     rec = FrameRecord(camera=np.zeros((3, 16, 24, 3), np.uint8), speed=np.zeros(3), command=np.zeros(3, np.int64),
                       action=np.zeros((3, 2)), agent_action=np.zeros((3, 2)))
     return write_shard(rec, path, meta={"route": route, "weather": weather})
+
+
+def test_a_fresh_route_shard_is_checked_by_the_route_spec_its_collection_recorded(tmp_path):
+    import carlalite_env  # noqa: F401  (registers the id)
+    from agents.cilrs.collect import route_spec_record
+    from carlalite_env import all_routes
+
+    env = gym.make("LeaderboardLite-v0", split="train")
+    env.reset(seed=3, options={"route": "random"})
+    spec = route_spec_record(env)
+    assert spec["id"].startswith("random-") and spec["town"] in ("Town01", "Town03", "Town04", "Town06")
+    fresh = write_fake_shard(tmp_path / "ep_00000", route="random", weather=WEATHER)
+    with pytest.raises(TestConditionError, match="no route_spec"):
+        check_training_shards([fresh], stage="fit")
+    meta = json.loads((fresh / "meta.json").read_text())
+    (fresh / "meta.json").write_text(json.dumps({**meta, "route_spec": spec}))
+    check_training_shards([fresh], stage="fit")
+    test_route = all_routes()["Town04-test-01"]  # its lanes, tagged train: still refused
+    leak = {**spec, "id": "random-Town04-x", "town": "Town04", "lanes": list(test_route.lanes)}
+    (fresh / "meta.json").write_text(json.dumps({**meta, "route_spec": leak}))
+    with pytest.raises(TestConditionError, match="Town04"):
+        check_training_shards([fresh], stage="fit")
 
 
 def test_conditions_name_test_towns_routes_and_weathers():
