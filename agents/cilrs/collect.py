@@ -26,7 +26,6 @@ labels all lockstep episodes in one forward; ``distill=True`` stores its ``disti
 """
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import multiprocessing as mp
 import os
@@ -177,7 +176,7 @@ def route_spec_record(env: Any) -> Dict[str, Any]:
     spec = getattr(env.unwrapped, "route_spec", None)
     if spec is None:
         raise ValueError("the collection env has no route_spec to record for its fresh route")
-    return {**dataclasses.asdict(spec), "lanes": list(spec.lanes)}
+    return spec.to_json()
 
 
 class _Slot:

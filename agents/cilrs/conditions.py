@@ -16,7 +16,6 @@ junction movement).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
 
@@ -76,15 +75,16 @@ def check_training_conditions(*, stage: str, routes: Iterable[str] = (), weather
 
 def check_training_shards(shards: Sequence[Path], *, stage: str) -> None:
     """Check the route and weather every shard's meta.json records (agents/cilrs/data.py) before using it."""
+    from agents.cilrs.data import read_shard_meta
     from carlalite_env.world.routes import RANDOM_ROUTE, RouteSpec
 
     routes, weathers, missing = [], [], []
     for s in shards:
-        meta = json.loads((Path(s) / "meta.json").read_text())
+        meta = read_shard_meta(s)
         route = meta.get("route")
         if route == RANDOM_ROUTE:  # a fresh route: checked by the lanes its meta records (collect.route_spec_record)
             spec = meta.get("route_spec")
-            route = None if spec is None else RouteSpec(**{**spec, "lanes": tuple(spec["lanes"])})
+            route = None if spec is None else RouteSpec.from_json(spec)
         if route is None:
             missing.append(str(s))
         routes.append(route)

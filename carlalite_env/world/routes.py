@@ -10,7 +10,7 @@ import functools
 import heapq
 import json
 import zlib
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from importlib import resources
 
 import numpy as np
@@ -40,6 +40,15 @@ class RouteSpec:
     goal_s: float  # [m] on the last lane
     length_m: float
     weather: str | None = None  # a user route's own weather (None: the env draws one of its split's)
+
+    def to_json(self) -> dict:
+        """Its fields as JSON values (a record keeps a fresh route this way: it has no benchmark id)."""
+        return {**asdict(self), "lanes": list(self.lanes)}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RouteSpec":
+        """The inverse of ``to_json``."""
+        return cls(**{**d, "lanes": tuple(d["lanes"])})
 
 
 class Route:
