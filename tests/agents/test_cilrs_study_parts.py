@@ -177,12 +177,11 @@ def test_a_fresh_route_shard_is_checked_by_the_route_spec_its_collection_recorde
     import carlalite_env  # noqa: F401  (registers the id)
     from agents.cilrs.collect import route_spec_record
     from carlalite_env import all_routes
+    from carlalite_env.world.routes import RouteSpec
 
     env = gym.make("LeaderboardLite-v0", split="train")
     env.reset(seed=3, options={"route": "random"})
     spec = route_spec_record(env)
-    from carlalite_env.world.routes import RouteSpec
-
     assert RouteSpec.from_json(json.loads(json.dumps(spec))) == env.unwrapped.route_spec  # through meta.json and back
     assert spec["id"].startswith("random-") and spec["town"] in ("Town01", "Town03", "Town04", "Town06")
     fresh = write_fake_shard(tmp_path / "ep_00000", route="random", weather=WEATHER)
