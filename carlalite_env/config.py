@@ -45,6 +45,7 @@ DEFAULT_CONFIG = {
         "w_rotation": 1.0,
         "w_action": 1.0,
         "w_terminal": 1.0,
+        "w_infraction": 0.0,  # not Roach's: the Leaderboard's coefficients as a reward (carlalite_env/reward.py)
     },
     "train_max_lateral_m": 3.5,  # [m] train mode ends an episode beyond this lateral deviation (Roach)
     "train_blocked_s": 90.0,  # [s] train mode: blocked after this long below 0.1 m/s (Roach)

@@ -202,7 +202,7 @@ class LeaderboardLiteEnv(gym.Env):
         reward, terms = roach_reward(speed=w.ego.speed, lateral_offset=w.lateral_offset,
                                      heading_error=w.heading_error, steer=float(a[1]), last_steer=self._last_steer,
                                      hazards=hazards, terminal=end_penalty, severe=severe,
-                                     weights=self.config["reward"])
+                                     weights=self.config["reward"], events=events)
         self._last_steer = float(a[1])
         obs = self._observe()
         info = self._info(terms, reason if (terminated or truncated) else None, hazards, events)

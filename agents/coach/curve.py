@@ -149,14 +149,18 @@ class LearningCurve(BaseCallback):
     seconds it spends add up in ``model.eval_seconds`` (wall, CPU of this process), which the trainer's rates leave out.
 
     :param make_env: builds the evaluation env (Leaderboard rules), once, at the first evaluation.
+    :param save_policies: also write the policy of each point as a coach file, OUT/curve_policies/step_N.zip, so
+        that the curve's best point can be scored and shipped, not only its last.
     """
 
-    def __init__(self, *, out: Path, every: int, routes: Sequence[str], seed: int, make_env: Callable):
+    def __init__(self, *, out: Path, every: int, routes: Sequence[str], seed: int, make_env: Callable,
+                 save_policies: bool = False):
         super().__init__()
         if every < 1:
             raise ValueError(f"every must be >= 1 env steps, got {every}")
         self.out, self.every, self.routes, self.seed, self.make_env = Path(out), every, tuple(routes), seed, make_env
         self.csv, self.png = self.out / "curve.csv", self.out / "curve.png"
+        self.save_policies = save_policies
         self.env = None
         self.last: Optional[int] = None
         self._reset_rollout()
@@ -208,6 +212,10 @@ class LearningCurve(BaseCallback):
             row["ep_rew_mean"] = float(np.mean(returns))
         row.update(sorted(self.ends.items()))
         append_row(self.csv, row)
+        if self.save_policies:
+            from agents.coach.coach_file import save_coach_file
+
+            save_coach_file(self.model.policy, self.out / "curve_policies" / f"step_{step:09d}.zip")
         plot_curve(read_curve(self.csv), self.png, title=f"{self.out}: {len(self.routes)} train routes")
         for key in SUMMARY_FIELDS[2:]:
             self.logger.record(f"eval/{key}", row[key])

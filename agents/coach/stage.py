@@ -29,7 +29,7 @@ from carlalite_env.atomic import atomic_path
 
 POLICY, META, OPTIONS, CURVE, TENSORBOARD = "policy.zip", "stage.json", "options.json", "curve.csv", "tensorboard"
 # options that say where, how fast or how far a run goes, not what it trains: a stage goes on under other values
-PLACE_FIELDS = ("out", "resume", "from_stage", "progress", "export", "device", "workers", "train_threads",
+PLACE_FIELDS = ("out", "resume", "from_stage", "progress", "export", "device", "workers", "train_threads", "curve_policies",
                 "total_steps", "checkpoint_every", "keep_checkpoints", "eval_every")
 
 

@@ -133,6 +133,11 @@ class CoachTrainOptions:
                                          "every update whose rollout starts before this; 0: none")
     anchor_coef: float = option(0.0, "weight of KL(pi_start || pi) to the policy the run started from (init_from), "
                                      "on the rollout's observations; 0: off")
+    anchor_from: str = option("", "fresh runs only: anchor to these weights (a coach file or state-dict .pth) instead "
+                                  "of the starting policy, e.g. the cloned coach while init_from is a PPO stage")
+    infraction_weight: float = option(0.0, "weight of the reward's r_infraction (carlalite_env/reward.py: the share of DS "
+                                           "the Leaderboard takes for each infraction, e.g. -0.4 a vehicle collision); "
+                                           "0: Roach's reward")
     anchor_decay_steps: int = option(0, "the anchor's weight falls linearly to 0 over this many env steps after "
                                         "the critic warm-up; 0: it stays anchor_coef")
     explore_coef: float = option(0.0, "Roach's exploration term: KL(pi || a fixed Beta) on the last explore_steps "
@@ -143,6 +148,8 @@ class CoachTrainOptions:
     eval_routes: Tuple[str, ...] = option(EVAL_ROUTES, "train routes of the learning curve, one deterministic "
                                                        "episode each (agents/coach/curve.py EVAL_ROUTES: every "
                                                        "junction kind but straight without control)")
+    curve_policies: bool = option(True, "with eval_every: keep each curve point's policy, OUT/curve_policies/step_N.zip "
+                                        "(a coach file, ~9 MB), so the best point can be scored, not only the last")
     eval_seed: int = option(0, "route j of the curve resets with seed eval_seed + j, the same at every point")
 
     def __post_init__(self):
@@ -170,7 +177,9 @@ class CoachTrainOptions:
         for name in ("critic_warmup_steps", "anchor_decay_steps", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: off), got {getattr(self, name)}")
-        for name in ("anchor_coef", "explore_coef"):
+        if self.anchor_from and not Path(self.anchor_from).is_file():
+            raise FileNotFoundError(f"anchor_from {self.anchor_from} is not a file (a coach file or state-dict .pth)")
+        for name in ("anchor_coef", "explore_coef", "infraction_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 (0: off), got {getattr(self, name)}")
         if self.explore_steps < 1:
@@ -202,8 +211,16 @@ def make_env_fn(env_id: str, *, seed: int, env_kwargs: Dict) -> Callable[[], gym
     return make
 
 
+def train_env_kwargs(options: CoachTrainOptions) -> Dict:
+    """TRAIN_ENV_KWARGS with the run's reward: Roach's, plus r_infraction when infraction_weight > 0."""
+    if not options.infraction_weight:
+        return dict(TRAIN_ENV_KWARGS)
+    return dict(TRAIN_ENV_KWARGS, reward={"w_infraction": options.infraction_weight})
+
+
 def make_train_venv(options: CoachTrainOptions) -> VecEnv:
-    fns = [make_env_fn(options.env_id, seed=options.seed + i, env_kwargs=TRAIN_ENV_KWARGS) for i in range(options.n_envs)]
+    kwargs = train_env_kwargs(options)
+    fns = [make_env_fn(options.env_id, seed=options.seed + i, env_kwargs=kwargs) for i in range(options.n_envs)]
     if options.vec_env == "lockstep":
         return LockstepVecEnv(fns, workers=options.workers)
     return SubprocVecEnv(fns) if options.vec_env == "subproc" else DummyVecEnv(fns)
@@ -379,19 +396,25 @@ class PhaseTimes(BaseCallback):
         return out
 
 
-def rebuild_anchor(policy, out: Path) -> Optional[Path]:
-    """Write OUT/anchor_policy.pth again from the first run's ``init_from`` (OUT/options.json), which is what the fresh
-    run saved there; None when that file is not here either (``load_anchor`` then says what is missing)."""
+def policy_from(policy, source: str):
+    """A copy of ``policy`` with the weights of ``source`` (a coach file or state-dict .pth)."""
     import copy
 
+    other = copy.deepcopy(policy)
+    load_policy_weights(other, source)
+    return other
+
+
+def rebuild_anchor(policy, out: Path) -> Optional[Path]:
+    """Write OUT/anchor_policy.pth again from the first run's ``anchor_from`` or else ``init_from``
+    (OUT/options.json), which is what the fresh run saved there; None when that file is not here either
+    (``load_anchor`` then says what is missing)."""
     first = json.loads((out / "options.json").read_text()) if (out / "options.json").is_file() else {}
-    source = first.get("init_from") or ""
+    source = first.get("anchor_from") or first.get("init_from") or ""
     if not source or not Path(source).is_file():
         return None
-    start = copy.deepcopy(policy)
-    load_policy_weights(start, source)
-    print(f"{out / ANCHOR_FILE} was missing: rebuilt from the first run's init_from {source}")
-    return save_anchor(start, out / ANCHOR_FILE)
+    print(f"{out / ANCHOR_FILE} was missing: rebuilt from the first run's {source}")
+    return save_anchor(policy_from(policy, source), out / ANCHOR_FILE)
 
 
 def new_model(options: CoachTrainOptions, venv: VecEnv, out: Path) -> PPO:
@@ -457,8 +480,9 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
                 if options.init_from:
                     load_policy_weights(model.policy, options.init_from)
                     print(f"policy initialised from {options.init_from}")
-                if model.anchor_coef > 0:  # the starting policy, before any update: what every resume anchors to
-                    save_anchor(model.policy, out / ANCHOR_FILE)
+                if model.anchor_coef > 0:  # the starting policy (or anchor_from), before any update: what every
+                    anchor = policy_from(model.policy, options.anchor_from) if options.anchor_from else model.policy
+                    save_anchor(anchor, out / ANCHOR_FILE)  # resume anchors to
                 write_json(out / "options.json", dataclasses.asdict(options), indent=2)
         if model.anchor_coef > 0:
             if not (out / ANCHOR_FILE).is_file():  # e.g. a fresh clone given only a checkpoint: the first run's init_from
@@ -486,8 +510,9 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             every = [checkpoint, progress, TorchThreads(train_threads=options.train_threads), phases, *callbacks]
             if options.eval_every:  # last: it dumps the logger, after the others have read the update's values
                 every.append(LearningCurve(out=out, every=options.eval_every, routes=options.eval_routes,
-                                           seed=options.eval_seed, make_env=make_env_fn(
-                                               options.env_id, seed=options.eval_seed, env_kwargs=EVAL_ENV_KWARGS)))
+                                           seed=options.eval_seed, save_policies=options.curve_policies,
+                                           make_env=make_env_fn(options.env_id, seed=options.eval_seed,
+                                                                env_kwargs=EVAL_ENV_KWARGS)))
             # reset_num_timesteps=False also on a fresh run, so resumed runs log into the same TensorBoard folder.
             model.learn(total_timesteps=remaining, callback=CallbackList(every), reset_num_timesteps=False,
                         tb_log_name="ppo")

@@ -151,6 +151,19 @@ def test_anchor_starts_at_zero_kl_decays_and_resume_rebuilds_it_from_the_start(t
         train(options(out, total_steps=320, resume=True))
 
 
+def test_anchor_from_other_weights(tmp_path, start_weights):
+    # init_from a fresh policy, anchored to start_weights: the anchor file is start_weights, not the starting policy.
+    path, start = start_weights
+    out = tmp_path / "run"
+    model = train(options(out, total_steps=64, anchor_coef=0.5, anchor_from=str(path)))
+    saved = th.load(out / ANCHOR_FILE, weights_only=True)
+    for key, value in start.items():
+        assert th.equal(saved[key], value) and th.equal(model.anchor_policy.state_dict()[key], value), key
+    assert json.loads((out / "options.json").read_text())["anchor_from"] == str(path)
+    with pytest.raises(FileNotFoundError, match="anchor_from"):
+        options(tmp_path / "bad", anchor_from=str(tmp_path / "missing.pth"))
+
+
 def test_anchor_at_weight_zero_is_sb3s_own_update(tmp_path, start_weights):
     # The fine-tune update mirrors SB3's PPO.train: with the anchor's weight 0 at every update, the same weights.
     path, _ = start_weights
@@ -195,6 +208,11 @@ def test_learning_curve_rows_png_tensorboard_and_resume(tmp_path):
     assert math.isnan(rows[0]["term_speed"]) and rows[1]["term_speed"] < 0  # reward terms of the rollout before
     assert rows[1]["ends_vehicle_blocked"] == 12  # 64 steps of 2 envs, 5-step episodes
     assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from agents.coach.coach_file import load_coach_file
+
+    kept = sorted((out / "curve_policies").iterdir())  # each point's policy, so the best can be scored
+    assert [p.name for p in kept] == [f"step_{t:09d}.zip" for t in (0, 64, 128)]
+    load_coach_file(kept[-1])
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(next((out / "tensorboard").iterdir()))).Reload()

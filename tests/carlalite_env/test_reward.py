@@ -70,6 +70,17 @@ def test_position_rotation_action_and_terminal_terms():
     assert total == pytest.approx(sum(terms[k] for k in ("r_speed", "r_position", "r_rotation", "r_action", "r_terminal")))
 
 
+def test_infraction_term_is_the_leaderboards_share_and_off_by_default():
+    # Leaderboard coefficients: vehicle 0.60, pedestrian 0.50; a route deviation carries none (metrics.PENALTY)
+    total, terms = reward(4.0, events=["collisions_vehicle", "collisions_pedestrian", "route_dev"])
+    assert terms["r_infraction"] == pytest.approx(-0.4 - 0.5)
+    assert WEIGHTS["w_infraction"] == 0.0  # Roach's reward: the term is reported and not paid
+    assert total == pytest.approx(reward(4.0)[0])
+    weighted = dict(WEIGHTS, w_infraction=100.0)
+    total_w, _ = reward(4.0, events=["collisions_vehicle"], weights=weighted)
+    assert total_w == pytest.approx(reward(4.0)[0] - 40.0)
+
+
 def test_the_env_reports_the_terms_and_standing_still_earns_less_than_driving():
     env = make_env("Town01-train-00", mode="train")
     stand = [env.step(np.array([-1.0, 0.0], np.float32))[4]["reward_terms"] for _ in range(10)]
@@ -79,7 +90,8 @@ def test_the_env_reports_the_terms_and_standing_still_earns_less_than_driving():
         _, r, term, trunc, info = env.step(follow(env))
         drive.append((r, info["reward_terms"], env.world.ego.speed))
         assert not (term or trunc)
-    assert set(drive[-1][1]) == {"r_speed", "r_position", "r_rotation", "r_action", "r_terminal", "v_desired"}
+    assert set(drive[-1][1]) == {"r_speed", "r_position", "r_rotation", "r_action", "r_terminal", "r_infraction",
+                                 "v_desired"}
     _, terms, v = drive[-1]
     assert terms["r_speed"] == pytest.approx(1.0 - abs(v - terms["v_desired"]) / V_MAX)
     assert max(t["r_speed"] for _, t, _ in drive) > 0.8 > max(t["r_speed"] for t in stand)
