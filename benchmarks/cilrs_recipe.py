@@ -323,6 +323,8 @@ def main(argv: Optional[Sequence[str]] = None):
                    help="act with the overspeed rule: faster than the speed head's reading + M m/s, acc <= -0.5")
     e.add_argument("--overspeed-brake", type=float, default=None, metavar="B",
                    help="the overspeed rule's brake: acc <= -B (default 0.5)")
+    e.add_argument("--max-speed", type=float, default=None, metavar="V",
+                   help="act with the speed limit: faster than V m/s, acc <= -B (the overspeed rule's brake)")
     e.add_argument("--restart-after", type=float, default=None, metavar="S",
                    help="act with the restart rule: standing (< 0.5 m/s) S seconds, acc >= 0.4 until over 2 m/s")
     e.add_argument("--splits", nargs="+", default=["eval", "test"], choices=["eval", "test"])
@@ -351,7 +353,8 @@ def main(argv: Optional[Sequence[str]] = None):
     if args.cmd == "eval":
         evaluate(args.agent, routes=args.routes, seeds=args.seeds, name=args.name, out=args.out, workers=args.workers,
                  standstill_rule=args.standstill_rule, overspeed_margin=args.overspeed_margin,
-                 overspeed_brake=args.overspeed_brake, restart_after_s=args.restart_after, splits=args.splits)
+                 overspeed_brake=args.overspeed_brake, max_speed=args.max_speed, restart_after_s=args.restart_after,
+                 splits=args.splits)
         return
     recipe = Recipe().with_overrides(**_parse_sets(args.set))
     run = RecipeRun(recipe, args.out, demos=getattr(args, "demos", None))
@@ -570,14 +573,15 @@ def ladder_markdown(rows: Sequence[Dict[str, Any]], *, routes: Optional[int], se
 
 def evaluate(agent: str, *, routes: Optional[int], seeds: Sequence[int], name: str, out: str, workers: int = 2,
              episodes_per_worker: int = 16, standstill_rule: bool = False, overspeed_margin: Optional[float] = None,
-             overspeed_brake: Optional[float] = None, restart_after_s: Optional[float] = None,
+             overspeed_brake: Optional[float] = None, max_speed: Optional[float] = None,
+             restart_after_s: Optional[float] = None,
              splits: Sequence[str] = ("eval", "test")) -> Optional[Dict[str, Any]]:
     """The Leaderboard on the train routes under the eval weathers ("eval") and the test split; resumable."""
     from agents.cilrs.rules import rules_on, with_acting_rules
     from benchmarks.leaderboard import LeaderboardOptions, run_leaderboard
 
     rules = rules_on(standstill_rule=standstill_rule, overspeed_margin=overspeed_margin,
-                     overspeed_brake=overspeed_brake, restart_after_s=restart_after_s)
+                     overspeed_brake=overspeed_brake, max_speed=max_speed, restart_after_s=restart_after_s)
     if rules:  # the copy goes with the run's outputs, never beside a committed agent
         agent = str(with_acting_rules(agent, out_dir=Path(out) / "standstill_agents", **rules))
 

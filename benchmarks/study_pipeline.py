@@ -34,7 +34,7 @@ ARCHIVE_EVERY = 12  # [episodes] an evaluation copies its rows to the archive th
 # later joins this list with its default, or every stage key that holds its dataclass changes.
 KEY_NEUTRAL = {"model": {"pool": "avg", "neck_channels": 64, "neck_dim": 512, "standstill_rule": False, "map_stride": 32,
                          "fixed_bn": False, "overspeed_margin": None, "overspeed_brake": 0.5,
-                         "restart_after_s": None},
+                         "max_speed": None, "restart_after_s": None},
                "train": {"balance_commands": 0.0, "speed_dropout": 0.0, "restart_share": 0.0},
                "dagger": {"demo_cover": False, "demo_noise": False, "dagger_noise_peak": None, "random_share": 0.0}}
 

@@ -105,6 +105,8 @@ class CILRSConfig:
     overspeed_margin: Optional[float] = None  # [m/s] when acting: faster than the speed head's reading + this, acc is
     # at most -overspeed_brake (the image says slow down where the action branch goes on: docs/cilrs.md); None: off
     overspeed_brake: float = 0.5
+    max_speed: Optional[float] = None  # [m/s] when acting: faster than this, acc is at most -overspeed_brake (a
+    # controller's speed limit: agents/cilrs/rules.py); None: off
     restart_after_s: Optional[float] = None  # [s] when acting: standing (< STAND_SPEED) this long, acc is at least
     # RESTART_ACC until the car passes GO_SPEED (agents/cilrs/rules.py). Needs each episode's memory; None: off
 
@@ -130,6 +132,9 @@ class CILRSConfig:
         if self.overspeed_margin is not None and (self.overspeed_margin < 0 or not 0 <= self.overspeed_brake <= 1):
             raise ValueError(f"overspeed_margin must be >= 0 (or None: off) and 0 <= overspeed_brake <= 1, got "
                              f"{self.overspeed_margin}, {self.overspeed_brake}")
+        if self.max_speed is not None and (not self.max_speed > 0 or not 0 <= self.overspeed_brake <= 1):
+            raise ValueError(f"max_speed must be > 0 m/s (or None: off) and 0 <= overspeed_brake <= 1, got "
+                             f"{self.max_speed}, {self.overspeed_brake}")
         if self.restart_after_s is not None and not self.restart_after_s > 0:
             raise ValueError(f"restart_after_s must be > 0 (or None: off), got {self.restart_after_s}")
         if self.map_stride != 32 and self.pool != "spatial":

@@ -6,6 +6,9 @@ them in its ``CILRSConfig`` (docs/cilrs.md, "Acting rules").
   the image, acc is at least RESTART_ACC: the image says go where the speed input says stay.
 - overspeed (``overspeed_margin``): its mirror. Faster than the speed head's reading plus the margin, acc is at
   most -``overspeed_brake``: the image says slow down (a bend ahead) where the action branch goes on.
+- speed limit (``max_speed``): faster than max_speed, acc is at most -``overspeed_brake``, whatever the network
+  says: the speed limit of a CARLA agent's controller. Where the camera sees a bend too late, the car meets it no
+  faster than this.
 - restart (``restart_after_s``): standing (below STAND_SPEED) that long, acc is at least RESTART_ACC until the car
   passes GO_SPEED. A stop the camera does not settle ends (a light a few pixels wide at 64 px); the Leaderboard
   ends an episode blocked after 180 s. It needs each episode's memory: ``memory``, one dict per episode.
@@ -26,7 +29,7 @@ import numpy as np
 # [m/s], and the env's control step [s] (carlalite_env/env.py: 10 Hz)
 STAND_SPEED, GO_SPEED, RESTART_ACC, STEP_S = 0.5, 2.0, 0.4, 0.1
 PREDICTED_GO = 3.0  # [m/s] the standstill rule's reading of the speed head (CIL's)
-RULE_FIELDS = ("standstill_rule", "overspeed_margin", "overspeed_brake", "restart_after_s")
+RULE_FIELDS = ("standstill_rule", "overspeed_margin", "overspeed_brake", "max_speed", "restart_after_s")
 
 
 def apply_acting_rules(config: Any, action: np.ndarray, predicted: np.ndarray, speed: np.ndarray,
@@ -54,6 +57,9 @@ def apply_acting_rules(config: Any, action: np.ndarray, predicted: np.ndarray, s
     if config.overspeed_margin is not None:
         slow = speed > predicted + config.overspeed_margin
         action[slow, 0] = np.minimum(action[slow, 0], -config.overspeed_brake)
+    if config.max_speed is not None:
+        fast = speed > config.max_speed
+        action[fast, 0] = np.minimum(action[fast, 0], -config.overspeed_brake)
     return action
 
 

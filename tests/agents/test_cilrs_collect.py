@@ -250,6 +250,17 @@ def test_the_overspeed_rule_caps_acc_only_when_faster_than_the_speed_head_reads_
         tiny_config(overspeed_margin=-1.0)
 
 
+def test_the_speed_limit_brakes_above_max_speed_whatever_the_network_reads():
+    model = CILRS(tiny_config(max_speed=6.0)).eval()
+    out = {"action": torch.tensor([[0.3, 0.1], [0.3, 0.1], [-0.9, 0.1]]),
+           "speed": torch.tensor([12.0, 12.0, 12.0]) / model.config.speed_scale}  # the speed head says go on
+    act = model._act(out, np.array([6.5, 5.5, 7.0], np.float32))
+    np.testing.assert_allclose(act[:, 0], [-0.5, 0.3, -0.9])  # over 6 m/s only; a harder brake stays
+    np.testing.assert_allclose(act[:, 1], [0.1, 0.1, 0.1])
+    with pytest.raises(ValueError, match="max_speed"):
+        tiny_config(max_speed=0.0)
+
+
 def test_the_restart_rule_goes_after_standing_its_time_and_keeps_going_until_moving():
     model = CILRS(tiny_config(restart_after_s=0.3)).eval()  # 3 control steps at 10 Hz
     out = {"action": torch.tensor([[-0.8, 0.2], [-0.8, 0.2]]), "speed": torch.zeros(2)}
