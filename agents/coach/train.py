@@ -488,9 +488,9 @@ def train(options: CoachTrainOptions, *, venv: Optional[VecEnv] = None, callback
             if not (out / ANCHOR_FILE).is_file():  # e.g. a fresh clone given only a checkpoint: the first run's init_from
                 rebuild_anchor(model.policy, out)  # is the starting policy, bit for bit
             model.set_anchor(load_anchor(out / ANCHOR_FILE, model.device))  # fresh or resumed: the same weights
-            ends = (f"0 from {model.critic_warmup_steps + model.anchor_decay_steps} env steps on"
+            ends = (f"falling linearly to 0 from {model.critic_warmup_steps + model.anchor_decay_steps} env steps on"
                     if model.anchor_decay_steps > 0 else "constant")  # w(t) of agents/coach/ppo.py
-            print(f"anchored to {out / ANCHOR_FILE}: weight {model.anchor_weight(0):g}, falling linearly to {ends}; "
+            print(f"anchored to {out / ANCHOR_FILE}: weight {model.anchor_weight(0):g}, {ends}; "
                   f"{model.anchor_weight(model.num_timesteps):g} now at {model.num_timesteps} env steps")
         precision = set_compute(model.policy, precision=options.precision, channels_last=options.channels_last)
         if model.anchor_policy is not None:

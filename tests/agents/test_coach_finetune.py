@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from agents.coach.curve import append_row, read_curve
 from agents.coach.policy import CoachPolicy
 from agents.coach.train import (ANCHOR_FILE, EXPLORE_SUGGEST, EXPLORE_TARGETS, CoachTrainOptions, list_checkpoints,
-                                train)
+                                train, train_env_kwargs)
 from carlalite_env.cli import parse_config
 from test_coach_fakeenv import FakeDrivingEnv
 
@@ -162,6 +162,16 @@ def test_anchor_from_other_weights(tmp_path, start_weights):
     assert json.loads((out / "options.json").read_text())["anchor_from"] == str(path)
     with pytest.raises(FileNotFoundError, match="anchor_from"):
         options(tmp_path / "bad", anchor_from=str(tmp_path / "missing.pth"))
+
+
+def test_infraction_weight_reaches_the_train_envs_reward(tmp_path):
+    from carlalite_env.config import make_config
+
+    assert make_config(**train_env_kwargs(options(tmp_path)))["reward"]["w_infraction"] == 0.0  # Roach's reward
+    weighted = make_config(**train_env_kwargs(options(tmp_path, infraction_weight=100.0)))["reward"]
+    assert weighted["w_infraction"] == 100.0 and weighted["w_terminal"] == 1.0
+    with pytest.raises(ValueError, match="infraction_weight"):
+        options(tmp_path, infraction_weight=-1.0)
 
 
 def test_anchor_at_weight_zero_is_sb3s_own_update(tmp_path, start_weights):
