@@ -114,14 +114,15 @@ class Study(StageEngine):
         if self._expert is None:
             from agents.cilrs.dagger import make_expert
 
-            self._expert = make_expert("coach")
+            self._expert = make_expert("coach", str(self.preset.coach_path))
         return self._expert
 
     def expert_id(self) -> Dict[str, Any]:
-        from agents.coach.coach import DEFAULT_COACH_PATH
-
-        if getattr(self.expert, "name", "") == "coach" and DEFAULT_COACH_PATH.is_file():
-            return {"name": "coach", "sha256": file_sha256(DEFAULT_COACH_PATH)}
+        """The labeller in every stage's key: a coach by its file's hash (so a stage made with another coach file
+        is not reused), another expert by name."""
+        path = self.preset.coach_path
+        if getattr(self.expert, "name", "") == "coach" and path.is_file():
+            return {"name": "coach", "sha256": file_sha256(path)}
         return {"name": getattr(self.expert, "name", type(self.expert).__name__)}
 
     def run(self) -> Dict[str, Any]:

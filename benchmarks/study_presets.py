@@ -16,12 +16,14 @@ The paper (Juneja et al., Tables 3 and 4: best over DAgger rounds, mean +- std o
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Optional, Tuple
 
 from agents.hardware import check_precision
 from carlalite_env import DEFAULT_CONFIG, TRAFFIC
 from carlalite_env.cli import replace_checked
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("random", "supervised", "dino", "vpr")  # the study's rows (agents.encoders.ENCODER_METHODS)
 EXTRA_METHODS = ("imagenet", "supervised_scene", "dino_supinit")  # added when their weights file exists
 MODES = ("frozen", "finetune")
@@ -59,6 +61,8 @@ class StudyPreset:
     demo_cover: bool = False  # drive the train routes in turn, each whole (collect_max_episode_steps then caps the
     # DAgger rounds only); False: random routes, capped (docs/cilrs.md, the recipe's demonstrations)
     collect_envs: int = 1  # collection episodes stepped in lockstep in one process (one batched coach/agent forward)
+    coach: str = "agents/coach/checkpoints/coach.zip"  # the coach file that drives and labels (relative: to the
+    # repository root); the default is the cloned coach every committed study result was labelled by
     # c. DAgger
     modes: Tuple[str, ...] = MODES  # frozen (f_E fixed, features cached) | finetune (the paper)
     rounds: int = 3  # DAgger rounds after round 0 (agents 0..rounds; paper: 5)
@@ -153,6 +157,11 @@ class StudyPreset:
             raise ValueError("collect_envs >= 1, finetune_epochs >= 1 and finetune_lr > 0 are required")
         if self.rounds < 0 or self.demo_frames < 1 or self.dagger_steps < 1 or not self.eval_seeds:
             raise ValueError("rounds >= 0, demo_frames >= 1, dagger_steps >= 1 and one eval seed at least are required")
+
+    @property
+    def coach_path(self) -> Path:
+        path = Path(self.coach)
+        return path if path.is_absolute() else REPO_ROOT / path
 
     @property
     def home_name(self) -> str:

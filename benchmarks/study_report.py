@@ -11,6 +11,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from benchmarks.study_presets import EVAL_SPLITS, MODES, PAPER_ROW_OF, PAPER_TABLES, StudyPreset
 from carlalite_env.atomic import atomic_path, write_text
+from carlalite_env.digest import file_sha256
 
 SPLIT_TITLE = {"eval": "train town & weather", "test": "new town & weather"}
 BC_SUFFIX, BC_LABEL = "-bcll", " + imitation BC (log-likelihood)"  # the BC baseline's stage/row names
@@ -77,7 +78,9 @@ def write_report(*, preset: StudyPreset, runs: Mapping[str, Any], ceilings: Mapp
           f"{demos.get('frames')} shared demonstration frames ({demos.get('episodes')} episodes, "
           f"{demos.get('noisy_steps')} of {demos.get('visited_steps')} steps with recovery noise), round cap "
           f"{preset.frame_cap} frames, eval seeds {list(preset.eval_seeds)}, {preset.traffic} traffic"
-          + (f", episodes capped at {preset.eval_max_episode_steps} steps" if preset.eval_max_episode_steps else "") + ".",
+          + (f", episodes capped at {preset.eval_max_episode_steps} steps" if preset.eval_max_episode_steps else "")
+          + f"; demonstrations and DAgger labels by the coach `{preset.coach}`"
+          + (f" (sha256 {file_sha256(preset.coach_path)[:12]})" if preset.coach_path.is_file() else "") + ".",
           "", "Final/best rounds: " + "; ".join(f"{s}: {n}" for s, n in notes.items()) + ". Per-round curves: "
           + "; ".join(f"{s}: {n}" for s, n in curve_notes.items()) + ".", "",
           "\"Route completion\" (the paper's name) = success rate: routes fully completed; \"distance completion\" "

@@ -468,3 +468,24 @@ def test_the_committed_lite_archive_resumes_every_stage(tmp_path, monkeypatch):
         report = s.run()
         assert s.stage_log and all(st["cached"] for st in s.stage_log)
         assert {r["arithmetic"]["evaluation"] for r in report["runs"].values()} == {"bf16"}
+
+
+def test_the_preset_names_its_coach_and_its_stages_key_on_that_file(tmp_path, smoke):
+    from agents.coach import DEFAULT_COACH_PATH
+    from agents.coach.coach_file import load_coach_file, save_coach_file
+
+    out, s, _ = smoke
+    assert s.preset.coach_path == DEFAULT_COACH_PATH  # the default: the cloned coach
+    assert "demonstrations and DAgger labels by the coach `agents/coach/checkpoints/coach.zip`" in \
+        (out / "report" / "study_smoke.md").read_text()
+    policy = load_coach_file(DEFAULT_COACH_PATH)
+    with torch.no_grad():
+        next(policy.parameters()).add_(1e-3)  # another coach: other weights, another file hash
+    other = tmp_path / "other_coach.zip"
+    save_coach_file(policy, other)
+    s2 = Study(preset=PRESETS["smoke"].with_overrides(coach=str(other)), out=tmp_path / "run", log=lambda m: None)
+    assert s2.expert_id()["sha256"] != s.expert_id()["sha256"]
+    assert s2.expert.coach.policy is not None
+    with pytest.raises(FileNotFoundError, match="missing.zip"):
+        Study(preset=PRESETS["smoke"].with_overrides(coach=str(tmp_path / "missing.zip")), out=tmp_path / "r2",
+              log=lambda m: None).expert
