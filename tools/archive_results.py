@@ -33,7 +33,9 @@ from carlalite_env.atomic import atomic_path, write_text  # noqa: E402
 from carlalite_env.cli import option, parse_config  # noqa: E402
 
 KEEP = ("env_speed.*", "leaderboard_autopilot.*", "coach_vs_autopilot.*", "coach_d4b_seed012.*",
-        "coach_d4b_test_seed345.*", "pretraining_runs.*", "pretraining_throughput.*")
+        "coach_d4b_test_seed345.*", "coach_d4b_train_seed345.*", "coach_ppo_test_seed345.*", "coach_ppo_train_seed345.*",
+        "coach_ppo2_test_seed345.*", "coach_ppo2_train_seed345.*", "coach_ppo*_curve.csv", "coach_ppo2_probe.*",
+        "pretraining_runs.*", "pretraining_throughput.*")  # the files docs/coach.md and the checkpoint card cite
 ARCHIVE = ("coach_*", "env_speed_baseline_*")  # only these move: results others add stay where they are
 SPLITS = ("train", "eval", "test")
 
